@@ -1,0 +1,435 @@
+"""The ``.svdag`` file, version 1: encode, decode and validate (``shared/FORMAT.md``).
+
+A file is ``magic | u64 H | JSON header (H bytes, space padded to H % 8 == 0) |
+payload (W little-endian u32 words)``. The payload stores the DAG level by level,
+root first; an interior node is a child-mask word followed by one word index per
+present child, a leaf is a 64-bit 4x4x4 mask in two words (low word first).
+
+In memory a DAG is a :class:`DagNodes`: per interior level the child masks and
+the child indices (into the next level, in increasing child index), and the leaf
+masks. Everything here is numpy-vectorized; nothing loops over nodes in Python.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from svdag.exceptions import FormatError
+
+MAGIC = b"SVDAG\r\n\x1a"
+VERSION = 1
+LEAF_KIND = "4x4x4"
+LEAF_LEVELS_BELOW = 2  # a 4x4x4 leaf spans the last two octree levels
+
+_POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
+
+
+def popcount8(masks: NDArray[np.integer[Any]]) -> NDArray[np.uint8]:
+    """Number of set bits of each 8-bit child mask, shape as ``masks``."""
+    return _POPCOUNT8[np.asarray(masks, dtype=np.uint8)]
+
+
+def popcount64(values: NDArray[np.uint64]) -> NDArray[np.int64]:
+    """Number of set bits of each 64-bit leaf mask, shape as ``values``."""
+    as_bytes = np.ascontiguousarray(values, dtype="<u8").view(np.uint8)
+    return _POPCOUNT8[as_bytes].reshape(*np.shape(values), 8).sum(axis=-1, dtype=np.int64)
+
+
+@dataclass
+class InteriorLevel:
+    """One level of interior nodes.
+
+    Attributes:
+        masks: (n,) uint8, child mask of each node; bit ``c = dx | dy << 1 | dz << 2``.
+        children: (sum(popcount(masks)),) uint32, node-major: the index, in the next
+            level, of each present child of node 0, then of node 1, ... each node's
+            children in increasing child index.
+    """
+
+    masks: NDArray[np.uint8]
+    children: NDArray[np.uint32]
+
+    @property
+    def nodes(self) -> int:
+        return int(self.masks.shape[0])
+
+    def first_child(self) -> NDArray[np.int64]:
+        """(n + 1,) int64: node ``i``'s children are ``children[first[i]:first[i+1]]``."""
+        first = np.zeros(self.nodes + 1, dtype=np.int64)
+        np.cumsum(popcount8(self.masks), out=first[1:])
+        return first
+
+
+@dataclass
+class DagNodes:
+    """A DAG of a ``2^depth`` grid, as arrays.
+
+    Attributes:
+        depth: ``D``; the grid is ``2^D`` voxels on a side.
+        interior: the ``D - 2`` interior levels, root first (empty for ``D = 2``).
+        leaves: (m,) uint64, the 4x4x4 leaf masks; voxel ``(x, y, z)`` of a leaf is
+            bit ``x + 4 y + 16 z``.
+    """
+
+    depth: int
+    interior: list[InteriorLevel]
+    leaves: NDArray[np.uint64]
+
+    def level_nodes(self) -> list[int]:
+        """Node count per level, root first, leaves last."""
+        return [lvl.nodes for lvl in self.interior] + [int(self.leaves.shape[0])]
+
+    def level_words(self) -> list[int]:
+        """Payload words per level, root first."""
+        words = [lvl.nodes + int(lvl.children.shape[0]) for lvl in self.interior]
+        return [*words, 2 * int(self.leaves.shape[0])]
+
+    def path_counts(self) -> list[NDArray[np.float64]]:
+        """Per level, root first: (nodes,) float64, how many octree nodes each DAG node stands for.
+
+        Exact while counts stay below 2^53 (any grid up to depth 17 is far below).
+        """
+        paths = [np.ones(1, dtype=np.float64)]
+        below = [lvl.nodes for lvl in self.interior[1:]] + [int(self.leaves.shape[0])]
+        if not self.interior:
+            below = []
+        for lvl, n_next in zip(self.interior, below, strict=True):
+            per_child = np.repeat(paths[-1], popcount8(lvl.masks))
+            paths.append(np.bincount(lvl.children, weights=per_child, minlength=n_next))
+        return paths
+
+    def voxel_count(self) -> int:
+        """Number of set voxels: leaf popcounts weighted by the paths that reach them."""
+        leaf_paths = self.path_counts()[-1]
+        if self.leaves.shape[0] == 0:
+            return 0
+        return int(round(float(np.dot(leaf_paths, popcount64(self.leaves)))))
+
+    def svo_level_nodes(self) -> list[int]:
+        """Node count per level of the octree this DAG reduces (no sharing), root first.
+
+        An empty grid counts its (empty) root, as the file stores it.
+        """
+        return [int(round(float(p.sum()))) if p.size else 0 for p in self.path_counts()]
+
+    def svo_bytes(self) -> int:
+        """Bytes of that octree in this layout without sharing (FORMAT.md, size accounting)."""
+        paths = self.path_counts()
+        total = 0.0
+        for lvl, p in zip(self.interior, paths, strict=False):
+            total += 4.0 * float(np.dot(p, 1.0 + popcount8(lvl.masks)))
+        total += 8.0 * float(paths[-1].sum())
+        return int(round(total))
+
+
+@dataclass(frozen=True)
+class LevelInfo:
+    """A level's entry in the header: ``nodes`` at payload words ``offset .. offset+words-1``."""
+
+    nodes: int
+    offset: int
+    words: int
+
+
+@dataclass
+class SvdagFile:
+    """A decoded file: its header object and its payload words."""
+
+    header: dict[str, Any]
+    words: NDArray[np.uint32]
+    levels: list[LevelInfo] = field(default_factory=list)
+
+    @property
+    def depth(self) -> int:
+        return int(self.header["depth"])
+
+
+# ----------------------------------------------------------------------------- encode
+
+
+def to_payload(dag: DagNodes) -> tuple[NDArray[np.uint32], list[LevelInfo]]:
+    """Lay out ``dag`` as payload words.
+
+    Returns:
+        words: (W,) uint32, the payload.
+        levels: one :class:`LevelInfo` per level, root first.
+    """
+    level_words = dag.level_words()
+    offsets = np.concatenate([[0], np.cumsum(level_words)]).astype(np.int64)
+    total = int(offsets[-1])
+    words = np.zeros(total, dtype=np.uint32)
+    infos = [
+        LevelInfo(nodes=n, offset=int(offsets[i]), words=w)
+        for i, (n, w) in enumerate(zip(dag.level_nodes(), level_words, strict=True))
+    ]
+    # Word index of each node of each level (leaves: two words each).
+    node_starts: list[NDArray[np.int64]] = []
+    for i, lvl in enumerate(dag.interior):
+        sizes = 1 + popcount8(lvl.masks).astype(np.int64)
+        starts = np.empty(lvl.nodes, dtype=np.int64)
+        if lvl.nodes:
+            starts[0] = 0
+            np.cumsum(sizes[:-1], out=starts[1:])
+        node_starts.append(starts + offsets[i])
+    node_starts.append(offsets[len(dag.interior)] + 2 * np.arange(len(dag.leaves), dtype=np.int64))
+
+    for i, lvl in enumerate(dag.interior):
+        starts = node_starts[i]
+        words[starts] = lvl.masks.astype(np.uint32)
+        # Slot of each child: its node's start + 1 + rank among that node's children.
+        first = lvl.first_child()
+        owner = np.repeat(np.arange(lvl.nodes, dtype=np.int64), np.diff(first))
+        rank = np.arange(len(lvl.children), dtype=np.int64) - first[owner]
+        child_pos = node_starts[i + 1][lvl.children.astype(np.int64)]
+        if child_pos.size and child_pos.max() > np.iinfo(np.uint32).max:
+            raise OverflowError("payload exceeds 2^32 words; version 1 cannot address it")
+        words[starts[owner] + 1 + rank] = child_pos.astype(np.uint32)
+    leaf_base = offsets[len(dag.interior)]
+    leaf_words = dag.leaves.astype("<u8").view("<u4")
+    words[leaf_base : leaf_base + leaf_words.shape[0]] = leaf_words
+    return words, infos
+
+
+def encode(
+    dag: DagNodes,
+    *,
+    voxels: int,
+    origin: tuple[float, float, float],
+    voxel_size: float,
+    extra: Mapping[str, Any] | None = None,
+) -> bytes:
+    """The bytes of a ``.svdag`` file of ``dag``.
+
+    Args:
+        dag: the minimal DAG, nodes in the order they are to be stored.
+        voxels: number of set voxels.
+        origin: mesh coordinates of the grid's minimum corner.
+        voxel_size: edge of one voxel, in mesh units.
+        extra: more header keys (``"stats"``, ``"builder"``, ...); must be JSON-able and
+            deterministic for byte-identical rebuilds.
+    """
+    words, infos = to_payload(dag)
+    payload = words.astype("<u4", copy=False).tobytes()
+    header: dict[str, Any] = {
+        "format": "svdag",
+        "version": VERSION,
+        "depth": dag.depth,
+        "leaf": LEAF_KIND,
+        "levels": [{"nodes": i.nodes, "offset": i.offset, "words": i.words} for i in infos],
+        "payload_words": int(words.shape[0]),
+        "payload_crc32": zlib.crc32(payload),
+        "voxels": int(voxels),
+        "grid": {"origin": [float(c) for c in origin], "voxel_size": float(voxel_size)},
+    }
+    for key, value in (extra or {}).items():
+        if key in header:
+            raise ValueError(f"header key {key!r} is reserved")
+        header[key] = value
+    text = json.dumps(header, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return MAGIC + struct.pack("<Q", len(text)) + text + payload
+
+
+# ----------------------------------------------------------------------------- decode
+
+
+def _need(cond: bool, message: str) -> None:
+    if not cond:
+        raise FormatError(message)
+
+
+def _int_field(obj: Mapping[str, Any], key: str, where: str) -> int:
+    value = obj.get(key)
+    _need(
+        isinstance(value, int) and not isinstance(value, bool),
+        f"{where}: {key!r} must be an integer",
+    )
+    return int(value)  # type: ignore[arg-type]
+
+
+def read_header(data: bytes | bytearray | memoryview) -> tuple[dict[str, Any], int]:
+    """Parse magic, header length and JSON header.
+
+    Returns:
+        header: the JSON object.
+        payload_offset: byte offset of the payload (``16 + H``).
+    """
+    buf = memoryview(data)
+    _need(len(buf) >= 16, f"file is {len(buf)} bytes, shorter than the 16-byte preamble")
+    _need(bytes(buf[:8]) == MAGIC, "not a .svdag file (bad magic)")
+    (hlen,) = struct.unpack("<Q", buf[8:16])
+    _need(hlen % 8 == 0, f"header length {hlen} is not a multiple of 8")
+    _need(16 + hlen <= len(buf), f"header length {hlen} runs past the end of the file")
+    try:
+        header = json.loads(bytes(buf[16 : 16 + hlen]).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FormatError(f"header is not UTF-8 JSON: {exc}") from None
+    _need(isinstance(header, dict), "header is not a JSON object")
+    return header, 16 + int(hlen)
+
+
+def _check_header(header: dict[str, Any]) -> tuple[int, list[LevelInfo], int]:
+    _need(header.get("format") == "svdag", "header 'format' is not 'svdag'")
+    version = header.get("version")
+    _need(version == VERSION, f"unsupported version {version!r} (this reader knows {VERSION})")
+    depth = _int_field(header, "depth", "header")
+    _need(2 <= depth <= 30, f"depth {depth} out of range (2..30)")
+    _need(header.get("leaf") == LEAF_KIND, f"leaf kind {header.get('leaf')!r} is not '4x4x4'")
+    levels_raw = header.get("levels")
+    _need(isinstance(levels_raw, list), "header 'levels' must be a list")
+    assert isinstance(levels_raw, list)
+    _need(len(levels_raw) == depth - 1, f"{len(levels_raw)} levels for depth {depth}")
+    levels: list[LevelInfo] = []
+    expect_offset = 0
+    for i, lv in enumerate(levels_raw):
+        _need(isinstance(lv, dict), f"level {i} is not an object")
+        info = LevelInfo(
+            nodes=_int_field(lv, "nodes", f"level {i}"),
+            offset=_int_field(lv, "offset", f"level {i}"),
+            words=_int_field(lv, "words", f"level {i}"),
+        )
+        _need(info.nodes >= 0 and info.words >= 0, f"level {i}: negative count")
+        _need(info.offset == expect_offset, f"level {i}: offset {info.offset} != {expect_offset}")
+        expect_offset += info.words
+        levels.append(info)
+    words = _int_field(header, "payload_words", "header")
+    _need(words == expect_offset, f"payload_words {words} != sum of level words {expect_offset}")
+    _need(_int_field(header, "voxels", "header") >= 0, "voxels is negative")
+    _int_field(header, "payload_crc32", "header")
+    grid = header.get("grid")
+    _need(isinstance(grid, dict), "header 'grid' must be an object")
+    assert isinstance(grid, dict)
+    origin = grid.get("origin")
+    _need(
+        isinstance(origin, list)
+        and len(origin) == 3
+        and all(isinstance(c, int | float) and not isinstance(c, bool) for c in origin),
+        "grid origin must be three numbers",
+    )
+    size = grid.get("voxel_size")
+    _need(
+        isinstance(size, int | float) and not isinstance(size, bool) and size > 0,
+        "grid voxel_size must be a positive number",
+    )
+    return depth, levels, words
+
+
+def decode(data: bytes | bytearray | memoryview, *, check_crc: bool = True) -> SvdagFile:
+    """Parse a file's bytes; checks magic, header and crc, not the node structure."""
+    header, start = read_header(data)
+    _depth, levels, nwords = _check_header(header)
+    buf = memoryview(data)
+    _need(
+        len(buf) - start == 4 * nwords,
+        f"payload is {len(buf) - start} bytes, header says {4 * nwords}",
+    )
+    payload = buf[start:]
+    if check_crc:
+        crc = zlib.crc32(payload)
+        _need(crc == header["payload_crc32"], f"payload crc32 {crc:#010x} does not match header")
+    words = np.frombuffer(payload, dtype="<u4").astype(np.uint32, copy=False)
+    return SvdagFile(header=header, words=words, levels=levels)
+
+
+def to_nodes(f: SvdagFile) -> DagNodes:
+    """Validate the payload's node structure and return it as :class:`DagNodes`.
+
+    Checks: masks use bits 0-7 only and are non-zero (but an empty root); every
+    pointer is the start of a node of the next level; the pointed-to nodes tile
+    their level exactly (so every node is reachable); node counts match the header;
+    the voxel count matches the header.
+    """
+    depth = f.depth
+    words = f.words
+    levels = f.levels
+    interior: list[InteriorLevel] = []
+    # Word indices (absolute) of the nodes of the current level, in storage order.
+    starts = np.zeros(1, dtype=np.int64)
+    _need(levels[0].nodes == 1, f"level 0 holds {levels[0].nodes} nodes, not 1 (the root)")
+    empty = False
+    for li in range(depth - 2):
+        info = levels[li]
+        end = info.offset + info.words
+        masks_w = words[starts]
+        _need(not np.any(masks_w >> 8), f"level {li}: a child mask uses bits 8-31")
+        masks = masks_w.astype(np.uint8)
+        sizes = 1 + popcount8(masks).astype(np.int64)
+        _need(
+            bool(np.all(starts[1:] == starts[:-1] + sizes[:-1])) and starts[-1] + sizes[-1] == end,
+            f"level {li}: nodes do not tile words {info.offset}..{end - 1}",
+        )
+        if li == 0 and masks[0] == 0:
+            empty = True
+            _need(
+                all(lv.nodes == 0 and lv.words == 0 for lv in levels[1:]),
+                "empty root but deeper levels are not empty",
+            )
+            interior.append(InteriorLevel(masks=masks, children=np.zeros(0, np.uint32)))
+            for _ in range(depth - 3):
+                interior.append(
+                    InteriorLevel(masks=np.zeros(0, np.uint8), children=np.zeros(0, np.uint32))
+                )
+            break
+        _need(bool(np.all(masks != 0)), f"level {li}: a node below the root has no children")
+        owner = np.repeat(np.arange(len(starts), dtype=np.int64), sizes - 1)
+        first = np.concatenate([[0], np.cumsum(sizes - 1)])
+        slot = starts[owner] + 1 + (np.arange(len(owner)) - first[owner])
+        ptrs = words[slot].astype(np.int64)
+        nxt = levels[li + 1]
+        _need(
+            bool(np.all((ptrs >= nxt.offset) & (ptrs < nxt.offset + nxt.words))),
+            f"level {li}: a child pointer leaves level {li + 1}",
+        )
+        child_starts, child_index = np.unique(ptrs, return_inverse=True)
+        _need(
+            len(child_starts) == nxt.nodes,
+            f"level {li + 1}: {len(child_starts)} nodes are pointed to, header says {nxt.nodes}",
+        )
+        interior.append(InteriorLevel(masks=masks, children=child_index.astype(np.uint32)))
+        starts = child_starts
+    leaf_info = levels[-1]
+    if depth == 2:
+        _need(leaf_info.words == 2, "depth 2: the root leaf must be 2 words")
+        starts = np.zeros(1, dtype=np.int64)
+    if empty:
+        leaves = np.zeros(0, dtype=np.uint64)
+    else:
+        _need(leaf_info.words == 2 * leaf_info.nodes, "leaf level words != 2 x nodes")
+        expect = leaf_info.offset + 2 * np.arange(leaf_info.nodes, dtype=np.int64)
+        _need(
+            len(starts) == leaf_info.nodes and bool(np.all(starts == expect)),
+            "leaf pointers do not land on leaf starts",
+        )
+        lw = words[leaf_info.offset : leaf_info.offset + leaf_info.words].astype(np.uint64)
+        leaves = lw[0::2] | (lw[1::2] << np.uint64(32))
+        if depth > 2 or leaf_info.nodes != 1 or leaves[0] != 0:
+            _need(bool(np.all(leaves != 0)) or depth == 2, "a leaf below the root is empty")
+    dag = DagNodes(depth=depth, interior=interior, leaves=leaves)
+    voxels = dag.voxel_count()
+    claimed = f.header["voxels"]
+    _need(voxels == claimed, f"the DAG holds {voxels} voxels, the header says {claimed}")
+    return dag
+
+
+def is_minimal(dag: DagNodes) -> bool:
+    """True when no two nodes of one level are equal (same mask and children, or leaf)."""
+    if len(np.unique(dag.leaves)) != len(dag.leaves):
+        return False
+    for lvl in dag.interior:
+        first = lvl.first_child()
+        keys = np.zeros((lvl.nodes, 9), dtype=np.int64)
+        keys[:, 0] = lvl.masks
+        owner = np.repeat(np.arange(lvl.nodes), np.diff(first))
+        rank = np.arange(len(lvl.children)) - first[owner]
+        keys[owner, 1 + rank] = lvl.children.astype(np.int64) + 1
+        if len(np.unique(keys, axis=0)) != lvl.nodes:
+            return False
+    return True
