@@ -1,1 +1,1 @@
-"""The OpenCL kernels (``*.cl``), shipped in the wheel as ``svdag_service.opencl``."""
+"""The OpenCL kernels (``*.cl``), shipped in the wheel as ``svdag_service.kernels``."""

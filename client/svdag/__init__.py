@@ -4,6 +4,7 @@ The light package: the ``.svdag`` reader and writer (:mod:`svdag.format`) and th
 exceptions (:mod:`svdag.exceptions`); needs only numpy (and httpx for the client).
 """
 
+from svdag.dag import DAG, Grid
 from svdag.exceptions import (
     APIError,
     BuildFailed,
@@ -18,8 +19,10 @@ __version__ = "0.1.0"
 
 __all__ = [
     "APIError",
+    "DAG",
     "BuildFailed",
     "FormatError",
+    "Grid",
     "NotFound",
     "SvdagError",
     "Timeout",

@@ -40,7 +40,10 @@ def popcount8(masks: NDArray[np.integer[Any]]) -> NDArray[np.uint8]:
 def popcount64(values: NDArray[np.uint64]) -> NDArray[np.int64]:
     """Number of set bits of each 64-bit leaf mask, shape as ``values``."""
     as_bytes = np.ascontiguousarray(values, dtype="<u8").view(np.uint8)
-    return _POPCOUNT8[as_bytes].reshape(*np.shape(values), 8).sum(axis=-1, dtype=np.int64)
+    counts: NDArray[np.int64] = (
+        _POPCOUNT8[as_bytes].reshape(*np.shape(values), 8).sum(axis=-1, dtype=np.int64)
+    )
+    return counts
 
 
 @dataclass
@@ -97,13 +100,14 @@ class DagNodes:
 
         Exact while counts stay below 2^53 (any grid up to depth 17 is far below).
         """
-        paths = [np.ones(1, dtype=np.float64)]
+        paths: list[NDArray[np.float64]] = [np.ones(1, dtype=np.float64)]
         below = [lvl.nodes for lvl in self.interior[1:]] + [int(self.leaves.shape[0])]
         if not self.interior:
             below = []
         for lvl, n_next in zip(self.interior, below, strict=True):
             per_child = np.repeat(paths[-1], popcount8(lvl.masks))
-            paths.append(np.bincount(lvl.children, weights=per_child, minlength=n_next))
+            counts = np.bincount(lvl.children, weights=per_child, minlength=n_next)
+            paths.append(counts.astype(np.float64, copy=False))
         return paths
 
     def voxel_count(self) -> int:
@@ -111,14 +115,14 @@ class DagNodes:
         leaf_paths = self.path_counts()[-1]
         if self.leaves.shape[0] == 0:
             return 0
-        return int(round(float(np.dot(leaf_paths, popcount64(self.leaves)))))
+        return round(float(np.dot(leaf_paths, popcount64(self.leaves))))
 
     def svo_level_nodes(self) -> list[int]:
         """Node count per level of the octree this DAG reduces (no sharing), root first.
 
         An empty grid counts its (empty) root, as the file stores it.
         """
-        return [int(round(float(p.sum()))) if p.size else 0 for p in self.path_counts()]
+        return [round(float(p.sum())) if p.size else 0 for p in self.path_counts()]
 
     def svo_bytes(self) -> int:
         """Bytes of that octree in this layout without sharing (FORMAT.md, size accounting)."""
@@ -127,7 +131,7 @@ class DagNodes:
         for lvl, p in zip(self.interior, paths, strict=False):
             total += 4.0 * float(np.dot(p, 1.0 + popcount8(lvl.masks)))
         total += 8.0 * float(paths[-1].sum())
-        return int(round(total))
+        return round(total)
 
 
 @dataclass(frozen=True)

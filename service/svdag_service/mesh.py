@@ -160,4 +160,5 @@ def _triangles_of(loaded: Any) -> NDArray[np.float64]:
         raise MeshError("the mesh faces are not triangles")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError("the mesh faces refer to vertices that do not exist")
-    return vertices[faces]
+    triangles: NDArray[np.float64] = vertices[faces]
+    return triangles

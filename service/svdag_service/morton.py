@@ -30,7 +30,7 @@ def _spread(v: NDArray[np.uint64]) -> NDArray[np.uint64]:
 
 def _compact(v: NDArray[np.uint64]) -> NDArray[np.uint64]:
     v = v & np.uint64(0x1249249249249249)
-    masks = [mask for _, mask in _SPREAD[:-1]][::-1] + [np.uint64(0x1FFFFF)]
+    masks = [*[mask for _, mask in _SPREAD[:-1]][::-1], np.uint64(2097151)]
     for (shift, _), mask in zip(reversed(_SPREAD), masks, strict=True):
         v = (v | (v >> shift)) & mask
     return v
@@ -42,7 +42,9 @@ def encode(ijk: ArrayLike) -> NDArray[np.uint64]:
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"coordinates must have shape (n, 3), not {a.shape}")
     u = a.astype(np.uint64)
-    return _spread(u[:, 0]) | (_spread(u[:, 1]) << np.uint64(1)) | (_spread(u[:, 2]) << np.uint64(2))
+    x, y, z = _spread(u[:, 0]), _spread(u[:, 1]), _spread(u[:, 2])
+    out: NDArray[np.uint64] = x | (y << np.uint64(1)) | (z << np.uint64(2))
+    return out
 
 
 def decode(codes: ArrayLike) -> NDArray[np.int64]:

@@ -1,0 +1,213 @@
+"""``svdag build`` and ``svdag reduce``: make ``.svdag`` files on this machine."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from svdag import format as svdag_format
+from svdag.exceptions import FormatError
+from svdag_service.build import (
+    DEFAULT_BRICK_DEPTH,
+    DEFAULT_DEPTH,
+    MIN_DEPTH,
+    BuildOptions,
+    Progress,
+    build_mesh,
+    dag_counts,
+    peak_rss_bytes,
+)
+from svdag_service.mesh import MeshError
+
+
+def register(sub: Any) -> None:
+    """Add ``build`` and ``reduce`` to the ``svdag`` command's subparsers."""
+    build = sub.add_parser(
+        "build",
+        help="voxelize a mesh and write its minimal sparse voxel DAG",
+        description="Voxelize a triangle mesh (OBJ, PLY, STL, OFF, GLB, glTF) conservatively "
+        "on OpenCL and write its minimal sparse voxel DAG as a .svdag file.",
+    )
+    build.add_argument("mesh", type=Path, metavar="MESH")
+    build.add_argument(
+        "-d",
+        "--depth",
+        type=int,
+        default=DEFAULT_DEPTH,
+        help=f"grid of 2^DEPTH voxels a side (default {DEFAULT_DEPTH}, at least {MIN_DEPTH})",
+    )
+    build.add_argument(
+        "-o", "--output", type=Path, metavar="OUT.svdag", help="default: MESH's name + .svdag"
+    )
+    build.add_argument("--stats", type=Path, metavar="STATS.json", help="write statistics here")
+    build.add_argument(
+        "--bounds",
+        type=float,
+        nargs=4,
+        metavar=("X", "Y", "Z", "SIDE"),
+        help="grid cube: minimum corner and side in mesh units (default: around the mesh)",
+    )
+    build.add_argument(
+        "--brick-depth",
+        type=int,
+        default=DEFAULT_BRICK_DEPTH,
+        help=f"voxelize in bricks of 2^N voxels a side (default {DEFAULT_BRICK_DEPTH}); "
+        "the output does not depend on it",
+    )
+    build.set_defaults(func=run_build)
+
+    reduce = sub.add_parser(
+        "reduce",
+        help="reduce an ooc_svo_builder octree to its minimal DAG",
+        description="Read a sparse voxel octree written by ooc_svo_builder (MODEL.octree and "
+        "MODEL.octreenodes beside it) and write its minimal DAG as a .svdag file.",
+    )
+    reduce.add_argument("octree", type=Path, metavar="MODEL.octree")
+    reduce.add_argument("-o", "--output", type=Path, metavar="OUT.svdag")
+    reduce.add_argument("--stats", type=Path, metavar="STATS.json")
+    reduce.set_defaults(func=run_reduce)
+
+
+def fail(message: str) -> int:
+    """Print one line on stderr and return exit status 2."""
+    print(f"svdag: {message}", file=sys.stderr)
+    return 2
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    path = path.resolve()
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as out:
+            out.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _progress_bar() -> tuple[Progress | None, Any]:
+    if not sys.stderr.isatty():
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=100,
+        unit="%",
+        file=sys.stderr,
+        bar_format="{desc:>9} {bar} {percentage:3.0f}% {elapsed}<{remaining}",
+    )
+
+    def update(stage: str, fraction: float) -> None:
+        bar.set_description_str(stage)
+        bar.n = round(100 * fraction, 1)
+        bar.refresh()
+
+    return update, bar
+
+
+def _check_output(path: Path) -> str | None:
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        return f"output directory {str(parent)!r} does not exist"
+    if not os.access(parent, os.W_OK):
+        return f"cannot write to {str(parent)!r}"
+    return None
+
+
+def run_build(args: argparse.Namespace) -> int:
+    mesh: Path = args.mesh
+    output: Path = args.output or Path(mesh.stem + ".svdag")
+    options = BuildOptions(
+        depth=args.depth,
+        bounds=tuple(args.bounds) if args.bounds else None,
+        brick_depth=args.brick_depth,
+    )
+    try:
+        options.validate()
+    except ValueError as exc:
+        return fail(str(exc))
+    for path in (output, args.stats):
+        if path is not None and (problem := _check_output(path)):
+            return fail(problem)
+    progress, bar = _progress_bar()
+    try:
+        result = build_mesh(mesh, options, progress=progress, allow_external=True)
+    except MeshError as exc:
+        return fail(f"{mesh}: {exc}")
+    except MemoryError:
+        return fail(f"out of memory building {mesh} at depth {options.depth}")
+    finally:
+        if bar is not None:
+            bar.close()
+    t0 = time.perf_counter()
+    write_atomic(output, result.data)
+    stats = result.stats
+    elapsed = time.perf_counter() - t0
+    stats["timings"]["write"] += elapsed
+    stats["timings"]["total"] += elapsed
+    if args.stats is not None:
+        write_atomic(args.stats, (json.dumps(stats, indent=2) + "\n").encode())
+    _summary(output, stats)
+    return 0
+
+
+def run_reduce(args: argparse.Namespace) -> int:
+    from svdag_service.octree import read_octree
+    from svdag_service.reduce import dag_from_voxels
+
+    source: Path = args.octree
+    output: Path = args.output or Path(source.stem + ".svdag")
+    for path in (output, args.stats):
+        if path is not None and (problem := _check_output(path)):
+            return fail(problem)
+    start = time.perf_counter()
+    try:
+        header, voxels = read_octree(source)
+    except FormatError as exc:
+        return fail(str(exc))
+    loaded = time.perf_counter()
+    dag = dag_from_voxels(voxels, header.depth)
+    reduced = time.perf_counter()
+    grid = {"origin": [0.0, 0.0, 0.0], "voxel_size": 1.0}
+    counts = dag_counts(dag, voxels=len(voxels), triangles=None, grid=grid)
+    data = svdag_format.encode(
+        dag,
+        voxels=len(voxels),
+        origin=(0.0, 0.0, 0.0),
+        voxel_size=1.0,
+        extra={"stats": counts},
+    )
+    write_atomic(output, data)
+    done = time.perf_counter()
+    stats = dict(counts)
+    stats["timings"] = {
+        "load": loaded - start,
+        "reduce": reduced - loaded,
+        "write": done - reduced,
+        "total": done - start,
+    }
+    stats["peak_rss_bytes"] = peak_rss_bytes()
+    if args.stats is not None:
+        write_atomic(args.stats, (json.dumps(stats, indent=2) + "\n").encode())
+    _summary(output, stats)
+    return 0
+
+
+def _summary(output: Path, stats: dict[str, Any]) -> None:
+    if not sys.stderr.isatty():
+        return
+    print(
+        f"{output}: {stats['resolution']}^3, {stats['voxels']:,} voxels, "
+        f"{stats['dag_nodes']:,} DAG nodes ({stats['dag_bytes']:,} bytes, "
+        f"{stats['reduction']:.1f}x fewer nodes than the SVO), "
+        f"{stats['timings']['total']:.2f} s",
+        file=sys.stderr,
+    )
