@@ -1,0 +1,60 @@
+"""The HTTP API: :func:`create_app` builds the FastAPI application from settings.
+
+Routers, one per resource: ``builds`` (``POST /build``), ``jobs``, ``dags``
+(``/dag/{id}``, ``/dag/{id}/stats``, ``/dags``), ``health``. Later resources (rays,
+renders) add routers here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import anyio
+from fastapi import FastAPI
+
+from svdag import __version__
+from svdag_service.api import builds, dags, health, jobs
+from svdag_service.api.deps import Services
+from svdag_service.api.problems import install_problem_handlers, problem_openapi
+from svdag_service.queue import JobQueue, open_job_state
+from svdag_service.settings import Settings
+from svdag_service.store import DagCache, DagStore
+
+
+def create_services(settings: Settings) -> Services:
+    """Open the job state, queue and store named by ``settings``."""
+    settings.prepare()
+    store = DagStore(settings.dags_dir, settings.tmp_dir, settings.store_max_bytes)
+    return Services(
+        settings=settings,
+        state=open_job_state(settings),
+        queue=JobQueue(settings),
+        store=store,
+        cache=DagCache(store, settings.cache_entries, settings.store_touch_seconds),
+        check_limiter=anyio.CapacityLimiter(2),
+    )
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API application on ``settings`` (default: from the ``SVDAG_*`` environment)."""
+    settings = settings or Settings()
+    services = create_services(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        services.cache.close()
+
+    app = FastAPI(
+        title="svdag",
+        version=__version__,
+        summary="Triangle meshes to sparse voxel DAGs (Kämpe et al. 2013)",
+        lifespan=lifespan,
+    )
+    app.state.services = services
+    install_problem_handlers(app)
+    for module in (builds, jobs, dags, health):
+        app.include_router(module.router)
+    app.openapi = problem_openapi(app)  # type: ignore[method-assign]
+    return app

@@ -1,0 +1,217 @@
+"""``POST /build``: upload a mesh, get a content-addressed build job."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sqlite3
+import time
+from typing import Any
+
+import anyio
+from fastapi import APIRouter, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+
+from svdag_service import BUILDER_VERSION
+from svdag_service.api.deps import Services, ServicesDep
+from svdag_service.api.models import JobOut
+from svdag_service.api.problems import Problem, problem_responses
+from svdag_service.api.upload import Upload, receive_upload
+from svdag_service.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
+from svdag_service.queue import Job
+
+router = APIRouter(tags=["builds"])
+
+_FORM_SCHEMA: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["mesh"],
+                    "properties": {
+                        "mesh": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "the mesh file: "
+                            + ", ".join(SUPPORTED_TYPES)
+                            + " (glTF self-contained); its name's extension sets the type",
+                        },
+                        "depth": {
+                            "type": "integer",
+                            "default": 10,
+                            "description": "the grid is 2^depth voxels on a side",
+                        },
+                        "bounds": {
+                            "type": "string",
+                            "example": "-1,-1,-1,2",
+                            "description": "x,y,z,side: the grid cube's min corner and side in "
+                            "mesh units; default: fitted to the mesh",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+def canonical_options(depth: int, bounds: list[float] | None, file_type: str) -> str:
+    """The options as canonical JSON (sorted keys, floats as repr)."""
+    return json.dumps(
+        {"bounds": bounds, "depth": depth, "type": file_type},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
+
+
+def build_id(mesh_sha256: str, options_json: str) -> str:
+    """The content address: sha256 of builder version, canonical options and mesh hash."""
+    text = f"{BUILDER_VERSION}\n{options_json}\n{mesh_sha256}"
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def parse_depth(text: str | None, services: Services) -> int:
+    s = services.settings
+    if text is None or text == "":
+        return s.default_depth
+    try:
+        depth = int(text)
+    except ValueError:
+        raise Problem(422, f"depth must be an integer, not {text!r}") from None
+    if not s.min_depth <= depth <= s.max_depth:
+        raise Problem(
+            422, f"depth {depth} is outside the accepted range {s.min_depth}..{s.max_depth}"
+        )
+    return depth
+
+
+def parse_bounds(text: str | None) -> list[float] | None:
+    if text is None or text == "":
+        return None
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(parts) != 4 or len(values) != 4:
+        raise Problem(
+            422, f"bounds must be four numbers 'x,y,z,side' (the min corner and side), not {text!r}"
+        )
+    if not all(math.isfinite(v) for v in values):
+        raise Problem(422, f"bounds must be finite numbers, not {text!r}")
+    if values[3] <= 0:
+        raise Problem(422, f"the bounds' side must be positive, not {values[3]:g}")
+    return values
+
+
+def _check_mesh(path: str, file_type: str) -> None:
+    with open(path, "rb") as f:
+        data = f.read()
+    load_triangles(data, file_type)
+
+
+def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
+    """Record the job unless it exists; returns the job and the status code (200 or 202)."""
+    state, store = services.state, services.store
+    existing = state.get(job.id)
+    if existing is not None:
+        if existing.status in ("queued", "running"):
+            upload.discard()
+            return existing, 202
+        if existing.status == "done" and store.has(job.id):
+            upload.discard()
+            return existing, 200
+    assert upload.path is not None
+    dest = services.settings.uploads_dir / job.id
+    with open(upload.path, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(upload.path, dest)
+    upload.path = None
+    if existing is not None:
+        if not state.resubmit(job.id, existing.status):
+            again = state.get(job.id)
+            return (again or existing), 202
+    else:
+        stored, created = state.create(job)
+        if not created:
+            return stored, 200 if stored.status == "done" else 202
+    services.queue.enqueue(job.id)  # if this is lost, a worker re-sends it (stale_queued)
+    fresh = state.get(job.id)
+    return (fresh or job), 202
+
+
+@router.post(
+    "/build",
+    status_code=202,
+    response_model=JobOut,
+    summary="Upload a mesh to build its DAG",
+    description="Multipart form: `mesh` (file), `depth` (int), `bounds` ('x,y,z,side'). "
+    "The id is the content address of mesh, options and builder version: a new one is "
+    "queued (202, Location: /jobs/{id}); one already built answers 200 with no new work; "
+    "one queued or running answers 202 with the same id.",
+    responses={
+        200: {"model": JobOut, "description": "Already built: nothing new to do"},
+        202: {"model": JobOut, "description": "Queued (new, or already queued or running)"},
+        **problem_responses(
+            400,
+            413,
+            415,
+            422,
+            503,
+            e400="Malformed multipart body",
+            e413="Mesh larger than SVDAG_MAX_UPLOAD_BYTES",
+            e415="Not multipart/form-data",
+            e422="Bad depth or bounds, unsupported type, unparseable mesh or no triangles",
+            e503="The queue cannot be reached",
+        ),
+    },
+    openapi_extra=_FORM_SCHEMA,
+)
+async def submit_build(request: Request, services: ServicesDep) -> Response:
+    settings = services.settings
+    upload = await receive_upload(request, settings.tmp_dir, settings.max_upload_bytes)
+    try:
+        unknown = set(upload.fields) - {"depth", "bounds"}
+        if unknown:
+            raise Problem(
+                422, f"unknown form fields {sorted(unknown)}; the form takes mesh, depth, bounds"
+            )
+        depth = parse_depth(upload.fields.get("depth"), services)
+        bounds = parse_bounds(upload.fields.get("bounds"))
+        if upload.path is None:
+            raise Problem(422, "the form has no file field named 'mesh'")
+        if upload.size == 0:
+            raise Problem(422, "the mesh file is empty")
+        try:
+            file_type = detect_type(upload.head, upload.filename)
+        except MeshError as exc:
+            raise Problem(422, str(exc)) from None
+        if upload.size <= settings.check_upload_max_bytes:
+            try:
+                await anyio.to_thread.run_sync(
+                    _check_mesh, str(upload.path), file_type, limiter=services.check_limiter
+                )
+            except MeshError as exc:
+                raise Problem(422, str(exc), title="Unusable mesh") from None
+        options_json = canonical_options(depth, bounds, file_type)
+        job = Job(
+            id=build_id(upload.sha256, options_json),
+            status="queued",
+            options=json.loads(options_json),
+            filename=upload.filename,
+            mesh_bytes=upload.size,
+            created_at=time.time(),
+        )
+        try:
+            stored, status = await run_in_threadpool(_submit, services, upload, job)
+        except (OSError, sqlite3.Error) as exc:
+            raise Problem(503, f"the job could not be recorded: {exc}") from None
+    finally:
+        upload.discard()
+    body = JobOut.of(stored).model_dump(mode="json")
+    return JSONResponse(body, status_code=status, headers={"Location": f"/jobs/{stored.id}"})

@@ -1,0 +1,279 @@
+"""``GET /dag/{id}`` (the file), ``GET /dag/{id}/stats`` and ``GET /dags`` (the list).
+
+Hot DAGs are served from the process's :class:`~svdag_service.store.DagCache`: an
+open, memory-mapped file whose bytes go to the socket as memoryview slices, with no
+database read and no copy in Python. Only a DAG not in the store costs a job-state
+read, to say why (404 unknown, 409 not built yet, 422 failed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from starlette.types import Receive, Scope, Send
+
+from svdag_service.api.deps import Services, ServicesDep
+from svdag_service.api.models import DagItem, DagList, DagStatsOut, JobLinks, iso
+from svdag_service.api.problems import Problem, problem_responses
+from svdag_service.queue import BadCursor
+from svdag_service.store import OpenDag, valid_id
+
+router = APIRouter(tags=["dags"])
+
+CACHE_CONTROL = "public, max-age=31536000, immutable"
+CHUNK = 4 * 1024 * 1024
+
+
+class MappedResponse(Response):
+    """Sends a slice of a mapped file in memoryview chunks, then calls ``on_close``."""
+
+    def __init__(
+        self,
+        view: memoryview,
+        status_code: int,
+        headers: dict[str, str],
+        on_close: Callable[[], None],
+    ) -> None:
+        self.status_code = status_code
+        self.background = None
+        self._view = view
+        self._on_close = on_close
+        self.raw_headers = [
+            (k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers.items()
+        ]
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        try:
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": self.status_code,
+                    "headers": self.raw_headers,
+                }
+            )
+            view = self._view
+            if scope.get("method") == "HEAD" or len(view) == 0:
+                await send({"type": "http.response.body", "body": b"", "more_body": False})
+                return
+            for start in range(0, len(view), CHUNK):
+                end = min(start + CHUNK, len(view))
+                await send(
+                    {
+                        "type": "http.response.body",
+                        "body": view[start:end],
+                        "more_body": end < len(view),
+                    }
+                )
+        finally:
+            self._on_close()
+
+
+def _matches(if_none_match: str, etag: str) -> bool:
+    """Weak comparison of an ``If-None-Match`` list with ``etag`` (RFC 9110 13.1.2)."""
+    if if_none_match.strip() == "*":
+        return True
+    opaque = etag.removeprefix("W/")
+    return any(tag.strip().removeprefix("W/") == opaque for tag in if_none_match.split(","))
+
+
+def parse_range(header: str, size: int) -> tuple[int, int] | Literal[False] | None:
+    """A single ``bytes=`` range as ``(first, last)`` inclusive.
+
+    Returns ``None`` for a header to ignore (not bytes, several ranges, malformed),
+    ``False`` when it cannot be satisfied.
+    """
+    unit, _, spec = header.partition("=")
+    if unit.strip().lower() != "bytes" or "," in spec:
+        return None
+    first_text, dash, last_text = spec.strip().partition("-")
+    if not dash:
+        return None
+    try:
+        if first_text == "":
+            suffix = int(last_text)
+            if suffix <= 0:
+                return False
+            return max(0, size - suffix), size - 1
+        first = int(first_text)
+        last = int(last_text) if last_text else size - 1
+    except ValueError:
+        return None
+    if first < 0 or last < first:
+        return None
+    if first >= size:
+        return False
+    return first, min(last, size - 1)
+
+
+def _not_stored(services: Services, dag_id: str) -> Problem:
+    job = services.state.get(dag_id) if valid_id(dag_id) else None
+    if job is None:
+        return Problem(
+            404,
+            f"no DAG with id {dag_id!r}; ids are the 64-hex-digit ids POST /build returns",
+        )
+    if job.status in ("queued", "running"):
+        return Problem(
+            409,
+            f"the DAG is not built yet: job {dag_id} is {job.status} "
+            f"({job.stage}, {job.progress:.0%}); poll /jobs/{dag_id}",
+            title="Not built yet",
+            job_status=job.status,
+            progress=job.progress,
+            stage=job.stage,
+        )
+    if job.status == "failed":
+        return Problem(
+            422,
+            f"the build failed: {job.error}",
+            title="Build failed",
+            job_status="failed",
+            error=job.error,
+        )
+    return Problem(
+        404,
+        f"DAG {dag_id} is no longer stored (evicted by the store quota); upload the mesh again",
+    )
+
+
+_DAG_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        "description": "The .svdag file (FORMAT.md)",
+    },
+    206: {
+        "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        "description": "Part of the file, as asked with Range",
+    },
+    304: {"description": "Not modified: If-None-Match matched the ETag"},
+    **problem_responses(
+        404,
+        409,
+        416,
+        422,
+        e404="No such DAG (or evicted)",
+        e409="Not built yet; the body has the job's status",
+        e416="Range outside the file",
+        e422="The build failed; the body has the error",
+    ),
+}
+
+
+@router.api_route(
+    "/dag/{dag_id}",
+    methods=["GET", "HEAD"],
+    summary="Download a DAG (.svdag)",
+    response_class=Response,
+    responses=_DAG_RESPONSES,
+)
+async def get_dag(dag_id: str, request: Request, services: ServicesDep) -> Response:
+    cache = services.cache
+    dag = cache.acquire(dag_id)
+    if dag is None:
+        raise await run_in_threadpool(_not_stored, services, dag_id)
+    released = False
+
+    def release() -> None:
+        nonlocal released
+        if not released:
+            released = True
+            cache.release(dag)
+
+    try:
+        return _answer(dag, request, release)
+    except BaseException:
+        release()
+        raise
+
+
+def _answer(dag: OpenDag, request: Request, release: Callable[[], None]) -> Response:
+    stored = dag.stored
+    headers = {
+        "ETag": stored.etag,
+        "Cache-Control": CACHE_CONTROL,
+        "Accept-Ranges": "bytes",
+    }
+    inm = request.headers.get("if-none-match")
+    if inm is not None and _matches(inm, stored.etag):
+        release()
+        return Response(status_code=304, headers=headers)
+    headers["Content-Type"] = "application/octet-stream"
+    headers["Content-Disposition"] = f'attachment; filename="{stored.id}.svdag"'
+    size = stored.size
+    wanted = request.headers.get("range")
+    if_range = request.headers.get("if-range")
+    if wanted is not None and (if_range is None or if_range.strip() == stored.etag):
+        span = parse_range(wanted, size)
+        if span is False:
+            release()
+            raise Problem(
+                416,
+                f"the range {wanted!r} is outside the file of {size} bytes",
+                headers={"Content-Range": f"bytes */{size}"},
+            )
+        if span is not None:
+            first, last = span
+            headers["Content-Range"] = f"bytes {first}-{last}/{size}"
+            headers["Content-Length"] = str(last - first + 1)
+            return MappedResponse(dag.view[first : last + 1], 206, headers, release)
+    headers["Content-Length"] = str(size)
+    return MappedResponse(dag.view, 200, headers, release)
+
+
+@router.get(
+    "/dag/{dag_id}/stats",
+    response_model=DagStatsOut,
+    summary="A DAG's build statistics and its job's times",
+    responses=problem_responses(
+        404, 409, 422, e404="No such DAG", e409="Not built yet", e422="The build failed"
+    ),
+)
+async def get_stats(dag_id: str, services: ServicesDep) -> DagStatsOut:
+    stored = services.cache.peek(dag_id)
+    if stored is None:
+        raise await run_in_threadpool(_not_stored, services, dag_id)
+    meta = stored.meta
+    return DagStatsOut(
+        id=stored.id,
+        size=stored.size,
+        etag=stored.etag,
+        options=meta.get("options", {}),
+        stats=meta.get("stats", {}),
+        created_at=iso(meta.get("created_at")),
+        started_at=iso(meta.get("started_at")),
+        finished_at=iso(meta.get("finished_at")),
+    )
+
+
+@router.get(
+    "/dags",
+    response_model=DagList,
+    summary="The stored DAGs, newest first",
+    responses=problem_responses(422, e422="Bad limit or cursor"),
+)
+def list_dags(
+    services: ServicesDep,
+    limit: Annotated[int, Query(ge=1, le=1000, description="DAGs per page")] = 50,
+    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
+) -> DagList:
+    try:
+        jobs, next_cursor = services.state.list_done(limit, cursor)
+    except BadCursor as exc:
+        raise Problem(422, str(exc)) from None
+    items = [
+        DagItem(
+            id=j.id,
+            size=j.dag_bytes,
+            etag=j.etag,
+            options=j.options,
+            filename=j.filename,
+            created_at=iso(j.created_at),
+            finished_at=iso(j.finished_at),
+            links=JobLinks(job=f"/jobs/{j.id}", dag=f"/dag/{j.id}", stats=f"/dag/{j.id}/stats"),
+        )
+        for j in jobs
+    ]
+    return DagList(items=items, next_cursor=next_cursor)

@@ -1,0 +1,33 @@
+"""The API's services and the dependencies that hand them to routes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+import anyio
+from fastapi import Depends, Request
+
+from svdag_service.queue import JobQueue, JobState
+from svdag_service.settings import Settings
+from svdag_service.store import DagCache, DagStore
+
+
+@dataclass
+class Services:
+    """What one API process holds: settings, job state, queue, store and its cache."""
+
+    settings: Settings
+    state: JobState
+    queue: JobQueue
+    store: DagStore
+    cache: DagCache
+    check_limiter: anyio.CapacityLimiter
+
+
+def get_services(request: Request) -> Services:
+    services: Services = request.app.state.services
+    return services
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]

@@ -1,0 +1,125 @@
+"""The service's settings: one class, read from ``SVDAG_*`` environment variables.
+
+Command-line options of ``svdag serve`` / ``svdag worker`` override the environment;
+the resolved settings travel to worker processes as ``SVDAG_*`` variables again
+(:meth:`Settings.to_env`). Sizes are in bytes, durations in seconds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Self
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MIB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    """Everything the API and the workers can be configured with."""
+
+    model_config = SettingsConfigDict(env_prefix="SVDAG_", extra="ignore", validate_default=True)
+
+    data: Path = Field(
+        default=Path("data"), description="data directory: queue, job state, uploads, DAGs"
+    )
+    host: str = Field(default="127.0.0.1", description="address the API listens on")
+    port: int = Field(default=8000, ge=0, le=65535, description="TCP port of the API")
+    workers: int = Field(default=1, ge=0, description="worker processes `svdag serve` starts")
+    api_processes: int = Field(default=1, ge=1, description="uvicorn processes serving the API")
+    queue_url: str | None = Field(
+        default=None,
+        description="job queue: unset or sqlite:///PATH for embedded SQLite under the data "
+        "directory (redis:// is for a later release)",
+    )
+    job_timeout: float = Field(default=600.0, gt=0, description="seconds one build may run")
+    lease_seconds: float = Field(
+        default=30.0,
+        gt=0,
+        description="a running job whose worker has not renewed its lease for "
+        "this long is given to another worker",
+    )
+    max_attempts: int = Field(
+        default=3, ge=1, description="builds of one job lost with their worker"
+    )
+    queue_poll_seconds: float = Field(
+        default=0.5, gt=0, description="longest wait between queue polls"
+    )
+    store_max_bytes: int = Field(default=0, ge=0, description="DAG store quota; 0 for none")
+    store_touch_seconds: float = Field(
+        default=60.0, ge=0, description="a served DAG's last use is recorded at most this often"
+    )
+    max_upload_bytes: int = Field(
+        default=256 * MIB, gt=0, description="largest accepted mesh upload"
+    )
+    check_upload_max_bytes: int = Field(
+        default=8 * MIB,
+        ge=0,
+        description="uploads up to this size are parsed at once (422 at upload)",
+    )
+    min_depth: int = Field(default=2, ge=2, description="smallest accepted depth")
+    max_depth: int = Field(default=17, ge=2, le=21, description="largest accepted depth")
+    default_depth: int = Field(
+        default=10, ge=2, le=21, description="depth of a build that names none"
+    )
+    cache_entries: int = Field(default=256, ge=1, description="DAGs the API keeps open and mapped")
+    log_level: str = Field(default="info", description="uvicorn / worker log level")
+
+    @model_validator(mode="after")
+    def _check(self) -> Self:
+        if self.min_depth > self.max_depth:
+            raise ValueError(
+                f"min_depth ({self.min_depth}) is larger than max_depth ({self.max_depth})"
+            )
+        if not self.min_depth <= self.default_depth <= self.max_depth:
+            raise ValueError(
+                f"default_depth ({self.default_depth}) is outside "
+                f"{self.min_depth}..{self.max_depth}"
+            )
+        return self
+
+    @property
+    def jobs_db(self) -> Path:
+        """SQLite file of the job state (embedded mode)."""
+        return self.data / "jobs.sqlite3"
+
+    @property
+    def queue_db(self) -> Path:
+        """SQLite file of the Huey queue (embedded mode)."""
+        if self.queue_url and self.queue_url.startswith("sqlite:///"):
+            return Path(self.queue_url.removeprefix("sqlite:///"))
+        return self.data / "queue.sqlite3"
+
+    @property
+    def dags_dir(self) -> Path:
+        return self.data / "dags"
+
+    @property
+    def uploads_dir(self) -> Path:
+        return self.data / "uploads"
+
+    @property
+    def tmp_dir(self) -> Path:
+        """Scratch space on the data directory's file system (for atomic renames)."""
+        return self.data / "tmp"
+
+    def prepare(self) -> None:
+        """Create the data directory and its subdirectories."""
+        for path in (self.data, self.dags_dir, self.uploads_dir, self.tmp_dir):
+            path.mkdir(parents=True, exist_ok=True)
+
+    def to_env(self) -> dict[str, str]:
+        """These settings as ``SVDAG_*`` variables, for a child process."""
+        env: dict[str, str] = {}
+        for name, value in self.model_dump().items():
+            if value is None:
+                continue
+            env[f"SVDAG_{name.upper()}"] = str(value)
+        return env
+
+    def with_overrides(self, **values: Any) -> Settings:
+        """A copy with the given non-``None`` values replaced (and validated)."""
+        merged = self.model_dump()
+        merged.update({k: v for k, v in values.items() if v is not None})
+        return Settings.model_validate(merged)
