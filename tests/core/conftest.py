@@ -1,0 +1,34 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from svdag_service import morton
+from svdag_service.opencl import Device, get_context
+from svdag_service.voxelize import voxelize_grid
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared"
+MESHES = SHARED / "meshes"
+OCTREES = SHARED / "octree"
+
+
+@pytest.fixture(scope="session")
+def device() -> Device:
+    return get_context()
+
+
+def voxel_set(
+    device: Device, tri: NDArray[np.float64], depth: int, brick_depth: int = 10
+) -> set[tuple[int, int, int]]:
+    """The voxels the OpenCL kernels set for triangles in grid coordinates."""
+    out: set[tuple[int, int, int]] = set()
+    for _, codes, masks in voxelize_grid(device, tri, depth, brick_depth):
+        leaf = morton.decode(codes) * 4
+        for bit in range(64):
+            on = (masks >> np.uint64(bit)) & np.uint64(1) == 1
+            offset = np.array([bit & 3, (bit >> 2) & 3, bit >> 4])
+            out.update(map(tuple, (leaf[on] + offset).tolist()))
+    return out

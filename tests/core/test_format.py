@@ -1,0 +1,124 @@
+"""The .svdag writer and reader against FORMAT.md."""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from svdag import FormatError
+from svdag import format as svdag_format
+from svdag_service.reduce import dag_from_voxels
+
+
+def sample(depth: int = 5) -> tuple[bytes, np.ndarray]:
+    rng = np.random.default_rng(depth)
+    voxels = np.unique(rng.integers(0, 1 << depth, (200, 3)), axis=0)
+    dag = dag_from_voxels(voxels, depth)
+    data = svdag_format.encode(
+        dag, voxels=len(voxels), origin=(1.0, -2.0, 0.5), voxel_size=0.25, extra={"k": 1}
+    )
+    return data, voxels
+
+
+def test_layout_follows_format_md() -> None:
+    data, voxels = sample()
+    assert data[:8] == b"SVDAG\r\n\x1a"
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    assert hlen % 8 == 0
+    header = json.loads(data[16 : 16 + hlen])
+    assert header["format"] == "svdag" and header["version"] == 1 and header["leaf"] == "4x4x4"
+    assert header["depth"] == 5 and len(header["levels"]) == 4
+    payload = data[16 + hlen :]
+    assert len(payload) == 4 * header["payload_words"]
+    assert zlib.crc32(payload) == header["payload_crc32"]
+    assert header["voxels"] == len(voxels)
+    assert header["grid"] == {"origin": [1.0, -2.0, 0.5], "voxel_size": 0.25}
+    offset = 0
+    for level in header["levels"]:
+        assert level["offset"] == offset
+        offset += level["words"]
+    assert offset == header["payload_words"]
+
+
+def test_payload_walk_finds_every_voxel() -> None:
+    """Walk the payload words by hand, as a reader without the project's code would."""
+    data, voxels = sample(5)
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    words = np.frombuffer(data[16 + hlen :], dtype="<u4")
+    depth = 5
+    found = []
+
+    def walk(p: int, level: int, x: int, y: int, z: int) -> None:
+        if level == depth - 2:
+            mask = int(words[p]) | int(words[p + 1]) << 32
+            for bit in range(64):
+                if mask >> bit & 1:
+                    found.append((4 * x + (bit & 3), 4 * y + (bit >> 2 & 3), 4 * z + (bit >> 4)))
+            return
+        m = int(words[p])
+        assert m >> 8 == 0 and m != 0
+        slot = p + 1
+        for c in range(8):
+            if m >> c & 1:
+                walk(
+                    int(words[slot]),
+                    level + 1,
+                    2 * x + (c & 1),
+                    2 * y + (c >> 1 & 1),
+                    2 * z + (c >> 2),
+                )
+                slot += 1
+
+    walk(0, 0, 0, 0, 0)
+    assert sorted(found) == sorted(map(tuple, voxels.tolist()))
+
+
+def test_round_trip() -> None:
+    data, voxels = sample(6)
+    f = svdag_format.decode(data)
+    dag = svdag_format.to_nodes(f)
+    again = svdag_format.encode(
+        dag, voxels=len(voxels), origin=(1.0, -2.0, 0.5), voxel_size=0.25, extra={"k": 1}
+    )
+    assert again == data
+    assert svdag_format.is_minimal(dag)
+
+
+def corrupt_cases(data: bytes) -> list[bytes]:
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    header = json.loads(data[16 : 16 + hlen])
+    payload = data[16 + hlen :]
+
+    def with_header(h: dict, body: bytes = payload) -> bytes:
+        text = json.dumps(h).encode()
+        text += b" " * (-len(text) % 8)
+        return data[:8] + struct.pack("<Q", len(text)) + text + body
+
+    bad_ptr = bytearray(payload)
+    bad_ptr[4:8] = struct.pack("<I", 10**6)
+    fixed_crc = dict(header, payload_crc32=zlib.crc32(bytes(bad_ptr)))
+    return [
+        b"",
+        data[:10],
+        b"NOTADAG!" + data[8:],
+        data[:-4],
+        data + b"\0\0\0\0",
+        data[:-1] + bytes([data[-1] ^ 1]),
+        with_header(dict(header, version=2)),
+        with_header(dict(header, depth=1)),
+        with_header(dict(header, payload_words=header["payload_words"] + 1)),
+        with_header({k: v for k, v in header.items() if k != "levels"}),
+        with_header(fixed_crc, bytes(bad_ptr)),
+        data[:8] + struct.pack("<Q", 7) + data[16:],
+    ]
+
+
+def test_malformed_files_raise_format_error() -> None:
+    data, _ = sample()
+    for case in corrupt_cases(data):
+        with pytest.raises(FormatError):
+            svdag_format.to_nodes(svdag_format.decode(case))
