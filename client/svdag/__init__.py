@@ -18,8 +18,8 @@ from svdag.exceptions import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "APIError",
     "DAG",
+    "APIError",
     "BuildFailed",
     "FormatError",
     "Grid",
