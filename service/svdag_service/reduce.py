@@ -4,7 +4,7 @@ Bottom up, level by level (Kämpe et al. 2013, Algorithm 1): the nodes of a leve
 are grouped by their full key, identical ones merged into one, and the level above
 is built on the merged indices. A key is a leaf's 64-bit mask or, for an interior
 node, its eight child slots (``child index + 1``, 0 for no child; the child mask
-is the set of non-zero slots). Keys are compared whole: a hash only orders them.
+is the set of non-zero slots). Keys are compared whole: a hash only finds where to look.
 
 :class:`DagReducer` keeps one :class:`NodeTable` per level, so that subtrees
 reduced one brick at a time share their identical nodes with every other brick.
@@ -39,42 +39,6 @@ def row_hash(rows: NDArray[np.uint32]) -> NDArray[np.uint64]:
     h *= _MIX2
     h ^= h >> np.uint64(32)
     return h
-
-
-def unique_rows(
-    rows: NDArray[np.uint32], *, hash_rows: bool = True
-) -> tuple[NDArray[np.uint32], NDArray[np.int64]]:
-    """Exact unique rows of an (n, k) uint32 array.
-
-    Rows are ordered by hash and neighbours compared in full; should two different
-    rows share a hash, the whole batch falls back to an exact lexicographic sort.
-
-    Returns:
-        unique: (u, k) uint32, each distinct row once.
-        inverse: (n,) int64, ``unique[inverse] == rows``.
-    """
-    n = rows.shape[0]
-    if n == 0:
-        return rows.copy(), np.zeros(0, dtype=np.int64)
-    boundary: NDArray[np.bool_] | None = None
-    if hash_rows:
-        h = row_hash(rows)
-        order = np.argsort(h, kind="stable")
-        sorted_rows = rows[order]
-        hs = h[order]
-        same_hash = hs[1:] == hs[:-1]
-        same_row = np.all(sorted_rows[1:] == sorted_rows[:-1], axis=1)
-        if not np.any(same_hash & ~same_row):
-            boundary = ~same_hash
-    if boundary is None:
-        order = np.lexsort(rows.T[::-1])
-        sorted_rows = rows[order]
-        boundary = np.any(sorted_rows[1:] != sorted_rows[:-1], axis=1)
-    starts = np.concatenate([[True], boundary])
-    group = np.cumsum(starts) - 1
-    inverse = np.empty(n, dtype=np.int64)
-    inverse[order] = group
-    return sorted_rows[starts], inverse
 
 
 class NodeTable:
@@ -116,54 +80,62 @@ class NodeTable:
         self._place(ids, row_hash(rows[: self.count]))
 
     def _place(self, ids: NDArray[np.int64], h: NDArray[np.uint64]) -> None:
-        """Put ids whose keys are known to be absent into free slots."""
-        mask = np.uint64(self._slots.shape[0] - 1)
-        pos = (h & mask).astype(np.int64)
+        """Put ids whose keys are known to be absent (and distinct) into free slots."""
+        mask = self._slots.shape[0] - 1
+        pos = (h & np.uint64(mask)).astype(np.int64)
         pending = np.arange(ids.shape[0])
         while pending.size:
-            p = pos[pending]
-            free = self._slots[p] == EMPTY
-            cand = pending[free]
-            _, first = np.unique(pos[cand], return_index=True)
-            won = cand[first]
+            free = pending[self._slots[pos[pending]] == EMPTY]
+            won = self._claim(free, pos)
             self._slots[pos[won]] = ids[won]
             placed = np.zeros(ids.shape[0], dtype=bool)
             placed[won] = True
             pending = pending[~placed[pending]]
-            pos[pending] = (pos[pending] + 1) & int(mask)
+            pos[pending] = (pos[pending] + 1) & mask
+
+    def _claim(self, free: NDArray[np.int64], pos: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Of the batch members ``free`` whose slot ``pos[i]`` is empty, one per slot wins."""
+        mark = -2 - free
+        self._slots[pos[free]] = mark
+        won: NDArray[np.int64] = free[self._slots[pos[free]] == mark]
+        return won
 
     def insert(self, keys: NDArray[np.uint32]) -> NDArray[np.int64]:
-        """Ids of (m, width) keys, adding the new ones: (m,) int64."""
-        if keys.shape[0] == 0:
+        """Ids of (m, width) keys, adding the new ones: (m,) int64.
+
+        Equal keys, in the batch or already in the table, get the same id.
+        """
+        m = keys.shape[0]
+        if m == 0:
             return np.zeros(0, dtype=np.int64)
-        uniq, inverse = unique_rows(np.ascontiguousarray(keys, dtype=np.uint32))
-        n = uniq.shape[0]
-        self._grow(self.count + n)
-        h = row_hash(uniq)
+        keys = np.ascontiguousarray(keys, dtype=np.uint32)
+        self._grow(self.count + m)
         mask = self._slots.shape[0] - 1
-        pos = (h & np.uint64(mask)).astype(np.int64)
-        result = np.full(n, EMPTY, dtype=np.int64)
-        pending = np.arange(n)
+        pos = (row_hash(keys) & np.uint64(mask)).astype(np.int64)
+        result = np.full(m, EMPTY, dtype=np.int64)
+        pending = np.arange(m)
         while pending.size:
-            p = pos[pending]
-            sid = self._slots[p]
+            sid = self._slots[pos[pending]]
             occupied = sid != EMPTY
             cand = pending[occupied]
             if cand.size:
-                same = np.all(self._rows[sid[occupied]] == uniq[cand], axis=1)
-                result[cand[same]] = sid[occupied][same]
+                ids = sid[occupied]
+                same = np.all(self._rows[ids] == keys[cand], axis=1)
+                result[cand[same]] = ids[same]
+                other = cand[~same]
+                pos[other] = (pos[other] + 1) & mask
             free = pending[~occupied]
             if free.size:
-                _, first = np.unique(pos[free], return_index=True)
-                won = free[first]
+                # Several members may claim one slot; the losers look at it again
+                # next round and find the winner's key (theirs, or another to pass).
+                won = self._claim(free, pos)
                 new_ids = self.count + np.arange(won.shape[0], dtype=np.int64)
-                self._rows[new_ids] = uniq[won]
+                self._rows[new_ids] = keys[won]
                 self._slots[pos[won]] = new_ids
                 result[won] = new_ids
                 self.count += int(won.shape[0])
             pending = pending[result[pending] == EMPTY]
-            pos[pending] = (pos[pending] + 1) & mask
-        return result[inverse]
+        return result
 
 
 def leaves_from_voxels(ijk: NDArray[np.integer]) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
@@ -277,9 +249,11 @@ class DagReducer:
             present = rows != 0
             masks = (present * bit).sum(axis=1, dtype=np.uint32).astype(np.uint8)
             seq = rows[present].astype(np.int64) - 1
-            uniq, first = np.unique(seq, return_index=True)
-            next_order = uniq[np.argsort(first, kind="stable")]
-            rank = np.zeros(self.tables[level + 1].count, dtype=np.int64)
+            n_below = self.tables[level + 1].count
+            first = np.full(n_below, seq.shape[0], dtype=np.int64)
+            np.minimum.at(first, seq, np.arange(seq.shape[0], dtype=np.int64))
+            next_order = seq[first[seq] == np.arange(seq.shape[0])]
+            rank = np.zeros(n_below, dtype=np.int64)
             rank[next_order] = np.arange(next_order.shape[0])
             interior.append(InteriorLevel(masks=masks, children=rank[seq].astype(np.uint32)))
             order = next_order

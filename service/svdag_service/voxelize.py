@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from svdag_service import morton
 from svdag_service.opencl import Device
 
-TRI_DOUBLES = 40
+TRI_DOUBLES = 40  # per-triangle constants; layout in voxelize.cl
 TRI_INTS = 8
 MAX_BRICK_DEPTH = 12  # leaf codes inside a brick are 3 x 10 bits
 # A triangle thinner than this (in voxels) has no reliable plane; it is voxelized
@@ -58,87 +58,38 @@ def voxel_ranges(
     return lo, hi
 
 
-def triangle_setup(
+def triangle_frames(
     tri: NDArray[np.float64], size: int
-) -> tuple[NDArray[np.float64], NDArray[np.int32], NDArray[np.int64]]:
-    """The kernel's per-triangle constants for triangles in a brick's coordinates.
+) -> tuple[NDArray[np.int32], NDArray[np.int64]]:
+    """Each triangle's dominant axis and clipped bounding box, for the kernels.
 
     Args:
         tri: (n, 3, 3) float64, grid coordinates relative to the brick's minimum corner.
         size: the brick's side in voxels.
 
     Returns:
-        doubles: (m, TRI_DOUBLES) float64 (layout in ``voxelize.cl``).
-        ints: (m, TRI_INTS) int32.
+        ints: (m, TRI_INTS) int32: u_min, v_min, w_min, u_max, v_max, w_max (voxel
+            index ranges in the brick), w axis, degenerate flag (``voxelize.cl``).
         kept: (m,) int64, which input triangles touch the brick (the others are dropped).
     """
     lo, hi = voxel_ranges(tri, size)
     kept = np.flatnonzero(np.all(lo <= hi, axis=1))
     tri, lo, hi = tri[kept], lo[kept], hi[kept]
-    m = tri.shape[0]
-    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    edges = np.stack([v1 - v0, v2 - v1, v0 - v2], axis=1)  # (m, 3 edges, 3)
-    starts = tri  # edge i starts at vertex i
-    opposite = tri[:, [2, 0, 1]]
-    normal = np.cross(edges[:, 0], -edges[:, 2])
-    norm = np.linalg.norm(normal, axis=1)
-    longest = np.linalg.norm(edges, axis=2).max(axis=1)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.sqrt(np.einsum("ij,ij->i", normal, normal))
+    sides = np.diff(tri[:, [0, 1, 2, 0]], axis=1)
+    longest = np.sqrt(np.einsum("ijk,ijk->ij", sides, sides).max(axis=1))
     degenerate = norm <= DEGENERATE_WIDTH * np.maximum(longest, 1e-300)
-
-    extent = hi - lo
-    w_axis = np.where(degenerate, np.argmax(extent, axis=1), np.argmax(np.abs(normal), axis=1))
-    rows = np.arange(m)
-    u_axis = (w_axis + 1) % 3
-    v_axis = (w_axis + 2) % 3
-
-    doubles = np.zeros((m, TRI_DOUBLES), dtype=np.float64)
-    # Plane: oriented so that its w component is positive.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        n = normal / np.where(degenerate, 1.0, norm)[:, None]
-        n_w = n[rows, w_axis]
-        n = n * np.where(n_w < 0, -1.0, 1.0)[:, None]
-        n_w = np.abs(n_w)
-        n_u, n_v = n[rows, u_axis], n[rows, v_axis]
-        d = np.einsum("ij,ij->i", n, v0)
-        safe_w = np.where(degenerate, 1.0, n_w)
-        doubles[:, 0] = (d - np.maximum(n_u, 0) - np.maximum(n_v, 0)) / safe_w - 1.0
-        doubles[:, 1] = (d - np.minimum(n_u, 0) - np.minimum(n_v, 0)) / safe_w
-        doubles[:, 2] = -n_u / safe_w
-        doubles[:, 3] = -n_v / safe_w
-    doubles[degenerate, :4] = 0.0
-
-    # Edge axes of the three projections: (u, v), (v, w), (w, u).
-    planes = ((u_axis, v_axis), (v_axis, w_axis), (w_axis, u_axis))
-    for p, (a_axis, b_axis) in enumerate(planes):
-        for e in range(3):
-            edge = edges[:, e]
-            alpha = -edge[rows, b_axis]
-            beta = edge[rows, a_axis]
-            length = np.hypot(alpha, beta)
-            scale = np.where(length > 0, 1.0 / np.where(length > 0, length, 1.0), 0.0)
-            alpha, beta = alpha * scale, beta * scale
-            s = starts[:, e]
-            o = opposite[:, e]
-            p_edge = alpha * s[rows, a_axis] + beta * s[rows, b_axis]
-            p_other = alpha * o[rows, a_axis] + beta * o[rows, b_axis]
-            t_min = np.minimum(p_edge, p_other)
-            t_max = np.maximum(p_edge, p_other)
-            col = 4 + 4 * (3 * p + e)
-            doubles[:, col] = alpha
-            doubles[:, col + 1] = beta
-            doubles[:, col + 2] = t_min - np.maximum(alpha, 0) - np.maximum(beta, 0)
-            doubles[:, col + 3] = t_max - np.minimum(alpha, 0) - np.minimum(beta, 0)
-
-    ints = np.zeros((m, TRI_INTS), dtype=np.int32)
-    ints[:, 0] = lo[rows, u_axis]
-    ints[:, 1] = lo[rows, v_axis]
-    ints[:, 2] = lo[rows, w_axis]
-    ints[:, 3] = hi[rows, u_axis]
-    ints[:, 4] = hi[rows, v_axis]
-    ints[:, 5] = hi[rows, w_axis]
+    w_axis = np.where(degenerate, np.argmax(hi - lo, axis=1), np.argmax(np.abs(normal), axis=1))
+    rows = np.arange(kept.shape[0])
+    ints = np.empty((kept.shape[0], TRI_INTS), dtype=np.int32)
+    for slot, shift in enumerate((1, 2, 0)):  # u, v, w
+        axis = (w_axis + shift) % 3
+        ints[:, slot] = lo[rows, axis]
+        ints[:, slot + 3] = hi[rows, axis]
     ints[:, 6] = w_axis
     ints[:, 7] = degenerate
-    return doubles, ints, kept
+    return ints, kept
 
 
 @dataclass(frozen=True)
@@ -219,18 +170,19 @@ class BrickVoxelizer:
     Args:
         device: the OpenCL device.
         brick_depth: 2..12.
-        chunk: columns per work-group (a power of two).
+        segment: the most columns of a row one work-item handles.
     """
 
-    def __init__(self, device: Device, brick_depth: int, chunk: int = 32) -> None:
+    def __init__(self, device: Device, brick_depth: int, segment: int = 64) -> None:
         if not 2 <= brick_depth <= MAX_BRICK_DEPTH:
             raise ValueError(f"brick depth {brick_depth} outside 2..{MAX_BRICK_DEPTH}")
         self.device = device
         self.brick_depth = brick_depth
         self.size = 1 << brick_depth
-        self.chunk = chunk
+        self.segment = segment
         ctx = device.context
-        self._voxelize = device.kernel("voxelize", "voxelize_columns")
+        self._setup = device.kernel("voxelize", "setup_triangles")
+        self._voxelize = device.kernel("voxelize", "voxelize_rows")
         self._collect = device.kernel("voxelize", "collect_leaves")
         n_leaves = 1 << (3 * (brick_depth - 2))
         self.leaves = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * n_leaves)
@@ -258,34 +210,38 @@ class BrickVoxelizer:
             codes: (m,) uint64, sorted Morton codes of the occupied leaves inside the brick.
             masks: (m,) uint64, their masks (non-zero).
         """
-        doubles, ints, _ = triangle_setup(tri, self.size)
-        if doubles.shape[0] == 0:
+        ints, kept = triangle_frames(tri, self.size)
+        n_tri = int(kept.shape[0])
+        if n_tri == 0:
             return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
-        columns = (ints[:, 3] - ints[:, 0] + 1).astype(np.int64) * (ints[:, 4] - ints[:, 1] + 1)
-        chunks = (columns + self.chunk - 1) // self.chunk
-        chunk_tri = np.repeat(np.arange(doubles.shape[0], dtype=np.uint32), chunks)
-        first_chunk = np.concatenate([[0], np.cumsum(chunks)[:-1]])
-        chunk_first = (
-            (np.arange(chunk_tri.shape[0], dtype=np.int64) - first_chunk[chunk_tri]) * self.chunk
-        ).astype(np.uint32)
+        nu = ints[:, 3].astype(np.int64) - ints[:, 0] + 1
+        nv = ints[:, 4].astype(np.int64) - ints[:, 1] + 1
+        first = np.zeros(n_tri + 1, dtype=np.int64)
+        np.cumsum(nv * ((nu + self.segment - 1) // self.segment), out=first[1:])
+        n_items = int(first[-1])
+        if n_items >= 1 << 32:
+            raise ValueError("too much work for one brick; use a smaller brick depth")
 
         queue = self.device.queue
         ctx = self.device.context
         mf = cl.mem_flags
-        d_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=doubles)
+        vert = np.ascontiguousarray(tri[kept].reshape(n_tri, 9))
+        v_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=vert)
         i_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=ints)
-        ct_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=chunk_tri)
-        cf_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=chunk_first)
+        f_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=first.astype(np.uint32))
+        d_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * TRI_DOUBLES * n_tri)
+        self._setup(queue, (_round_up(n_tri, 64),), (64,), v_buf, i_buf, d_buf, np.uint32(n_tri))
         while True:
             cl.enqueue_fill_buffer(queue, self.count, np.zeros(1, np.uint32), 0, 4)
             self._voxelize(
                 queue,
-                (int(chunk_tri.shape[0]) * self.chunk,),
-                (self.chunk,),
+                (_round_up(n_items, 64),),
+                (64,),
                 d_buf,
                 i_buf,
-                ct_buf,
-                cf_buf,
+                f_buf,
+                np.uint32(n_tri),
+                np.int32(self.segment),
                 self.leaves,
                 self._touched,
                 self.count,
@@ -310,6 +266,10 @@ class BrickVoxelizer:
         return codes[order].astype(np.uint64), masks[order]
 
 
+def _round_up(n: int, multiple: int) -> int:
+    return max((n + multiple - 1) // multiple * multiple, multiple)
+
+
 Progress = Callable[[float], None]
 
 
@@ -319,7 +279,6 @@ def voxelize_grid(
     depth: int,
     brick_depth: int,
     *,
-    chunk: int | None = None,
     progress: Progress | None = None,
 ) -> Iterator[tuple[int, NDArray[np.uint64], NDArray[np.uint64]]]:
     """Voxelize a whole grid, brick by brick, in Morton order.
@@ -329,7 +288,6 @@ def voxelize_grid(
         tri: (n, 3, 3) float64 grid coordinates.
         depth: the grid is ``2^depth`` voxels a side, ``depth >= 2``.
         brick_depth: bricks are ``2^brick_depth`` voxels a side (at most ``depth``).
-        chunk: columns per work-group; by default from the triangles' typical size.
         progress: called with the fraction of bricks done.
 
     Yields:
@@ -338,9 +296,7 @@ def voxelize_grid(
     """
     brick_depth = min(brick_depth, depth)
     bricks = bin_triangles(tri, depth, brick_depth)
-    if chunk is None:
-        chunk = _chunk_for(tri)
-    vox = BrickVoxelizer(device, brick_depth, chunk)
+    vox = BrickVoxelizer(device, brick_depth)
     shift = np.uint64(3 * (brick_depth - 2))
     for done, brick in enumerate(bricks, start=1):
         corner = np.array(brick.coords, dtype=np.float64) * float(1 << brick_depth)
@@ -349,16 +305,3 @@ def voxelize_grid(
             progress(done / len(bricks))
         if codes.shape[0]:
             yield brick.code, (np.uint64(brick.code) << shift) | codes, masks
-
-
-def _chunk_for(tri: NDArray[np.float64]) -> int:
-    """Columns per work-group: about the median triangle's column count, 4..64."""
-    if tri.shape[0] == 0:
-        return 8
-    ext = tri.max(axis=1) - tri.min(axis=1) + 1.0
-    area = np.sort(ext, axis=1)[:, :2].prod(axis=1)
-    median = float(np.median(area))
-    chunk = 4
-    while chunk < 64 and chunk < median:
-        chunk *= 2
-    return chunk

@@ -46,18 +46,6 @@ def test_empty_grid() -> None:
         assert back.level_nodes() == dag.level_nodes()
 
 
-def test_unique_rows_is_exact_even_when_every_hash_collides(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    rng = np.random.default_rng(0)
-    rows = rng.integers(0, 3, (500, 8)).astype(np.uint32)
-    expect = np.unique(rows, axis=0)
-    monkeypatch.setattr(red, "row_hash", colliding_hash)
-    uniq, inverse = red.unique_rows(rows)
-    assert len(uniq) == len(expect)
-    assert np.array_equal(uniq[inverse], rows)
-
-
 def test_node_table_is_exact_under_collisions(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(red, "row_hash", colliding_hash)
     rng = np.random.default_rng(1)
