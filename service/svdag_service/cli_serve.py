@@ -79,6 +79,13 @@ def run_serve(args: argparse.Namespace) -> int:
     )
     env = {**os.environ, **settings.to_env()}
     pool = WorkerPool(settings.workers, env)
+
+    def stop(signum: int, frame: Any) -> None:
+        raise SystemExit(0)
+
+    # uvicorn re-raises the signal it stopped on, under the handlers it found: these.
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     pool.start()
     try:
         if settings.api_processes > 1:

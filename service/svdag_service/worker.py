@@ -160,6 +160,7 @@ class Builder:
         try:
             message = parent_conn.recv()
         except EOFError:
+            proc.join(5)
             code = proc.exitcode
             self.stop()
             raise RuntimeError(
@@ -346,12 +347,12 @@ class Worker:
             self.state.fail(job.id, f"the builder produced an invalid .svdag file: {exc}", lease)
             self._drop_upload(job.id)
             return
-        self.state.complete(lease, stored.size, stored.etag)
-        self._drop_upload(job.id)
-        log.info("job %s done: %d bytes", job.id, stored.size)
         self.store.enforce_quota(
             protect={job.id} | self.state.running_ids(), on_evict=self.state.delete
         )
+        self.state.complete(lease, stored.size, stored.etag)
+        self._drop_upload(job.id)
+        log.info("job %s done: %d bytes", job.id, stored.size)
 
     def maintain_once(self, now: float | None = None) -> None:
         """Report this worker alive and put jobs of lost workers back in the queue."""

@@ -1,0 +1,105 @@
+"""Killed workers, restarted APIs, time limits, crashed builds."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+from svdag import format as svdag_format
+
+from .conftest import Service, builder_of, mesh_bytes, variant
+
+
+def _wait_running(svc: Service, job_id: str, timeout: float = 60) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job: dict[str, Any] = svc.http.get(f"/jobs/{job_id}").json()
+        if job["status"] == "running" and job["stage"] in ("load", "voxelize", "reduce"):
+            return job
+        assert job["status"] in ("queued", "running"), job
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} did not start\n{svc.logs()}")
+
+
+def test_sigkill_worker_mid_build_then_done(fresh_service: Service) -> None:
+    svc = fresh_service
+    worker = svc.start_worker()
+    builder = builder_of(worker.pid)
+    r = svc.upload(variant("stanford_bunny.obj", "kill"), "bunny.obj", depth=10)
+    job_id = r.json()["id"]
+    running = _wait_running(svc, job_id)
+    assert running["attempts"] == 1
+    os.kill(worker.pid, signal.SIGKILL)
+    worker.wait(10)
+    time.sleep(0.5)
+    stat = Path(f"/proc/{builder}/stat")  # the builder child dies with its worker
+    assert not stat.exists() or stat.read_text().split()[2] == "Z"
+    assert svc.http.get(f"/jobs/{job_id}").json()["status"] == "running"
+    svc.start_worker()
+    done = svc.wait_job(job_id, timeout=120)
+    assert done["status"] == "done", done
+    assert done["attempts"] == 2
+    svdag_format.to_nodes(svdag_format.decode(svc.http.get(f"/dag/{job_id}").content))
+
+
+def test_api_restart_with_jobs_queued(fresh_service: Service) -> None:
+    svc = fresh_service
+    ids = []
+    for i in range(3):
+        r = svc.upload(variant("suzanne.obj", f"restart{i}"), "s.obj", depth=5)
+        assert r.status_code == 202
+        ids.append(r.json()["id"])
+    r = svc.http.get(f"/dag/{ids[0]}")
+    assert r.status_code == 409
+    assert r.json()["job_status"] == "queued"
+    assert svc.http.get("/readyz").status_code == 503  # no worker: no OpenCL device
+    svc.stop_api()
+    svc.start_api()
+    for job_id in ids:
+        assert svc.http.get(f"/jobs/{job_id}").json()["status"] == "queued"
+    svc.start_worker()
+    for job_id in ids:
+        assert svc.wait_job(job_id)["status"] == "done"
+    # and a worker restarted with a job queued picks it up too
+    svc.stop_workers()
+    r = svc.upload(variant("suzanne.obj", "after-workers"), "s.obj", depth=5)
+    svc.start_worker()
+    assert svc.wait_job(r.json()["id"])["status"] == "done"
+
+
+def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
+    svc = Service(tmp_path / "data", {"SVDAG_JOB_TIMEOUT": "1"})
+    try:
+        svc.start_api()
+        svc.start_worker()
+        slow = svc.upload(variant("stanford_bunny.obj", "slow"), "b.obj", depth=10).json()["id"]
+        quick = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
+        failed = svc.wait_job(slow)
+        assert failed["status"] == "failed"
+        assert "time limit" in failed["error"] and "SVDAG_JOB_TIMEOUT" in failed["error"]
+        assert svc.wait_job(quick)["status"] == "done"
+        assert svc.http.get(f"/dag/{slow}").status_code == 422
+    finally:
+        svc.close()
+
+
+def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Service) -> None:
+    svc = fresh_service
+    worker = svc.start_worker()
+    r = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=10)
+    job_id = r.json()["id"]
+    _wait_running(svc, job_id)
+    # SIGKILL, as the kernel's OOM killer sends it (PoCL's LLVM catches a sent SIGSEGV).
+    os.kill(builder_of(worker.pid), signal.SIGKILL)
+    failed = svc.wait_job(job_id)
+    assert failed["status"] == "failed"
+    assert "crashed" in failed["error"] and "SIGKILL" in failed["error"], failed
+    assert worker.poll() is None  # the worker itself lives on
+    after = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
+    assert svc.wait_job(after)["status"] == "done"
+    # uploading the failed mesh again builds it again (a crash may not repeat)
+    again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=10)
+    assert again.status_code == 202 and again.json()["id"] == job_id
