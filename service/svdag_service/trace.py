@@ -1,0 +1,297 @@
+"""Ray tracing through a ``.svdag`` on OpenCL (``opencl/trace.cl``).
+
+The kernel reads the file's payload words as they are (FORMAT.md). A DAG is
+uploaded once: :func:`load_dag` keeps a small per-process cache of payloads
+already on the device, keyed by the payload's content (depth, word count,
+CRC-32 and Adler-32).
+
+Coordinates: rays are given in *mesh coordinates* (those of the uploaded mesh,
+the file's ``grid.origin`` / ``grid.voxel_size``). They are mapped on the host,
+in double precision, to *grid coordinates*, where voxel ``(i, j, k)`` is the
+closed box ``[i, i+1] x [j, j+1] x [k, k+1]`` and the grid is ``[0, N]^3``,
+``N = 2^depth``: ``g = (o - origin) / voxel_size`` and ``d / voxel_size``, so
+that the ray parameter ``t`` is the same in both; then rounded to float32 for
+the kernel.
+
+A ray's result is the smallest ``t >= 0`` at which it is inside a set voxel
+(``0`` when its origin is inside one), that voxel and the axis of the face it
+entered through; ``t = inf``, voxel ``(-1, -1, -1)`` for a miss, including a
+first hit beyond ``t_max``.
+"""
+
+from __future__ import annotations
+
+import threading
+import zlib
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import pyopencl as cl
+from numpy.typing import ArrayLike, NDArray
+
+from svdag.format import SvdagFile, decode
+from svdag_service.opencl import get_context
+
+MAX_DEPTH = 24  # integer plane coordinates stay exact in float32 (2^24)
+CACHE_ENTRIES = 8
+CACHE_BYTES = 2 << 30
+CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
+
+DagSource = bytes | bytearray | memoryview | SvdagFile
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Where the voxels are: voxel ``(i, j, k)`` spans ``origin + voxel_size * [i, i+1] x ...``.
+
+    Attributes:
+        depth: ``D``; the grid is ``N = 2^D`` voxels a side.
+        origin: mesh coordinates of the grid's minimum corner.
+        voxel_size: edge of a voxel, mesh units.
+    """
+
+    depth: int
+    origin: tuple[float, float, float]
+    voxel_size: float
+
+    @property
+    def size(self) -> int:
+        """``N``, voxels a side."""
+        return 1 << self.depth
+
+    @classmethod
+    def from_header(cls, header: dict[str, Any]) -> Grid:
+        grid = header["grid"]
+        ox, oy, oz = (float(c) for c in grid["origin"])
+        return cls(int(header["depth"]), (ox, oy, oz), float(grid["voxel_size"]))
+
+    def to_grid(
+        self, origins: ArrayLike, directions: ArrayLike
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Mesh-coordinate rays to the kernel's grid-coordinate rays.
+
+        Args:
+            origins: (n, 3) mesh coordinates.
+            directions: (n, 3) mesh units per unit of ``t``.
+
+        Returns:
+            (n, 3) float32 origins and directions in grid coordinates (voxels), computed
+            in float64 and rounded once; ``t`` means the same in both frames.
+        """
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        g_o = (o - np.asarray(self.origin, dtype=np.float64)) / self.voxel_size
+        g_d = d / self.voxel_size
+        # + 0.0 turns -0.0 into +0.0: a zero component is then one sign only.
+        return g_o.astype(np.float32), (g_d + 0.0).astype(np.float32)
+
+    def to_mesh(self, points: ArrayLike) -> NDArray[np.float64]:
+        """(n, 3) grid coordinates to (n, 3) mesh coordinates, float64."""
+        p = np.asarray(points, dtype=np.float64)
+        return p * self.voxel_size + np.asarray(self.origin, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class DeviceDag:
+    """A DAG whose payload is on the OpenCL device.
+
+    Attributes:
+        grid: depth and placement, from the file's header.
+        words: the payload, ``payload_words`` uint32 on the device (shared by every
+            file with the same payload).
+        payload_words: ``W``.
+        voxels: number of set voxels (from the header).
+    """
+
+    grid: Grid
+    words: Any  # pyopencl.Buffer
+    payload_words: int
+    voxels: int
+
+    @property
+    def depth(self) -> int:
+        return self.grid.depth
+
+
+class Hits(NamedTuple):
+    """Results of tracing ``n`` rays.
+
+    Attributes:
+        t: (n,) float32, the ray parameter of the first hit (entry of the hit voxel's
+            box; 0 when the origin is inside it); ``inf`` for a miss.
+        voxel: (n, 3) int32, ``(i, j, k)`` of the hit voxel, ``-1`` for a miss.
+        axis: (n,) int8, axis (0, 1, 2) of the voxel face the ray entered through
+            (the face's normal is ``-sign(direction[axis])`` along it); ``-1`` when the
+            origin is inside the hit voxel, and for a miss.
+    """
+
+    t: NDArray[np.float32]
+    voxel: NDArray[np.int32]
+    axis: NDArray[np.int8]
+
+
+_cache: OrderedDict[tuple[int, ...], Any] = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def _program() -> Any:
+    return get_context().program("trace")
+
+
+def _payload_key(words: NDArray[np.uint32], depth: int, crc: int | None) -> tuple[int, ...]:
+    raw = np.ascontiguousarray(words, dtype="<u4").tobytes()
+    return (depth, int(words.shape[0]), zlib.crc32(raw) if crc is None else crc, zlib.adler32(raw))
+
+
+def load_dag(source: DagSource | DeviceDag) -> DeviceDag:
+    """The DAG of a ``.svdag`` file on the device, uploading its payload unless cached.
+
+    Args:
+        source: the file's bytes (checked, CRC included), a decoded :class:`SvdagFile`,
+            or a :class:`DeviceDag` (returned as it is).
+    """
+    if isinstance(source, DeviceDag):
+        return source
+    if isinstance(source, SvdagFile):
+        f = source
+        crc: int | None = None
+    else:
+        f = decode(source)  # verifies the payload CRC-32 against the header
+        crc = int(f.header["payload_crc32"])
+    grid = Grid.from_header(f.header)
+    if grid.depth > MAX_DEPTH:
+        raise ValueError(f"depth {grid.depth} is above the tracer's limit of {MAX_DEPTH}")
+    dev = get_context()
+    words = np.ascontiguousarray(f.words, dtype=np.uint32)
+    key = (id(dev.context), *_payload_key(words, grid.depth, crc))
+    with _cache_lock:
+        buf = _cache.get(key)
+        if buf is not None:
+            _cache.move_to_end(key)
+        else:
+            host = words if words.size else np.zeros(2, dtype=np.uint32)
+            flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+            buf = cl.Buffer(dev.context, flags, hostbuf=host)
+            _cache[key] = buf
+            _evict()
+    return DeviceDag(
+        grid=grid, words=buf, payload_words=int(words.shape[0]), voxels=int(f.header["voxels"])
+    )
+
+
+def _evict() -> None:
+    """Drop the least recently used payloads beyond the cache's limits (lock held)."""
+    total = sum(int(b.size) for b in _cache.values())
+    while len(_cache) > 1 and (len(_cache) > CACHE_ENTRIES or total > CACHE_BYTES):
+        _, old = _cache.popitem(last=False)
+        total -= int(old.size)
+
+
+def clear_cache() -> None:
+    """Forget every payload uploaded by :func:`load_dag`."""
+    with _cache_lock:
+        _cache.clear()
+
+
+def cached_payloads() -> int:
+    """How many payloads the device cache holds."""
+    with _cache_lock:
+        return len(_cache)
+
+
+def trace_grid(
+    dag: DagSource | DeviceDag,
+    origins: ArrayLike,
+    directions: ArrayLike,
+    t_max: ArrayLike = np.inf,
+) -> Hits:
+    """Trace rays given in grid coordinates (voxels; the grid is ``[0, 2^depth]^3``).
+
+    Args:
+        dag: the DAG (see :func:`load_dag`).
+        origins: (n, 3) ray origins, grid coordinates (used as float32).
+        directions: (n, 3) ray directions, voxels per unit of ``t`` (float32); need not be
+            normalized; zero components are fine.
+        t_max: scalar or (n,): hits with ``t > t_max`` count as misses.
+
+    Returns:
+        The :class:`Hits` of the ``n`` rays.
+    """
+    d_dag = load_dag(dag)
+    o = np.ascontiguousarray(np.asarray(origins, dtype=np.float32).reshape(-1, 3))
+    d = np.ascontiguousarray(np.asarray(directions, dtype=np.float32).reshape(-1, 3))
+    if o.shape != d.shape:
+        raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
+    n = o.shape[0]
+    tm = np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,)))
+    t_out = np.empty(n, dtype=np.float32)
+    hit_out = np.empty((n, 4), dtype=np.int32)
+    if n == 0:
+        return Hits(t_out, hit_out[:, :3], hit_out[:, 3].astype(np.int8))
+    dev = get_context()
+    kernel = cl.Kernel(_program(), "trace_rays")
+    mf = cl.mem_flags
+    for start in range(0, n, CHUNK_RAYS):
+        stop = min(n, start + CHUNK_RAYS)
+        m = stop - start
+        b_o = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o[start:stop])
+        b_d = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d[start:stop])
+        b_tm = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tm[start:stop])
+        b_t = cl.Buffer(dev.context, mf.WRITE_ONLY, size=4 * m)
+        b_hit = cl.Buffer(dev.context, mf.WRITE_ONLY, size=16 * m)
+        kernel.set_args(
+            d_dag.words,
+            np.int32(d_dag.depth),
+            b_o,
+            b_d,
+            b_tm,
+            np.int32(m),
+            b_t,
+            b_hit,
+        )
+        global_size = -(-m // 64) * 64
+        cl.enqueue_nd_range_kernel(dev.queue, kernel, (global_size,), None)
+        cl.enqueue_copy(dev.queue, t_out[start:stop], b_t)
+        cl.enqueue_copy(dev.queue, hit_out[start:stop], b_hit)
+    dev.queue.finish()
+    return Hits(t_out, np.ascontiguousarray(hit_out[:, :3]), hit_out[:, 3].astype(np.int8))
+
+
+def trace(
+    dag: DagSource | DeviceDag,
+    origins: ArrayLike,
+    directions: ArrayLike,
+    t_max: ArrayLike = np.inf,
+) -> Hits:
+    """Trace rays given in mesh coordinates.
+
+    Args:
+        dag: the DAG (see :func:`load_dag`).
+        origins: (n, 3) ray origins, mesh coordinates.
+        directions: (n, 3) ray directions, mesh units per unit of ``t`` (need not be
+            normalized; zero components are fine).
+        t_max: scalar or (n,), in units of ``t``: hits with ``t > t_max`` are misses.
+
+    Returns:
+        The :class:`Hits`; ``t`` is in the same units as ``t_max`` (the hit point is
+        ``origin + t * direction``).
+    """
+    d_dag = load_dag(dag)
+    g_o, g_d = d_dag.grid.to_grid(origins, directions)
+    return trace_grid(d_dag, g_o, g_d, t_max)
+
+
+def trace_rays(
+    dag: DagSource | DeviceDag,
+    origins: ArrayLike,
+    directions: ArrayLike,
+    t_max: ArrayLike = np.inf,
+) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+    """First hits of rays in mesh coordinates: ``(t (n,) float32, voxel (n, 3) int32)``.
+
+    The same as :func:`trace` without the face axis.
+    """
+    hits = trace(dag, origins, directions, t_max)
+    return hits.t, hits.voxel
