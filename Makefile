@@ -40,5 +40,8 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/bench_build.py
 
+bench-service: $(STAMP)
+	$(BIN)/python bench/bench_service.py
+
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache

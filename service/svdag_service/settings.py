@@ -54,7 +54,7 @@ class Settings(BaseSettings):
         default=256 * MIB, gt=0, description="largest accepted mesh upload"
     )
     check_upload_max_bytes: int = Field(
-        default=8 * MIB,
+        default=1 * MIB,
         ge=0,
         description="uploads up to this size are parsed at once (422 at upload)",
     )
