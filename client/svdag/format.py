@@ -13,6 +13,7 @@ masks. Everything here is numpy-vectorized; nothing loops over nodes in Python.
 from __future__ import annotations
 
 import json
+import math
 import struct
 import zlib
 from collections.abc import Mapping
@@ -250,6 +251,20 @@ def _need(cond: bool, message: str) -> None:
         raise FormatError(message)
 
 
+def _reject_constant(name: str) -> Any:
+    raise FormatError(f"header is not valid JSON: {name} is not a JSON number")
+
+
+def _finite(value: Any) -> bool:
+    """True for a JSON number (not a bool) that is a finite float."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
 def _int_field(obj: Mapping[str, Any], key: str, where: str) -> int:
     value = obj.get(key)
     _need(
@@ -273,8 +288,12 @@ def read_header(data: bytes | bytearray | memoryview) -> tuple[dict[str, Any], i
     _need(hlen % 8 == 0, f"header length {hlen} is not a multiple of 8")
     _need(16 + hlen <= len(buf), f"header length {hlen} runs past the end of the file")
     try:
-        header = json.loads(bytes(buf[16 : 16 + hlen]).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        text = bytes(buf[16 : 16 + hlen]).decode("utf-8")
+        header = json.loads(text, parse_constant=_reject_constant)
+    except FormatError:
+        raise
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        # ValueError: JSONDecodeError, or an integer of too many digits
         raise FormatError(f"header is not UTF-8 JSON: {exc}") from None
     _need(isinstance(header, dict), "header is not a JSON object")
     return header, 16 + int(hlen)
@@ -283,7 +302,10 @@ def read_header(data: bytes | bytearray | memoryview) -> tuple[dict[str, Any], i
 def _check_header(header: dict[str, Any]) -> tuple[int, list[LevelInfo], int]:
     _need(header.get("format") == "svdag", "header 'format' is not 'svdag'")
     version = header.get("version")
-    _need(version == VERSION, f"unsupported version {version!r} (this reader knows {VERSION})")
+    _need(
+        isinstance(version, int) and not isinstance(version, bool) and version == VERSION,
+        f"unsupported version {version!r} (this reader knows {VERSION})",
+    )
     depth = _int_field(header, "depth", "header")
     _need(2 <= depth <= 30, f"depth {depth} out of range (2..30)")
     _need(header.get("leaf") == LEAF_KIND, f"leaf kind {header.get('leaf')!r} is not '4x4x4'")
@@ -313,15 +335,13 @@ def _check_header(header: dict[str, Any]) -> tuple[int, list[LevelInfo], int]:
     assert isinstance(grid, dict)
     origin = grid.get("origin")
     _need(
-        isinstance(origin, list)
-        and len(origin) == 3
-        and all(isinstance(c, int | float) and not isinstance(c, bool) for c in origin),
-        "grid origin must be three numbers",
+        isinstance(origin, list) and len(origin) == 3 and all(_finite(c) for c in origin),
+        "grid origin must be three finite numbers",
     )
     size = grid.get("voxel_size")
     _need(
-        isinstance(size, int | float) and not isinstance(size, bool) and size > 0,
-        "grid voxel_size must be a positive number",
+        isinstance(size, int | float) and _finite(size) and size > 0,
+        "grid voxel_size must be a positive finite number",
     )
     return depth, levels, words
 
@@ -362,6 +382,10 @@ def to_nodes(f: SvdagFile) -> DagNodes:
     for li in range(depth - 2):
         info = levels[li]
         end = info.offset + info.words
+        _need(
+            info.words > 0 and int(starts[-1]) < end,
+            f"level {li}: its {info.words} words cannot hold its nodes",
+        )
         masks_w = words[starts]
         _need(not np.any(masks_w >> 8), f"level {li}: a child mask uses bits 8-31")
         masks = masks_w.astype(np.uint8)
