@@ -12,6 +12,7 @@ voxels belongs to the upper one (boxes are half-open, ``[lo, hi)``).
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -212,31 +213,39 @@ class DAG:
 
     @property
     def stats(self) -> dict[str, Any]:
-        """Statistics computed from the nodes.
+        """Statistics of the DAG, the keys the service's builder writes.
 
-        Keys: ``depth``, ``resolution``, ``voxels``; ``nodes`` and ``level_nodes``
-        (DAG nodes, total and per level, root first); ``svo_nodes`` and
-        ``svo_level_nodes`` (the same for the octree the DAG reduces); ``dag_bytes``
-        and ``svo_bytes`` (FORMAT.md size accounting); ``compression``
-        (``svo_bytes / dag_bytes``).
+        Computed from the nodes: ``depth``, ``resolution``, ``voxels``, ``grid``
+        (``origin``, ``voxel_size``), ``levels`` (per level, root first: ``level``,
+        ``svo_nodes``, ``dag_nodes``), ``svo_nodes`` and ``dag_nodes`` (totals; the SVO is
+        the octree the DAG reduces), ``svo_bytes`` and ``dag_bytes`` (FORMAT.md size
+        accounting), ``reduction`` (``svo_nodes / dag_nodes``) and ``bits_per_voxel``
+        (``8 dag_bytes / voxels``). Other members of the header's ``"stats"`` object, if
+        the file has one (the builder's ``triangles``), are kept.
         """
         if self._stats is None:
-            level_nodes = self._nodes.level_nodes()
-            svo_level_nodes = self._nodes.svo_level_nodes()
-            svo_bytes = self._nodes.svo_bytes()
-            self._stats = {
+            dag_nodes = self._nodes.level_nodes()
+            svo_nodes = self._nodes.svo_level_nodes()
+            svo_total, dag_total = sum(svo_nodes), sum(dag_nodes)
+            computed: dict[str, Any] = {
                 "depth": self.depth,
                 "resolution": self.resolution,
                 "voxels": self.voxels,
-                "nodes": sum(level_nodes),
-                "level_nodes": level_nodes,
-                "svo_nodes": sum(svo_level_nodes),
-                "svo_level_nodes": svo_level_nodes,
+                "grid": {"origin": list(self._grid.origin), "voxel_size": self._grid.voxel_size},
+                "levels": [
+                    {"level": i, "svo_nodes": s, "dag_nodes": d}
+                    for i, (s, d) in enumerate(zip(svo_nodes, dag_nodes, strict=True))
+                ],
+                "svo_nodes": svo_total,
+                "dag_nodes": dag_total,
+                "svo_bytes": self._nodes.svo_bytes(),
                 "dag_bytes": self.nbytes,
-                "svo_bytes": svo_bytes,
-                "compression": svo_bytes / self.nbytes,
+                "reduction": svo_total / dag_total if dag_total else 0.0,
+                "bits_per_voxel": 8.0 * self.nbytes / self.voxels if self.voxels else 0.0,
             }
-        return dict(self._stats)
+            written = self._file.header.get("stats")
+            self._stats = {**(written if isinstance(written, dict) else {}), **computed}
+        return copy.deepcopy(self._stats)
 
     def __repr__(self) -> str:
         return (
