@@ -144,10 +144,12 @@ def build_mesh(
         ValueError: bad options.
     """
     options.validate()
-    from svdag_service.opencl import get_context
+    import trimesh  # noqa: F401  (importing it is start-up, not loading)
 
-    device = get_context()
-    device.program("voxelize", ())  # compile (or load from cache) outside the timings
+    from svdag_service.opencl import get_context
+    from svdag_service.voxelize import warm_up
+
+    warm_up(get_context())  # OpenCL set-up stays outside the timings
     start = time.perf_counter()
     triangles = load_triangles(source, file_type, allow_external=allow_external)
     loaded = time.perf_counter()

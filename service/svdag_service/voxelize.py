@@ -270,6 +270,17 @@ def _round_up(n: int, multiple: int) -> int:
     return max((n + multiple - 1) // multiple * multiple, multiple)
 
 
+def warm_up(device: Device) -> None:
+    """Build the program and run each kernel once on a tiny input.
+
+    PoCL specializes a kernel for its work-group size at the first launch; doing
+    that here keeps it out of a build's timings (it is OpenCL set-up, cached on
+    disk by PoCL for the next process).
+    """
+    tri = np.array([[[0.5, 0.5, 0.5], [3.0, 0.5, 0.5], [0.5, 3.0, 1.0]]])
+    BrickVoxelizer(device, 2).voxelize(tri)
+
+
 Progress = Callable[[float], None]
 
 
