@@ -1,9 +1,12 @@
 """svdag: sparse voxel DAGs of triangle meshes.
 
-The light package: the ``.svdag`` reader and writer (:mod:`svdag.format`) and the
-exceptions (:mod:`svdag.exceptions`); needs only numpy (and httpx for the client).
+The light package (numpy, httpx, platformdirs, tqdm): :class:`DAG`, the ``.svdag``
+reader and its queries (:mod:`svdag.dag`, format in :mod:`svdag.format`);
+:class:`Client` and :class:`AsyncClient`, the HTTP client of the service
+(:mod:`svdag.client`); the exceptions (:mod:`svdag.exceptions`).
 """
 
+from svdag.client import AsyncClient, AsyncJob, Client, Job
 from svdag.dag import DAG, Grid
 from svdag.exceptions import (
     APIError,
@@ -20,9 +23,13 @@ __version__ = "0.1.0"
 __all__ = [
     "DAG",
     "APIError",
+    "AsyncClient",
+    "AsyncJob",
     "BuildFailed",
+    "Client",
     "FormatError",
     "Grid",
+    "Job",
     "NotFound",
     "SvdagError",
     "Timeout",
