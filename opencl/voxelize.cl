@@ -34,7 +34,10 @@
 //          minimum corner projects to (a, b) overlaps the triangle along that axis
 //          when lo <= alpha a + beta b <= hi. Axes 0-2 live in the (u, v) plane,
 //          3-5 in the (v, w) plane, 6-8 in the (w, u) plane.
-#define TRI_DOUBLES 40
+//   40..45 inner bounds of axes 0-2: a column whose square lies inside the
+//          triangle's (u, v) projection (in_lo <= alpha u + beta v <= in_hi for
+//          all three) meets the triangle in every voxel its plane range holds.
+#define TRI_DOUBLES 46
 // Per-triangle ints, TRI_INTS of them, from the host: u_min, v_min, w_min, u_max,
 // v_max, w_max (voxel index ranges, clipped to the brick), w axis (0, 1, 2 = x, y,
 // z), degenerate (1 when the triangle is too thin for a reliable plane: it is
@@ -44,6 +47,7 @@
 typedef struct {
   double plane[4];
   double edge[9][4];
+  double inner[3][2];
 } Setup;
 
 // --------------------------------------------------------------------- set-up
@@ -108,6 +112,10 @@ __kernel void setup_triangles(__global const double *tri,
       a[1] = axis.y;
       a[2] = fmin(pe, po) - fmax(axis.x, 0.0) - fmax(axis.y, 0.0);
       a[3] = fmax(pe, po) - fmin(axis.x, 0.0) - fmin(axis.y, 0.0);
+      if (plane == 0) {
+        out[40 + 2 * e] = fmin(pe, po) - fmin(axis.x, 0.0) - fmin(axis.y, 0.0);
+        out[41 + 2 * e] = fmax(pe, po) - fmax(axis.x, 0.0) - fmax(axis.y, 0.0);
+      }
     }
   }
 }
@@ -124,8 +132,9 @@ inline uint spread3(uint x) {
   return x;
 }
 
+// Morton code of the leaf at leaf coordinates (x, y, z) inside the brick.
 inline uint leaf_code(int x, int y, int z) {
-  return spread3((uint)x >> 2) | (spread3((uint)y >> 2) << 1) | (spread3((uint)z >> 2) << 2);
+  return spread3((uint)x) | (spread3((uint)y) << 1) | (spread3((uint)z) << 2);
 }
 
 inline void flush_leaf(__global ulong *leaves, __global uint *touched,
@@ -143,12 +152,21 @@ inline Setup load_setup(__global const double *d) {
   for (int i = 0; i < 4; ++i) s.plane[i] = d[i];
   for (int e = 0; e < 9; ++e)
     for (int i = 0; i < 4; ++i) s.edge[e][i] = d[4 + 4 * e + i];
+  for (int e = 0; e < 3; ++e) {
+    s.inner[e][0] = d[40 + 2 * e];
+    s.inner[e][1] = d[41 + 2 * e];
+  }
   return s;
 }
 
 inline bool axis_ok(const double *axis, double a, double b) {
   const double p = axis[0] * a + axis[1] * b;
   return p >= axis[2] && p <= axis[3];
+}
+
+inline bool inside_ok(const double *axis, const double *inner, double a, double b) {
+  const double p = axis[0] * a + axis[1] * b;
+  return p >= inner[0] && p <= inner[1];
 }
 
 // One work-item per row segment. Triangle t owns the work-items
@@ -184,37 +202,47 @@ __kernel void voxelize_rows(__global const double *tri_d,
   const int axis = k[6];
   const bool degenerate = k[7] != 0;
 
-  uint leaf = 0xffffffffu;
+  int3 leaf_xyz = (int3)(-1, -1, -1);
   ulong bits = 0;
   for (int u = u_first; u <= u_last; ++u) {
     // The column's square against the triangle's (u, v) projection.
     if (!axis_ok(s.edge[0], u, v) || !axis_ok(s.edge[1], u, v) || !axis_ok(s.edge[2], u, v))
       continue;
+    // A square inside the projection needs no per-voxel test.
+    const bool inside = !degenerate && inside_ok(s.edge[0], s.inner[0], u, v) &&
+                        inside_ok(s.edge[1], s.inner[1], u, v) &&
+                        inside_ok(s.edge[2], s.inner[2], u, v);
     // Voxels of the column that the plane touches, within the bounding box.
     int w0 = k[2], w1 = k[5];
     if (!degenerate) {
       const double shift = s.plane[2] * u + s.plane[3] * v;
-      w0 = max(w0, (int)ceil(s.plane[0] + shift));
-      w1 = min(w1, (int)floor(s.plane[1] + shift));
+      w0 = max(w0, convert_int_sat_rtp(s.plane[0] + shift));
+      w1 = min(w1, convert_int_sat_rtn(s.plane[1] + shift));
     }
     for (int w = w0; w <= w1; ++w) {
-      if (!axis_ok(s.edge[3], v, w) || !axis_ok(s.edge[4], v, w) || !axis_ok(s.edge[5], v, w) ||
-          !axis_ok(s.edge[6], w, u) || !axis_ok(s.edge[7], w, u) || !axis_ok(s.edge[8], w, u))
+      if (!inside &&
+          (!axis_ok(s.edge[3], v, w) || !axis_ok(s.edge[4], v, w) || !axis_ok(s.edge[5], v, w) ||
+           !axis_ok(s.edge[6], w, u) || !axis_ok(s.edge[7], w, u) || !axis_ok(s.edge[8], w, u)))
         continue;
-      int x, y, z;
-      if (axis == 0) { x = w; y = u; z = v; }
-      else if (axis == 1) { x = v; y = w; z = u; }
-      else { x = u; y = v; z = w; }
-      const uint here = leaf_code(x, y, z);
-      if (here != leaf) {
-        if (bits) flush_leaf(leaves, touched, touched_count, touched_capacity, leaf, bits);
-        leaf = here;
+      int3 p;
+      if (axis == 0) p = (int3)(w, u, v);
+      else if (axis == 1) p = (int3)(v, w, u);
+      else p = (int3)(u, v, w);
+      const int3 here = p >> 2;
+      if (any(here != leaf_xyz)) {
+        if (bits)
+          flush_leaf(leaves, touched, touched_count, touched_capacity,
+                     leaf_code(leaf_xyz.x, leaf_xyz.y, leaf_xyz.z), bits);
+        leaf_xyz = here;
         bits = 0;
       }
-      bits |= (ulong)1 << ((x & 3) + 4 * (y & 3) + 16 * (z & 3));
+      const int3 q = p & 3;
+      bits |= (ulong)1 << (q.x + 4 * q.y + 16 * q.z);
     }
   }
-  if (bits) flush_leaf(leaves, touched, touched_count, touched_capacity, leaf, bits);
+  if (bits)
+    flush_leaf(leaves, touched, touched_count, touched_capacity,
+               leaf_code(leaf_xyz.x, leaf_xyz.y, leaf_xyz.z), bits);
 }
 
 // Read back the occupied leaves and clear them for the next brick:

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from svdag_service import morton
 from svdag_service.opencl import Device
 
-TRI_DOUBLES = 40  # per-triangle constants; layout in voxelize.cl
+TRI_DOUBLES = 46  # per-triangle constants; layout in voxelize.cl
 TRI_INTS = 8
 MAX_BRICK_DEPTH = 12  # leaf codes inside a brick are 3 x 10 bits
 # A triangle thinner than this (in voxels) has no reliable plane; it is voxelized
