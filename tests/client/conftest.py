@@ -92,7 +92,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
                 proc.wait()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def asgi_app(live: Live) -> Any:
     """The API app in this process, on the live service's data directory (and worker)."""
     from svdag_service.api import create_app

@@ -1,0 +1,120 @@
+"""The public names of svdag, their shape, and what importing svdag pulls in."""
+
+from __future__ import annotations
+
+import inspect
+import subprocess
+import sys
+
+import svdag
+from svdag import exceptions
+
+PUBLIC = {
+    "APIError",
+    "AsyncClient",
+    "AsyncJob",
+    "BuildFailed",
+    "Client",
+    "DAG",
+    "FormatError",
+    "Grid",
+    "Job",
+    "NotFound",
+    "SvdagError",
+    "Timeout",
+    "TransportError",
+    "__version__",
+}
+
+
+def test_exported_names() -> None:
+    assert set(svdag.__all__) == PUBLIC
+    for name in PUBLIC:
+        assert hasattr(svdag, name), name
+
+
+def test_exception_tree_is_the_one_drawn() -> None:
+    parents = {
+        "SvdagError": Exception,
+        "FormatError": svdag.SvdagError,
+        "TransportError": svdag.SvdagError,
+        "Timeout": svdag.TransportError,
+        "APIError": svdag.SvdagError,
+        "NotFound": svdag.APIError,
+        "BuildFailed": svdag.APIError,
+    }
+    for name, parent in parents.items():
+        cls = getattr(svdag, name)
+        assert cls.__bases__[0] is parent, name
+        assert name in (exceptions.__doc__ or ""), f"{name} is not in the drawn tree"
+    err = svdag.NotFound(404, "Not Found", "no such job", body={"status": 404})
+    assert (err.status, err.title, err.detail, err.type) == (
+        404,
+        "Not Found",
+        "no such job",
+        "about:blank",
+    )
+    assert str(err) == "404 Not Found: no such job"
+
+
+def _public_methods(cls: type) -> set[str]:
+    return {n for n, v in vars(cls).items() if not n.startswith("_") and callable(v)}
+
+
+def test_sync_and_async_have_the_same_methods() -> None:
+    sync, aio = _public_methods(svdag.Client), _public_methods(svdag.AsyncClient)
+    assert sync - {"close"} == aio - {"aclose"}
+    assert {"build", "job", "dag", "stats", "list"} <= sync
+    for name in aio - {"aclose"}:
+        assert inspect.iscoroutinefunction(getattr(svdag.AsyncClient, name)), name
+        s_params = list(inspect.signature(getattr(svdag.Client, name)).parameters)
+        a_params = list(inspect.signature(getattr(svdag.AsyncClient, name)).parameters)
+        assert s_params == a_params, name
+    assert (
+        _public_methods(svdag.Job)
+        == _public_methods(svdag.AsyncJob)
+        == {
+            "refresh",
+            "wait",
+            "result",
+        }
+    )
+    for name in ("refresh", "wait", "result"):
+        assert inspect.iscoroutinefunction(getattr(svdag.AsyncJob, name))
+    assert hasattr(svdag.Client, "__enter__") and hasattr(svdag.AsyncClient, "__aenter__")
+
+
+def test_signatures() -> None:
+    init = inspect.signature(svdag.Client.__init__).parameters
+    assert init["base_url"].default == "http://127.0.0.1:8000"
+    for name in ("timeout", "token", "transport"):
+        assert init[name].kind is inspect.Parameter.KEYWORD_ONLY
+    assert init["token"].default is None and init["transport"].default is None
+    build = inspect.signature(svdag.Client.build).parameters
+    assert list(build) == ["self", "mesh", "depth", "bounds", "wait", "timeout", "progress"]
+    assert (build["depth"].default, build["bounds"].default) == (10, None)
+    assert (build["wait"].default, build["timeout"].default, build["progress"].default) == (
+        True,
+        None,
+        False,
+    )
+    assert build["wait"].kind is inspect.Parameter.KEYWORD_ONLY
+    for name in ("load", "save", "contains", "raycast", "to_dense", "iter_voxels", "from_nodes"):
+        assert callable(getattr(svdag.DAG, name)), name
+    for name in ("depth", "resolution", "voxels", "grid", "levels", "stats", "nbytes"):
+        assert isinstance(inspect.getattr_static(svdag.DAG, name), property), name
+    ray = inspect.signature(svdag.DAG.raycast).parameters
+    assert list(ray) == ["self", "origins", "directions", "t_max"]
+
+
+def test_import_needs_only_the_light_dependencies() -> None:
+    code = (
+        "import sys, svdag, svdag.client, svdag.dag, svdag.format, svdag.cli_client\n"
+        "heavy = ['pyopencl', 'trimesh', 'fastapi', 'starlette', 'pydantic', 'uvicorn',"
+        " 'svdag_service', 'scipy', 'huey']\n"
+        "print(','.join(m for m in heavy if m in sys.modules))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.strip() == ""
