@@ -28,7 +28,7 @@ def test_sigkill_worker_mid_build_then_done(fresh_service: Service) -> None:
     svc = fresh_service
     worker = svc.start_worker()
     builder = builder_of(worker.pid)
-    r = svc.upload(variant("stanford_bunny.obj", "kill"), "bunny.obj", depth=10)
+    r = svc.upload(variant("stanford_bunny.obj", "kill"), "bunny.obj", depth=11)
     job_id = r.json()["id"]
     running = _wait_running(svc, job_id)
     assert running["attempts"] == 1
@@ -75,7 +75,7 @@ def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
     try:
         svc.start_api()
         svc.start_worker()
-        slow = svc.upload(variant("stanford_bunny.obj", "slow"), "b.obj", depth=10).json()["id"]
+        slow = svc.upload(variant("stanford_bunny.obj", "slow"), "b.obj", depth=11).json()["id"]
         quick = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
         failed = svc.wait_job(slow)
         assert failed["status"] == "failed"
@@ -89,7 +89,7 @@ def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
 def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Service) -> None:
     svc = fresh_service
     worker = svc.start_worker()
-    r = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=10)
+    r = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=11)
     job_id = r.json()["id"]
     _wait_running(svc, job_id)
     # SIGKILL, as the kernel's OOM killer sends it (PoCL's LLVM catches a sent SIGSEGV).
@@ -101,5 +101,5 @@ def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Servi
     after = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
     assert svc.wait_job(after)["status"] == "done"
     # uploading the failed mesh again builds it again (a crash may not repeat)
-    again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=10)
+    again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=11)
     assert again.status_code == 202 and again.json()["id"] == job_id
