@@ -38,150 +38,224 @@
 //   the leaf level, a child (a 2x2x2 block) is occupied when any of its 8 bits is
 //   set, at the level below a child is a voxel.
 //
-// * Robustness. 1/d is +-inf for a zero component; a plane through the origin
-//   of such an axis gives 0 * inf = NaN, which fmin/fmax ignore and comparisons
-//   read as false (the ray lies on that plane: the lower child, in the mirrored
-//   frame, holds it). Every advance moves the integer position forward on at
-//   least one axis, so the loop ends; a NaN t ends it as a miss.
+// * Robustness. A zero direction component is replaced by +-1e-20 (sign kept,
+//   -0.0 taken as +0.0), so 1/d is finite and no 0 * inf = NaN ever appears: a
+//   ray with d_a = 0 crosses the planes of axis a at t = +-1e20 |x - o_a|, i.e.
+//   never within the grid, and a plane through its origin at t = 0 (a face tie).
+//   Every advance moves the integer position forward on at least one axis, so
+//   the loop ends after at most 3 N advances whatever the rounding.
+//
+// * Speed. PoCL's CPU driver does not inline the OpenCL builtins (fmin, select,
+//   popcount...) into kernels: each is a real call. The traversal therefore uses
+//   plain operators and clang's __builtin_popcount / __builtin_clz only, and
+//   scalar components rather than 3-vectors.
 
 #define MAX_INTERIOR_LEVELS 22  // interior levels on the stack: depth - 2, depth <= 24
+#define TINY_DIRECTION 1e-20f    // what a zero direction component becomes
 
 // 2x2x2 block at the corner of a 4x4x4 leaf: bits x + 4y + 16z for x, y, z in {0, 1}.
 #define LEAF_BLOCK2 0x330033UL
 
-typedef struct {
-    float3 o;    // origin, grid coordinates
-    float3 inv;  // 1 / d per axis (+-inf for a zero component)
-    int3 mir;    // -1 on the axes where the ray runs towards smaller coordinates, else 0
-    int n;       // N = 2^depth
-} Ray;
+// Status of a traversal step.
+#define TRACE_GOING 0
+#define TRACE_HIT 1
+#define TRACE_MISS 2
 
-// The t at which the ray crosses, on each axis, the plane of mirrored integer
-// coordinate xm (a plane x = N - xm of the file's frame on the mirrored axes).
-static inline float3 plane_t(const Ray *r, int3 xm) {
-    const int3 x = select(xm, (int3)(r->n) - xm, r->mir);
-    return (convert_float3(x) - r->o) * r->inv;
+static inline float min2(float a, float b) { return a < b ? a : b; }
+static inline float max2(float a, float b) { return a > b ? a : b; }
+
+static inline float nonzero(float d) {
+    return (d > -TINY_DIRECTION && d < TINY_DIRECTION) ? (d < 0.0f ? -TINY_DIRECTION
+                                                                    : TINY_DIRECTION)
+                                                        : d;
 }
 
+// One ray's traversal: the ray, and where the descent stands.
 typedef struct {
-    float t;   // entry parameter of the hit voxel; INFINITY for a miss
-    int4 hit;  // (i, j, k, axis) of the hit voxel; axis of the entry face, -1 when
-               // the ray starts inside the voxel; all -1 for a miss
-} Hit;
+    // The ray, grid coordinates.
+    float ox, oy, oz;  // origin
+    float ix, iy, iz;  // 1 / d per axis (finite)
+    int bx, by, bz;    // mirrored plane xm is the plane x = b + s xm of the file's frame:
+    int sx, sy, sz;    //   b = N, s = -1 on mirrored axes (d < 0); b = 0, s = 1 elsewhere
+    int mirror;        // mirror bits (bit a set: axis a mirrored)
+    float t_max;
+    // The descent.
+    float t;     // the ray's parameter at the current position
+    int axis;    // axis of the last plane crossed (-1: none, the origin's cell)
+    int level;   // level of the current node (0 = root); depth - 2 = leaf, depth - 1 = 2x2x2 block
+    int px, py, pz;  // mirrored corner of the current node
+    uint node;   // word index of the current interior node (or leaf)
+    uint mask;   // child mask of the current interior node
+    ulong leaf;  // mask of the current leaf
+    uint stack[MAX_INTERIOR_LEVELS];  // word index of the interior node of each level above
+    // The result.
+    int vx, vy, vz;  // hit voxel
+} Trace;
 
-static inline Hit miss(void) {
-    Hit h;
-    h.t = INFINITY;
-    h.hit = (int4)(-1);
-    return h;
-}
+// The t at which the ray crosses the plane of mirrored integer coordinate xm along
+// one axis: unmirror exactly in integers, then one subtraction and one product.
+#define PLANE_T(tr, a, xm) (((float)((tr)->b##a + (tr)->s##a * (xm)) - (tr)->o##a) * (tr)->i##a)
 
-// The first set voxel along o + t d, 0 <= t <= t_max (grid coordinates).
-static Hit trace_dag(global const uint *restrict words, const int depth, const float3 o,
-                     const float3 d, const float t_max) {
-    Ray r;
-    r.o = o;
-    r.inv = 1.0f / d;
-    r.mir = r.inv < 0.0f;  // -0.0 gives -inf: mirrored, consistently with its inv
-    r.n = 1 << depth;
-    const int n = r.n;
-    const int mirror_bits = (r.mir.x & 1) | (r.mir.y & 2) | (r.mir.z & 4);
+// Sets up the ray o + t d (grid coordinates) and enters the grid. Returns
+// TRACE_GOING, or TRACE_MISS when the ray does not meet the grid within t_max.
+static inline int trace_start(Trace *tr, global const uint *restrict words, const int depth,
+                              float ox, float oy, float oz, float dx, float dy, float dz,
+                              float t_max) {
+    const int n = 1 << depth;
+    dx = nonzero(dx);
+    dy = nonzero(dy);
+    dz = nonzero(dz);
+    tr->ox = ox;
+    tr->oy = oy;
+    tr->oz = oz;
+    tr->ix = 1.0f / dx;
+    tr->iy = 1.0f / dy;
+    tr->iz = 1.0f / dz;
+    const int mx = dx < 0.0f, my = dy < 0.0f, mz = dz < 0.0f;
+    tr->mirror = mx | (my << 1) | (mz << 2);
+    tr->bx = mx ? n : 0;
+    tr->by = my ? n : 0;
+    tr->bz = mz ? n : 0;
+    tr->sx = mx ? -1 : 1;
+    tr->sy = my ? -1 : 1;
+    tr->sz = mz ? -1 : 1;
+    tr->t_max = t_max;
 
     // Ray / grid box slabs: enter at the last entry plane, leave at the first exit.
-    const float3 t_lo = plane_t(&r, (int3)(0));
-    const float3 t_hi = plane_t(&r, (int3)(n));
-    const float t_enter = fmax(fmax(t_lo.x, t_lo.y), t_lo.z);
-    const float t_leave = fmin(fmin(t_hi.x, t_hi.y), t_hi.z);
-    float t = fmax(t_enter, 0.0f);
-    if (!(t <= t_max) || !(t < t_leave)) {
-        return miss();
-    }
-    int axis = -1;  // the ray starts inside the grid
-    if (t_enter >= 0.0f) {
-        axis = (t_lo.x == t_enter) ? 0 : (t_lo.y == t_enter) ? 1 : 2;
-    }
-
-    const int leaf_level = depth - 2;  // the level of the 4x4x4 leaves
-    uint stack[MAX_INTERIOR_LEVELS];    // word index of the node of each interior level
-    int level = 0;
-    int3 p = (int3)(0);                 // mirrored corner of the current node
-    uint node = 0;                      // word index of the current node
-    uint mask = 0;                      // child mask of the current (interior) node
-    ulong leaf = 0;                     // mask of the current leaf
-    if (leaf_level == 0) {
-        leaf = (ulong)words[0] | ((ulong)words[1] << 32);
-    } else {
-        mask = words[0];
-    }
-
-    for (;;) {
-        const int edge = n >> (level + 1);  // edge of a child, in voxels
-        // The child that holds the ray at t: bit a is set when the mid plane is behind.
-        const int3 below = plane_t(&r, p + edge) <= t;
-        const int3 c = p + (below & edge);  // its mirrored corner
-        const int child = ((below.x & 1) | (below.y & 2) | (below.z & 4)) ^ mirror_bits;
-
-        bool occupied;
-        if (level < leaf_level) {
-            occupied = (mask >> child) & 1u;
-        } else {
-            // The child's corner in the file's frame, local to the leaf (0..3).
-            const int3 q = select(c, (int3)(n - edge) - c, r.mir) & 3;
-            const ulong block = (level == leaf_level) ? LEAF_BLOCK2 : 1UL;
-            occupied = ((leaf >> (q.x + 4 * q.y + 16 * q.z)) & block) != 0;
-        }
-
-        if (occupied) {
-            if (level == depth - 1) {  // a set voxel
-                Hit h;
-                h.t = t;
-                h.hit = (int4)(select(c, (int3)(n - 1) - c, r.mir), axis);
-                return h;
-            }
-            if (level < leaf_level) {
-                stack[level] = node;
-                node = words[node + 1 + popcount(mask & ((1u << child) - 1u))];
-                if (level + 1 < leaf_level) {
-                    mask = words[node];
-                } else {
-                    leaf = (ulong)words[node] | ((ulong)words[node + 1] << 32);
-                }
-            }
-            ++level;
-            p = c;
-            continue;
-        }
-
-        // An empty child: skip it. t moves to its exit, the nearest far plane.
-        const float3 t_far = plane_t(&r, c + edge);
-        const float t_next = fmin(fmin(t_far.x, t_far.y), t_far.z);
-        if (!(t_next <= t_max)) {  // beyond t_max (or NaN: a degenerate ray)
-            return miss();
-        }
-        const int3 step = t_far == t_next;  // the axes crossed (several at an edge)
-        axis = step.x ? 0 : step.y ? 1 : 2;
-        t = t_next;
-        const int3 next = c + (step & edge);  // mirrored corner of the next cell
-        // The deepest node holding both cells: its edge is above the highest bit
-        // in which they differ. Reaching N (bit `depth`) means leaving the grid.
-        const int3 diff = c ^ next;
-        const int high = 31 - clz(diff.x | diff.y | diff.z);  // >= log2(edge)
-        const int up = depth - 1 - high;                       // that node's level
-        if (up < 0) {
-            return miss();
-        }
-        if (up != level) {
-            level = up;
-            if (level < leaf_level) {
-                node = stack[level];
-                mask = words[node];
-            }
-        }
-        p = next & (int3)(-(2 << high));  // corner of the node of level `up`
-    }
+    const float ex = PLANE_T(tr, x, 0), ey = PLANE_T(tr, y, 0), ez = PLANE_T(tr, z, 0);
+    const float lx = PLANE_T(tr, x, n), ly = PLANE_T(tr, y, n), lz = PLANE_T(tr, z, n);
+    const float t_enter = max2(max2(ex, ey), ez);
+    const float t_leave = min2(min2(lx, ly), lz);
+    const float t = max2(t_enter, 0.0f);
+    tr->t = t;
+    tr->axis = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
+    tr->level = 0;
+    tr->px = tr->py = tr->pz = 0;
+    tr->node = 0;
+    const uint w0 = words[0];
+    tr->mask = w0;
+    tr->leaf = (ulong)w0 | ((ulong)words[1] << 32);  // only read when the root is a leaf
+    return (t <= t_max && t < t_leave) ? TRACE_GOING : TRACE_MISS;
 }
 
-// One ray per work-item. Rays are packed float triples (n, 3), grid coordinates.
+// One step of the descent: into the child that holds the ray at t when it is
+// occupied, past it otherwise. Returns TRACE_GOING, TRACE_HIT (the voxel is in
+// tr->v*, its entry in tr->t) or TRACE_MISS.
+static inline int trace_step(Trace *tr, global const uint *restrict words, const int depth) {
+    const int n = 1 << depth;
+    const int leaf_level = depth - 2;
+    const int level = tr->level;
+    const int shift_edge = depth - 1 - level;
+    const int edge = 1 << shift_edge;  // edge of a child, in voxels
+    const float t = tr->t;
+    // The child that holds the ray at t: bit a is set when the mid plane is behind.
+    // (Branch-free on purpose: these bits are unpredictable; shifts rather than
+    // selects keep the compiler from turning them into branches.)
+    const int bx = PLANE_T(tr, x, tr->px + edge) <= t;
+    const int by = PLANE_T(tr, y, tr->py + edge) <= t;
+    const int bz = PLANE_T(tr, z, tr->pz + edge) <= t;
+    const int cx = tr->px + (bx << shift_edge);  // its mirrored corner
+    const int cy = tr->py + (by << shift_edge);
+    const int cz = tr->pz + (bz << shift_edge);
+    const int child = (bx | (by << 1) | (bz << 2)) ^ tr->mirror;  // index in the file
+
+    // Occupancy: a bit of the child mask; inside a leaf, any bit of the child's
+    // 2x2x2 block (leaf level) or the voxel's bit (the level below).
+    ulong bits, block;
+    int shift;
+    if (level < leaf_level) {
+        bits = tr->mask;
+        block = 1;
+        shift = child;
+    } else {
+        // The child's lower corner in the file's frame (b + s (c + edge) on mirrored
+        // axes is its lower face), local to the leaf.
+        const int qx = (tr->bx + tr->sx * (tr->sx < 0 ? cx + edge : cx)) & 3;
+        const int qy = (tr->by + tr->sy * (tr->sy < 0 ? cy + edge : cy)) & 3;
+        const int qz = (tr->bz + tr->sz * (tr->sz < 0 ? cz + edge : cz)) & 3;
+        bits = tr->leaf;
+        block = level == leaf_level ? LEAF_BLOCK2 : 1;
+        shift = qx + 4 * qy + 16 * qz;
+    }
+
+    if ((bits >> shift) & block) {
+        if (level == depth - 1) {  // a set voxel
+            tr->vx = tr->sx < 0 ? n - 1 - cx : cx;
+            tr->vy = tr->sy < 0 ? n - 1 - cy : cy;
+            tr->vz = tr->sz < 0 ? n - 1 - cz : cz;
+            return TRACE_HIT;
+        }
+        if (level < leaf_level) {  // descend to an interior node or a leaf
+            tr->stack[level] = tr->node;
+            const uint node = words[tr->node + 1 + __builtin_popcount(tr->mask & ((1u << child) - 1u))];
+            tr->node = node;
+            const uint w0 = words[node];
+            if (level + 1 < leaf_level) {
+                tr->mask = w0;
+            } else {
+                tr->leaf = (ulong)w0 | ((ulong)words[node + 1] << 32);
+            }
+        }
+        tr->level = level + 1;
+        tr->px = cx;
+        tr->py = cy;
+        tr->pz = cz;
+        return TRACE_GOING;
+    }
+
+    // An empty child: skip it. t moves to its exit, the nearest far plane.
+    const float fx = PLANE_T(tr, x, cx + edge);
+    const float fy = PLANE_T(tr, y, cy + edge);
+    const float fz = PLANE_T(tr, z, cz + edge);
+    const float t_next = min2(min2(fx, fy), fz);
+    if (!(t_next <= tr->t_max)) {
+        return TRACE_MISS;
+    }
+    // The axes crossed (several at an edge or corner) and the next cell's corner.
+    const int sx = fx == t_next, sy = fy == t_next, sz = fz == t_next;
+    tr->axis = (1 - sx) * (2 - sy);  // the first crossed of x, y, z
+    tr->t = t_next;
+    const int nx = cx + (sx << shift_edge);
+    const int ny = cy + (sy << shift_edge);
+    const int nz = cz + (sz << shift_edge);
+    // The deepest node holding both cells: its edge is above the highest bit in
+    // which they differ. Reaching N (bit `depth`) means leaving the grid.
+    const int high = 31 - __builtin_clz((cx ^ nx) | (cy ^ ny) | (cz ^ nz));  // >= log2(edge)
+    const int up = depth - 1 - high;                                         // its level
+    if (up < 0) {
+        return TRACE_MISS;
+    }
+    if (up != level && up < leaf_level) {  // back up into an interior node
+        tr->node = tr->stack[up];
+        tr->mask = words[tr->node];
+    }
+    tr->level = up;
+    const int corner = -(2 << high);  // clears the bits below that node's edge
+    tr->px = nx & corner;
+    tr->py = ny & corner;
+    tr->pz = nz & corner;
+    return TRACE_GOING;
+}
+
+// The first set voxel along o + t d, 0 <= t <= t_max (grid coordinates):
+// t (INFINITY for a miss) and (i, j, k, axis), all -1 for a miss.
+static inline float trace_one(global const uint *restrict words, const int depth, float ox,
+                              float oy, float oz, float dx, float dy, float dz, float t_max,
+                              int4 *hit) {
+    Trace tr;
+    int status = trace_start(&tr, words, depth, ox, oy, oz, dx, dy, dz, t_max);
+    while (status == TRACE_GOING) {
+        status = trace_step(&tr, words, depth);
+    }
+    if (status == TRACE_HIT) {
+        *hit = (int4)(tr.vx, tr.vy, tr.vz, tr.axis);
+        return tr.t;
+    }
+    *hit = (int4)(-1);
+    return INFINITY;
+}
+
+// One ray per work-item. Rays are packed float triples (count, 3), grid coordinates.
 //   t_out[i]   : entry parameter of the hit voxel, INFINITY for a miss
 //   hit_out[i] : (i, j, k, axis) of the hit voxel, all -1 for a miss
 kernel void trace_rays(global const uint *restrict words, const int depth,
@@ -193,7 +267,9 @@ kernel void trace_rays(global const uint *restrict words, const int depth,
     if (i >= count) {
         return;
     }
-    const Hit h = trace_dag(words, depth, vload3(i, origins), vload3(i, directions), t_max[i]);
-    t_out[i] = h.t;
-    hit_out[i] = h.hit;
+    int4 hit;
+    t_out[i] = trace_one(words, depth, origins[3 * i], origins[3 * i + 1], origins[3 * i + 2],
+                         directions[3 * i], directions[3 * i + 1], directions[3 * i + 2],
+                         t_max[i], &hit);
+    hit_out[i] = hit;
 }
