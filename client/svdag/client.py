@@ -98,7 +98,7 @@ def _transport_error(exc: httpx.HTTPError, request: _Call) -> TransportError:
     if isinstance(exc, httpx.TimeoutException):
         err = Timeout(f"{where}: no answer in time ({type(exc).__name__})")
     else:
-        err = TransportError(f"{where}: {exc or type(exc).__name__}")
+        err = TransportError(f"{where}: {str(exc) or type(exc).__name__}")
     err.__cause__ = exc
     return err
 

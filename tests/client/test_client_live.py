@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -52,9 +53,9 @@ def obj_vertices(path: Path) -> NDArray[np.float64]:
 
 
 @pytest.fixture
-def client(live: Live, tmp_path: Path) -> Client:
+def client(live: Live, tmp_path: Path) -> Iterator[Client]:
     with Client(live.url, cache_dir=tmp_path / "cache") as c:
-        yield c  # type: ignore[misc]
+        yield c
 
 
 def test_build_waits_and_returns_the_dag(client: Client) -> None:

@@ -138,3 +138,25 @@ def test_raycast_empty_grid() -> None:
         dag = dag_of(np.zeros((n, n, n), dtype=bool))
         t, voxel = dag.raycast(np.full((5, 3), 0.5), np.eye(3)[[0, 1, 2, 0, 1]])
         assert np.all(np.isinf(t)) and np.all(voxel == -1)
+
+
+def test_exact_ties_still_hit_a_set_voxel_on_the_ray() -> None:
+    """Rays through voxel edges and corners: either neighbour is right; the hit must be real."""
+    rng = np.random.default_rng(9)
+    dense = random_grid(rng, 5, 0.2)
+    dag = dag_of(dense)
+    z = rng.integers(0, 32, 200) + 0.5
+    o = np.stack([np.full(200, -2.0), rng.integers(-8, 8, 200).astype(float), z], axis=1)
+    d = np.tile([1.0, 1.0, 0.0], (200, 1))
+    t, voxel = dag.raycast(o, d)
+    hit = np.isfinite(t)
+    assert hit.sum() > 20
+    assert np.all(dense[tuple(voxel[hit].T)])
+    p = o[hit] + t[hit, None] * d[hit]
+    assert np.all(p >= voxel[hit] - 1e-9) and np.all(p <= voxel[hit] + 1 + 1e-9)
+    for i in np.flatnonzero(~hit):
+        # A miss: no set voxel has the ray through its interior.
+        s = np.linspace(0, 60, 6001)[1:-1] + 1e-3
+        q = np.floor(o[i] + s[:, None] * d[i]).astype(int)
+        q = q[np.all((q >= 0) & (q < 32), axis=1)]
+        assert not dense[tuple(q.T)].any()
