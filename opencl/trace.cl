@@ -273,3 +273,117 @@ kernel void trace_rays(global const uint *restrict words, const int depth,
                          t_max[i], &hit);
     hit_out[i] = hit;
 }
+
+// ----------------------------------------------------------------------------- rendering
+
+// A 32-bit integer hash (the finalizer of MurmurHash3): per-pixel random numbers.
+static inline uint hash32(uint x) {
+    x ^= x >> 16;
+    x *= 0x85ebca6bu;
+    x ^= x >> 13;
+    x *= 0xc2b2ae35u;
+    x ^= x >> 16;
+    return x;
+}
+
+static inline float unit_random(uint *state) {  // uniform in [0, 1)
+    *state = hash32(*state + 0x9e3779b9u);
+    return (float)(*state >> 8) * (1.0f / 16777216.0f);
+}
+
+// One pixel per work-item: a camera ray, its first hit shaded by the face normal
+// (Lambert from a directional light), a shadow ray towards the light, and
+// ambient occlusion from `ao_samples` cosine-distributed rays of length ao_radius.
+//   camera: 16 floats, grid coordinates: eye (3), forward (3), right (3) and up (3),
+//           right and up scaled to the half-width and half-height of the image
+//           plane at distance 1; light (3), unit, towards the light; ao_radius.
+//   rgb   : width * height * 3 bytes, rows top to bottom.
+kernel void render(global const uint *restrict words, const int depth, const int width,
+                   const int height, global const float *restrict camera, const int shadows,
+                   const int ao_samples, global uchar *restrict rgb) {
+    const int px = get_global_id(0), py = get_global_id(1);
+    if (px >= width || py >= height) {
+        return;
+    }
+    const int n = 1 << depth;
+    const float u = 2.0f * ((float)px + 0.5f) / (float)width - 1.0f;
+    const float v = 1.0f - 2.0f * ((float)py + 0.5f) / (float)height;
+    const float ex = camera[0], ey = camera[1], ez = camera[2];
+    const float dx = camera[3] + u * camera[6] + v * camera[9];
+    const float dy = camera[4] + u * camera[7] + v * camera[10];
+    const float dz = camera[5] + u * camera[8] + v * camera[11];
+    const float lx = camera[12], ly = camera[13], lz = camera[14];
+    const float ao_radius = camera[15];
+
+    float r, g, b;
+    int4 hit;
+    const float t = trace_one(words, depth, ex, ey, ez, dx, dy, dz, INFINITY, &hit);
+    if (!(t < INFINITY)) {
+        // Background: a soft vertical gradient.
+        const float s = 0.5f + 0.5f * v;
+        r = 0.80f - 0.25f * s;
+        g = 0.84f - 0.20f * s;
+        b = 0.90f - 0.10f * s;
+    } else {
+        const int axis = hit.w;
+        // The face normal: along the entry axis, against the ray.
+        float nrm[3] = {0.0f, 0.0f, 0.0f};
+        const float dir[3] = {dx, dy, dz};
+        const int vox[3] = {hit.x, hit.y, hit.z};
+        float tint[3] = {0.75f, 0.75f, 0.75f};
+        float p[3] = {ex + t * dx, ey + t * dy, ez + t * dz};
+        if (axis >= 0) {
+            const float sign = dir[axis] > 0.0f ? -1.0f : 1.0f;
+            nrm[axis] = sign;
+            // Tint by the normal: x faces warm, y faces neutral, z faces cool.
+            const float tints[3][3] = {{0.90f, 0.62f, 0.50f}, {0.85f, 0.85f, 0.80f},
+                                       {0.55f, 0.68f, 0.90f}};
+            tint[0] = tints[axis][0];
+            tint[1] = tints[axis][1];
+            tint[2] = tints[axis][2];
+            // The hit point, put exactly on the face plane, then just off it (on the
+            // ray's side) so that secondary rays start outside the voxel.
+            const float eps = 1e-3f + (float)n * 4e-7f;
+            p[axis] = (float)(vox[axis] + (sign > 0.0f ? 1 : 0)) + sign * eps;
+        }
+        const float ndotl = nrm[0] * lx + nrm[1] * ly + nrm[2] * lz;
+        float direct = axis >= 0 ? fmax(ndotl, 0.0f) : 0.5f;
+        if (shadows && direct > 0.0f) {
+            int4 shadow_hit;
+            const float ts =
+                trace_one(words, depth, p[0], p[1], p[2], lx, ly, lz, INFINITY, &shadow_hit);
+            if (ts < INFINITY) {
+                direct = 0.0f;
+            }
+        }
+        float ambient = 1.0f;
+        if (ao_samples > 0 && axis >= 0) {
+            uint state = hash32((uint)(py * width + px) * 0x27d4eb2du + 0x165667b1u);
+            const int t1 = axis == 0 ? 1 : 0, t2 = axis == 2 ? 1 : 2;  // the face's axes
+            int open = 0;
+            for (int s = 0; s < ao_samples; ++s) {
+                // Cosine-weighted direction about the normal.
+                const float u1 = unit_random(&state), u2 = unit_random(&state);
+                const float rad = sqrt(u1), phi = 6.2831853f * u2;
+                float w[3];
+                w[axis] = nrm[axis] * sqrt(fmax(1.0f - u1, 0.0f));
+                w[t1] = rad * cos(phi);
+                w[t2] = rad * sin(phi);
+                int4 ao_hit;
+                const float ta =
+                    trace_one(words, depth, p[0], p[1], p[2], w[0], w[1], w[2], ao_radius, &ao_hit);
+                open += !(ta < INFINITY);
+            }
+            ambient = (float)open / (float)ao_samples;
+        }
+        const float light = 0.25f + 0.20f * ambient + 0.55f * direct;
+        r = tint[0] * light;
+        g = tint[1] * light;
+        b = tint[2] * light;
+    }
+    // Gamma 2.2 encoding.
+    const int i = 3 * (py * width + px);
+    rgb[i] = (uchar)(255.0f * pow(clamp(r, 0.0f, 1.0f), 1.0f / 2.2f) + 0.5f);
+    rgb[i + 1] = (uchar)(255.0f * pow(clamp(g, 0.0f, 1.0f), 1.0f / 2.2f) + 0.5f);
+    rgb[i + 2] = (uchar)(255.0f * pow(clamp(b, 0.0f, 1.0f), 1.0f / 2.2f) + 0.5f);
+}

@@ -1,0 +1,185 @@
+"""Pictures of a DAG, rendered by the OpenCL tracer (kernel ``render`` of ``opencl/trace.cl``).
+
+A camera orbits the grid's centre, looking at it, far enough for the grid's
+bounding sphere to fit the vertical field of view. ``y`` is up: azimuth turns about
+the ``y`` axis (0 looks from ``+z`` towards ``-z``), elevation lifts the camera
+towards ``+y``. Faces are shaded by their normal (a tint per axis and Lambert
+lighting from a directional light above the viewer's left shoulder); optional hard
+shadows (one secondary ray per lit pixel) and ambient occlusion (``ao`` rays per
+pixel, cosine distributed, of length 1/32 of the grid). The PNG is written with
+zlib alone.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+
+import numpy as np
+import pyopencl as cl
+from numpy.typing import NDArray
+
+from svdag_service import trace
+from svdag_service.opencl import get_context
+
+MAX_SIZE = 4096
+MAX_AO = 256
+
+
+def _check(name: str, ok: bool, value: object) -> None:
+    if not ok:
+        raise ValueError(f"bad {name}: {value!r}")
+
+
+def validate(
+    width: int, height: int, azimuth: float, elevation: float, fov: float, ao: int
+) -> None:
+    """Raise :class:`ValueError` naming the first bad parameter.
+
+    Args:
+        width, height: pixels, 1..4096.
+        azimuth: degrees, any finite value.
+        elevation: degrees, -90..90.
+        fov: vertical field of view, degrees, strictly between 0 and 180.
+        ao: ambient-occlusion rays per pixel, 0..256.
+    """
+    for name, size in (("width", width), ("height", height)):
+        _check(name, isinstance(size, int) and not isinstance(size, bool), size)
+        _check(name, 1 <= size <= MAX_SIZE, size)
+    _check("azimuth", math.isfinite(azimuth), azimuth)
+    _check("elevation", math.isfinite(elevation) and -90.0 <= elevation <= 90.0, elevation)
+    _check("fov", math.isfinite(fov) and 0.0 < fov < 180.0, fov)
+    _check("ao", isinstance(ao, int) and not isinstance(ao, bool) and 0 <= ao <= MAX_AO, ao)
+
+
+def camera(
+    grid: trace.Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
+) -> NDArray[np.float32]:
+    """The kernel's 16 camera floats, grid coordinates (see ``render`` in trace.cl).
+
+    Returns:
+        (16,) float32: eye (3), forward (3, unit), right (3) and up (3) scaled to the
+        half-width and half-height of the image plane at distance 1, light (3, unit,
+        towards the light), ambient-occlusion ray length (voxels).
+    """
+    n = float(grid.size)
+    centre = np.full(3, n / 2)
+    half_fov = math.radians(fov) / 2
+    distance = (math.sqrt(3.0) / 2 * n) / math.sin(half_fov) * 1.02
+    az, el = math.radians(azimuth), math.radians(elevation)
+    back = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+    eye = centre + distance * back
+    forward = -back
+    world_up = np.array([0.0, 1.0, 0.0])
+    if abs(math.cos(el)) < 1e-9:  # straight above or below: turn the view by azimuth
+        world_up = np.array([-math.sin(az), 0.0, -math.cos(az)]) * math.copysign(1.0, elevation)
+    right = np.cross(forward, world_up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    tan = math.tan(half_fov)
+    light = -0.35 * right + 0.75 * up - 0.55 * forward
+    light /= np.linalg.norm(light)
+    values = [*eye, *forward, *(right * tan * width / height), *(up * tan), *light, n / 32]
+    return np.array(values, dtype=np.float32)
+
+
+def camera_rays(
+    grid: trace.Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The primary rays of the kernel's camera, computed on the host.
+
+    Returns:
+        origins, directions: (height * width, 3) float32, grid coordinates, rows top to
+        bottom (for tests and for tracing with :func:`trace.trace_grid`).
+    """
+    cam = camera(grid, width, height, azimuth, elevation, fov)
+    u = (2.0 * (np.arange(width, dtype=np.float32) + 0.5) / width - 1.0).astype(np.float32)
+    v = (1.0 - 2.0 * (np.arange(height, dtype=np.float32) + 0.5) / height).astype(np.float32)
+    uu, vv = np.meshgrid(u, v)
+    d = cam[3:6] + uu[..., None] * cam[6:9] + vv[..., None] * cam[9:12]
+    origins = np.broadcast_to(cam[:3], d.shape).reshape(-1, 3)
+    return np.ascontiguousarray(origins), d.reshape(-1, 3).astype(np.float32)
+
+
+def render_rgb(
+    dag: trace.DagSource | trace.DeviceDag,
+    width: int,
+    height: int,
+    azimuth: float = 30.0,
+    elevation: float = 20.0,
+    fov: float = 40.0,
+    shadows: bool = True,
+    ao: int = 0,
+) -> NDArray[np.uint8]:
+    """Render a DAG: (height, width, 3) uint8 RGB, rows top to bottom.
+
+    Args: see :func:`validate`; ``shadows`` casts a shadow ray from each lit hit.
+    """
+    validate(width, height, azimuth, elevation, fov, ao)
+    d_dag = trace.load_dag(dag)
+    dev = get_context()
+    kernel = cl.Kernel(dev.program("trace"), "render")
+    mf = cl.mem_flags
+    cam = camera(d_dag.grid, width, height, azimuth, elevation, fov)
+    b_cam = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=cam)
+    out = np.empty((height, width, 3), dtype=np.uint8)
+    b_out = cl.Buffer(dev.context, mf.WRITE_ONLY, size=out.nbytes)
+    kernel.set_args(
+        d_dag.words,
+        np.int32(d_dag.depth),
+        np.int32(width),
+        np.int32(height),
+        b_cam,
+        np.int32(1 if shadows else 0),
+        np.int32(ao),
+        b_out,
+    )
+    tile = 16
+    global_size = (-(-width // tile) * tile, -(-height // tile) * tile)
+    cl.enqueue_nd_range_kernel(dev.queue, kernel, global_size, None)
+    cl.enqueue_copy(dev.queue, out, b_out)
+    dev.queue.finish()
+    return out
+
+
+def png_bytes(rgb: NDArray[np.uint8]) -> bytes:
+    """A PNG (8-bit RGB, no filtering, zlib level 6) of a (height, width, 3) uint8 image."""
+    height, width, channels = rgb.shape
+    if channels != 3:
+        raise ValueError(f"expected 3 channels, not {channels}")
+    rows = np.concatenate(
+        [np.zeros((height, 1), dtype=np.uint8), np.ascontiguousarray(rgb).reshape(height, -1)],
+        axis=1,
+    )
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        )
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(rows.tobytes(), 6))
+        + chunk(b"IEND", b"")
+    )
+
+
+def render_png(
+    dag: trace.DagSource | trace.DeviceDag,
+    width: int,
+    height: int,
+    azimuth: float = 30.0,
+    elevation: float = 20.0,
+    fov: float = 40.0,
+    shadows: bool = True,
+    ao: int = 0,
+) -> bytes:
+    """Render a DAG to PNG bytes (see :func:`render_rgb`).
+
+    Raises:
+        ValueError: a bad size or angle (the endpoint answers 422).
+    """
+    return png_bytes(render_rgb(dag, width, height, azimuth, elevation, fov, shadows, ao))
