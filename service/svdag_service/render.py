@@ -6,8 +6,8 @@ the ``y`` axis (0 looks from ``+z`` towards ``-z``), elevation lifts the camera
 towards ``+y``. Faces are shaded by their normal (a tint per axis and Lambert
 lighting from a directional light above the viewer's left shoulder); optional hard
 shadows (one secondary ray per lit pixel) and ambient occlusion (``ao`` rays per
-pixel, cosine distributed, of length 1/32 of the grid). The PNG is written with
-zlib alone.
+pixel, cosine distributed, of length 1/32 of the grid and at least 8 voxels). The
+PNG is written with zlib alone.
 """
 
 from __future__ import annotations
@@ -80,7 +80,14 @@ def camera(
     tan = math.tan(half_fov)
     light = -0.35 * right + 0.75 * up - 0.55 * forward
     light /= np.linalg.norm(light)
-    values = [*eye, *forward, *(right * tan * width / height), *(up * tan), *light, n / 32]
+    values = [
+        *eye,
+        *forward,
+        *(right * tan * width / height),
+        *(up * tan),
+        *light,
+        max(8.0, n / 32),
+    ]
     return np.array(values, dtype=np.float32)
 
 

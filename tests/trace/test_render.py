@@ -79,7 +79,7 @@ def test_shadows_and_ao_only_darken() -> None:
     shadowed = render.render_rgb(data, *args, shadows=True, ao=0).astype(int)
     occluded = render.render_rgb(data, *args, shadows=False, ao=16).astype(int)
     assert np.all(shadowed <= plain) and (shadowed < plain).any(axis=2).sum() > 20
-    assert np.all(occluded <= plain) and (occluded < plain).any(axis=2).mean() > 0.01
+    assert np.all(occluded <= plain) and (occluded < plain).any(axis=2).sum() > 100
     # Deterministic.
     again = render.render_rgb(data, *args, shadows=False, ao=16).astype(int)
     np.testing.assert_array_equal(again, occluded)
