@@ -7,11 +7,13 @@
 //
 // Each triangle has a dominant axis w (the largest component of its normal; for
 // a degenerate triangle the longest side of its bounding box) and two others
-// u = (w + 1) % 3, v = (w + 2) % 3. One work-item handles a segment of one row
-// (fixed v) of the triangle's bounding box; for each column (u, v) it tests the
-// column against the (u, v) projection, solves the plane test for the few voxels
-// w of the column that the plane can touch (at most three, w being dominant),
-// and tests those against the (v, w) and (w, u) projections.
+// u = (w + 1) % 3, v = (w + 2) % 3. The (u, v) plane is cut into tiles of 4x4
+// columns, the footprints of the leaves. One work-item handles a run of tiles
+// of one tile row of the triangle's bounding box. A tile inside the triangle's
+// (u, v) projection is filled from the plane alone: in each column, the voxels w
+// the plane touches (at most three, w being dominant). In a tile across the
+// projection's edges each column is tested against the (u, v) projection and
+// each voxel the plane touches against the (v, w) and (w, u) projections.
 //
 // Coordinates are brick-local grid coordinates (voxel (i, j, k) is the box
 // [i, i+1] x [j, j+1] x [k, k+1]), computed on the host in double precision; the
@@ -159,29 +161,224 @@ inline Setup load_setup(__global const double *d) {
   return s;
 }
 
-inline bool axis_ok(const double *axis, double a, double b) {
+// The tests below combine comparisons with & rather than &&: evaluating all of
+// them costs less than the mispredicted branches of short-circuit evaluation.
+inline int axis_ok(const double *axis, double a, double b) {
   const double p = axis[0] * a + axis[1] * b;
-  return p >= axis[2] && p <= axis[3];
+  return (p >= axis[2]) & (p <= axis[3]);
 }
 
-inline bool inside_ok(const double *axis, const double *inner, double a, double b) {
+inline int inside_ok(const double *axis, const double *inner, double a, double b) {
   const double p = axis[0] * a + axis[1] * b;
-  return p >= inner[0] && p <= inner[1];
+  return (p >= inner[0]) & (p <= inner[1]);
 }
 
-// One work-item per row segment. Triangle t owns the work-items
-// first[t] .. first[t + 1] - 1: per row of its clipped bounding box, `per_row[t]`
-// segments of at most `segment` columns. Bits are gathered per leaf across the
-// segment's columns and written with one atomic OR each time the leaf changes.
-__kernel void voxelize_rows(__global const double *tri_d,
-                            __global const int *tri_i,
-                            __global const uint *first,
-                            uint n_tri,
-                            int segment,
-                            __global ulong *leaves,
-                            __global uint *touched,
-                            __global uint *touched_count,
-                            uint touched_capacity) {
+// A leaf being filled by one work-item: its coordinates (in leaves, inside the
+// brick) and the bits gathered so far, written with one atomic OR when the
+// work-item moves on to another leaf.
+typedef struct {
+  int3 xyz;
+  ulong bits;
+} Pending;
+
+inline void pending_flush(Pending *p, __global ulong *leaves, __global uint *touched,
+                          __global uint *touched_count, uint touched_capacity) {
+
+  if (p->bits)
+    flush_leaf(leaves, touched, touched_count, touched_capacity,
+               leaf_code(p->xyz.x, p->xyz.y, p->xyz.z), p->bits);
+  p->bits = 0;
+}
+
+inline void pending_set(Pending *p, int3 voxel, __global ulong *leaves, __global uint *touched,
+                        __global uint *touched_count, uint touched_capacity) {
+  const int3 leaf = voxel >> 2;
+  if (any(leaf != p->xyz)) {
+    pending_flush(p, leaves, touched, touched_count, touched_capacity);
+    p->xyz = leaf;
+  }
+  const int3 q = voxel & 3;
+  p->bits |= (ulong)1 << (q.x + 4 * q.y + 16 * q.z);
+}
+
+inline int3 to_xyz(int axis, int u, int v, int w) {
+  if (axis == 0) return (int3)(w, u, v);
+  if (axis == 1) return (int3)(v, w, u);
+  return (int3)(u, v, w);
+}
+
+// The 4 bits of a run along w, spread to the bit positions of a leaf column:
+// stride 1 when w is x, 4 when w is y, 16 when w is z.
+inline ulong spread_run(uint run, int axis) {
+  const ulong r = run;
+  if (axis == 0) return r;
+  if (axis == 1) return (r & 1) | ((r & 2) << 3) | ((r & 4) << 6) | ((r & 8) << 9);
+  return (r & 1) | ((r & 2) << 15) | ((r & 4) << 30) | ((r & 8) << 45);
+}
+
+// Bit of leaf-local column (a, b) = (u & 3, v & 3) at w = 0.
+inline int column_bit(int axis, int a, int b) {
+  if (axis == 0) return 4 * a + 16 * b;   // x = w, y = u, z = v
+  if (axis == 1) return b + 16 * a;       // x = v, y = w, z = u
+  return a + 4 * b;                       // x = u, y = v, z = w
+}
+
+// Every voxel of column (u, v) that meets the triangle, tested one by one.
+inline void column_voxels(const Setup *s, __global const int *k, int u, int v, Pending *p,
+                          __global ulong *leaves, __global uint *touched,
+                          __global uint *touched_count, uint touched_capacity) {
+  if (!(axis_ok(s->edge[0], u, v) & axis_ok(s->edge[1], u, v) & axis_ok(s->edge[2], u, v)))
+    return;
+  const bool degenerate = k[7] != 0;
+  const bool inside = !degenerate && (inside_ok(s->edge[0], s->inner[0], u, v) &
+                                      inside_ok(s->edge[1], s->inner[1], u, v) &
+                                      inside_ok(s->edge[2], s->inner[2], u, v));
+  int w0 = k[2], w1 = k[5];
+  if (!degenerate) {
+    const double shift = s->plane[2] * u + s->plane[3] * v;
+    w0 = max(w0, (int)ceil(s->plane[0] + shift));
+    w1 = min(w1, (int)floor(s->plane[1] + shift));
+  }
+  for (int w = w0; w <= w1; ++w) {
+    if (!inside &&
+        !(axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
+          axis_ok(s->edge[6], w, u) & axis_ok(s->edge[7], w, u) & axis_ok(s->edge[8], w, u)))
+      continue;
+    pending_set(p, to_xyz(k[6], u, v, w), leaves, touched, touched_count, touched_capacity);
+  }
+}
+
+// Does the 4x4 square of tile (tu, tv) lie inside (> 0), outside (< 0) or
+// across (0) the triangle's (u, v) projection? Along an edge axis the triangle
+// spans [lo + max(alpha, 0) + max(beta, 0), hi + min(alpha, 0) + min(beta, 0)],
+// the square alpha a + beta b + 4 [min(alpha, 0) + min(beta, 0), max(...)].
+inline int tile_side(const Setup *s, int tu, int tv) {
+  int side = 1;
+  for (int e = 0; e < 3; ++e) {
+    const double *a = s->edge[e];
+    const double neg = fmin(a[0], 0.0) + fmin(a[1], 0.0);
+    const double pos = fmax(a[0], 0.0) + fmax(a[1], 0.0);
+    const double t_min = a[2] + pos, t_max = a[3] + neg;
+    const double p = a[0] * (4.0 * tu) + a[1] * (4.0 * tv);
+    const double p_min = p + 4.0 * neg, p_max = p + 4.0 * pos;
+    if (p_min > t_max || p_max < t_min) return -1;
+    if (p_min < t_min || p_max > t_max) side = 0;
+  }
+  return side;
+}
+
+// All voxels of a tile inside the triangle's projection: in each of its 16
+// columns those the plane touches, w = ceil(w_lo + du u + dv v) .. floor(w_hi +
+// du u + dv v), gathered leaf by leaf along w as 4-bit runs.
+inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
+                        __global ulong *leaves, __global uint *touched,
+                        __global uint *touched_count, uint touched_capacity) {
+  const int axis = k[6];
+  int lo_w[16], hi_w[16];
+  int w_min = INT_MAX, w_max = INT_MIN;
+  for (int c = 0; c < 16; ++c) {
+    const int u = 4 * tu + (c & 3), v = 4 * tv + (c >> 2);
+    const double shift = s->plane[2] * u + s->plane[3] * v;
+    lo_w[c] = max(k[2], (int)ceil(s->plane[0] + shift));
+    hi_w[c] = min(k[5], (int)floor(s->plane[1] + shift));
+    if (lo_w[c] <= hi_w[c]) {
+      w_min = min(w_min, lo_w[c]);
+      w_max = max(w_max, hi_w[c]);
+    }
+  }
+  if (w_min > w_max) return;
+  for (int leaf_w = w_min >> 2; leaf_w <= w_max >> 2; ++leaf_w) {
+    const int base = 4 * leaf_w;
+    ulong bits = 0;
+    for (int c = 0; c < 16; ++c) {
+      const int lo = max(lo_w[c], base) - base, hi = min(hi_w[c], base + 3) - base;
+      if (lo > hi) continue;
+      const uint run = (2u << hi) - (1u << lo);
+      bits |= spread_run(run, axis) << column_bit(axis, c & 3, c >> 2);
+    }
+    if (bits) {
+      const int3 leaf = to_xyz(axis, tu, tv, leaf_w);
+      flush_leaf(leaves, touched, touched_count, touched_capacity,
+                 leaf_code(leaf.x, leaf.y, leaf.z), bits);
+    }
+  }
+}
+
+// The leaves along w that one tile can touch: the plane's w varies by at most 3
+// per column step (|dw/du|, |dw/dv| <= 1, w being dominant) and its slab is at
+// most 3 voxels thick, so a tile's voxels span at most 10 values of w.
+#define TILE_LEAVES 4
+
+// A tile across the edges of the triangle's (u, v) projection, column by column
+// and voxel by voxel, its bits gathered per leaf along w and written once each.
+inline void border_tile(const Setup *s, __global const int *k, int tu, int tv,
+                        __global ulong *leaves, __global uint *touched,
+                        __global uint *touched_count, uint touched_capacity) {
+  const int axis = k[6];
+  const int u_first = max(4 * tu, k[0]), u_last = min(4 * tu + 3, k[3]);
+  const int v_first = max(4 * tv, k[1]), v_last = min(4 * tv + 3, k[4]);
+  // Lowest w the plane reaches in the tile: the minimum of a linear function,
+  // at one of the corner columns.
+  double lowest = INFINITY;
+  for (int c = 0; c < 4; ++c) {
+    const int u = (c & 1) ? u_last : u_first, v = (c & 2) ? v_last : v_first;
+    lowest = fmin(lowest, s->plane[0] + s->plane[2] * u + s->plane[3] * v);
+  }
+  const int base = max(k[2], (int)ceil(lowest)) >> 2;
+  ulong acc[TILE_LEAVES] = {0, 0, 0, 0};
+  for (int v = v_first; v <= v_last; ++v) {
+    for (int u = u_first; u <= u_last; ++u) {
+      if (!(axis_ok(s->edge[0], u, v) & axis_ok(s->edge[1], u, v) & axis_ok(s->edge[2], u, v)))
+        continue;
+      const bool inside = inside_ok(s->edge[0], s->inner[0], u, v) &
+                          inside_ok(s->edge[1], s->inner[1], u, v) &
+                          inside_ok(s->edge[2], s->inner[2], u, v);
+      const double shift = s->plane[2] * u + s->plane[3] * v;
+      const int w0 = max(k[2], (int)ceil(s->plane[0] + shift));
+      const int w1 = min(k[5], (int)floor(s->plane[1] + shift));
+      for (int w = w0; w <= w1; ++w) {
+        if (!inside &&
+            !(axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
+              axis_ok(s->edge[6], w, u) & axis_ok(s->edge[7], w, u) & axis_ok(s->edge[8], w, u)))
+          continue;
+        const int3 q = to_xyz(axis, u & 3, v & 3, w & 3);
+        const ulong bit = (ulong)1 << (q.x + 4 * q.y + 16 * q.z);
+        const int slot = (w >> 2) - base;
+        if (slot >= 0 && slot < TILE_LEAVES) {
+          acc[slot] |= bit;
+        } else {  // not expected (see TILE_LEAVES); still correct
+          const int3 leaf = to_xyz(axis, tu, tv, w >> 2);
+          flush_leaf(leaves, touched, touched_count, touched_capacity,
+                     leaf_code(leaf.x, leaf.y, leaf.z), bit);
+        }
+      }
+    }
+  }
+  for (int i = 0; i < TILE_LEAVES; ++i) {
+    if (acc[i]) {
+      const int3 leaf = to_xyz(axis, tu, tv, base + i);
+      flush_leaf(leaves, touched, touched_count, touched_capacity,
+                 leaf_code(leaf.x, leaf.y, leaf.z), acc[i]);
+    }
+  }
+}
+
+// One work-item per segment of a row of tiles: a tile is the 4x4 columns of one
+// leaf's footprint in the (u, v) plane. Triangle t owns the work-items
+// first[t] .. first[t + 1] - 1: per tile row of its clipped bounding box,
+// ceil(tiles in the row / segment) segments of at most `segment` tiles. Tiles
+// inside the triangle's projection are filled from the plane alone; tiles across
+// its edges column by column, voxel by voxel. Each leaf a tile touches is
+// written with one atomic OR (degenerate triangles: once per change of leaf).
+__kernel void voxelize_tiles(__global const double *tri_d,
+                             __global const int *tri_i,
+                             __global const uint *first,
+                             uint n_tri,
+                             int segment,
+                             __global ulong *leaves,
+                             __global uint *touched,
+                             __global uint *touched_count,
+                             uint touched_capacity) {
   const uint item = get_global_id(0);
   if (item >= first[n_tri]) return;
   // The triangle: the last t with first[t] <= item.
@@ -192,57 +389,34 @@ __kernel void voxelize_rows(__global const double *tri_d,
   }
   const uint t = lo;
   __global const int *k = tri_i + (size_t)t * TRI_INTS;
-  const int per_row = (k[3] - k[0] + segment) / segment;
+  const int tu0 = k[0] >> 2, tu1 = k[3] >> 2;
+  const int per_row = (tu1 - tu0 + segment) / segment;
   const int j = (int)(item - first[t]);
-  const int v = k[1] + j / per_row;
-  const int u_first = k[0] + (j % per_row) * segment;
-  const int u_last = min(u_first + segment - 1, k[3]);
+  const int tv = (k[1] >> 2) + j / per_row;
+  const int tu_first = tu0 + (j % per_row) * segment;
+  const int tu_last = min(tu_first + segment - 1, tu1);
 
   const Setup s = load_setup(tri_d + (size_t)t * TRI_DOUBLES);
-  const int axis = k[6];
   const bool degenerate = k[7] != 0;
-
-  int3 leaf_xyz = (int3)(-1, -1, -1);
-  ulong bits = 0;
-  for (int u = u_first; u <= u_last; ++u) {
-    // The column's square against the triangle's (u, v) projection.
-    if (!axis_ok(s.edge[0], u, v) || !axis_ok(s.edge[1], u, v) || !axis_ok(s.edge[2], u, v))
-      continue;
-    // A square inside the projection needs no per-voxel test.
-    const bool inside = !degenerate && inside_ok(s.edge[0], s.inner[0], u, v) &&
-                        inside_ok(s.edge[1], s.inner[1], u, v) &&
-                        inside_ok(s.edge[2], s.inner[2], u, v);
-    // Voxels of the column that the plane touches, within the bounding box.
-    int w0 = k[2], w1 = k[5];
+  const int v_first = max(4 * tv, k[1]), v_last = min(4 * tv + 3, k[4]);
+  Pending p = {(int3)(-1, -1, -1), 0};
+  for (int tu = tu_first; tu <= tu_last; ++tu) {
+    const int side = tile_side(&s, tu, tv);
+    if (side < 0) continue;
     if (!degenerate) {
-      const double shift = s.plane[2] * u + s.plane[3] * v;
-      w0 = max(w0, convert_int_sat_rtp(s.plane[0] + shift));
-      w1 = min(w1, convert_int_sat_rtn(s.plane[1] + shift));
+      if (side > 0)
+        inside_tile(&s, k, tu, tv, leaves, touched, touched_count, touched_capacity);
+      else
+        border_tile(&s, k, tu, tv, leaves, touched, touched_count, touched_capacity);
+      continue;
     }
-    for (int w = w0; w <= w1; ++w) {
-      if (!inside &&
-          (!axis_ok(s.edge[3], v, w) || !axis_ok(s.edge[4], v, w) || !axis_ok(s.edge[5], v, w) ||
-           !axis_ok(s.edge[6], w, u) || !axis_ok(s.edge[7], w, u) || !axis_ok(s.edge[8], w, u)))
-        continue;
-      int3 p;
-      if (axis == 0) p = (int3)(w, u, v);
-      else if (axis == 1) p = (int3)(v, w, u);
-      else p = (int3)(u, v, w);
-      const int3 here = p >> 2;
-      if (any(here != leaf_xyz)) {
-        if (bits)
-          flush_leaf(leaves, touched, touched_count, touched_capacity,
-                     leaf_code(leaf_xyz.x, leaf_xyz.y, leaf_xyz.z), bits);
-        leaf_xyz = here;
-        bits = 0;
-      }
-      const int3 q = p & 3;
-      bits |= (ulong)1 << (q.x + 4 * q.y + 16 * q.z);
-    }
+    // A degenerate triangle: every w of its bounding box, column by column.
+    const int u_first = max(4 * tu, k[0]), u_last = min(4 * tu + 3, k[3]);
+    for (int v = v_first; v <= v_last; ++v)
+      for (int u = u_first; u <= u_last; ++u)
+        column_voxels(&s, k, u, v, &p, leaves, touched, touched_count, touched_capacity);
   }
-  if (bits)
-    flush_leaf(leaves, touched, touched_count, touched_capacity,
-               leaf_code(leaf_xyz.x, leaf_xyz.y, leaf_xyz.z), bits);
+  pending_flush(&p, leaves, touched, touched_count, touched_capacity);
 }
 
 // Read back the occupied leaves and clear them for the next brick:
