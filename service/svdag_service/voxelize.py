@@ -170,10 +170,10 @@ class BrickVoxelizer:
     Args:
         device: the OpenCL device.
         brick_depth: 2..12.
-        segment: the most columns of a row one work-item handles.
+        segment: the most tiles (4x4 columns) of a tile row one work-item handles.
     """
 
-    def __init__(self, device: Device, brick_depth: int, segment: int = 64) -> None:
+    def __init__(self, device: Device, brick_depth: int, segment: int = 16) -> None:
         if not 2 <= brick_depth <= MAX_BRICK_DEPTH:
             raise ValueError(f"brick depth {brick_depth} outside 2..{MAX_BRICK_DEPTH}")
         self.device = device
@@ -182,7 +182,7 @@ class BrickVoxelizer:
         self.segment = segment
         ctx = device.context
         self._setup = device.kernel("voxelize", "setup_triangles")
-        self._voxelize = device.kernel("voxelize", "voxelize_rows")
+        self._voxelize = device.kernel("voxelize", "voxelize_tiles")
         self._collect = device.kernel("voxelize", "collect_leaves")
         n_leaves = 1 << (3 * (brick_depth - 2))
         self.leaves = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * n_leaves)
@@ -214,10 +214,10 @@ class BrickVoxelizer:
         n_tri = int(kept.shape[0])
         if n_tri == 0:
             return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
-        nu = ints[:, 3].astype(np.int64) - ints[:, 0] + 1
-        nv = ints[:, 4].astype(np.int64) - ints[:, 1] + 1
+        tiles_u = (ints[:, 3] >> 2).astype(np.int64) - (ints[:, 0] >> 2) + 1
+        tiles_v = (ints[:, 4] >> 2).astype(np.int64) - (ints[:, 1] >> 2) + 1
         first = np.zeros(n_tri + 1, dtype=np.int64)
-        np.cumsum(nv * ((nu + self.segment - 1) // self.segment), out=first[1:])
+        np.cumsum(tiles_v * ((tiles_u + self.segment - 1) // self.segment), out=first[1:])
         n_items = int(first[-1])
         if n_items >= 1 << 32:
             raise ValueError("too much work for one brick; use a smaller brick depth")
