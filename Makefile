@@ -45,3 +45,6 @@ bench-service: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache
+
+bench-trace: $(STAMP)
+	$(BIN)/python bench/bench_trace.py
