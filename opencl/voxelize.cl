@@ -15,10 +15,12 @@
 // projection's edges each column is tested against the (u, v) projection and
 // each voxel the plane touches against the (v, w) and (w, u) projections.
 //
-// Coordinates are brick-local grid coordinates (voxel (i, j, k) is the box
-// [i, i+1] x [j, j+1] x [k, k+1]), computed on the host in double precision; the
-// kernels work in double as well, so a triangle much larger than a voxel, or far
-// from the grid's origin, is tested as exactly as a small one near it.
+// Coordinates are grid coordinates (voxel (i, j, k) is the box [i, i+1] x
+// [j, j+1] x [k, k+1]), computed on the host in double precision; the kernels
+// work in double as well, so a triangle much larger than a voxel, or far from
+// the mesh's origin, is tested as exactly as a small one near it. They are the
+// whole grid's coordinates, not a brick's, so the same voxel gets the same
+// arithmetic whichever brick holds it: the result does not depend on bricks.
 //
 // The brick is stored leaf by leaf: one 64-bit word per 4x4x4 leaf, indexed by
 // the leaf's Morton code inside the brick; voxel (x, y, z) of a leaf is bit
@@ -139,13 +141,25 @@ inline uint leaf_code(int x, int y, int z) {
   return spread3((uint)x) | (spread3((uint)y) << 1) | (spread3((uint)z) << 2);
 }
 
-inline void flush_leaf(__global ulong *leaves, __global uint *touched,
-                       __global uint *touched_count, uint touched_capacity,
-                       uint leaf, ulong bits) {
-  ulong old = atom_or(&leaves[leaf], bits);
+// Where a brick's bits go: its leaf grid, the list of leaves touched so far,
+// and the brick's minimum corner in leaves (coordinates here are global).
+typedef struct {
+  __global ulong *leaves;
+  __global uint *touched;
+  __global uint *touched_count;
+  uint capacity;
+  int3 origin;
+} Target;
+
+// OR bits into the leaf at global leaf coordinates `leaf`; the first writer to
+// an empty leaf lists it.
+inline void flush_leaf(const Target *out, int3 leaf, ulong bits) {
+  const int3 at = leaf - out->origin;
+  const uint code = leaf_code(at.x, at.y, at.z);
+  const ulong old = atom_or(&out->leaves[code], bits);
   if (old == 0) {
-    uint slot = atomic_inc(touched_count);
-    if (slot < touched_capacity) touched[slot] = leaf;
+    const uint slot = atomic_inc(out->touched_count);
+    if (slot < out->capacity) out->touched[slot] = code;
   }
 }
 
@@ -173,28 +187,22 @@ inline int inside_ok(const double *axis, const double *inner, double a, double b
   return (p >= inner[0]) & (p <= inner[1]);
 }
 
-// A leaf being filled by one work-item: its coordinates (in leaves, inside the
-// brick) and the bits gathered so far, written with one atomic OR when the
+// A leaf being filled by one work-item: its global coordinates (in leaves) and the bits gathered so far, written with one atomic OR when the
 // work-item moves on to another leaf.
 typedef struct {
   int3 xyz;
   ulong bits;
 } Pending;
 
-inline void pending_flush(Pending *p, __global ulong *leaves, __global uint *touched,
-                          __global uint *touched_count, uint touched_capacity) {
-
-  if (p->bits)
-    flush_leaf(leaves, touched, touched_count, touched_capacity,
-               leaf_code(p->xyz.x, p->xyz.y, p->xyz.z), p->bits);
+inline void pending_flush(Pending *p, const Target *out) {
+  if (p->bits) flush_leaf(out, p->xyz, p->bits);
   p->bits = 0;
 }
 
-inline void pending_set(Pending *p, int3 voxel, __global ulong *leaves, __global uint *touched,
-                        __global uint *touched_count, uint touched_capacity) {
+inline void pending_set(Pending *p, int3 voxel, const Target *out) {
   const int3 leaf = voxel >> 2;
   if (any(leaf != p->xyz)) {
-    pending_flush(p, leaves, touched, touched_count, touched_capacity);
+    pending_flush(p, out);
     p->xyz = leaf;
   }
   const int3 q = voxel & 3;
@@ -225,8 +233,7 @@ inline int column_bit(int axis, int a, int b) {
 
 // Every voxel of column (u, v) that meets the triangle, tested one by one.
 inline void column_voxels(const Setup *s, __global const int *k, int u, int v, Pending *p,
-                          __global ulong *leaves, __global uint *touched,
-                          __global uint *touched_count, uint touched_capacity) {
+                          const Target *out) {
   if (!(axis_ok(s->edge[0], u, v) & axis_ok(s->edge[1], u, v) & axis_ok(s->edge[2], u, v)))
     return;
   const bool degenerate = k[7] != 0;
@@ -244,7 +251,7 @@ inline void column_voxels(const Setup *s, __global const int *k, int u, int v, P
         !(axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
           axis_ok(s->edge[6], w, u) & axis_ok(s->edge[7], w, u) & axis_ok(s->edge[8], w, u)))
       continue;
-    pending_set(p, to_xyz(k[6], u, v, w), leaves, touched, touched_count, touched_capacity);
+    pending_set(p, to_xyz(k[6], u, v, w), out);
   }
 }
 
@@ -271,8 +278,7 @@ inline int tile_side(const Setup *s, int tu, int tv) {
 // columns those the plane touches, w = ceil(w_lo + du u + dv v) .. floor(w_hi +
 // du u + dv v), gathered leaf by leaf along w as 4-bit runs.
 inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
-                        __global ulong *leaves, __global uint *touched,
-                        __global uint *touched_count, uint touched_capacity) {
+                        const Target *out) {
   const int axis = k[6];
   int lo_w[16], hi_w[16];
   int w_min = INT_MAX, w_max = INT_MIN;
@@ -296,11 +302,7 @@ inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
       const uint run = (2u << hi) - (1u << lo);
       bits |= spread_run(run, axis) << column_bit(axis, c & 3, c >> 2);
     }
-    if (bits) {
-      const int3 leaf = to_xyz(axis, tu, tv, leaf_w);
-      flush_leaf(leaves, touched, touched_count, touched_capacity,
-                 leaf_code(leaf.x, leaf.y, leaf.z), bits);
-    }
+    if (bits) flush_leaf(out, to_xyz(axis, tu, tv, leaf_w), bits);
   }
 }
 
@@ -312,8 +314,7 @@ inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
 // A tile across the edges of the triangle's (u, v) projection, column by column
 // and voxel by voxel, its bits gathered per leaf along w and written once each.
 inline void border_tile(const Setup *s, __global const int *k, int tu, int tv,
-                        __global ulong *leaves, __global uint *touched,
-                        __global uint *touched_count, uint touched_capacity) {
+                        const Target *out) {
   const int axis = k[6];
   const int u_first = max(4 * tu, k[0]), u_last = min(4 * tu + 3, k[3]);
   const int v_first = max(4 * tv, k[1]), v_last = min(4 * tv + 3, k[4]);
@@ -347,20 +348,13 @@ inline void border_tile(const Setup *s, __global const int *k, int tu, int tv,
         if (slot >= 0 && slot < TILE_LEAVES) {
           acc[slot] |= bit;
         } else {  // not expected (see TILE_LEAVES); still correct
-          const int3 leaf = to_xyz(axis, tu, tv, w >> 2);
-          flush_leaf(leaves, touched, touched_count, touched_capacity,
-                     leaf_code(leaf.x, leaf.y, leaf.z), bit);
+          flush_leaf(out, to_xyz(axis, tu, tv, w >> 2), bit);
         }
       }
     }
   }
-  for (int i = 0; i < TILE_LEAVES; ++i) {
-    if (acc[i]) {
-      const int3 leaf = to_xyz(axis, tu, tv, base + i);
-      flush_leaf(leaves, touched, touched_count, touched_capacity,
-                 leaf_code(leaf.x, leaf.y, leaf.z), acc[i]);
-    }
-  }
+  for (int i = 0; i < TILE_LEAVES; ++i)
+    if (acc[i]) flush_leaf(out, to_xyz(axis, tu, tv, base + i), acc[i]);
 }
 
 // One work-item per segment of a row of tiles: a tile is the 4x4 columns of one
@@ -375,10 +369,12 @@ __kernel void voxelize_tiles(__global const double *tri_d,
                              __global const uint *first,
                              uint n_tri,
                              int segment,
+                             int4 brick,
                              __global ulong *leaves,
                              __global uint *touched,
                              __global uint *touched_count,
                              uint touched_capacity) {
+  const Target out = {leaves, touched, touched_count, touched_capacity, brick.xyz >> 2};
   const uint item = get_global_id(0);
   if (item >= first[n_tri]) return;
   // The triangle: the last t with first[t] <= item.
@@ -405,18 +401,18 @@ __kernel void voxelize_tiles(__global const double *tri_d,
     if (side < 0) continue;
     if (!degenerate) {
       if (side > 0)
-        inside_tile(&s, k, tu, tv, leaves, touched, touched_count, touched_capacity);
+        inside_tile(&s, k, tu, tv, &out);
       else
-        border_tile(&s, k, tu, tv, leaves, touched, touched_count, touched_capacity);
+        border_tile(&s, k, tu, tv, &out);
       continue;
     }
     // A degenerate triangle: every w of its bounding box, column by column.
     const int u_first = max(4 * tu, k[0]), u_last = min(4 * tu + 3, k[3]);
     for (int v = v_first; v <= v_last; ++v)
       for (int u = u_first; u <= u_last; ++u)
-        column_voxels(&s, k, u, v, &p, leaves, touched, touched_count, touched_capacity);
+        column_voxels(&s, k, u, v, &p, &out);
   }
-  pending_flush(&p, leaves, touched, touched_count, touched_capacity);
+  pending_flush(&p, &out);
 }
 
 // Read back the occupied leaves and clear them for the next brick:

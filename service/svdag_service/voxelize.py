@@ -40,39 +40,40 @@ def to_grid(
 
 
 def voxel_ranges(
-    tri: NDArray[np.float64], size: int
+    tri: NDArray[np.float64], size: int, corner: tuple[int, int, int] = (0, 0, 0)
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Index range of the voxels each closed bounding box touches, clipped to ``[0, size)``.
+    """Index range of the voxels each closed bounding box touches, within a cube.
 
     Args:
         tri: (n, 3, 3) grid coordinates.
-        size: voxels a side of the region.
+        size: voxels a side of the cube.
+        corner: the cube's minimum voxel.
 
     Returns:
         lo, hi: (n, 3) int64, inclusive; ``lo > hi`` on some axis means no voxel.
     """
-    lo = np.ceil(tri.min(axis=1)) - 1
-    hi = np.floor(tri.max(axis=1))
-    lo = np.clip(lo, 0, size - 1).astype(np.int64)
-    hi = np.clip(hi, -1, size - 1).astype(np.int64)
+    c = np.asarray(corner, dtype=np.int64)
+    lo = np.clip(np.ceil(tri.min(axis=1)) - 1, c, c + size - 1).astype(np.int64)
+    hi = np.clip(np.floor(tri.max(axis=1)), c - 1, c + size - 1).astype(np.int64)
     return lo, hi
 
 
 def triangle_frames(
-    tri: NDArray[np.float64], size: int
+    tri: NDArray[np.float64], size: int, corner: tuple[int, int, int] = (0, 0, 0)
 ) -> tuple[NDArray[np.int32], NDArray[np.int64]]:
-    """Each triangle's dominant axis and clipped bounding box, for the kernels.
+    """Each triangle's dominant axis and bounding box within a brick, for the kernels.
 
     Args:
-        tri: (n, 3, 3) float64, grid coordinates relative to the brick's minimum corner.
+        tri: (n, 3, 3) float64 grid coordinates.
         size: the brick's side in voxels.
+        corner: the brick's minimum voxel.
 
     Returns:
         ints: (m, TRI_INTS) int32: u_min, v_min, w_min, u_max, v_max, w_max (voxel
-            index ranges in the brick), w axis, degenerate flag (``voxelize.cl``).
+            index ranges within the brick), w axis, degenerate flag (``voxelize.cl``).
         kept: (m,) int64, which input triangles touch the brick (the others are dropped).
     """
-    lo, hi = voxel_ranges(tri, size)
+    lo, hi = voxel_ranges(tri, size, corner)
     kept = np.flatnonzero(np.all(lo <= hi, axis=1))
     tri, lo, hi = tri[kept], lo[kept], hi[kept]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -200,17 +201,20 @@ class BrickVoxelizer:
         self._touched = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * capacity)
         self._masks = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * capacity)
 
-    def voxelize(self, tri: NDArray[np.float64]) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
-        """Voxelize triangles given in the brick's grid coordinates.
+    def voxelize(
+        self, tri: NDArray[np.float64], corner: tuple[int, int, int] = (0, 0, 0)
+    ) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
+        """Voxelize triangles into the brick whose minimum voxel is ``corner``.
 
         Args:
-            tri: (n, 3, 3) float64, grid coordinates minus the brick's minimum corner.
+            tri: (n, 3, 3) float64 grid coordinates.
+            corner: the brick's minimum voxel (multiples of the brick's size).
 
         Returns:
             codes: (m,) uint64, sorted Morton codes of the occupied leaves inside the brick.
             masks: (m,) uint64, their masks (non-zero).
         """
-        ints, kept = triangle_frames(tri, self.size)
+        ints, kept = triangle_frames(tri, self.size, corner)
         n_tri = int(kept.shape[0])
         if n_tri == 0:
             return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
@@ -242,6 +246,7 @@ class BrickVoxelizer:
                 f_buf,
                 np.uint32(n_tri),
                 np.int32(self.segment),
+                np.array([*corner, 0], dtype=np.int32),
                 self.leaves,
                 self._touched,
                 self.count,
@@ -310,8 +315,8 @@ def voxelize_grid(
     vox = BrickVoxelizer(device, brick_depth)
     shift = np.uint64(3 * (brick_depth - 2))
     for done, brick in enumerate(bricks, start=1):
-        corner = np.array(brick.coords, dtype=np.float64) * float(1 << brick_depth)
-        codes, masks = vox.voxelize(tri[brick.triangles] - corner)
+        x, y, z = (c << brick_depth for c in brick.coords)
+        codes, masks = vox.voxelize(tri[brick.triangles], (x, y, z))
         if progress is not None:
             progress(done / len(bricks))
         if codes.shape[0]:

@@ -114,3 +114,22 @@ def test_far_from_origin_mesh_voxelizes_like_the_original(device: Device) -> Non
     away = voxel_set(device, to_grid(far, np.asarray(far_grid.origin), far_grid.voxel_size), depth)
     differ = near ^ away
     assert len(differ) <= len(near) * 1e-3, f"{len(differ)} of {len(near)} voxels differ"
+
+
+def test_brick_boundaries(device: Device) -> None:
+    """Triangles spanning many bricks, lying on brick faces, tiny at brick corners."""
+    rng = np.random.default_rng(11)
+    spanning = np.array([[[0.3, 0.2, 0.7], [31.6, 2.5, 30.1], [4.1, 31.2, 15.3]]])
+    on_faces = np.array(
+        [
+            [[8.0, 1.0, 1.0], [8.0, 30.0, 3.0], [8.0, 5.0, 29.0]],  # the plane x = 8
+            [[2.0, 16.0, 2.0], [29.0, 16.0, 7.0], [13.0, 16.0, 30.0]],  # the plane y = 16
+            [[8.0, 8.0, 1.0], [8.0, 8.0, 30.0], [8.0, 8.5, 12.0]],  # along an edge
+        ]
+    )
+    corners = np.array([[8.0, 8.0, 8.0], [16.0, 24.0, 8.0], [24.0, 24.0, 24.0]])
+    tiny = corners[:, None, :] + rng.normal(0, 0.01, (3, 3, 3))
+    tri = np.concatenate([spanning, on_faces, tiny])
+    for brick_depth in (3, 4, 5):
+        check(device, tri, 5, brick_depth=brick_depth)
+    assert voxel_set(device, tri, 5, 3) == voxel_set(device, tri, 5, 5)
