@@ -40,6 +40,11 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/bench_build.py
 
+# MAX_DEPTH=13 make bench-highres stops the sweep earlier; MESHES="a.obj b.obj" picks meshes.
+MAX_DEPTH ?= 17
+bench-highres: $(STAMP)
+	$(BIN)/python bench/bench_highres.py --max-depth $(MAX_DEPTH) $(if $(MESHES),--meshes $(MESHES))
+
 bench-service: $(STAMP)
 	$(BIN)/python bench/bench_service.py
 
