@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from datetime import UTC, datetime
 from typing import Any, Literal
 
@@ -13,6 +14,14 @@ from svdag_service.queue import Job
 def iso(t: float | None) -> datetime | None:
     """Epoch seconds as an aware UTC datetime."""
     return None if t is None else datetime.fromtimestamp(t, UTC)
+
+
+def eta_seconds(job: Job, now: float | None = None) -> float | None:
+    """Seconds a running build has left, extrapolated from its progress so far."""
+    if job.status != "running" or job.started_at is None or job.progress < 0.02:
+        return None
+    elapsed = (time.time() if now is None else now) - job.started_at
+    return max(0.0, elapsed * (1.0 - job.progress) / job.progress)
 
 
 class JobLinks(BaseModel):
@@ -36,6 +45,10 @@ class JobOut(BaseModel):
     status: Literal["queued", "running", "done", "failed"]
     progress: float = Field(ge=0, le=1, description="fraction of the build done")
     stage: str = Field(description="what the build is doing (queued, load, voxelize, ...)")
+    eta_seconds: float | None = Field(
+        default=None,
+        description="estimated seconds left, from the time taken so far; null unless running",
+    )
     error: str | None = Field(description="why the job failed; null unless failed")
     created_at: datetime | None
     started_at: datetime | None
@@ -54,6 +67,7 @@ class JobOut(BaseModel):
             status=job.status,
             progress=max(0.0, min(1.0, job.progress)),
             stage=job.stage,
+            eta_seconds=eta_seconds(job),
             error=job.error,
             created_at=iso(job.created_at),
             started_at=iso(job.started_at),
