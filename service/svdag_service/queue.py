@@ -5,15 +5,15 @@ Two parts, each behind a small interface so that moving to Redis is configuratio
 - :class:`JobState` holds every job's record (status, progress, stage, error,
   timestamps) and the lease of a running job. :class:`SqliteJobState` keeps it in a
   SQLite file (WAL) under the data directory, shared by every API process and
-  worker on the machine; a Redis implementation would implement the same
-  protocol with the same conditional updates (``WATCH``/Lua in place of ``UPDATE
-  ... WHERE``).
+  worker on the machine; :class:`~svdag_service.redis_state.RedisJobState`
+  implements the same protocol in Redis, for many hosts, with the same conditional
+  updates (Lua scripts in place of ``UPDATE ... WHERE``).
 - :class:`JobQueue` carries wake-up messages ("build job X") through Huey
-  (``SqliteHuey`` here, ``RedisHuey`` later). The job state, not the message, is
-  the truth: a worker runs a job only after :meth:`JobState.claim` moved it from
-  ``queued`` to ``running``, so a duplicate message is harmless, and a message lost
-  with a killed worker is replaced when the job's lease expires
-  (:meth:`JobState.reap`).
+  (``SqliteHuey``, or ``RedisHuey`` when ``SVDAG_QUEUE_URL`` is ``redis://``).
+  The job state, not the message, is the truth: a worker runs a job only after
+  :meth:`JobState.claim` moved it from ``queued`` to ``running``, so a duplicate
+  message is harmless, and a message lost with a killed worker is replaced when
+  the job's lease expires (:meth:`JobState.reap`).
 
 Times are seconds since the epoch (``time.time()``); every process sharing a queue
 needs a synchronized clock (leases compare times written by different hosts).
@@ -24,6 +24,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import math
 import sqlite3
 import threading
 import time
@@ -34,10 +35,38 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+from redis.exceptions import RedisError
+
 from svdag_service.settings import Settings
 
 JobStatus = Literal["queued", "running", "done", "failed"]
 TASK_NAME = "svdag.build"
+REDIS_SCHEMES = ("redis://", "rediss://", "unix://")
+STATE_ERRORS: tuple[type[Exception], ...] = (OSError, sqlite3.Error, RedisError)
+"""What the job state or the queue raise when their store cannot be used (a 503)."""
+
+BUILD_BUCKETS: tuple[float, ...] = (0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, math.inf)
+"""Upper bounds (seconds) of the build-duration histogram's buckets."""
+
+
+@dataclass
+class BuildDurations:
+    """Build durations of one outcome: per-bucket counts (not cumulative) and their sum."""
+
+    counts: list[int]
+    sum: float
+
+    @property
+    def count(self) -> int:
+        return sum(self.counts)
+
+
+def lost_worker_error(attempts: int | str) -> str:
+    """The error of a job given up after its worker stopped responding ``attempts`` times."""
+    return (
+        f"the worker building this job stopped responding (killed or crashed) {attempts} "
+        "times; giving up. The mesh may need more memory than a worker has: try a smaller depth"
+    )
 
 
 @dataclass
@@ -162,6 +191,18 @@ class JobState(Protocol):
         """Raise if the state cannot be read."""
         ...
 
+    def status_counts(self) -> dict[JobStatus, int]:
+        """How many jobs have each status."""
+        ...
+
+    def observe_build(self, seconds: float, outcome: str) -> None:
+        """Add one build's duration to the shared histogram of ``outcome`` builds."""
+        ...
+
+    def build_durations(self) -> dict[str, BuildDurations]:
+        """The shared build-duration histogram, per outcome (buckets: ``BUILD_BUCKETS``)."""
+        ...
+
 
 class BadCursor(ValueError):
     """A pagination cursor this service did not hand out."""
@@ -197,6 +238,11 @@ CREATE TABLE IF NOT EXISTS workers (
     device TEXT,
     job TEXT,
     seen_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS build_durations (
+    outcome TEXT PRIMARY KEY,
+    counts TEXT NOT NULL,
+    sum REAL NOT NULL
 );
 """
 
@@ -395,13 +441,7 @@ class SqliteJobState:
                     db.execute(
                         "UPDATE jobs SET status = 'failed', stage = 'failed', error = ?,"
                         " finished_at = ?, lease_token = NULL, lease_expires = NULL WHERE id = ?",
-                        (
-                            f"the worker building this job stopped responding (killed or "
-                            f"crashed) {row['attempts']} times; giving up. The mesh may need "
-                            f"more memory than a worker has: try a smaller depth",
-                            now,
-                            row["id"],
-                        ),
+                        (lost_worker_error(row["attempts"]), now, row["id"]),
                     )
                     failed.append(row["id"])
                 else:
@@ -487,28 +527,58 @@ class SqliteJobState:
     def ping(self) -> None:
         self._conn().execute("SELECT 1 FROM jobs LIMIT 1").fetchall()
 
+    def status_counts(self) -> dict[JobStatus, int]:
+        counts: dict[JobStatus, int] = {"queued": 0, "running": 0, "done": 0, "failed": 0}
+        for status, n in self._conn().execute("SELECT status, COUNT(*) FROM jobs GROUP BY status"):
+            counts[status] = int(n)
+        return counts
+
+    def observe_build(self, seconds: float, outcome: str) -> None:
+        bucket = next(i for i, b in enumerate(BUILD_BUCKETS) if seconds <= b)
+        with self._tx() as db:
+            row = db.execute(
+                "SELECT counts, sum FROM build_durations WHERE outcome = ?", (outcome,)
+            ).fetchone()
+            counts = json.loads(row["counts"]) if row else [0] * len(BUILD_BUCKETS)
+            counts[bucket] += 1
+            total = (row["sum"] if row else 0.0) + seconds
+            db.execute(
+                "INSERT OR REPLACE INTO build_durations (outcome, counts, sum) VALUES (?, ?, ?)",
+                (outcome, json.dumps(counts), total),
+            )
+
+    def build_durations(self) -> dict[str, BuildDurations]:
+        rows = self._conn().execute("SELECT outcome, counts, sum FROM build_durations")
+        return {r["outcome"]: BuildDurations(json.loads(r["counts"]), r["sum"]) for r in rows}
+
 
 class JobQueue:
     """Huey carrying "build job X" messages.
 
     Args:
         settings: ``queue_url`` unset or ``sqlite:///PATH`` gives ``SqliteHuey`` on
-            ``settings.queue_db``.
+            ``settings.queue_db``; ``redis://`` gives ``RedisHuey`` on that server.
         handler: what a worker does with a message (the job id); the API leaves it unset.
     """
 
     def __init__(self, settings: Settings, handler: Callable[[str], None] | None = None) -> None:
-        from huey import SqliteHuey
+        from huey import RedisHuey, SqliteHuey
 
         url = settings.queue_url
-        if url and not url.startswith("sqlite:///"):
-            raise ValueError(
-                f"SVDAG_QUEUE_URL={url!r} is not supported yet: leave it unset for the "
-                "embedded SQLite queue under the data directory, or give sqlite:///PATH"
+        if url and url.startswith(REDIS_SCHEMES):
+            # BRPOP waits for a message up to queue_poll_seconds; the consumer then polls again.
+            self.huey: Any = RedisHuey(
+                name="svdag",
+                url=url,
+                results=False,
+                utc=True,
+                blocking=True,
+                read_timeout=max(0.1, settings.queue_poll_seconds),
             )
-        self.huey: Any = SqliteHuey(
-            name="svdag", filename=str(settings.queue_db), results=False, utc=True, timeout=30
-        )
+        else:
+            self.huey = SqliteHuey(
+                name="svdag", filename=str(settings.queue_db), results=False, utc=True, timeout=30
+            )
         self._handler = handler
         self._task: Any = self.huey.task(name=TASK_NAME)(self._run)
 
@@ -547,5 +617,10 @@ class JobQueue:
 
 
 def open_job_state(settings: Settings) -> JobState:
-    """The job state named by the settings (embedded SQLite under the data directory)."""
+    """The job state named by the settings: Redis for a ``redis://`` queue URL, else SQLite."""
+    url = settings.queue_url
+    if url and url.startswith(REDIS_SCHEMES):
+        from svdag_service.redis_state import RedisJobState
+
+        return RedisJobState(url)
     return SqliteJobState(settings.jobs_db)

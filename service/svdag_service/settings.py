@@ -30,8 +30,9 @@ class Settings(BaseSettings):
     api_processes: int = Field(default=1, ge=1, description="uvicorn processes serving the API")
     queue_url: str | None = Field(
         default=None,
-        description="job queue: unset or sqlite:///PATH for embedded SQLite under the data "
-        "directory (redis:// is for a later release)",
+        description="job queue and job state: unset or sqlite:///PATH for embedded SQLite "
+        "under the data directory (one host); redis://[:password@]host:port/db (or rediss://, "
+        "unix://) for a Redis server shared by API processes and workers on many hosts",
     )
     job_timeout: float = Field(default=600.0, gt=0, description="seconds one build may run")
     lease_seconds: float = Field(
@@ -68,6 +69,13 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _check(self) -> Self:
+        schemes = ("sqlite:///", "redis://", "rediss://", "unix://")
+        if self.queue_url and not self.queue_url.startswith(schemes):
+            raise ValueError(
+                f"queue_url {self.queue_url!r} is neither sqlite:///PATH nor a Redis URL "
+                "(redis://host:6379/0, rediss://, unix://); leave it unset for SQLite "
+                "under the data directory"
+            )
         if self.min_depth > self.max_depth:
             raise ValueError(
                 f"min_depth ({self.min_depth}) is larger than max_depth ({self.max_depth})"

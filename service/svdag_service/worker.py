@@ -323,7 +323,10 @@ class Worker:
         def tick(stage: str, progress: float) -> bool:
             return self.state.heartbeat(lease, stage, progress, self.settings.lease_seconds)
 
+        started = time.monotonic()
         outcome = self.builder.run(request, self.settings.job_timeout, tick, self._tick_seconds)
+        if outcome.kind != "lost":
+            self.state.observe_build(time.monotonic() - started, outcome.kind)
         if outcome.kind == "lost":
             log.warning("job %s: %s", job.id, outcome.message)
             return
@@ -350,7 +353,11 @@ class Worker:
         self.store.enforce_quota(
             protect={job.id} | self.state.running_ids(), on_evict=self.state.delete
         )
-        self.state.complete(lease, stored.size, stored.etag)
+        if not self.state.complete(lease, stored.size, stored.etag):
+            log.warning(
+                "job %s: built, but its lease was taken over; left to the other worker", job.id
+            )
+            return
         self._drop_upload(job.id)
         log.info("job %s done: %d bytes", job.id, stored.size)
 

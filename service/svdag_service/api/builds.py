@@ -6,7 +6,6 @@ import hashlib
 import json
 import math
 import os
-import sqlite3
 import time
 from typing import Any
 
@@ -21,7 +20,7 @@ from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.api.upload import Upload, receive_upload
 from svdag_service.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
-from svdag_service.queue import Job
+from svdag_service.queue import STATE_ERRORS, Job
 
 router = APIRouter(tags=["builds"])
 
@@ -209,7 +208,7 @@ async def submit_build(request: Request, services: ServicesDep) -> Response:
         )
         try:
             stored, status = await run_in_threadpool(_submit, services, upload, job)
-        except (OSError, sqlite3.Error) as exc:
+        except STATE_ERRORS as exc:
             raise Problem(503, f"the job could not be recorded: {exc}") from None
     finally:
         upload.discard()

@@ -41,7 +41,8 @@ def _checks(services: Services) -> tuple[dict[str, str], list[str]]:
         checks["store"] = f"failed: {exc}"
         failed.append(f"the store at {services.settings.data} is not writable ({exc})")
     stale = max(3 * services.settings.lease_seconds, 10.0)
-    workers = services.state.live_workers(time.time() - stale) if "queue" not in failed else []
+    state_ok = checks["queue"].startswith("ok")
+    workers = services.state.live_workers(time.time() - stale) if state_ok else []
     devices = sorted({w.device for w in workers if w.device})
     if devices:
         checks["opencl"] = f"ok ({len(workers)} workers; {', '.join(devices)})"
