@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Any
@@ -87,9 +89,14 @@ def run_serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     pool.start()
+    metrics_dir: str | None = None
     try:
         if settings.api_processes > 1:
             os.environ.update(settings.to_env())
+            if "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
+                # One /metrics scrape sums the processes behind this port (svdag_service.metrics).
+                metrics_dir = tempfile.mkdtemp(prefix="svdag-metrics-")
+                os.environ["PROMETHEUS_MULTIPROC_DIR"] = metrics_dir
             uvicorn.run(
                 "svdag_service.api:create_app",
                 factory=True,
@@ -109,6 +116,8 @@ def run_serve(args: argparse.Namespace) -> int:
             )
     finally:
         pool.stop()
+        if metrics_dir is not None:
+            shutil.rmtree(metrics_dir, ignore_errors=True)
     return 0
 
 

@@ -262,10 +262,19 @@ class DagCache:
         store: the DAG store.
         max_entries: DAGs kept open; the least recently used unused one is closed first.
         touch_seconds: a DAG's use is recorded on disk at most this often.
+        on_lookup: called with ``True`` for each :meth:`acquire` served from the cache,
+            ``False`` for each that had to open the file (metrics).
     """
 
-    def __init__(self, store: DagStore, max_entries: int, touch_seconds: float) -> None:
+    def __init__(
+        self,
+        store: DagStore,
+        max_entries: int,
+        touch_seconds: float,
+        on_lookup: Callable[[bool], None] | None = None,
+    ) -> None:
         self.store = store
+        self._on_lookup = on_lookup
         self.max_entries = max_entries
         self.touch_seconds = touch_seconds
         self._open: OrderedDict[str, OpenDag] = OrderedDict()
@@ -326,11 +335,15 @@ class DagCache:
         dag = self._current(dag_id)
         if dag is None:
             self.misses += 1
+            if self._on_lookup is not None:
+                self._on_lookup(False)
             dag = self._load(dag_id)
             if dag is None:
                 return None
         else:
             self.hits += 1
+            if self._on_lookup is not None:
+                self._on_lookup(True)
         if dag.users == 0:
             try:
                 fcntl.flock(dag.fd, fcntl.LOCK_SH | fcntl.LOCK_NB)

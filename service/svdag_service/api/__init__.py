@@ -1,22 +1,25 @@
 """The HTTP API: :func:`create_app` builds the FastAPI application from settings.
 
 Routers, one per resource: ``builds`` (``POST /build``), ``jobs``, ``dags``
-(``/dag/{id}``, ``/dag/{id}/stats``, ``/dags``), ``health``. Later resources (rays,
+(``/dag/{id}``, ``/dag/{id}/stats``, ``/dags``), ``health``, ``metrics``. Later resources (rays,
 renders) add routers here.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 import anyio
 from fastapi import FastAPI
 
 from svdag import __version__
-from svdag_service.api import builds, dags, health, jobs
+from svdag_service.api import builds, dags, health, jobs, metrics
 from svdag_service.api.deps import Services
 from svdag_service.api.problems import install_problem_handlers, problem_openapi
+from svdag_service.metrics import ApiMetrics
 from svdag_service.queue import JobQueue, open_job_state
 from svdag_service.settings import Settings
 from svdag_service.store import DagCache, DagStore
@@ -26,13 +29,29 @@ def create_services(settings: Settings) -> Services:
     """Open the job state, queue and store named by ``settings``."""
     settings.prepare()
     store = DagStore(settings.dags_dir, settings.tmp_dir, settings.store_max_bytes)
+    state = open_job_state(settings)
+    queue = JobQueue(settings)
+    # prometheus-client's own switch, read when it is imported (svdag serve sets it).
+    multiproc = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+    api_metrics = ApiMetrics(
+        state,
+        queue,
+        live_seconds=max(3 * settings.lease_seconds, 10.0),
+        multiprocess_dir=Path(multiproc) if multiproc else None,
+    )
     return Services(
         settings=settings,
-        state=open_job_state(settings),
-        queue=JobQueue(settings),
+        state=state,
+        queue=queue,
         store=store,
-        cache=DagCache(store, settings.cache_entries, settings.store_touch_seconds),
+        cache=DagCache(
+            store,
+            settings.cache_entries,
+            settings.store_touch_seconds,
+            on_lookup=api_metrics.cache_lookup,
+        ),
         check_limiter=anyio.CapacityLimiter(2),
+        metrics=api_metrics,
     )
 
 
@@ -54,7 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.services = services
     install_problem_handlers(app)
-    for module in (builds, jobs, dags, health):
+    for module in (builds, jobs, dags, health, metrics):
         app.include_router(module.router)
     app.openapi = problem_openapi(app)  # type: ignore[method-assign]
     return app

@@ -36,11 +36,13 @@ class MappedResponse(Response):
         status_code: int,
         headers: dict[str, str],
         on_close: Callable[[], None],
+        on_sent: Callable[[int], None] | None = None,
     ) -> None:
         self.status_code = status_code
         self.background = None
         self._view = view
         self._on_close = on_close
+        self._on_sent = on_sent
         self.raw_headers = [
             (k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers.items()
         ]
@@ -67,6 +69,8 @@ class MappedResponse(Response):
                         "more_body": end < len(view),
                     }
                 )
+                if self._on_sent is not None:
+                    self._on_sent(end - start)
         finally:
             self._on_close()
 
@@ -183,13 +187,18 @@ async def get_dag(dag_id: str, request: Request, services: ServicesDep) -> Respo
             cache.release(dag)
 
     try:
-        return _answer(dag, request, release)
+        return _answer(dag, request, release, services.metrics.sent)
     except BaseException:
         release()
         raise
 
 
-def _answer(dag: OpenDag, request: Request, release: Callable[[], None]) -> Response:
+def _answer(
+    dag: OpenDag,
+    request: Request,
+    release: Callable[[], None],
+    on_sent: Callable[[int], None] | None = None,
+) -> Response:
     stored = dag.stored
     headers = {
         "ETag": stored.etag,
@@ -218,9 +227,9 @@ def _answer(dag: OpenDag, request: Request, release: Callable[[], None]) -> Resp
             first, last = span
             headers["Content-Range"] = f"bytes {first}-{last}/{size}"
             headers["Content-Length"] = str(last - first + 1)
-            return MappedResponse(dag.view[first : last + 1], 206, headers, release)
+            return MappedResponse(dag.view[first : last + 1], 206, headers, release, on_sent)
     headers["Content-Length"] = str(size)
-    return MappedResponse(dag.view, 200, headers, release)
+    return MappedResponse(dag.view, 200, headers, release, on_sent)
 
 
 @router.get(

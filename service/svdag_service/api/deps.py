@@ -8,6 +8,7 @@ from typing import Annotated
 import anyio
 from fastapi import Depends, Request
 
+from svdag_service.metrics import ApiMetrics
 from svdag_service.queue import JobQueue, JobState
 from svdag_service.settings import Settings
 from svdag_service.store import DagCache, DagStore
@@ -15,7 +16,7 @@ from svdag_service.store import DagCache, DagStore
 
 @dataclass
 class Services:
-    """What one API process holds: settings, job state, queue, store and its cache."""
+    """What one API process holds: settings, job state, queue, store, its cache and metrics."""
 
     settings: Settings
     state: JobState
@@ -23,6 +24,7 @@ class Services:
     store: DagStore
     cache: DagCache
     check_limiter: anyio.CapacityLimiter
+    metrics: ApiMetrics
 
 
 def get_services(request: Request) -> Services:
