@@ -387,3 +387,207 @@ kernel void render(global const uint *restrict words, const int depth, const int
     rgb[i + 1] = (uchar)(255.0f * pow(clamp(g, 0.0f, 1.0f), 1.0f / 2.2f) + 0.5f);
     rgb[i + 2] = (uchar)(255.0f * pow(clamp(b, 0.0f, 1.0f), 1.0f / 2.2f) + 0.5f);
 }
+
+// ----------------------------------------------------------------------------- W rays at a time
+//
+// PoCL runs a work-group's work-items one after the other in a loop, and its
+// vectorizer gives up on a loop as divergent as this traversal: one work-item is
+// one scalar ray. trace_rays_simd vectorizes by hand instead: one work-item
+// traces W = 16 rays in the lanes of OpenCL vectors (AVX-512 registers here, two
+// AVX2 ones elsewhere), every lane doing the very arithmetic of trace_step, so
+// the results are bit for bit those of trace_rays.
+
+#define W 16
+typedef int16 intw;
+typedef float16 floatw;
+
+typedef union {
+    intw v;
+    int s[W];
+} lanes_i;
+typedef union {
+    floatw v;
+    float s[W];
+} lanes_f;
+
+static inline floatw to_float(intw x) { return __builtin_convertvector(x, floatw); }
+static inline floatw minw(floatw a, floatw b) { return a < b ? a : b; }
+static inline floatw maxw(floatw a, floatw b) { return a > b ? a : b; }
+
+// Bit l set when lane l of m is true (-1).
+static inline uint lane_bits(intw m) {
+    lanes_i u;
+    u.v = m;
+    uint bits = 0;
+    for (int l = 0; l < W; ++l) {
+        bits |= (uint)(u.s[l] & 1) << l;
+    }
+    return bits;
+}
+
+// floor(log2(x)) of positive integers below 2^24, from the float's exponent.
+static inline intw ilog2w(intw x) { return ((as_int16(to_float(x)) >> 23) & 0xff) - 127; }
+
+// Each work-item traces the rays [first, first + per_item), W at a time: a lane
+// takes the next untraced ray as soon as its own ends, so that the lanes stay
+// busy whatever the rays' lengths. The step is trace_step's on all lanes at once
+// (selects instead of branches); the memory traffic of single lanes (child
+// pointers, the stack) is done lane by lane, for the lanes that need it.
+// Arguments as trace_rays, plus per_item; launch with a small work-group (the
+// private state is about 3.5 KiB a work-item).
+kernel void trace_rays_simd(global const uint *restrict words, const int depth,
+                            global const float *restrict origins,
+                            global const float *restrict directions,
+                            global const float *restrict t_maxs, const int count,
+                            const int per_item, global float *restrict t_out,
+                            global int4 *restrict hit_out) {
+    const int first = get_global_id(0) * per_item;
+    const int end = count < first + per_item ? count : first + per_item;
+    if (first >= end) {
+        return;
+    }
+    const int n = 1 << depth;
+    const int leaf_level = depth - 2;
+
+    // The lanes' state (see Trace), as arrays so that single lanes can be reset.
+    lanes_f ox, oy, oz, ix, iy, iz, tmax, tt;
+    lanes_i bx, by, bz, sx, sy, sz, mirror, axis, level, px, py, pz;
+    lanes_i node, mask, leaf_lo, leaf_hi, active, ray;
+    uint stack[MAX_INTERIOR_LEVELS][W];
+    int next = first;  // the next ray to start
+
+    // Starts the next rays in lane l until one enters the grid (misses are written).
+#define START_LANE(l)                                                                       \
+    do {                                                                                    \
+        active.s[l] = 0;                                                                    \
+        while (next < end) {                                                                \
+            const int r = next++;                                                           \
+            Trace tr;                                                                       \
+            if (trace_start(&tr, words, depth, origins[3 * r], origins[3 * r + 1],          \
+                            origins[3 * r + 2], directions[3 * r], directions[3 * r + 1],   \
+                            directions[3 * r + 2], t_maxs[r]) != TRACE_GOING) {             \
+                t_out[r] = INFINITY;                                                        \
+                hit_out[r] = (int4)(-1);                                                    \
+                continue;                                                                   \
+            }                                                                               \
+            ox.s[l] = tr.ox, oy.s[l] = tr.oy, oz.s[l] = tr.oz;                              \
+            ix.s[l] = tr.ix, iy.s[l] = tr.iy, iz.s[l] = tr.iz;                              \
+            bx.s[l] = tr.bx, by.s[l] = tr.by, bz.s[l] = tr.bz;                              \
+            sx.s[l] = tr.sx, sy.s[l] = tr.sy, sz.s[l] = tr.sz;                              \
+            mirror.s[l] = tr.mirror, tmax.s[l] = tr.t_max, tt.s[l] = tr.t;                  \
+            axis.s[l] = tr.axis, level.s[l] = 0, px.s[l] = py.s[l] = pz.s[l] = 0;           \
+            node.s[l] = 0, mask.s[l] = tr.mask;                                             \
+            leaf_lo.s[l] = (uint)tr.leaf, leaf_hi.s[l] = (uint)(tr.leaf >> 32);             \
+            active.s[l] = -1, ray.s[l] = r;                                                 \
+            break;                                                                          \
+        }                                                                                   \
+    } while (0)
+
+    for (int l = 0; l < W; ++l) {
+        START_LANE(l);
+    }
+#define PTV(a, xm) ((to_float(b##a.v + s##a.v * (xm)) - o##a.v) * i##a.v)
+
+    while (lane_bits(active.v)) {
+        const intw lev = level.v;
+        const floatw t = tt.v;
+        const intw edge = (intw)(1) << ((intw)(depth - 1) - lev);
+        // The child holding the ray at t (bit set: the mid plane is behind).
+        const intw cbx = PTV(x, px.v + edge) <= t;
+        const intw cby = PTV(y, py.v + edge) <= t;
+        const intw cbz = PTV(z, pz.v + edge) <= t;
+        const intw cx = px.v + (cbx & edge), cy = py.v + (cby & edge), cz = pz.v + (cbz & edge);
+        const intw child = ((cbx & 1) | (cby & 2) | (cbz & 4)) ^ mirror.v;
+        const intw interior = lev < leaf_level;
+        // Occupancy: child mask bit, or the leaf bits of the child's block.
+        const intw qx = (bx.v + sx.v * (sx.v < 0 ? cx + edge : cx)) & 3;
+        const intw qy = (by.v + sy.v * (sy.v < 0 ? cy + edge : cy)) & 3;
+        const intw qz = (bz.v + sz.v * (sz.v < 0 ? cz + edge : cz)) & 3;
+        const intw shift = qx + 4 * qy + 16 * qz;  // a block never straddles the halves
+        const intw leaf_word = (shift < 32 ? leaf_lo.v : leaf_hi.v) >> (shift & 31);
+        const intw bits = interior ? (mask.v >> child) : leaf_word;
+        const intw block = lev == leaf_level ? (intw)(LEAF_BLOCK2) : (intw)(1);
+        const intw occupied = active.v & ((bits & block) != 0);
+        const intw is_hit = occupied & (lev == depth - 1);
+        const intw down = occupied & ~is_hit;
+        const intw skip = active.v & ~occupied;
+
+        // Descents into interior nodes and leaves: lane by lane.
+        uint fetch = lane_bits(down & interior);
+        if (fetch) {
+            lanes_i ch;
+            ch.v = child;
+            do {
+                const int l = __builtin_ctz(fetch);
+                fetch &= fetch - 1;
+                const int lv = level.s[l];
+                stack[lv][l] = node.s[l];
+                const uint m = (uint)mask.s[l];
+                const uint below = m & ((1u << ch.s[l]) - 1u);
+                const uint nd = words[node.s[l] + 1 + __builtin_popcount(below)];
+                node.s[l] = nd;
+                const uint w0 = words[nd];
+                if (lv + 1 < leaf_level) {
+                    mask.s[l] = w0;
+                } else {
+                    leaf_lo.s[l] = w0;
+                    leaf_hi.s[l] = words[nd + 1];
+                }
+            } while (fetch);
+        }
+
+        // Skips: t moves to the child's exit, up to the deepest node holding the next cell.
+        const floatw fx = PTV(x, cx + edge), fy = PTV(y, cy + edge), fz = PTV(z, cz + edge);
+        const floatw t_next = minw(minw(fx, fy), fz);
+        const intw stx = fx == t_next, sty = fy == t_next, stz = fz == t_next;
+        const intw nx = cx + (stx & edge), ny = cy + (sty & edge), nz = cz + (stz & edge);
+        const intw diff = (cx ^ nx) | (cy ^ ny) | (cz ^ nz);
+        const intw high = ilog2w(diff > 0 ? diff : (intw)(1));
+        const intw up = (intw)(depth - 1) - high;
+        const intw gone = skip & ((up < 0) | ~(t_next <= tmax.v));
+        const intw moved = skip & ~gone;
+        const intw corner = -((intw)(2) << high);
+        tt.v = moved ? t_next : t;
+        axis.v = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : axis.v;
+        uint pop = lane_bits(moved & (up != lev) & (up < leaf_level));
+        if (pop) {
+            lanes_i upl;
+            upl.v = up;
+            do {
+                const int l = __builtin_ctz(pop);
+                pop &= pop - 1;
+                node.s[l] = stack[upl.s[l]][l];
+                mask.s[l] = words[node.s[l]];
+            } while (pop);
+        }
+        level.v = down ? lev + 1 : moved ? up : lev;
+        px.v = down ? cx : moved ? (nx & corner) : px.v;
+        py.v = down ? cy : moved ? (ny & corner) : py.v;
+        pz.v = down ? cz : moved ? (nz & corner) : pz.v;
+
+        // Finished lanes: write their result, start their next ray.
+        uint done = lane_bits(is_hit | gone);
+        if (done) {
+            lanes_i hx, hy, hz;
+            hx.v = sx.v < 0 ? (n - 1) - cx : cx;
+            hy.v = sy.v < 0 ? (n - 1) - cy : cy;
+            hz.v = sz.v < 0 ? (n - 1) - cz : cz;
+            const uint hits = lane_bits(is_hit);
+            do {
+                const int l = __builtin_ctz(done);
+                done &= done - 1;
+                const int r = ray.s[l];
+                if ((hits >> l) & 1) {
+                    t_out[r] = tt.s[l];
+                    hit_out[r] = (int4)(hx.s[l], hy.s[l], hz.s[l], axis.s[l]);
+                } else {
+                    t_out[r] = INFINITY;
+                    hit_out[r] = (int4)(-1);
+                }
+                START_LANE(l);
+            } while (done);
+        }
+    }
+#undef PTV
+#undef START_LANE
+}

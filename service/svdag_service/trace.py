@@ -38,6 +38,9 @@ MAX_DEPTH = 24  # integer plane coordinates stay exact in float32 (2^24)
 CACHE_ENTRIES = 8
 CACHE_BYTES = 2 << 30
 CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
+RAYS_PER_ITEM = 128  # rays per work-item of trace_rays_simd (16 lanes refilled)
+SIMD_GROUP = 16  # work-items per work-group of trace_rays_simd (private state ~3.5 KiB each)
+KERNELS = ("simd", "scalar")
 
 DagSource = bytes | bytearray | memoryview | SvdagFile
 
@@ -206,6 +209,8 @@ def trace_grid(
     origins: ArrayLike,
     directions: ArrayLike,
     t_max: ArrayLike = np.inf,
+    *,
+    kernel: str = "simd",
 ) -> Hits:
     """Trace rays given in grid coordinates (voxels; the grid is ``[0, 2^depth]^3``).
 
@@ -213,25 +218,31 @@ def trace_grid(
         dag: the DAG (see :func:`load_dag`).
         origins: (n, 3) ray origins, grid coordinates (used as float32).
         directions: (n, 3) ray directions, voxels per unit of ``t`` (float32); need not be
-            normalized; zero components are fine.
+            normalized; zero components are fine (a zero vector is a miss).
         t_max: scalar or (n,): hits with ``t > t_max`` count as misses.
+        kernel: ``"simd"`` (``trace_rays_simd``, 16 rays per work-item, the fast one) or
+            ``"scalar"`` (``trace_rays``, one ray per work-item); same results bit for bit.
 
     Returns:
         The :class:`Hits` of the ``n`` rays.
     """
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, not {kernel!r}")
     d_dag = load_dag(dag)
     o = np.ascontiguousarray(np.asarray(origins, dtype=np.float32).reshape(-1, 3))
     d = np.ascontiguousarray(np.asarray(directions, dtype=np.float32).reshape(-1, 3))
     if o.shape != d.shape:
         raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
     n = o.shape[0]
-    tm = np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,)))
+    tm = np.array(np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,)))
+    tm[~np.any(d != 0, axis=1)] = -1.0  # a zero direction: no ray, a miss
     t_out = np.empty(n, dtype=np.float32)
     hit_out = np.empty((n, 4), dtype=np.int32)
     if n == 0:
         return Hits(t_out, hit_out[:, :3], hit_out[:, 3].astype(np.int8))
     dev = get_context()
-    kernel = cl.Kernel(_program(), "trace_rays")
+    simd = kernel == "simd"
+    k = cl.Kernel(_program(), "trace_rays_simd" if simd else "trace_rays")
     mf = cl.mem_flags
     for start in range(0, n, CHUNK_RAYS):
         stop = min(n, start + CHUNK_RAYS)
@@ -241,18 +252,15 @@ def trace_grid(
         b_tm = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tm[start:stop])
         b_t = cl.Buffer(dev.context, mf.WRITE_ONLY, size=4 * m)
         b_hit = cl.Buffer(dev.context, mf.WRITE_ONLY, size=16 * m)
-        kernel.set_args(
-            d_dag.words,
-            np.int32(d_dag.depth),
-            b_o,
-            b_d,
-            b_tm,
-            np.int32(m),
-            b_t,
-            b_hit,
-        )
-        global_size = -(-m // 64) * 64
-        cl.enqueue_nd_range_kernel(dev.queue, kernel, (global_size,), None)
+        head = (d_dag.words, np.int32(d_dag.depth), b_o, b_d, b_tm, np.int32(m))
+        if simd:
+            k.set_args(*head, np.int32(RAYS_PER_ITEM), b_t, b_hit)
+            items = -(-m // RAYS_PER_ITEM)
+            global_size = -(-items // SIMD_GROUP) * SIMD_GROUP
+            cl.enqueue_nd_range_kernel(dev.queue, k, (global_size,), (SIMD_GROUP,))
+        else:
+            k.set_args(*head, b_t, b_hit)
+            cl.enqueue_nd_range_kernel(dev.queue, k, (-(-m // 64) * 64,), (64,))
         cl.enqueue_copy(dev.queue, t_out[start:stop], b_t)
         cl.enqueue_copy(dev.queue, hit_out[start:stop], b_hit)
     dev.queue.finish()

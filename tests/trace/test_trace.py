@@ -298,3 +298,32 @@ def test_negative_zero_and_exact_planes() -> None:
     # Beside the grid, parallel to it: a miss.
     hits = trace.trace_grid(data, [[n + 0.5, 2.5, -1.0]], [[0.0, 0.0, 1.0]])
     assert np.isinf(hits.t[0])
+
+
+@pytest.mark.parametrize("depth", [2, 4, 6])
+def test_scalar_and_simd_kernels_agree(depth: int) -> None:
+    """trace_rays (one ray per work-item) and trace_rays_simd (16 lanes) agree bit for bit."""
+    rng = np.random.default_rng(20 + depth)
+    n = 1 << depth
+    ijk = clustered_voxels(rng, depth) if depth > 2 else random_voxels(rng, depth, 0.2)
+    data = make_file(ijk, depth)
+    parts = [RAY_KINDS[kind](rng, 1001, n) for kind in sorted(RAY_KINDS)]
+    origins = np.concatenate([p[0] for p in parts])
+    directions = np.concatenate([p[1] for p in parts])
+    t_max = rng.uniform(0, 3 * n, len(origins))
+    simd = trace.trace_grid(data, origins, directions, t_max, kernel="simd")
+    scalar = trace.trace_grid(data, origins, directions, t_max, kernel="scalar")
+    np.testing.assert_array_equal(simd.t, scalar.t)
+    np.testing.assert_array_equal(simd.voxel, scalar.voxel)
+    np.testing.assert_array_equal(simd.axis, scalar.axis)
+    check(dense_grid(ijk, depth), origins, directions, scalar, t_max)
+    with pytest.raises(ValueError):
+        trace.trace_grid(data, origins, directions, kernel="gpu")
+
+
+def test_zero_direction_is_a_miss() -> None:
+    depth = 3
+    data = make_file(np.argwhere(np.ones((8, 8, 8), dtype=bool)), depth)
+    hits = trace.trace_grid(data, [[4.5, 4.5, 4.5], [4.5, 4.5, 4.5]], [[0, 0, 0], [0, 0, 1]])
+    assert np.isinf(hits.t[0]) and hits.voxel[0].tolist() == [-1, -1, -1]
+    assert hits.t[1] == 0 and hits.voxel[1].tolist() == [4, 4, 4]
