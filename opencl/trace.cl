@@ -428,6 +428,29 @@ static inline uint lane_bits(intw m) {
 // floor(log2(x)) of positive integers below 2^24, from the float's exponent.
 static inline intw ilog2w(intw x) { return ((as_int16(to_float(x)) >> 23) & 0xff) - 127; }
 
+// Number of set bits of each lane's low 8 bits (child masks), by SWAR.
+static inline intw popcount8w(intw x) {
+    x = x - ((x >> 1) & 0x55);
+    x = (x & 0x33) + ((x >> 2) & 0x33);
+    return (x + (x >> 4)) & 0x0f;
+}
+
+#ifdef __AVX512F__
+// AVX-512 masked gathers and scatters (lanes off in m neither read nor write).
+typedef int v16i __attribute__((vector_size(64)));
+static inline intw gather_global(global const uint *base, intw index, intw m, intw src) {
+    return as_int16(__builtin_ia32_gathersiv16si((v16i)src, base, (v16i)index,
+                                                 (ushort)lane_bits(m), 4));
+}
+static inline intw gather_private(const int *base, intw index, intw m, intw src) {
+    return as_int16(__builtin_ia32_gathersiv16si((v16i)src, base, (v16i)index,
+                                                 (ushort)lane_bits(m), 4));
+}
+static inline void scatter_private(int *base, intw index, intw m, intw value) {
+    __builtin_ia32_scattersiv16si(base, (ushort)lane_bits(m), (v16i)index, (v16i)value, 4);
+}
+#endif
+
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
 // busy whatever the rays' lengths. The step is trace_step's on all lanes at once
@@ -453,7 +476,8 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     lanes_f ox, oy, oz, ix, iy, iz, tmax, tt;
     lanes_i bx, by, bz, sx, sy, sz, mirror, axis, level, px, py, pz;
     lanes_i node, mask, leaf_lo, leaf_hi, active, ray;
-    uint stack[MAX_INTERIOR_LEVELS][W];
+    int stack_v[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
+    const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     int next = first;  // the next ray to start
 
     // Starts the next rays in lane l until one enters the grid (misses are written).
@@ -512,8 +536,24 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         const intw down = occupied & ~is_hit;
         const intw skip = active.v & ~occupied;
 
-        // Descents into interior nodes and leaves: lane by lane.
-        uint fetch = lane_bits(down & interior);
+        // Descents into interior nodes and leaves: push the node, follow the child pointer
+        // (the child's rank among the present children: popcount of the mask below it).
+        const intw fetch_m = down & interior;
+#ifdef __AVX512F__
+        if (lane_bits(fetch_m)) {
+            scatter_private(stack_v, lev * W + lane_id, fetch_m, node.v);
+            const intw rank = popcount8w(mask.v & (((intw)(1) << child) - 1));
+            const intw nd = gather_global(words, node.v + 1 + rank, fetch_m, node.v);
+            node.v = nd;
+            const intw w0 = gather_global(words, nd, fetch_m, (intw)(0));
+            const intw to_leaf = fetch_m & (lev + 1 >= leaf_level);
+            const intw w1 = gather_global(words, nd + 1, to_leaf, (intw)(0));
+            mask.v = (fetch_m & ~to_leaf) ? w0 : mask.v;
+            leaf_lo.v = to_leaf ? w0 : leaf_lo.v;
+            leaf_hi.v = to_leaf ? w1 : leaf_hi.v;
+        }
+#else
+        uint fetch = lane_bits(fetch_m);
         if (fetch) {
             lanes_i ch;
             ch.v = child;
@@ -521,7 +561,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                 const int l = __builtin_ctz(fetch);
                 fetch &= fetch - 1;
                 const int lv = level.s[l];
-                stack[lv][l] = node.s[l];
+                stack_v[lv * W + l] = node.s[l];
                 const uint m = (uint)mask.s[l];
                 const uint below = m & ((1u << ch.s[l]) - 1u);
                 const uint nd = words[node.s[l] + 1 + __builtin_popcount(below)];
@@ -535,6 +575,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                 }
             } while (fetch);
         }
+#endif
 
         // Skips: t moves to the child's exit, up to the deepest node holding the next cell.
         const floatw fx = PTV(x, cx + edge), fy = PTV(y, cy + edge), fz = PTV(z, cz + edge);
@@ -549,17 +590,26 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         const intw corner = -((intw)(2) << high);
         tt.v = moved ? t_next : t;
         axis.v = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : axis.v;
-        uint pop = lane_bits(moved & (up != lev) & (up < leaf_level));
+        // Back up into an interior node: pop it from the stack.
+        const intw pop_m = moved & (up != lev) & (up < leaf_level);
+#ifdef __AVX512F__
+        if (lane_bits(pop_m)) {
+            node.v = gather_private(stack_v, up * W + lane_id, pop_m, node.v);
+            mask.v = gather_global(words, node.v, pop_m, mask.v);
+        }
+#else
+        uint pop = lane_bits(pop_m);
         if (pop) {
             lanes_i upl;
             upl.v = up;
             do {
                 const int l = __builtin_ctz(pop);
                 pop &= pop - 1;
-                node.s[l] = stack[upl.s[l]][l];
+                node.s[l] = stack_v[upl.s[l] * W + l];
                 mask.s[l] = words[node.s[l]];
             } while (pop);
         }
+#endif
         level.v = down ? lev + 1 : moved ? up : lev;
         px.v = down ? cx : moved ? (nx & corner) : px.v;
         py.v = down ? cy : moved ? (ny & corner) : py.v;
