@@ -215,22 +215,6 @@ inline int3 to_xyz(int axis, int u, int v, int w) {
   return (int3)(u, v, w);
 }
 
-// The 4 bits of a run along w, spread to the bit positions of a leaf column:
-// stride 1 when w is x, 4 when w is y, 16 when w is z.
-inline ulong spread_run(uint run, int axis) {
-  const ulong r = run;
-  if (axis == 0) return r;
-  if (axis == 1) return (r & 1) | ((r & 2) << 3) | ((r & 4) << 6) | ((r & 8) << 9);
-  return (r & 1) | ((r & 2) << 15) | ((r & 4) << 30) | ((r & 8) << 45);
-}
-
-// Bit of leaf-local column (a, b) = (u & 3, v & 3) at w = 0.
-inline int column_bit(int axis, int a, int b) {
-  if (axis == 0) return 4 * a + 16 * b;   // x = w, y = u, z = v
-  if (axis == 1) return b + 16 * a;       // x = v, y = w, z = u
-  return a + 4 * b;                       // x = u, y = v, z = w
-}
-
 // Every voxel of column (u, v) that meets the triangle, tested one by one.
 inline void column_voxels(const Setup *s, __global const int *k, int u, int v, Pending *p,
                           const Target *out) {
@@ -274,35 +258,55 @@ inline int tile_side(const Setup *s, int tu, int tv) {
   return side;
 }
 
+// The 4-bit runs along w of four columns, spread to their bit positions in a
+// leaf column: stride 1 when w is x, 4 when w is y, 16 when w is z.
+inline ulong4 spread_runs(uint4 run, int axis) {
+  const ulong4 r = convert_ulong4(run);
+  if (axis == 0) return r;
+  if (axis == 1) return (r & 1) | ((r & 2) << 3) | ((r & 4) << 6) | ((r & 8) << 9);
+  return (r & 1) | ((r & 2) << 15) | ((r & 4) << 30) | ((r & 8) << 45);
+}
+
+// Bit, at w = 0, of the leaf-local columns (a, b) = (0..3, b).
+inline ulong4 column_bits(int axis, int b) {
+  if (axis == 0) return (ulong4)(0, 4, 8, 12) + 16 * b;   // x = w, y = u, z = v
+  if (axis == 1) return (ulong4)(0, 16, 32, 48) + b;      // x = v, y = w, z = u
+  return (ulong4)(0, 1, 2, 3) + 4 * b;                    // x = u, y = v, z = w
+}
+
 // All voxels of a tile inside the triangle's projection: in each of its 16
 // columns those the plane touches, w = ceil(w_lo + du u + dv v) .. floor(w_hi +
-// du u + dv v), gathered leaf by leaf along w as 4-bit runs.
+// du u + dv v), gathered leaf by leaf along w as 4-bit runs, a row of four
+// columns at a time.
 inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
                         const Target *out) {
   const int axis = k[6];
-  int lo_w[16], hi_w[16];
-  int w_min = INT_MAX, w_max = INT_MIN;
-  for (int c = 0; c < 16; ++c) {
-    const int u = 4 * tu + (c & 3), v = 4 * tv + (c >> 2);
-    const double shift = s->plane[2] * u + s->plane[3] * v;
-    lo_w[c] = max(k[2], (int)ceil(s->plane[0] + shift));
-    hi_w[c] = min(k[5], (int)floor(s->plane[1] + shift));
-    if (lo_w[c] <= hi_w[c]) {
-      w_min = min(w_min, lo_w[c]);
-      w_max = max(w_max, hi_w[c]);
-    }
+  const double4 along_u = s->plane[2] * (double4)(4 * tu, 4 * tu + 1, 4 * tu + 2, 4 * tu + 3);
+  int4 lo[4], hi[4];
+  int4 low = (int4)(INT_MAX), high = (int4)(INT_MIN);
+  for (int b = 0; b < 4; ++b) {
+    const double4 shift = along_u + s->plane[3] * (double)(4 * tv + b);
+    lo[b] = max((int4)(k[2]), convert_int4(ceil(s->plane[0] + shift)));
+    hi[b] = min((int4)(k[5]), convert_int4(floor(s->plane[1] + shift)));
+    const int4 some = lo[b] <= hi[b];
+    low = min(low, select((int4)(INT_MAX), lo[b], some));
+    high = max(high, select((int4)(INT_MIN), hi[b], some));
   }
+  const int w_min = min(min(low.x, low.y), min(low.z, low.w));
+  const int w_max = max(max(high.x, high.y), max(high.z, high.w));
   if (w_min > w_max) return;
   for (int leaf_w = w_min >> 2; leaf_w <= w_max >> 2; ++leaf_w) {
     const int base = 4 * leaf_w;
-    ulong bits = 0;
-    for (int c = 0; c < 16; ++c) {
-      const int lo = max(lo_w[c], base) - base, hi = min(hi_w[c], base + 3) - base;
-      if (lo > hi) continue;
-      const uint run = (2u << hi) - (1u << lo);
-      bits |= spread_run(run, axis) << column_bit(axis, c & 3, c >> 2);
+    ulong4 bits = (ulong4)(0);
+    for (int b = 0; b < 4; ++b) {
+      const int4 l = max(lo[b], (int4)(base)) - base, h = min(hi[b], (int4)(base + 3)) - base;
+      const int4 some = l <= h;
+      const uint4 lc = convert_uint4(clamp(l, 0, 3)), hc = convert_uint4(clamp(h, 0, 3));
+      const uint4 run = select((uint4)(0), ((uint4)(2) << hc) - ((uint4)(1) << lc), some);
+      bits |= spread_runs(run, axis) << column_bits(axis, b);
     }
-    if (bits) flush_leaf(out, to_xyz(axis, tu, tv, leaf_w), bits);
+    const ulong all = bits.x | bits.y | bits.z | bits.w;
+    if (all) flush_leaf(out, to_xyz(axis, tu, tv, leaf_w), all);
   }
 }
 
