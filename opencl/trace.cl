@@ -435,8 +435,9 @@ static inline intw popcount8w(intw x) {
     return (x + (x >> 4)) & 0x0f;
 }
 
-#ifdef __AVX512F__
+#if defined(__AVX512F__) && !defined(TRACE_NO_GATHER)
 // AVX-512 masked gathers and scatters (lanes off in m neither read nor write).
+// Building with -DTRACE_NO_GATHER takes the portable per-lane path instead.
 typedef int v16i __attribute__((vector_size(64)));
 static inline intw gather_global(global const uint *base, intw index, intw m, intw src) {
     return as_int16(__builtin_ia32_gathersiv16si((v16i)src, base, (v16i)index,
@@ -539,7 +540,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         // Descents into interior nodes and leaves: push the node, follow the child pointer
         // (the child's rank among the present children: popcount of the mask below it).
         const intw fetch_m = down & interior;
-#ifdef __AVX512F__
+#if defined(__AVX512F__) && !defined(TRACE_NO_GATHER)
         if (lane_bits(fetch_m)) {
             scatter_private(stack_v, lev * W + lane_id, fetch_m, node.v);
             const intw rank = popcount8w(mask.v & (((intw)(1) << child) - 1));
@@ -592,7 +593,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         axis.v = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : axis.v;
         // Back up into an interior node: pop it from the stack.
         const intw pop_m = moved & (up != lev) & (up < leaf_level);
-#ifdef __AVX512F__
+#if defined(__AVX512F__) && !defined(TRACE_NO_GATHER)
         if (lane_bits(pop_m)) {
             node.v = gather_private(stack_v, up * W + lane_id, pop_m, node.v);
             mask.v = gather_global(words, node.v, pop_m, mask.v);

@@ -139,8 +139,8 @@ _cache: OrderedDict[tuple[int, ...], Any] = OrderedDict()
 _cache_lock = threading.Lock()
 
 
-def _program() -> Any:
-    return get_context().program("trace")
+def _program(options: tuple[str, ...] = ()) -> Any:
+    return get_context().program("trace", options)
 
 
 def _payload_key(words: NDArray[np.uint32], depth: int, crc: int | None) -> tuple[int, ...]:
@@ -211,6 +211,7 @@ def trace_grid(
     t_max: ArrayLike = np.inf,
     *,
     kernel: str = "simd",
+    options: tuple[str, ...] = (),
 ) -> Hits:
     """Trace rays given in grid coordinates (voxels; the grid is ``[0, 2^depth]^3``).
 
@@ -222,6 +223,8 @@ def trace_grid(
         t_max: scalar or (n,): hits with ``t > t_max`` count as misses.
         kernel: ``"simd"`` (``trace_rays_simd``, 16 rays per work-item, the fast one) or
             ``"scalar"`` (``trace_rays``, one ray per work-item); same results bit for bit.
+        options: extra OpenCL build options (``("-DTRACE_NO_GATHER",)`` takes the
+            portable path of ``trace_rays_simd`` on AVX-512 machines too).
 
     Returns:
         The :class:`Hits` of the ``n`` rays.
@@ -242,7 +245,7 @@ def trace_grid(
         return Hits(t_out, hit_out[:, :3], hit_out[:, 3].astype(np.int8))
     dev = get_context()
     simd = kernel == "simd"
-    k = cl.Kernel(_program(), "trace_rays_simd" if simd else "trace_rays")
+    k = cl.Kernel(_program(options), "trace_rays_simd" if simd else "trace_rays")
     mf = cl.mem_flags
     for start in range(0, n, CHUNK_RAYS):
         stop = min(n, start + CHUNK_RAYS)

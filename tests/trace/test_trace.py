@@ -313,9 +313,13 @@ def test_scalar_and_simd_kernels_agree(depth: int) -> None:
     t_max = rng.uniform(0, 3 * n, len(origins))
     simd = trace.trace_grid(data, origins, directions, t_max, kernel="simd")
     scalar = trace.trace_grid(data, origins, directions, t_max, kernel="scalar")
-    np.testing.assert_array_equal(simd.t, scalar.t)
-    np.testing.assert_array_equal(simd.voxel, scalar.voxel)
-    np.testing.assert_array_equal(simd.axis, scalar.axis)
+    portable = trace.trace_grid(
+        data, origins, directions, t_max, kernel="simd", options=("-DTRACE_NO_GATHER",)
+    )
+    for other in (scalar, portable):
+        np.testing.assert_array_equal(simd.t, other.t)
+        np.testing.assert_array_equal(simd.voxel, other.voxel)
+        np.testing.assert_array_equal(simd.axis, other.axis)
     check(dense_grid(ijk, depth), origins, directions, scalar, t_max)
     with pytest.raises(ValueError):
         trace.trace_grid(data, origins, directions, kernel="gpu")
