@@ -26,7 +26,13 @@ from svdag_service.reduce import DagReducer
 MIN_DEPTH = 2
 MAX_DEPTH_DEFAULT = 17
 DEFAULT_DEPTH = 10
-DEFAULT_BRICK_DEPTH = 10
+
+
+def default_brick_depth(depth: int) -> int:
+    """Bricks of 1024^3 voxels (a 128 MB leaf grid) up to depth 12, 2048^3 (1 GB) above:
+    fewer, larger bricks amortize the per-brick reduction where grids are large."""
+    return min(depth, 10 if depth <= 12 else 11)
+
 
 Progress = Callable[[str, float], None]
 """Called with a stage name (``load``, ``voxelize``, ``reduce``, ``write``) and the
@@ -46,12 +52,13 @@ class BuildOptions:
             units; by default the cube around the mesh's bounding box, centred on it,
             with side its largest extent. Geometry outside is clipped away.
         brick_depth: bricks of ``2^brick_depth`` voxels a side are voxelized and
-            reduced one at a time (2..12; the result does not depend on it).
+            reduced one at a time (2..12; the result does not depend on it);
+            ``None`` picks :func:`default_brick_depth`.
     """
 
     depth: int = DEFAULT_DEPTH
     bounds: tuple[float, float, float, float] | None = None
-    brick_depth: int = DEFAULT_BRICK_DEPTH
+    brick_depth: int | None = None
 
     def validate(self, max_depth: int | None = None) -> None:
         """Raise :class:`ValueError` naming the bad option."""
@@ -64,7 +71,7 @@ class BuildOptions:
                 raise ValueError("bounds must be four finite numbers: x, y, z, side")
             if self.bounds[3] <= 0:
                 raise ValueError(f"bounds side must be positive, not {self.bounds[3]}")
-        if not 2 <= self.brick_depth <= 12:
+        if self.brick_depth is not None and not 2 <= self.brick_depth <= 12:
             raise ValueError(f"brick depth must be in 2..12, not {self.brick_depth}")
 
 
@@ -177,7 +184,10 @@ def build_triangles(
     device = get_context()
     grid = grid_for(triangles, options.depth, options.bounds)
     depth = grid.depth
-    brick_depth = min(options.brick_depth, depth)
+    if options.brick_depth is None:
+        brick_depth = default_brick_depth(depth)
+    else:
+        brick_depth = min(options.brick_depth, depth)
     brick_level = depth - brick_depth
     tri = to_grid(triangles, np.asarray(grid.origin), grid.voxel_size)
 

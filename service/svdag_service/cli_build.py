@@ -14,7 +14,6 @@ from typing import Any
 from svdag import format as svdag_format
 from svdag.exceptions import FormatError
 from svdag_service.build import (
-    DEFAULT_BRICK_DEPTH,
     DEFAULT_DEPTH,
     MIN_DEPTH,
     BuildOptions,
@@ -56,8 +55,8 @@ def register(sub: Any) -> None:
     build.add_argument(
         "--brick-depth",
         type=int,
-        default=DEFAULT_BRICK_DEPTH,
-        help=f"voxelize in bricks of 2^N voxels a side (default {DEFAULT_BRICK_DEPTH}); "
+        default=None,
+        help="voxelize in bricks of 2^N voxels a side (default 10 up to depth 12, then 11); "
         "the output does not depend on it",
     )
     build.set_defaults(func=run_build)
