@@ -415,6 +415,10 @@ static inline floatw minw(floatw a, floatw b) { return a < b ? a : b; }
 static inline floatw maxw(floatw a, floatw b) { return a > b ? a : b; }
 
 // Bit l set when lane l of m is true (-1).
+#if defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
+typedef int v16i_mask __attribute__((vector_size(64)));
+static inline uint lane_bits(intw m) { return __builtin_ia32_cvtd2mask512((v16i_mask)m); }
+#else
 static inline uint lane_bits(intw m) {
     lanes_i u;
     u.v = m;
@@ -424,6 +428,7 @@ static inline uint lane_bits(intw m) {
     }
     return bits;
 }
+#endif
 
 // floor(log2(x)) of positive integers below 2^24, from the float's exponent.
 static inline intw ilog2w(intw x) { return ((as_int16(to_float(x)) >> 23) & 0xff) - 127; }
