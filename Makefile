@@ -53,3 +53,6 @@ clean:
 
 bench-trace: $(STAMP)
 	$(BIN)/python bench/bench_trace.py
+
+bench-scale: $(STAMP)
+	$(BIN)/python bench/bench_scale.py

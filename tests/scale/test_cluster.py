@@ -186,3 +186,37 @@ def test_redis_down_answers_503(tmp_path: Path, redis_server: str) -> None:
         assert svc.http.get("/metrics").status_code == 503
     finally:
         svc.close()
+
+
+def test_api_processes_behind_one_port_sum_their_counters(tmp_path: Path, redis_url: str) -> None:
+    prom = tmp_path / "prom"
+    prom.mkdir()
+    svc = RedisService(tmp_path / "data", redis_url, {"PROMETHEUS_MULTIPROC_DIR": str(prom)})
+    api = svc._spawn(
+        "api", "serve", "--workers", "0", "--api-processes", "2", "--port", str(svc.port)
+    )
+    try:
+        svc.start_worker()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                if svc.http.get("/healthz").status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.1)
+        job_id = svc.upload(variant("suzanne.obj", "multiproc"), "s.obj", depth=5).json()["id"]
+        assert svc.wait_job(job_id)["status"] == "done"
+        size = 0
+        for _ in range(24):  # a new connection each time: both processes serve some
+            with httpx.Client(base_url=svc.url, timeout=30) as http:
+                size = len(http.get(f"/dag/{job_id}").content)
+        assert len(list(prom.glob("counter_*.db"))) == 2  # both uvicorn processes counted
+        for _ in range(4):  # whichever process answers, it sums both
+            with httpx.Client(base_url=svc.url, timeout=30) as http:
+                text = http.get("/metrics").text
+            assert _metric(text, "svdag_served_bytes_total") == 24 * size
+            assert _metric(text, "svdag_jobs", 'status="done"') == 1
+    finally:
+        api.send_signal(signal.SIGTERM)
+        api.wait(20)
+        svc.close()
