@@ -394,8 +394,11 @@ kernel void render(global const uint *restrict words, const int depth, const int
 // vectorizer gives up on a loop as divergent as this traversal: one work-item is
 // one scalar ray. trace_rays_simd vectorizes by hand instead: one work-item
 // traces W = 16 rays in the lanes of OpenCL vectors (AVX-512 registers here, two
-// AVX2 ones elsewhere), every lane doing the very arithmetic of trace_step, so
-// the results are bit for bit those of trace_rays.
+// AVX2 ones elsewhere), every lane doing the very arithmetic of trace_start and
+// trace_step, so that the results are bit for bit those of trace_rays. Memory
+// accesses of single lanes (child pointers, the stack, rays in and results out)
+// are masked gathers and scatters: AVX-512 instructions where the compiler has
+// them, lane-by-lane loops otherwise (or when built with -DTRACE_NO_GATHER).
 
 #define W 16
 typedef int16 intw;
@@ -405,45 +408,27 @@ typedef union {
     intw v;
     int s[W];
 } lanes_i;
-typedef union {
-    floatw v;
-    float s[W];
-} lanes_f;
 
 static inline floatw to_float(intw x) { return __builtin_convertvector(x, floatw); }
 static inline floatw minw(floatw a, floatw b) { return a < b ? a : b; }
 static inline floatw maxw(floatw a, floatw b) { return a > b ? a : b; }
 
-// Bit l set when lane l of m is true (-1).
-#if defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
-typedef int v16i_mask __attribute__((vector_size(64)));
-static inline uint lane_bits(intw m) { return __builtin_ia32_cvtd2mask512((v16i_mask)m); }
-#else
-static inline uint lane_bits(intw m) {
-    lanes_i u;
-    u.v = m;
-    uint bits = 0;
-    for (int l = 0; l < W; ++l) {
-        bits |= (uint)(u.s[l] & 1) << l;
-    }
-    return bits;
-}
-#endif
-
 // floor(log2(x)) of positive integers below 2^24, from the float's exponent.
 static inline intw ilog2w(intw x) { return ((as_int16(to_float(x)) >> 23) & 0xff) - 127; }
 
-// Number of set bits of each lane's low 8 bits (child masks), by SWAR.
-static inline intw popcount8w(intw x) {
-    x = x - ((x >> 1) & 0x55);
-    x = (x & 0x33) + ((x >> 2) & 0x33);
-    return (x + (x >> 4)) & 0x0f;
+// Number of set bits of each lane's low 16 bits, by SWAR.
+static inline intw popcount16w(intw x) {
+    x = x - ((x >> 1) & 0x5555);
+    x = (x & 0x3333) + ((x >> 2) & 0x3333);
+    x = (x + (x >> 4)) & 0x0f0f;
+    return (x + (x >> 8)) & 0x1f;
 }
 
-#if defined(__AVX512F__) && !defined(TRACE_NO_GATHER)
-// AVX-512 masked gathers and scatters (lanes off in m neither read nor write).
-// Building with -DTRACE_NO_GATHER takes the portable per-lane path instead.
+#if defined(__AVX512F__) && defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
 typedef int v16i __attribute__((vector_size(64)));
+// Bit l set when lane l of m is true (-1).
+static inline uint lane_bits(intw m) { return __builtin_ia32_cvtd2mask512((v16i)m); }
+// Lanes on in m read base[index] (or write value there); the others keep src.
 static inline intw gather_global(global const uint *base, intw index, intw m, intw src) {
     return as_int16(__builtin_ia32_gathersiv16si((v16i)src, base, (v16i)index,
                                                  (ushort)lane_bits(m), 4));
@@ -455,15 +440,72 @@ static inline intw gather_private(const int *base, intw index, intw m, intw src)
 static inline void scatter_private(int *base, intw index, intw m, intw value) {
     __builtin_ia32_scattersiv16si(base, (ushort)lane_bits(m), (v16i)index, (v16i)value, 4);
 }
+static inline void scatter_global(global int *base, intw index, intw m, intw value) {
+    __builtin_ia32_scattersiv16si(base, (ushort)lane_bits(m), (v16i)index, (v16i)value, 4);
+}
+#else
+static inline uint lane_bits(intw m) {
+    lanes_i u;
+    u.v = m;
+    uint bits = 0;
+    for (int l = 0; l < W; ++l) {
+        bits |= (uint)(u.s[l] & 1) << l;
+    }
+    return bits;
+}
+static inline intw gather_global(global const uint *base, intw index, intw m, intw src) {
+    lanes_i i, r;
+    i.v = index;
+    r.v = src;
+    for (uint bits = lane_bits(m); bits; bits &= bits - 1) {
+        const int l = __builtin_ctz(bits);
+        r.s[l] = base[i.s[l]];
+    }
+    return r.v;
+}
+static inline intw gather_private(const int *base, intw index, intw m, intw src) {
+    lanes_i i, r;
+    i.v = index;
+    r.v = src;
+    for (uint bits = lane_bits(m); bits; bits &= bits - 1) {
+        const int l = __builtin_ctz(bits);
+        r.s[l] = base[i.s[l]];
+    }
+    return r.v;
+}
+static inline void scatter_private(int *base, intw index, intw m, intw value) {
+    lanes_i i, v;
+    i.v = index;
+    v.v = value;
+    for (uint bits = lane_bits(m); bits; bits &= bits - 1) {
+        const int l = __builtin_ctz(bits);
+        base[i.s[l]] = v.s[l];
+    }
+}
+static inline void scatter_global(global int *base, intw index, intw m, intw value) {
+    lanes_i i, v;
+    i.v = index;
+    v.v = value;
+    for (uint bits = lane_bits(m); bits; bits &= bits - 1) {
+        const int l = __builtin_ctz(bits);
+        base[i.s[l]] = v.s[l];
+    }
+}
 #endif
+
+static inline floatw gather_float(global const float *base, intw index, intw m) {
+    return as_float16(gather_global((global const uint *)base, index, m, (intw)(0)));
+}
+
+static inline floatw nonzerow(floatw d) {
+    const floatw tiny = (floatw)(TINY_DIRECTION);
+    return (d > -tiny && d < tiny) ? (d < 0.0f ? -tiny : tiny) : d;
+}
 
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
-// busy whatever the rays' lengths. The step is trace_step's on all lanes at once
-// (selects instead of branches); the memory traffic of single lanes (child
-// pointers, the stack) is done lane by lane, for the lanes that need it.
-// Arguments as trace_rays, plus per_item; launch with a small work-group (the
-// private state is about 3.5 KiB a work-item).
+// busy whatever the rays' lengths. Arguments as trace_rays, plus per_item; launch
+// with a small work-group (the private state is about 2 KiB a work-item).
 kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             global const float *restrict origins,
                             global const float *restrict directions,
@@ -477,173 +519,153 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     }
     const int n = 1 << depth;
     const int leaf_level = depth - 2;
-
-    // The lanes' state (see Trace), as arrays so that single lanes can be reset.
-    lanes_f ox, oy, oz, ix, iy, iz, tmax, tt;
-    lanes_i bx, by, bz, sx, sy, sz, mirror, axis, level, px, py, pz;
-    lanes_i node, mask, leaf_lo, leaf_hi, active, ray;
-    int stack_v[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    int next = first;  // the next ray to start
+    global int *t_bits = (global int *)t_out;
+    global int *hit_words = (global int *)hit_out;
+    const intw root_mask = (intw)((int)words[0]);
+    const intw root_hi = (intw)((int)words[1]);  // the root leaf's high word (depth 2)
 
-    // Starts the next rays in lane l until one enters the grid (misses are written).
-#define START_LANE(l)                                                                       \
-    do {                                                                                    \
-        active.s[l] = 0;                                                                    \
-        while (next < end) {                                                                \
-            const int r = next++;                                                           \
-            Trace tr;                                                                       \
-            if (trace_start(&tr, words, depth, origins[3 * r], origins[3 * r + 1],          \
-                            origins[3 * r + 2], directions[3 * r], directions[3 * r + 1],   \
-                            directions[3 * r + 2], t_maxs[r]) != TRACE_GOING) {             \
-                t_out[r] = INFINITY;                                                        \
-                hit_out[r] = (int4)(-1);                                                    \
-                continue;                                                                   \
-            }                                                                               \
-            ox.s[l] = tr.ox, oy.s[l] = tr.oy, oz.s[l] = tr.oz;                              \
-            ix.s[l] = tr.ix, iy.s[l] = tr.iy, iz.s[l] = tr.iz;                              \
-            bx.s[l] = tr.bx, by.s[l] = tr.by, bz.s[l] = tr.bz;                              \
-            sx.s[l] = tr.sx, sy.s[l] = tr.sy, sz.s[l] = tr.sz;                              \
-            mirror.s[l] = tr.mirror, tmax.s[l] = tr.t_max, tt.s[l] = tr.t;                  \
-            axis.s[l] = tr.axis, level.s[l] = 0, px.s[l] = py.s[l] = pz.s[l] = 0;           \
-            node.s[l] = 0, mask.s[l] = tr.mask;                                             \
-            leaf_lo.s[l] = (uint)tr.leaf, leaf_hi.s[l] = (uint)(tr.leaf >> 32);             \
-            active.s[l] = -1, ray.s[l] = r;                                                 \
-            break;                                                                          \
-        }                                                                                   \
-    } while (0)
+    // The lanes' state: the names of Trace, one lane per ray.
+    floatw ox = 0, oy = 0, oz = 0, ix = 1, iy = 1, iz = 1, tmax = 0, t = 0;
+    intw mx = 0, my = 0, mz = 0;  // -1 on mirrored axes
+    intw bx = 0, by = 0, bz = 0, sx = 1, sy = 1, sz = 1, mirror = 0, axis = -1;
+    intw level = 0, px = 0, py = 0, pz = 0, node = 0, mask = 0, leaf_lo = 0, leaf_hi = 0;
+    intw active = 0, ray = 0;
+    int stack[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
+    int next = first;                     // the next ray to start
 
-    for (int l = 0; l < W; ++l) {
-        START_LANE(l);
-    }
-#define PTV(a, xm) ((to_float(b##a.v + s##a.v * (xm)) - o##a.v) * i##a.v)
+#define PT(a, xm) ((to_float(b##a + s##a * (xm)) - o##a) * i##a)
 
-    while (lane_bits(active.v)) {
-        const intw lev = level.v;
-        const floatw t = tt.v;
+    for (;;) {
+        // Idle lanes start the next rays (trace_start, vectorized); those that miss
+        // the grid are written at once and stay idle for this step.
+        const uint idle = lane_bits(~active);
+        if (idle && next < end) {
+            const intw below = (intw)(idle) & (((intw)(1) << lane_id) - 1);
+            const intw r = (intw)(next) + popcount16w(below);
+            const intw fresh = ~active & (r < end);
+            next = min(end, next + __builtin_popcount(idle));
+            ox = fresh ? gather_float(origins, 3 * r, fresh) : ox;
+            oy = fresh ? gather_float(origins, 3 * r + 1, fresh) : oy;
+            oz = fresh ? gather_float(origins, 3 * r + 2, fresh) : oz;
+            const floatw dx = nonzerow(gather_float(directions, 3 * r, fresh));
+            const floatw dy = nonzerow(gather_float(directions, 3 * r + 1, fresh));
+            const floatw dz = nonzerow(gather_float(directions, 3 * r + 2, fresh));
+            tmax = fresh ? gather_float(t_maxs, r, fresh) : tmax;
+            ix = fresh ? 1.0f / dx : ix;
+            iy = fresh ? 1.0f / dy : iy;
+            iz = fresh ? 1.0f / dz : iz;
+            mx = ix < 0.0f;
+            my = iy < 0.0f;
+            mz = iz < 0.0f;
+            mirror = (mx & 1) | (my & 2) | (mz & 4);
+            bx = mx & n, by = my & n, bz = mz & n;
+            sx = mx | 1, sy = my | 1, sz = mz | 1;
+            const floatw ex = PT(x, 0), ey = PT(y, 0), ez = PT(z, 0);
+            const floatw lx = PT(x, n), ly = PT(y, n), lz = PT(z, n);
+            const floatw t_enter = maxw(maxw(ex, ey), ez);
+            const floatw t_leave = minw(minw(lx, ly), lz);
+            const floatw t0 = maxw(t_enter, (floatw)(0.0f));
+            const intw axis0 = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
+            const intw enters = fresh & (t0 <= tmax) & (t0 < t_leave);
+            t = fresh ? t0 : t;
+            axis = fresh ? axis0 : axis;
+            level = fresh ? 0 : level;
+            px = fresh ? 0 : px;
+            py = fresh ? 0 : py;
+            pz = fresh ? 0 : pz;
+            node = fresh ? 0 : node;
+            mask = fresh ? root_mask : mask;
+            leaf_lo = fresh ? root_mask : leaf_lo;
+            leaf_hi = fresh ? root_hi : leaf_hi;
+            ray = fresh ? r : ray;
+            active |= enters;
+            const intw missed = fresh & ~enters;
+            scatter_global(t_bits, r, missed, as_int16((floatw)(INFINITY)));
+            for (int k = 0; k < 4; ++k) {
+                scatter_global(hit_words, 4 * r + k, missed, (intw)(-1));
+            }
+        }
+        if (!lane_bits(active)) {
+            if (next >= end) {
+                break;
+            }
+            continue;
+        }
+
+        // One step of every active lane (trace_step).
+        const intw lev = level;
         const intw edge = (intw)(1) << ((intw)(depth - 1) - lev);
         // The child holding the ray at t (bit set: the mid plane is behind).
-        const intw cbx = PTV(x, px.v + edge) <= t;
-        const intw cby = PTV(y, py.v + edge) <= t;
-        const intw cbz = PTV(z, pz.v + edge) <= t;
-        const intw cx = px.v + (cbx & edge), cy = py.v + (cby & edge), cz = pz.v + (cbz & edge);
-        const intw child = ((cbx & 1) | (cby & 2) | (cbz & 4)) ^ mirror.v;
+        const intw cbx = PT(x, px + edge) <= t;
+        const intw cby = PT(y, py + edge) <= t;
+        const intw cbz = PT(z, pz + edge) <= t;
+        const intw cx = px + (cbx & edge), cy = py + (cby & edge), cz = pz + (cbz & edge);
+        const intw child = ((cbx & 1) | (cby & 2) | (cbz & 4)) ^ mirror;
         const intw interior = lev < leaf_level;
-        // Occupancy: child mask bit, or the leaf bits of the child's block.
-        const intw qx = (bx.v + sx.v * (sx.v < 0 ? cx + edge : cx)) & 3;
-        const intw qy = (by.v + sy.v * (sy.v < 0 ? cy + edge : cy)) & 3;
-        const intw qz = (bz.v + sz.v * (sz.v < 0 ? cz + edge : cz)) & 3;
-        const intw shift = qx + 4 * qy + 16 * qz;  // a block never straddles the halves
-        const intw leaf_word = (shift < 32 ? leaf_lo.v : leaf_hi.v) >> (shift & 31);
-        const intw bits = interior ? (mask.v >> child) : leaf_word;
+        // Occupancy: child mask bit, or the leaf bits of the child's block (a 2x2x2
+        // block never straddles the leaf's two words).
+        const intw qx = (bx + sx * (mx ? cx + edge : cx)) & 3;
+        const intw qy = (by + sy * (my ? cy + edge : cy)) & 3;
+        const intw qz = (bz + sz * (mz ? cz + edge : cz)) & 3;
+        const intw shift = qx + 4 * qy + 16 * qz;
+        const intw leaf_word = (shift < 32 ? leaf_lo : leaf_hi) >> (shift & 31);
+        const intw bits = interior ? (mask >> child) : leaf_word;
         const intw block = lev == leaf_level ? (intw)(LEAF_BLOCK2) : (intw)(1);
-        const intw occupied = active.v & ((bits & block) != 0);
+        const intw occupied = active & ((bits & block) != 0);
         const intw is_hit = occupied & (lev == depth - 1);
         const intw down = occupied & ~is_hit;
-        const intw skip = active.v & ~occupied;
+        const intw skip = active & ~occupied;
 
-        // Descents into interior nodes and leaves: push the node, follow the child pointer
-        // (the child's rank among the present children: popcount of the mask below it).
-        const intw fetch_m = down & interior;
-#if defined(__AVX512F__) && !defined(TRACE_NO_GATHER)
-        if (lane_bits(fetch_m)) {
-            scatter_private(stack_v, lev * W + lane_id, fetch_m, node.v);
-            const intw rank = popcount8w(mask.v & (((intw)(1) << child) - 1));
-            const intw nd = gather_global(words, node.v + 1 + rank, fetch_m, node.v);
-            node.v = nd;
-            const intw w0 = gather_global(words, nd, fetch_m, (intw)(0));
-            const intw to_leaf = fetch_m & (lev + 1 >= leaf_level);
-            const intw w1 = gather_global(words, nd + 1, to_leaf, (intw)(0));
-            mask.v = (fetch_m & ~to_leaf) ? w0 : mask.v;
-            leaf_lo.v = to_leaf ? w0 : leaf_lo.v;
-            leaf_hi.v = to_leaf ? w1 : leaf_hi.v;
+        // Descents into interior nodes and leaves: push the node, follow the child
+        // pointer (the child's rank among the present children: popcount below it).
+        const intw fetch = down & interior;
+        if (lane_bits(fetch)) {
+            scatter_private(stack, lev * W + lane_id, fetch, node);
+            const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
+            const intw nd = gather_global(words, node + 1 + rank, fetch, node);
+            node = nd;
+            const intw w0 = gather_global(words, nd, fetch, 0);
+            const intw to_leaf = fetch & (lev + 1 >= leaf_level);
+            const intw w1 = gather_global(words, nd + 1, to_leaf, 0);
+            mask = (fetch & ~to_leaf) ? w0 : mask;
+            leaf_lo = to_leaf ? w0 : leaf_lo;
+            leaf_hi = to_leaf ? w1 : leaf_hi;
         }
-#else
-        uint fetch = lane_bits(fetch_m);
-        if (fetch) {
-            lanes_i ch;
-            ch.v = child;
-            do {
-                const int l = __builtin_ctz(fetch);
-                fetch &= fetch - 1;
-                const int lv = level.s[l];
-                stack_v[lv * W + l] = node.s[l];
-                const uint m = (uint)mask.s[l];
-                const uint below = m & ((1u << ch.s[l]) - 1u);
-                const uint nd = words[node.s[l] + 1 + __builtin_popcount(below)];
-                node.s[l] = nd;
-                const uint w0 = words[nd];
-                if (lv + 1 < leaf_level) {
-                    mask.s[l] = w0;
-                } else {
-                    leaf_lo.s[l] = w0;
-                    leaf_hi.s[l] = words[nd + 1];
-                }
-            } while (fetch);
-        }
-#endif
 
         // Skips: t moves to the child's exit, up to the deepest node holding the next cell.
-        const floatw fx = PTV(x, cx + edge), fy = PTV(y, cy + edge), fz = PTV(z, cz + edge);
+        const floatw fx = PT(x, cx + edge), fy = PT(y, cy + edge), fz = PT(z, cz + edge);
         const floatw t_next = minw(minw(fx, fy), fz);
         const intw stx = fx == t_next, sty = fy == t_next, stz = fz == t_next;
         const intw nx = cx + (stx & edge), ny = cy + (sty & edge), nz = cz + (stz & edge);
         const intw diff = (cx ^ nx) | (cy ^ ny) | (cz ^ nz);
         const intw high = ilog2w(diff > 0 ? diff : (intw)(1));
         const intw up = (intw)(depth - 1) - high;
-        const intw gone = skip & ((up < 0) | ~(t_next <= tmax.v));
+        const intw gone = skip & ((up < 0) | ~(t_next <= tmax));
         const intw moved = skip & ~gone;
         const intw corner = -((intw)(2) << high);
-        tt.v = moved ? t_next : t;
-        axis.v = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : axis.v;
-        // Back up into an interior node: pop it from the stack.
-        const intw pop_m = moved & (up != lev) & (up < leaf_level);
-#if defined(__AVX512F__) && !defined(TRACE_NO_GATHER)
-        if (lane_bits(pop_m)) {
-            node.v = gather_private(stack_v, up * W + lane_id, pop_m, node.v);
-            mask.v = gather_global(words, node.v, pop_m, mask.v);
+        const intw pop = moved & (up != lev) & (up < leaf_level);  // back into an interior node
+        if (lane_bits(pop)) {
+            node = gather_private(stack, up * W + lane_id, pop, node);
+            mask = gather_global(words, node, pop, mask);
         }
-#else
-        uint pop = lane_bits(pop_m);
-        if (pop) {
-            lanes_i upl;
-            upl.v = up;
-            do {
-                const int l = __builtin_ctz(pop);
-                pop &= pop - 1;
-                node.s[l] = stack_v[upl.s[l] * W + l];
-                mask.s[l] = words[node.s[l]];
-            } while (pop);
-        }
-#endif
-        level.v = down ? lev + 1 : moved ? up : lev;
-        px.v = down ? cx : moved ? (nx & corner) : px.v;
-        py.v = down ? cy : moved ? (ny & corner) : py.v;
-        pz.v = down ? cz : moved ? (nz & corner) : pz.v;
+        t = moved ? t_next : t;
+        axis = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : axis;
+        level = down ? lev + 1 : moved ? up : lev;
+        px = down ? cx : moved ? (nx & corner) : px;
+        py = down ? cy : moved ? (ny & corner) : py;
+        pz = down ? cz : moved ? (nz & corner) : pz;
 
-        // Finished lanes: write their result, start their next ray.
-        uint done = lane_bits(is_hit | gone);
-        if (done) {
-            lanes_i hx, hy, hz;
-            hx.v = sx.v < 0 ? (n - 1) - cx : cx;
-            hy.v = sy.v < 0 ? (n - 1) - cy : cy;
-            hz.v = sz.v < 0 ? (n - 1) - cz : cz;
-            const uint hits = lane_bits(is_hit);
-            do {
-                const int l = __builtin_ctz(done);
-                done &= done - 1;
-                const int r = ray.s[l];
-                if ((hits >> l) & 1) {
-                    t_out[r] = tt.s[l];
-                    hit_out[r] = (int4)(hx.s[l], hy.s[l], hz.s[l], axis.s[l]);
-                } else {
-                    t_out[r] = INFINITY;
-                    hit_out[r] = (int4)(-1);
-                }
-                START_LANE(l);
-            } while (done);
+        // Finished lanes: write the hits and the misses.
+        const intw done = is_hit | gone;
+        if (lane_bits(done)) {
+            scatter_global(t_bits, ray, done, as_int16(is_hit ? t : (floatw)(INFINITY)));
+            scatter_global(hit_words, 4 * ray, done, is_hit ? (mx ? (n - 1) - cx : cx) : -1);
+            scatter_global(hit_words, 4 * ray + 1, done, is_hit ? (my ? (n - 1) - cy : cy) : -1);
+            scatter_global(hit_words, 4 * ray + 2, done, is_hit ? (mz ? (n - 1) - cz : cz) : -1);
+            scatter_global(hit_words, 4 * ray + 3, done, is_hit ? axis : -1);
+            active &= ~done;
         }
     }
-#undef PTV
-#undef START_LANE
+#undef PT
 }
