@@ -77,10 +77,18 @@ class BuildOptions:
 
 @dataclass
 class BuildResult:
-    """A built DAG: the file's bytes and its statistics object."""
+    """A built DAG: the file's bytes and its statistics object.
+
+    Attributes:
+        data: the ``.svdag`` file.
+        stats: the statistics object (JSON-ready).
+        triangles: (m, 3, 3) float64, the triangles it was built from, mesh coordinates
+            (for the test rays; not part of the file or the statistics).
+    """
 
     data: bytes
     stats: dict[str, Any] = field(default_factory=dict)
+    triangles: NDArray[np.float64] | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -176,6 +184,7 @@ def build_triangles(
     progress: Progress | None = None,
 ) -> BuildResult:
     """Build the minimal DAG of triangles (n, 3, 3) float64 in mesh coordinates."""
+    from svdag_service.nodetable import DeviceNodeTable
     from svdag_service.opencl import get_context
     from svdag_service.voxelize import to_grid, voxelize_grid
 
@@ -191,7 +200,7 @@ def build_triangles(
     brick_level = depth - brick_depth
     tri = to_grid(triangles, np.asarray(grid.origin), grid.voxel_size)
 
-    reducer = DagReducer(depth)
+    reducer = DagReducer(depth, table=lambda width: DeviceNodeTable(device, width))
     brick_codes: list[int] = []
     brick_ids: list[int] = []
     t_reduce = 0.0
@@ -253,7 +262,7 @@ def build_triangles(
     }
     stats["peak_rss_bytes"] = peak_rss_bytes()
     stats["device"] = device.description
-    return BuildResult(data=data, stats=stats)
+    return BuildResult(data=data, stats=stats, triangles=triangles)
 
 
 def dag_counts(

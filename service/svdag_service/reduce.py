@@ -15,6 +15,9 @@ depend on the voxels alone, not on how the grid was cut into bricks.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Protocol
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -39,6 +42,21 @@ def row_hash(rows: NDArray[np.uint32]) -> NDArray[np.uint64]:
     h *= _MIX2
     h ^= h >> np.uint64(32)
     return h
+
+
+class KeyTable(Protocol):
+    """What the reducer needs of a level's table (:class:`NodeTable` or the device's)."""
+
+    width: int
+    count: int
+
+    @property
+    def rows(self) -> NDArray[np.uint32]: ...
+
+    @property
+    def nbytes(self) -> int: ...
+
+    def insert(self, keys: NDArray[np.uint32]) -> NDArray[np.int64]: ...
 
 
 class NodeTable:
@@ -171,14 +189,15 @@ class DagReducer:
 
     Args:
         depth: ``D``, the grid is ``2^D`` voxels a side (``D >= 2``).
+        table: makes a level's table from its key width (default :class:`NodeTable`).
     """
 
-    def __init__(self, depth: int) -> None:
+    def __init__(self, depth: int, table: Callable[[int], KeyTable] = NodeTable) -> None:
         if depth < 2:
             raise ValueError(f"depth must be at least 2, not {depth}")
         self.depth = depth
         self.leaf_level = depth - 2
-        self.tables = [NodeTable(8) for _ in range(self.leaf_level)] + [NodeTable(2)]
+        self.tables = [table(8) for _ in range(self.leaf_level)] + [table(2)]
         self.svo_nodes = [0] * (self.leaf_level + 1)
 
     @property
@@ -243,9 +262,11 @@ class DagReducer:
             return empty_dag(self.depth)
         order = np.array([root_id], dtype=np.int64)
         interior: list[InteriorLevel] = []
+        below_rows = self.tables[0].rows
         bit = np.left_shift(np.uint8(1), np.arange(8, dtype=np.uint8))
         for level in range(self.leaf_level):
-            rows = self.tables[level].rows[order]
+            rows = below_rows[order]
+            below_rows = self.tables[level + 1].rows
             present = rows != 0
             masks = (present * bit).sum(axis=1, dtype=np.uint32).astype(np.uint8)
             seq = rows[present].astype(np.int64) - 1
@@ -257,7 +278,7 @@ class DagReducer:
             rank[next_order] = np.arange(next_order.shape[0])
             interior.append(InteriorLevel(masks=masks, children=rank[seq].astype(np.uint32)))
             order = next_order
-        leaf_rows = np.ascontiguousarray(self.tables[self.leaf_level].rows[order])
+        leaf_rows = np.ascontiguousarray(below_rows[order])
         leaves = leaf_rows.view("<u8").reshape(-1).astype(np.uint64)
         return DagNodes(depth=self.depth, interior=interior, leaves=leaves)
 

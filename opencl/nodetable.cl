@@ -1,0 +1,98 @@
+// A hash table of DAG node keys: the distinct keys of one level, each with a
+// dense id, for the bottom-up reduction (see service/svdag_service/nodetable.py).
+//
+// A key is WIDTH 32-bit words (2 for a leaf's 64-bit mask, 8 for an interior
+// node's child slots). The table is open addressing with linear probing:
+//   slots[s]  EMPTY, an id >= 0 (the key is rows[id]), or, while a batch is
+//             inserted, CLAIM(i): batch item i claimed the slot (its key is
+//             batch[i]); the host turns claims into ids after the batch.
+//   rows      the key of each id, WIDTH words each.
+// Keys are always compared whole: the hash only says where to look.
+
+#ifndef WIDTH
+#define WIDTH 8
+#endif
+
+#define EMPTY (-1)
+#define CLAIM(i) (-2 - (int)(i))
+#define CLAIMANT(s) ((uint)(-2 - (s)))
+
+inline uint hash_key(__global const uint *key) {
+  // 64-bit multiply-xorshift mixing of the words, folded to 32 bits.
+  ulong h = 0x243F6A8885A308D3UL;
+  for (int w = 0; w < WIDTH; ++w) {
+    h ^= key[w];
+    h *= 0x9E3779B97F4A7C15UL;
+    h ^= h >> 29;
+  }
+  h *= 0xBF58476D1CE4E5B9UL;
+  h ^= h >> 32;
+  return (uint)h;
+}
+
+inline bool same_key(__global const uint *a, __global const uint *b) {
+  bool same = true;
+  for (int w = 0; w < WIDTH; ++w) same &= a[w] == b[w];
+  return same;
+}
+
+// Find or claim the slot of each batch key. On return result[i] is the id of
+// an equal key already in the table, or CLAIM(j): batch item j (perhaps i
+// itself) holds the first claim on this key; where[i] is the slot.
+// The host keeps the load at most 1/2, so every probe sequence ends.
+__kernel void probe(__global int *slots,
+                    uint mask,
+                    __global const uint *rows,
+                    __global const uint *batch,
+                    uint m,
+                    __global int *result,
+                    __global uint *where) {
+  const uint i = get_global_id(0);
+  if (i >= m) return;
+  __global const uint *key = batch + (size_t)i * WIDTH;
+  uint s = hash_key(key) & mask;
+  for (;;) {
+    int held = slots[s];
+    if (held == EMPTY) {
+      held = atomic_cmpxchg(&slots[s], EMPTY, CLAIM(i));
+      if (held == EMPTY) {
+        result[i] = CLAIM(i);
+        where[i] = s;
+        return;
+      }
+    }
+    __global const uint *other =
+        held >= 0 ? rows + (size_t)held * WIDTH : batch + (size_t)CLAIMANT(held) * WIDTH;
+    if (same_key(key, other)) {
+      result[i] = held;
+      where[i] = s;
+      return;
+    }
+    s = (s + 1) & mask;
+  }
+}
+
+// Make the batch's new keys table entries: batch item winners[k] becomes id
+// first_id + k, in its claimed slot and in rows.
+__kernel void publish(__global int *slots,
+                      __global uint *rows,
+                      __global const uint *batch,
+                      __global const uint *winners,
+                      __global const uint *where,
+                      uint n,
+                      uint first_id) {
+  const uint k = get_global_id(0);
+  if (k >= n) return;
+  const uint i = winners[k];
+  const uint id = first_id + k;
+  slots[where[i]] = (int)id;
+  for (int w = 0; w < WIDTH; ++w) rows[(size_t)id * WIDTH + w] = batch[(size_t)i * WIDTH + w];
+}
+
+// Put ids 0 .. n - 1 (distinct keys) into an empty, larger table.
+__kernel void reinsert(__global int *slots, uint mask, __global const uint *rows, uint n) {
+  const uint id = get_global_id(0);
+  if (id >= n) return;
+  uint s = hash_key(rows + (size_t)id * WIDTH) & mask;
+  while (atomic_cmpxchg(&slots[s], EMPTY, (int)id) != EMPTY) s = (s + 1) & mask;
+}

@@ -1,0 +1,117 @@
+"""The node table of one DAG level on the OpenCL device (``opencl/nodetable.cl``).
+
+The same contract as :class:`svdag_service.reduce.NodeTable` (which stays the
+plain-numpy reference): :meth:`DeviceNodeTable.insert` maps a batch of keys to
+dense ids, adding the new ones, and equal keys get equal ids. Each key's probe
+runs as one work-item (hash, compare whole keys, claim an empty slot with an
+atomic compare-and-swap); the host then numbers the batch's new keys and the
+``publish`` kernel stores them. The keys stay on the device until :attr:`rows`
+is read.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pyopencl as cl
+from numpy.typing import NDArray
+
+from svdag_service.opencl import Device
+
+_LOCAL = 64
+
+
+def _launch(n: int) -> tuple[tuple[int], tuple[int]]:
+    return (max((n + _LOCAL - 1) // _LOCAL * _LOCAL, _LOCAL),), (_LOCAL,)
+
+
+class DeviceNodeTable:
+    """Distinct keys of ``width`` uint32 words, each with a dense id (insertion order).
+
+    Args:
+        device: the OpenCL device.
+        width: words per key (2 for leaves, 8 for interior nodes).
+        capacity: ids to make room for at first (grows by doubling).
+    """
+
+    def __init__(self, device: Device, width: int, capacity: int = 1 << 14) -> None:
+        self.device = device
+        self.width = width
+        self.count = 0
+        options = (f"-DWIDTH={width}",)
+        self._probe = device.kernel("nodetable", "probe", options)
+        self._publish = device.kernel("nodetable", "publish", options)
+        self._reinsert = device.kernel("nodetable", "reinsert", options)
+        self._capacity = 0
+        self._rows: Any = None
+        self._slots: Any = None
+        self._allocate(capacity)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the table's device buffers."""
+        return self._capacity * (4 * self.width + 8)
+
+    @property
+    def rows(self) -> NDArray[np.uint32]:
+        """(count, width) uint32: the key of each id (copied from the device)."""
+        out = np.empty((self.count, self.width), dtype=np.uint32)
+        if self.count:
+            cl.enqueue_copy(self.device.queue, out, self._rows)
+        return out
+
+    def _allocate(self, capacity: int) -> None:
+        """Make room for ``capacity`` ids (2 * capacity slots) and re-place the keys."""
+        ctx, queue = self.device.context, self.device.queue
+        rows = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * self.width * capacity)
+        slots = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * 2 * capacity)
+        cl.enqueue_fill_buffer(queue, slots, np.full(1, -1, np.int32), 0, 4 * 2 * capacity)
+        if self.count:
+            cl.enqueue_copy(queue, rows, self._rows, byte_count=4 * self.width * self.count)
+            self._reinsert(
+                queue, *_launch(self.count), slots, np.uint32(2 * capacity - 1), rows,
+                np.uint32(self.count),
+            )  # fmt: skip
+        self._rows, self._slots, self._capacity = rows, slots, capacity
+
+    def insert(self, keys: NDArray[np.uint32]) -> NDArray[np.int64]:
+        """Ids of (m, width) keys, adding the new ones: (m,) int64."""
+        m = int(keys.shape[0])
+        if m == 0:
+            return np.zeros(0, dtype=np.int64)
+        if self.count + m > self._capacity:
+            capacity = self._capacity
+            while capacity < self.count + m:
+                capacity *= 2
+            self._allocate(capacity)
+        ctx, queue = self.device.context, self.device.queue
+        mf = cl.mem_flags
+        batch = np.ascontiguousarray(keys, dtype=np.uint32)
+        batch_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=batch)
+        result_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
+        where_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
+        self._probe(
+            queue, *_launch(m), self._slots, np.uint32(2 * self._capacity - 1), self._rows,
+            batch_buf, np.uint32(m), result_buf, where_buf,
+        )  # fmt: skip
+        result = np.empty(m, dtype=np.int32)
+        cl.enqueue_copy(queue, result, result_buf)
+        item = np.arange(m, dtype=np.int64)
+        claim = -2 - result.astype(np.int64)  # the claiming item where result < -1
+        winners = np.flatnonzero(claim == item)
+        new_id = np.full(m, -1, dtype=np.int64)
+        new_id[winners] = self.count + np.arange(winners.shape[0], dtype=np.int64)
+        if winners.shape[0]:
+            winners_buf = cl.Buffer(
+                ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=winners.astype(np.uint32)
+            )
+            self._publish(
+                queue, *_launch(int(winners.shape[0])), self._slots, self._rows, batch_buf,
+                winners_buf, where_buf, np.uint32(winners.shape[0]), np.uint32(self.count),
+            )  # fmt: skip
+            self.count += int(winners.shape[0])
+        ids = result.astype(np.int64)
+        claimed = ids < -1
+        ids[claimed] = new_id[claim[claimed]]
+        return ids
