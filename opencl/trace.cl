@@ -49,6 +49,11 @@
 //   popcount...) into kernels: each is a real call. The traversal therefore uses
 //   plain operators and clang's __builtin_popcount / __builtin_clz only, and
 //   scalar components rather than 3-vectors.
+//
+// Kernels: trace_rays (one ray per work-item: trace_start + trace_step),
+// trace_rays_simd (the same arithmetic on 16 rays per work-item in vector lanes,
+// the fast one, bit-identical results) and render (camera, shadow and ambient
+// occlusion rays per pixel, through trace_one).
 
 #define MAX_INTERIOR_LEVELS 22  // interior levels on the stack: depth - 2, depth <= 24
 #define TINY_DIRECTION 1e-20f    // what a zero direction component becomes

@@ -39,7 +39,7 @@ CACHE_ENTRIES = 8
 CACHE_BYTES = 2 << 30
 CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
 RAYS_PER_ITEM = 128  # rays per work-item of trace_rays_simd (16 lanes refilled)
-SIMD_GROUP = 16  # work-items per work-group of trace_rays_simd (private state ~3.5 KiB each)
+SIMD_GROUP = 16  # work-items per work-group of trace_rays_simd (private state ~2 KiB each)
 KERNELS = ("simd", "scalar")
 
 DagSource = bytes | bytearray | memoryview | SvdagFile
