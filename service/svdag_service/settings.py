@@ -65,6 +65,36 @@ class Settings(BaseSettings):
         default=10, ge=2, le=21, description="depth of a build that names none"
     )
     cache_entries: int = Field(default=256, ge=1, description="DAGs the API keeps open and mapped")
+    test_rays: int = Field(
+        default=1_000_000,
+        ge=0,
+        description="rays traced through every new DAG after its build (0: no test rays)",
+    )
+    test_ray_sample: int = Field(
+        default=10_000,
+        ge=0,
+        description="of the test rays, how many are checked against the mesh itself",
+    )
+    max_rays_per_request: int = Field(
+        default=1_000_000,
+        ge=1,
+        description="most rays one POST /dag/{id}/rays may trace (413 above)",
+    )
+    max_json_rays: int = Field(
+        default=10_000,
+        ge=1,
+        description="most rays of a JSON body to POST /dag/{id}/rays (413 above; "
+        "send application/x-npy for more)",
+    )
+    render_max_size: int = Field(
+        default=4096, ge=1, le=4096, description="largest width or height of a render, pixels"
+    )
+    render_max_ao: int = Field(
+        default=64, ge=0, le=256, description="most ambient-occlusion rays per pixel of a render"
+    )
+    trace_threads: int = Field(
+        default=2, ge=1, description="rays and render requests an API process traces at once"
+    )
     log_level: str = Field(default="info", description="uvicorn / worker log level")
 
     @model_validator(mode="after")

@@ -25,20 +25,26 @@ import socket
 import threading
 import time
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from svdag.exceptions import FormatError
 from svdag_service.queue import JobQueue, JobState, Lease, WorkerInfo, open_job_state
 from svdag_service.settings import Settings
 from svdag_service.store import DagStore
 
+if TYPE_CHECKING:
+    from svdag_service.build import BuildResult
+
 log = logging.getLogger("svdag.worker")
 
 _WARMUP_OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 _PROGRESS_EVERY = 0.2  # seconds between progress messages from the builder
+_BUILD_SHARE = 0.9  # share of a job's progress the build takes when test rays follow it
+_TEST_RAY_SEED = 0
 
 
 def _die_with_parent() -> None:
@@ -55,27 +61,79 @@ def _device_name(device: Any) -> str:
 
 
 class _ProgressSender:
-    """The builder's progress callback: forwards (stage, fraction), at most every 0.2 s."""
+    """The builder's progress callback: forwards (stage, fraction), at most every 0.2 s.
 
-    def __init__(self, conn: multiprocessing.connection.Connection) -> None:
+    ``scale`` multiplies the fractions (the build's share of a job that also traces).
+    """
+
+    def __init__(self, conn: multiprocessing.connection.Connection, scale: float = 1.0) -> None:
         self.conn = conn
         self.last = 0.0
         self.stage = ""
+        self.scale = scale
 
     def __call__(self, stage: str, fraction: float) -> None:
         now = time.monotonic()
         if stage != self.stage or now - self.last >= _PROGRESS_EVERY:
             self.last, self.stage = now, stage
-            self.conn.send(("progress", stage, float(fraction)))
+            self.conn.send(("progress", stage, float(fraction) * self.scale))
+
+    def job(self, stage: str, fraction: float) -> None:
+        """Send ``fraction`` of the whole job (not scaled) at once."""
+        self.last, self.stage = time.monotonic(), stage
+        self.conn.send(("progress", stage, float(fraction)))
+
+
+def rays_failure(stats: Mapping[str, Any]) -> str | None:
+    """Why a build fails its test rays, or ``None`` when it passes (or traced none).
+
+    Args:
+        stats: the build's statistics; ``stats["rays"]`` is
+            :func:`svdag_service.testrays.check_build`'s dict, if any.
+
+    Returns:
+        The job's error message when ``violations > 0``: that many checked rays hit the
+        mesh before (or without) hitting a voxel, so the DAG misses part of the mesh.
+    """
+    rays = stats.get("rays")
+    if not isinstance(rays, Mapping):
+        return None
+    violations = int(rays.get("violations") or 0)
+    if violations <= 0:
+        return None
+    checked = int(rays.get("checked") or 0)
+    return (
+        f"the DAG failed its test rays: {violations} of {checked} rays checked against the "
+        "mesh hit a triangle before any voxel (or no voxel at all), so the DAG misses part "
+        "of the mesh; this is a bug in the builder, the DAG was not stored"
+    )
+
+
+def _trace_test_rays(
+    result: BuildResult, count: int, sample: int, progress: _ProgressSender
+) -> dict[str, Any]:
+    """The ``rays`` statistics of a build (see :func:`svdag_service.testrays.check_build`)."""
+    from svdag_service.testrays import check_build
+
+    if result.triangles is None:
+        raise ValueError("the build returned no triangles to check the test rays against")
+    progress.job("trace", _BUILD_SHARE)
+    rays = check_build(
+        result.data, result.triangles, count=count, sample=sample, seed=_TEST_RAY_SEED
+    )
+    progress.job("trace", 1.0)
+    return rays
 
 
 def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> None:
     """The builder child: warm up OpenCL, then build what the worker sends, one at a time.
 
     Messages from the worker: ``("build", request)`` with ``path``, ``file_type``,
-    ``depth``, ``bounds``. Replies: ``("ready", device)`` once, then per build any
-    number of ``("progress", stage, fraction)`` and one ``("done", data, stats)`` or
-    ``("error", message)``.
+    ``depth``, ``bounds``, and ``test_rays`` / ``test_ray_sample`` (rays traced after
+    the build, and how many of them are checked against the mesh: ``stats["rays"]``).
+    Replies: ``("ready", device)`` once, then per build any number of
+    ``("progress", stage, fraction)`` (stages of the build, then ``trace``) and one
+    ``("done", data, stats)`` or ``("error", message)``.
     """
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -85,6 +143,10 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
     from svdag_service.mesh import MeshError
 
     warm = build_mesh(_WARMUP_OBJ, BuildOptions(depth=2), file_type="obj")
+    from svdag_service.testrays import check_build
+
+    if warm.triangles is not None:  # the tracer's program and Embree loaded too
+        check_build(warm.data, warm.triangles, count=64, sample=8)
     conn.send(("ready", _device_name(warm.stats.get("device", "unknown"))))
     while True:
         try:
@@ -94,7 +156,9 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
         if message[0] != "build":
             continue
         request: dict[str, Any] = message[1]
-        progress = _ProgressSender(conn)
+        test_rays = int(request.get("test_rays") or 0)
+        test_ray_sample = int(request.get("test_ray_sample") or 0)
+        progress = _ProgressSender(conn, _BUILD_SHARE if test_rays > 0 else 1.0)
 
         bounds = request.get("bounds")
         try:
@@ -113,8 +177,18 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
             conn.send(("error", f"bad build options: {exc}"))
         except Exception as exc:
             conn.send(("error", f"the build failed: {type(exc).__name__}: {exc}"))
-        else:
-            conn.send(("done", result.data, result.stats))
+            continue
+        if test_rays > 0:
+            try:
+                rays = _trace_test_rays(result, test_rays, test_ray_sample, progress)
+            except MemoryError:
+                conn.send(("error", "the test rays ran out of memory; try fewer (SVDAG_TEST_RAYS)"))
+                continue
+            except Exception as exc:
+                conn.send(("error", f"tracing the test rays failed: {type(exc).__name__}: {exc}"))
+                continue
+            result.stats["rays"] = rays
+        conn.send(("done", result.data, result.stats))
 
 
 @dataclass
@@ -318,6 +392,8 @@ class Worker:
             "file_type": job.options.get("type"),
             "depth": job.options["depth"],
             "bounds": job.options.get("bounds"),
+            "test_rays": self.settings.test_rays,
+            "test_ray_sample": self.settings.test_ray_sample,
         }
 
         def tick(stage: str, progress: float) -> bool:
@@ -325,6 +401,10 @@ class Worker:
 
         started = time.monotonic()
         outcome = self.builder.run(request, self.settings.job_timeout, tick, self._tick_seconds)
+        if outcome.kind == "done":
+            failure = rays_failure(outcome.stats)
+            if failure is not None:
+                outcome = Outcome("error", failure, stats=outcome.stats)
         if outcome.kind != "lost":
             self.state.observe_build(time.monotonic() - started, outcome.kind)
         if outcome.kind == "lost":
