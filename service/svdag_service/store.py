@@ -1,7 +1,9 @@
 """The content-addressed DAG store on local disk, and the API's cache of open DAGs.
 
 Layout under ``data/dags``: ``{id[:2]}/{id}/dag.svdag`` and ``.../stats.json`` (the
-statistics, the ETag and the job's timestamps). An entry is written as a temporary
+statistics, the ETag and the job's timestamps), and the DAG's cached renders,
+``.../renders/{key}.png`` (each written atomically; they count toward the quota and
+go with the DAG). An entry is written as a temporary
 directory under ``data/tmp`` (each file fsynced) and renamed into place, so it
 appears whole or not at all. A DAG's last use is its file's mtime (the API touches
 it, at most every ``store_touch_seconds``); over the quota the least recently used
@@ -32,6 +34,7 @@ from svdag.format import decode
 
 DAG_FILE = "dag.svdag"
 STATS_FILE = "stats.json"
+RENDERS_DIR = "renders"
 
 
 def valid_id(dag_id: str) -> bool:
@@ -57,6 +60,11 @@ class StoredDag:
     size: int
     etag: str
     meta: dict[str, Any]
+
+
+def valid_render_key(key: str) -> bool:
+    """Whether ``key`` can name a cached render (16 to 64 lowercase hex digits)."""
+    return 16 <= len(key) <= 64 and all(c in "0123456789abcdef" for c in key)
 
 
 def _fsync_dir(path: Path) -> None:
@@ -111,6 +119,55 @@ class DagStore:
     def dag_path(self, dag_id: str) -> Path:
         return self.entry_dir(dag_id) / DAG_FILE
 
+    def render_path(self, dag_id: str, key: str) -> Path:
+        """Where the render ``key`` (see :func:`valid_render_key`) of a DAG is cached."""
+        if not valid_id(dag_id) or not valid_render_key(key):
+            raise ValueError(f"bad DAG id or render key: {dag_id!r}, {key!r}")
+        return self.entry_dir(dag_id) / RENDERS_DIR / f"{key}.png"
+
+    def get_render(self, dag_id: str, key: str) -> bytes | None:
+        """The cached render ``key`` of a stored DAG, or ``None``."""
+        try:
+            return self.render_path(dag_id, key).read_bytes()
+        except FileNotFoundError:
+            return None
+
+    def put_render(self, dag_id: str, key: str, data: bytes) -> bool:
+        """Cache a render of a stored DAG (atomically); ``False`` if the DAG is gone.
+
+        The caller holds the DAG (a :meth:`DagCache.acquire`), so that it is not
+        evicted meanwhile; the render then counts toward the quota with the DAG's file.
+        """
+        path = self.render_path(dag_id, key)
+        if not path.parent.parent.is_dir():
+            return False
+        try:
+            path.parent.mkdir(exist_ok=True)
+            write_atomic(path, data, self.tmp_dir)
+        except FileNotFoundError:  # the entry was removed in between
+            return False
+        return True
+
+    def renders(self, dag_id: str) -> list[str]:
+        """The keys of a DAG's cached renders."""
+        try:
+            names = os.listdir(self.entry_dir(dag_id) / RENDERS_DIR)
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+        return sorted(n.removesuffix(".png") for n in names if n.endswith(".png"))
+
+    def _renders_bytes(self, entry: str) -> int:
+        try:
+            it = os.scandir(os.path.join(entry, RENDERS_DIR))
+        except (FileNotFoundError, NotADirectoryError):
+            return 0
+        total = 0
+        with it:
+            for item in it:
+                with contextlib.suppress(FileNotFoundError):
+                    total += item.stat().st_size
+        return total
+
     def put(self, dag_id: str, data: bytes, meta: dict[str, Any]) -> StoredDag:
         """Check ``data`` (a whole ``.svdag`` file, crc included) and store it with ``meta``.
 
@@ -164,7 +221,7 @@ class DagStore:
             os.utime(self.dag_path(dag_id))
 
     def entries(self) -> list[tuple[float, int, str]]:
-        """``(last use, size, id)`` of every stored DAG."""
+        """``(last use, size, id)`` of every stored DAG; size: its file and its renders."""
         out: list[tuple[float, int, str]] = []
         for prefix in os.scandir(self.root):
             if not prefix.is_dir():
@@ -174,7 +231,8 @@ class DagStore:
                     st = os.stat(os.path.join(entry.path, DAG_FILE))
                 except FileNotFoundError:
                     continue
-                out.append((st.st_mtime, st.st_size, entry.name))
+                size = st.st_size + self._renders_bytes(entry.path)
+                out.append((st.st_mtime, size, entry.name))
         return out
 
     def total_bytes(self) -> int:
