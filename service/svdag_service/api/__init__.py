@@ -1,8 +1,8 @@
 """The HTTP API: :func:`create_app` builds the FastAPI application from settings.
 
 Routers, one per resource: ``builds`` (``POST /build``), ``jobs``, ``dags``
-(``/dag/{id}``, ``/dag/{id}/stats``, ``/dags``), ``health``, ``metrics``. Later resources (rays,
-renders) add routers here.
+(``/dag/{id}``, ``/dag/{id}/stats``, ``/dags``), ``rays`` (``POST /dag/{id}/rays``,
+``GET /dag/{id}/render.png``), ``health``, ``metrics``.
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ import anyio
 from fastapi import FastAPI
 
 from svdag import __version__
-from svdag_service.api import builds, dags, health, jobs, metrics
+from svdag_service.api import builds, dags, health, jobs, metrics, rays
 from svdag_service.api.deps import Services
 from svdag_service.api.problems import install_problem_handlers, problem_openapi
+from svdag_service.api.tracer import Tracer
 from svdag_service.metrics import ApiMetrics
 from svdag_service.queue import JobQueue, open_job_state
 from svdag_service.settings import Settings
@@ -52,6 +53,7 @@ def create_services(settings: Settings) -> Services:
         ),
         check_limiter=anyio.CapacityLimiter(2),
         metrics=api_metrics,
+        tracer=Tracer(settings.trace_threads),
     )
 
 
@@ -63,6 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
+        services.tracer.clear()
         services.cache.close()
 
     app = FastAPI(
@@ -73,7 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.services = services
     install_problem_handlers(app)
-    for module in (builds, jobs, dags, health, metrics):
+    for module in (builds, jobs, dags, rays, health, metrics):
         app.include_router(module.router)
     app.openapi = problem_openapi(app)  # type: ignore[method-assign]
     return app

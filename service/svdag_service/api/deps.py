@@ -8,6 +8,7 @@ from typing import Annotated
 import anyio
 from fastapi import Depends, Request
 
+from svdag_service.api.tracer import Tracer
 from svdag_service.metrics import ApiMetrics
 from svdag_service.queue import JobQueue, JobState
 from svdag_service.settings import Settings
@@ -16,7 +17,8 @@ from svdag_service.store import DagCache, DagStore
 
 @dataclass
 class Services:
-    """What one API process holds: settings, job state, queue, store, its cache and metrics."""
+    """What one API process holds: settings, job state, queue, store, its cache, metrics
+    and its tracer (OpenCL device handles, tracing threads)."""
 
     settings: Settings
     state: JobState
@@ -25,6 +27,7 @@ class Services:
     cache: DagCache
     check_limiter: anyio.CapacityLimiter
     metrics: ApiMetrics
+    tracer: Tracer
 
 
 def get_services(request: Request) -> Services:
@@ -33,3 +36,12 @@ def get_services(request: Request) -> Services:
 
 
 ServicesDep = Annotated[Services, Depends(get_services)]
+
+
+def get_tracer(request: Request) -> Tracer:
+    """This process's :class:`Tracer`."""
+    tracer: Tracer = request.app.state.services.tracer
+    return tracer
+
+
+TracerDep = Annotated[Tracer, Depends(get_tracer)]

@@ -1,0 +1,146 @@
+"""The API process's tracer: DAGs on the OpenCL device, and the threads that trace them.
+
+One :class:`Tracer` per API process (in :class:`~svdag_service.api.deps.Services`,
+handed to routes by a dependency). It keeps the device handles of recently traced
+DAGs by their ETag, so a hot DAG is neither decoded nor CRC-checked again (the
+payload buffers themselves are :mod:`svdag_service.trace`'s cache), and a capacity
+limiter: tracing runs in worker threads, never on the event loop, at most
+``threads`` requests at a time. OpenCL is opened on first use, in the process that
+traces (not before uvicorn starts its processes).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from typing import TYPE_CHECKING, Any
+
+import anyio
+import numpy as np
+from numpy.typing import NDArray
+
+from svdag_service.store import OpenDag
+
+if TYPE_CHECKING:
+    from svdag_service.trace import DeviceDag
+
+DEFAULT_ENTRIES = 8
+
+
+class TracerUnavailable(RuntimeError):
+    """This process has no usable OpenCL device (the endpoints answer 503)."""
+
+
+class Tracer:
+    """Traces rays through and renders stored DAGs, off the event loop.
+
+    Args:
+        threads: requests traced at once (each launch uses every core of the device).
+        entries: device handles kept, least recently used dropped first.
+    """
+
+    def __init__(self, threads: int = 2, entries: int = DEFAULT_ENTRIES) -> None:
+        self.limiter = anyio.CapacityLimiter(threads)
+        self.entries = entries
+        self._dags: OrderedDict[str, DeviceDag] = OrderedDict()
+        self._lock = threading.Lock()
+        self.uploads = 0
+
+    def device_dag(self, dag: OpenDag) -> DeviceDag:
+        """The device handle of an open stored DAG (uploaded unless cached); in a thread.
+
+        Raises:
+            TracerUnavailable: no OpenCL device.
+        """
+        from svdag_service import trace
+        from svdag_service.opencl import OpenCLUnavailable
+
+        key = dag.stored.etag
+        with self._lock:
+            handle = self._dags.get(key)
+            if handle is not None:
+                self._dags.move_to_end(key)
+                return handle
+        try:
+            handle = trace.load_dag(dag.view)
+        except OpenCLUnavailable as exc:
+            raise TracerUnavailable(str(exc)) from None
+        with self._lock:
+            self.uploads += 1
+            self._dags[key] = handle
+            while len(self._dags) > self.entries:
+                self._dags.popitem(last=False)
+        return handle
+
+    def trace_sync(
+        self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]
+    ) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+        """First hits of rays in mesh coordinates (blocking; see :func:`trace.trace_rays`).
+
+        Args:
+            dag: the stored DAG, held by the caller.
+            origins: (n, 3) mesh coordinates.
+            directions: (n, 3) mesh units per unit of ``t``.
+
+        Returns:
+            ``t`` (n,) float32 (``inf`` for a miss) and ``voxel`` (n, 3) int32 (``-1``).
+        """
+        from svdag_service import trace
+
+        return trace.trace_rays(self.device_dag(dag), origins, directions)
+
+    def render_sync(
+        self,
+        dag: OpenDag,
+        width: int,
+        height: int,
+        azimuth: float,
+        elevation: float,
+        fov: float,
+        shadows: bool,
+        ao: int,
+    ) -> bytes:
+        """A PNG of the DAG (blocking; see :func:`svdag_service.render.render_png`)."""
+        from svdag_service import render
+
+        return render.render_png(
+            self.device_dag(dag), width, height, azimuth, elevation, fov, shadows, ao
+        )
+
+    async def trace(
+        self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]
+    ) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+        """:meth:`trace_sync` in a worker thread (at most ``threads`` at once)."""
+        return await anyio.to_thread.run_sync(
+            self.trace_sync, dag, origins, directions, limiter=self.limiter
+        )
+
+    async def render(
+        self,
+        dag: OpenDag,
+        width: int,
+        height: int,
+        azimuth: float,
+        elevation: float,
+        fov: float,
+        shadows: bool,
+        ao: int,
+    ) -> bytes:
+        """:meth:`render_sync` in a worker thread (at most ``threads`` at once)."""
+        return await anyio.to_thread.run_sync(
+            self.render_sync,
+            dag,
+            width,
+            height,
+            azimuth,
+            elevation,
+            fov,
+            shadows,
+            ao,
+            limiter=self.limiter,
+        )
+
+    def clear(self) -> None:
+        """Forget the device handles (the process is shutting down)."""
+        with self._lock:
+            self._dags.clear()
