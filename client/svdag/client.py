@@ -34,6 +34,8 @@ from typing import IO, TYPE_CHECKING, Any, Literal, TypeVar, overload
 from urllib.parse import quote
 
 import httpx
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from svdag.dag import DAG
 from svdag.exceptions import (
@@ -58,6 +60,8 @@ POLL_FIRST = 0.1
 POLL_FACTOR = 1.5
 POLL_MAX = 2.0
 PAGE_SIZE = 200
+NPY_TYPE = "application/x-npy"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 MeshInput = str | os.PathLike[str] | bytes | bytearray | memoryview | IO[bytes] | Any
 """A path, the file's bytes, a binary file object, or a ``trimesh.Trimesh``."""
@@ -77,6 +81,8 @@ class _Call:
     headers: Mapping[str, str] | None = None
     files: Mapping[str, tuple[str, bytes | IO[bytes], str]] | None = None
     data: Mapping[str, str] | None = None
+    content: bytes | None = None
+    """A raw request body (give its ``Content-Type`` in ``headers``)."""
     progress: str | None = None
     """Show a progress bar with this label while the body downloads."""
 
@@ -430,6 +436,31 @@ class _Core:
         response = yield from _request(_Call("GET", self._id_path("/dag", dag_id, "/stats")))
         return _json_object(response, build_failed_on_422=True)
 
+    def raycast(
+        self, dag_id: str, origins: ArrayLike, directions: ArrayLike
+    ) -> _Flow[tuple[NDArray[np.float32], NDArray[np.int32]]]:
+        """Trace rays on the server (``POST /dag/{id}/rays`` with an ``.npy`` body)."""
+        path = self._id_path("/dag", dag_id, "/rays")
+        body = _rays_npy(origins, directions)
+        headers = {"Content-Type": NPY_TYPE, "Accept": NPY_TYPE}
+        response = yield from _request(_Call("POST", path, headers=headers, content=body))
+        _raise_for_status(response, build_failed_on_422=_build_failed_answer(response))
+        return _hits_of(response, path)
+
+    def render(self, dag_id: str, params: Mapping[str, str | int]) -> _Flow[bytes]:
+        """A PNG of a DAG (``GET /dag/{id}/render.png``)."""
+        path = self._id_path("/dag", dag_id, "/render.png")
+        response = yield from _request(_Call("GET", path, params=params))
+        _raise_for_status(response, build_failed_on_422=_build_failed_answer(response))
+        data = response.content
+        if response.status_code != 200 or not data.startswith(PNG_SIGNATURE):
+            raise APIError(
+                response.status_code,
+                "Unexpected answer",
+                f"GET {path} answered {response.status_code} without a PNG",
+            )
+        return data
+
     def list(self, limit: int | None) -> _Flow[builtins.list[dict[str, Any]]]:
         """Every stored DAG (up to ``limit``), newest first, following the pages."""
         items: builtins.list[dict[str, Any]] = []
@@ -449,6 +480,70 @@ class _Core:
             if not cursor or not batch:
                 break
         return items if limit is None else items[:limit]
+
+
+# ----------------------------------------------------------------------------- rays
+
+
+def _rays_npy(origins: ArrayLike, directions: ArrayLike) -> bytes:
+    """The ``.npy`` body of ``POST /dag/{id}/rays``: float32 (n, 6), ``ox oy oz dx dy dz``.
+
+    ``origins`` and ``directions`` are (n, 3) (or broadcast to it, e.g. one origin).
+    """
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    if o.shape[-1:] != (3,) or d.shape[-1:] != (3,):
+        raise ValueError(
+            f"origins and directions must be (n, 3) arrays, not {o.shape} and {d.shape}"
+        )
+    o, d = np.broadcast_arrays(o.reshape(-1, 3), d.reshape(-1, 3))
+    rays = np.concatenate([o, d], axis=1).astype("<f4")
+    buf = io.BytesIO()
+    np.save(buf, rays, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _build_failed_answer(response: httpx.Response) -> bool:
+    """Whether a 422 says the DAG's build failed (not that the request was bad)."""
+    return response.status_code == 422 and _problem(response).get("job_status") == "failed"
+
+
+def _hits_of(response: httpx.Response, path: str) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+    """``(t (n,) float32, voxel (n, 3) int32)`` of an ``.npy`` answer of records t, voxel."""
+    try:
+        records = np.load(io.BytesIO(response.content), allow_pickle=False)
+        t = np.ascontiguousarray(records["t"], dtype=np.float32).reshape(-1)
+        voxel = np.ascontiguousarray(records["voxel"], dtype=np.int32).reshape(-1, 3)
+    except (ValueError, KeyError, IndexError, TypeError, EOFError, OSError) as exc:
+        raise APIError(
+            response.status_code,
+            "Unexpected answer",
+            f"POST {path} did not answer an .npy array of records t, voxel ({exc})",
+        ) from None
+    return t, voxel
+
+
+def _render_params(
+    width: int | None,
+    height: int | None,
+    azimuth: float | None,
+    elevation: float | None,
+    fov: float | None,
+    shadows: bool | None,
+    ao: int | None,
+) -> dict[str, str | int]:
+    """The query of ``GET /dag/{id}/render.png``: the given parameters (server defaults
+    for the others)."""
+    params: dict[str, str | int] = {}
+    for name, value in (("width", width), ("height", height), ("ao", ao)):
+        if value is not None:
+            params[name] = operator.index(value)
+    for name, angle in (("azimuth", azimuth), ("elevation", elevation), ("fov", fov)):
+        if angle is not None:
+            params[name] = repr(float(angle))
+    if shadows is not None:
+        params["shadows"] = "true" if shadows else "false"
+    return params
 
 
 def _progress_bar(job_id: str) -> tqdm[Any]:
@@ -573,6 +668,7 @@ class Client:
             headers=call.headers,
             files=call.files,
             data=call.data,
+            content=call.content,
         )
         response = self._http.send(request, stream=call.progress is not None)
         if call.progress is None:
@@ -667,6 +763,61 @@ class Client:
         """The DAG's statistics: ``{"id", "size", "etag", "options", "stats", ...times}``."""
         return self._run(self._core.stats(dag_id))
 
+    def raycast(
+        self, dag_id: str, origins: ArrayLike, directions: ArrayLike
+    ) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+        """Trace rays through the DAG on the server (its OpenCL tracer).
+
+        Args:
+            dag_id: the build id.
+            origins: (n, 3) ray origins, mesh coordinates (sent as float32).
+            directions: (n, 3) ray directions, mesh units per unit of ``t`` (need not be
+                unit length; a zero direction is a miss). The two broadcast against
+                each other (e.g. one origin, many directions).
+
+        Returns:
+            t: (n,) float32, the first hit is ``origin + t * direction``; ``inf`` for a miss.
+            voxel: (n, 3) int32, ``(i, j, k)`` of the hit voxel; ``-1`` for a miss.
+
+        Raises:
+            NotFound: no such DAG. BuildFailed: its build failed. APIError: 409 not
+            built yet; 413 more rays than the server takes at once; 422 bad rays.
+        """
+        return self._run(self._core.raycast(dag_id, origins, directions))
+
+    def render(
+        self,
+        dag_id: str,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        azimuth: float | None = None,
+        elevation: float | None = None,
+        fov: float | None = None,
+        shadows: bool | None = None,
+        ao: int | None = None,
+    ) -> bytes:
+        """A PNG of the DAG rendered by the server's tracer (``None``: the server's default).
+
+        Args:
+            dag_id: the build id.
+            width, height: pixels, 1..4096 (default 640 x 480).
+            azimuth: degrees about the vertical axis, the camera orbiting the grid's centre.
+            elevation: degrees above the horizon, -90..90.
+            fov: vertical field of view, degrees, 0..180 exclusive.
+            shadows: hard shadows of the directional light.
+            ao: ambient-occlusion rays per pixel (0: none).
+
+        Returns:
+            The PNG file's bytes.
+
+        Raises:
+            NotFound: no such DAG. BuildFailed: its build failed. APIError: 409 not
+            built yet; 422 bad parameters.
+        """
+        params = _render_params(width, height, azimuth, elevation, fov, shadows, ao)
+        return self._run(self._core.render(dag_id, params))
+
     def close(self) -> None:
         """Close the connections."""
         self._http.close()
@@ -750,6 +901,7 @@ class AsyncClient:
             headers=call.headers,
             files=call.files,
             data=call.data,
+            content=call.content,
         )
         response = await self._http.send(request, stream=call.progress is not None)
         if call.progress is None:
@@ -817,6 +969,28 @@ class AsyncClient:
     async def stats(self, dag_id: str) -> dict[str, Any]:
         """The DAG's statistics (see :meth:`Client.stats`)."""
         return await self._run(self._core.stats(dag_id))
+
+    async def raycast(
+        self, dag_id: str, origins: ArrayLike, directions: ArrayLike
+    ) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+        """Trace rays through the DAG on the server (see :meth:`Client.raycast`)."""
+        return await self._run(self._core.raycast(dag_id, origins, directions))
+
+    async def render(
+        self,
+        dag_id: str,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        azimuth: float | None = None,
+        elevation: float | None = None,
+        fov: float | None = None,
+        shadows: bool | None = None,
+        ao: int | None = None,
+    ) -> bytes:
+        """A PNG of the DAG rendered by the server (see :meth:`Client.render`)."""
+        params = _render_params(width, height, azimuth, elevation, fov, shadows, ao)
+        return await self._run(self._core.render(dag_id, params))
 
     async def aclose(self) -> None:
         """Close the connections."""
