@@ -54,6 +54,29 @@ typedef struct {
   double inner[3][2];
 } Setup;
 
+// PoCL calls OpenCL builtins (min, ceil, atom_or, ...) as functions rather than
+// inlining them; the hot paths below use these operators and compiler builtins.
+inline int imin(int a, int b) { return a < b ? a : b; }
+inline int imax(int a, int b) { return a > b ? a : b; }
+inline double dmin(double a, double b) { return a < b ? a : b; }
+inline int iceil(double x) {  // for |x| < 2^31
+  const int t = (int)x;
+  return t + (x > (double)t);
+}
+inline int ifloor(double x) {
+  const int t = (int)x;
+  return t - (x < (double)t);
+}
+inline int4 iceil4(double4 x) {
+  const int4 t = __builtin_convertvector(x, int4);
+  // A comparison of doubles gives 64-bit lanes, -1 where true.
+  return t - __builtin_convertvector(x > __builtin_convertvector(t, double4), int4);
+}
+inline int4 ifloor4(double4 x) {
+  const int4 t = __builtin_convertvector(x, int4);
+  return t + __builtin_convertvector(x < __builtin_convertvector(t, double4), int4);
+}
+
 // --------------------------------------------------------------------- set-up
 
 inline double3 permute(double3 p, int w) {
@@ -156,9 +179,9 @@ typedef struct {
 inline void flush_leaf(const Target *out, int3 leaf, ulong bits) {
   const int3 at = leaf - out->origin;
   const uint code = leaf_code(at.x, at.y, at.z);
-  const ulong old = atom_or(&out->leaves[code], bits);
+  const ulong old = __atomic_fetch_or(&out->leaves[code], bits, __ATOMIC_RELAXED);
   if (old == 0) {
-    const uint slot = atomic_inc(out->touched_count);
+    const uint slot = __atomic_fetch_add(out->touched_count, 1u, __ATOMIC_RELAXED);
     if (slot < out->capacity) out->touched[slot] = code;
   }
 }
@@ -201,7 +224,7 @@ inline void pending_flush(Pending *p, const Target *out) {
 
 inline void pending_set(Pending *p, int3 voxel, const Target *out) {
   const int3 leaf = voxel >> 2;
-  if (any(leaf != p->xyz)) {
+  if (leaf.x != p->xyz.x || leaf.y != p->xyz.y || leaf.z != p->xyz.z) {
     pending_flush(p, out);
     p->xyz = leaf;
   }
@@ -227,8 +250,8 @@ inline void column_voxels(const Setup *s, __global const int *k, int u, int v, P
   int w0 = k[2], w1 = k[5];
   if (!degenerate) {
     const double shift = s->plane[2] * u + s->plane[3] * v;
-    w0 = max(w0, (int)ceil(s->plane[0] + shift));
-    w1 = min(w1, (int)floor(s->plane[1] + shift));
+    w0 = imax(w0, iceil(s->plane[0] + shift));
+    w1 = imin(w1, ifloor(s->plane[1] + shift));
   }
   for (int w = w0; w <= w1; ++w) {
     if (!inside &&
@@ -247,8 +270,8 @@ inline int tile_side(const Setup *s, int tu, int tv) {
   int side = 1;
   for (int e = 0; e < 3; ++e) {
     const double *a = s->edge[e];
-    const double neg = fmin(a[0], 0.0) + fmin(a[1], 0.0);
-    const double pos = fmax(a[0], 0.0) + fmax(a[1], 0.0);
+    const double neg = (a[0] < 0 ? a[0] : 0.0) + (a[1] < 0 ? a[1] : 0.0);
+    const double pos = (a[0] > 0 ? a[0] : 0.0) + (a[1] > 0 ? a[1] : 0.0);
     const double t_min = a[2] + pos, t_max = a[3] + neg;
     const double p = a[0] * (4.0 * tu) + a[1] * (4.0 * tv);
     const double p_min = p + 4.0 * neg, p_max = p + 4.0 * pos;
@@ -261,7 +284,7 @@ inline int tile_side(const Setup *s, int tu, int tv) {
 // The 4-bit runs along w of four columns, spread to their bit positions in a
 // leaf column: stride 1 when w is x, 4 when w is y, 16 when w is z.
 inline ulong4 spread_runs(uint4 run, int axis) {
-  const ulong4 r = convert_ulong4(run);
+  const ulong4 r = __builtin_convertvector(run, ulong4);
   if (axis == 0) return r;
   if (axis == 1) return (r & 1) | ((r & 2) << 3) | ((r & 4) << 6) | ((r & 8) << 9);
   return (r & 1) | ((r & 2) << 15) | ((r & 4) << 30) | ((r & 8) << 45);
@@ -286,23 +309,27 @@ inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
   int4 low = (int4)(INT_MAX), high = (int4)(INT_MIN);
   for (int b = 0; b < 4; ++b) {
     const double4 shift = along_u + s->plane[3] * (double)(4 * tv + b);
-    lo[b] = max((int4)(k[2]), convert_int4(ceil(s->plane[0] + shift)));
-    hi[b] = min((int4)(k[5]), convert_int4(floor(s->plane[1] + shift)));
+    const int4 c = iceil4(s->plane[0] + shift), f = ifloor4(s->plane[1] + shift);
+    lo[b] = c > k[2] ? c : (int4)(k[2]);
+    hi[b] = f < k[5] ? f : (int4)(k[5]);
     const int4 some = lo[b] <= hi[b];
-    low = min(low, select((int4)(INT_MAX), lo[b], some));
-    high = max(high, select((int4)(INT_MIN), hi[b], some));
+    low = some && lo[b] < low ? lo[b] : low;
+    high = some && hi[b] > high ? hi[b] : high;
   }
-  const int w_min = min(min(low.x, low.y), min(low.z, low.w));
-  const int w_max = max(max(high.x, high.y), max(high.z, high.w));
+  const int w_min = imin(imin(low.x, low.y), imin(low.z, low.w));
+  const int w_max = imax(imax(high.x, high.y), imax(high.z, high.w));
   if (w_min > w_max) return;
   for (int leaf_w = w_min >> 2; leaf_w <= w_max >> 2; ++leaf_w) {
     const int base = 4 * leaf_w;
     ulong4 bits = (ulong4)(0);
     for (int b = 0; b < 4; ++b) {
-      const int4 l = max(lo[b], (int4)(base)) - base, h = min(hi[b], (int4)(base + 3)) - base;
+      const int4 l = (lo[b] > base ? lo[b] : (int4)(base)) - base;
+      const int4 h = (hi[b] < base + 3 ? hi[b] : (int4)(base + 3)) - base;
       const int4 some = l <= h;
-      const uint4 lc = convert_uint4(clamp(l, 0, 3)), hc = convert_uint4(clamp(h, 0, 3));
-      const uint4 run = select((uint4)(0), ((uint4)(2) << hc) - ((uint4)(1) << lc), some);
+      // Where some is false, l or h may be out of 0..3: the run is masked off.
+      const uint4 lc = __builtin_convertvector(l & 3, uint4);
+      const uint4 hc = __builtin_convertvector(h & 3, uint4);
+      const uint4 run = ((uint4)(2) << hc) - ((uint4)(1) << lc) & __builtin_convertvector(some, uint4);
       bits |= spread_runs(run, axis) << column_bits(axis, b);
     }
     const ulong all = bits.x | bits.y | bits.z | bits.w;
@@ -320,16 +347,16 @@ inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
 inline void border_tile(const Setup *s, __global const int *k, int tu, int tv,
                         const Target *out) {
   const int axis = k[6];
-  const int u_first = max(4 * tu, k[0]), u_last = min(4 * tu + 3, k[3]);
-  const int v_first = max(4 * tv, k[1]), v_last = min(4 * tv + 3, k[4]);
+  const int u_first = imax(4 * tu, k[0]), u_last = imin(4 * tu + 3, k[3]);
+  const int v_first = imax(4 * tv, k[1]), v_last = imin(4 * tv + 3, k[4]);
   // Lowest w the plane reaches in the tile: the minimum of a linear function,
   // at one of the corner columns.
   double lowest = INFINITY;
   for (int c = 0; c < 4; ++c) {
     const int u = (c & 1) ? u_last : u_first, v = (c & 2) ? v_last : v_first;
-    lowest = fmin(lowest, s->plane[0] + s->plane[2] * u + s->plane[3] * v);
+    lowest = dmin(lowest, s->plane[0] + s->plane[2] * u + s->plane[3] * v);
   }
-  const int base = max(k[2], (int)ceil(lowest)) >> 2;
+  const int base = imax(k[2], iceil(lowest)) >> 2;
   ulong acc[TILE_LEAVES] = {0, 0, 0, 0};
   for (int v = v_first; v <= v_last; ++v) {
     for (int u = u_first; u <= u_last; ++u) {
@@ -339,8 +366,8 @@ inline void border_tile(const Setup *s, __global const int *k, int tu, int tv,
                           inside_ok(s->edge[1], s->inner[1], u, v) &
                           inside_ok(s->edge[2], s->inner[2], u, v);
       const double shift = s->plane[2] * u + s->plane[3] * v;
-      const int w0 = max(k[2], (int)ceil(s->plane[0] + shift));
-      const int w1 = min(k[5], (int)floor(s->plane[1] + shift));
+      const int w0 = imax(k[2], iceil(s->plane[0] + shift));
+      const int w1 = imin(k[5], ifloor(s->plane[1] + shift));
       for (int w = w0; w <= w1; ++w) {
         if (!inside &&
             !(axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
@@ -394,11 +421,11 @@ __kernel void voxelize_tiles(__global const double *tri_d,
   const int j = (int)(item - first[t]);
   const int tv = (k[1] >> 2) + j / per_row;
   const int tu_first = tu0 + (j % per_row) * segment;
-  const int tu_last = min(tu_first + segment - 1, tu1);
+  const int tu_last = imin(tu_first + segment - 1, tu1);
 
   const Setup s = load_setup(tri_d + (size_t)t * TRI_DOUBLES);
   const bool degenerate = k[7] != 0;
-  const int v_first = max(4 * tv, k[1]), v_last = min(4 * tv + 3, k[4]);
+  const int v_first = imax(4 * tv, k[1]), v_last = imin(4 * tv + 3, k[4]);
   Pending p = {(int3)(-1, -1, -1), 0};
   for (int tu = tu_first; tu <= tu_last; ++tu) {
     const int side = tile_side(&s, tu, tv);
@@ -411,7 +438,7 @@ __kernel void voxelize_tiles(__global const double *tri_d,
       continue;
     }
     // A degenerate triangle: every w of its bounding box, column by column.
-    const int u_first = max(4 * tu, k[0]), u_last = min(4 * tu + 3, k[3]);
+    const int u_first = imax(4 * tu, k[0]), u_last = imin(4 * tu + 3, k[3]);
     for (int v = v_first; v <= v_last; ++v)
       for (int u = u_first; u <= u_last; ++u)
         column_voxels(&s, k, u, v, &p, &out);
