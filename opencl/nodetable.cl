@@ -17,6 +17,14 @@
 #define CLAIM(i) (-2 - (int)(i))
 #define CLAIMANT(s) ((uint)(-2 - (s)))
 
+// Compare-and-swap through the compiler builtin: PoCL calls OpenCL's
+// atomic_cmpxchg as a function. Returns the slot's value before the call.
+inline int cas(__global int *slot, int expected, int desired) {
+  __atomic_compare_exchange_n(slot, &expected, desired, false, __ATOMIC_RELAXED,
+                              __ATOMIC_RELAXED);
+  return expected;
+}
+
 inline uint hash_key(__global const uint *key) {
   // 64-bit multiply-xorshift mixing of the words, folded to 32 bits.
   ulong h = 0x243F6A8885A308D3UL;
@@ -54,7 +62,7 @@ __kernel void probe(__global int *slots,
   for (;;) {
     int held = slots[s];
     if (held == EMPTY) {
-      held = atomic_cmpxchg(&slots[s], EMPTY, CLAIM(i));
+      held = cas(&slots[s], EMPTY, CLAIM(i));
       if (held == EMPTY) {
         result[i] = CLAIM(i);
         where[i] = s;
@@ -94,5 +102,5 @@ __kernel void reinsert(__global int *slots, uint mask, __global const uint *rows
   const uint id = get_global_id(0);
   if (id >= n) return;
   uint s = hash_key(rows + (size_t)id * WIDTH) & mask;
-  while (atomic_cmpxchg(&slots[s], EMPTY, (int)id) != EMPTY) s = (s + 1) & mask;
+  while (cas(&slots[s], EMPTY, (int)id) != EMPTY) s = (s + 1) & mask;
 }
