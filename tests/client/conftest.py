@@ -31,6 +31,8 @@ SERVICE_ENV = {
     "SVDAG_QUEUE_POLL_SECONDS": "0.1",
     "SVDAG_LOG_LEVEL": "warning",
     "SVDAG_MAX_DEPTH": "12",
+    "SVDAG_TEST_RAYS": "20000",
+    "SVDAG_TEST_RAY_SAMPLE": "10000",
     # No parse at upload: a bad mesh is accepted and fails in the worker (BuildFailed).
     "SVDAG_CHECK_UPLOAD_MAX_BYTES": "0",
 }

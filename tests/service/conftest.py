@@ -30,6 +30,9 @@ BASE_ENV = {
     "SVDAG_STORE_TOUCH_SECONDS": "0",
     "SVDAG_LOG_LEVEL": "warning",
     "SVDAG_MAX_DEPTH": "12",
+    # Test rays of every build: few, so builds stay fast; 10,000 checked against the mesh.
+    "SVDAG_TEST_RAYS": "20000",
+    "SVDAG_TEST_RAY_SAMPLE": "10000",
 }
 
 
@@ -188,9 +191,16 @@ def variant(name: str, tag: str) -> bytes:
 
 @pytest.fixture(scope="session")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
-    """The shared service: API plus two workers; small uploads are parsed at upload."""
+    """The shared service: API plus two workers; small uploads are parsed at upload;
+    at most 5000 rays per npy request (100 per JSON one)."""
     svc = Service(
-        tmp_path_factory.mktemp("svc") / "data", {"SVDAG_CHECK_UPLOAD_MAX_BYTES": "65536"}
+        tmp_path_factory.mktemp("svc") / "data",
+        {
+            "SVDAG_CHECK_UPLOAD_MAX_BYTES": "65536",
+            "SVDAG_MAX_RAYS_PER_REQUEST": "5000",
+            "SVDAG_MAX_JSON_RAYS": "100",
+            "SVDAG_RENDER_MAX_AO": "16",
+        },
     )
     try:
         svc.start_api()

@@ -193,6 +193,8 @@ def test_openapi_declares_every_code(service: Service) -> None:
         ("/dag/{dag_id}", "get"): {"200", "206", "304", "404", "409", "416", "422"},
         ("/dag/{dag_id}/stats", "get"): {"200", "404", "409", "422"},
         ("/dags", "get"): {"200", "422"},
+        ("/dag/{dag_id}/rays", "post"): {"200", "404", "409", "413", "415", "422", "503"},
+        ("/dag/{dag_id}/render.png", "get"): {"200", "304", "404", "409", "422", "503"},
         ("/healthz", "get"): {"200"},
         ("/readyz", "get"): {"200", "503"},
     }
@@ -204,3 +206,17 @@ def test_openapi_declares_every_code(service: Service) -> None:
                 assert PROBLEM in resp["content"], (path, code)
     form = paths["/build"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
     assert set(form["properties"]) == {"mesh", "depth", "bounds"}
+    rays = paths["/dag/{dag_id}/rays"]["post"]
+    assert set(rays["requestBody"]["content"]) == {"application/x-npy", "application/json"}
+    assert set(rays["responses"]["200"]["content"]) == {"application/x-npy", "application/json"}
+    render = paths["/dag/{dag_id}/render.png"]["get"]
+    assert set(render["responses"]["200"]["content"]) == {"image/png"}
+    assert {p["name"] for p in render["parameters"]} >= {
+        "width",
+        "height",
+        "azimuth",
+        "elevation",
+        "fov",
+        "shadows",
+        "ao",
+    }
