@@ -64,7 +64,7 @@ def _public_methods(cls: type) -> set[str]:
 def test_sync_and_async_have_the_same_methods() -> None:
     sync, aio = _public_methods(svdag.Client), _public_methods(svdag.AsyncClient)
     assert sync - {"close"} == aio - {"aclose"}
-    assert {"build", "job", "dag", "stats", "list"} <= sync
+    assert {"build", "job", "dag", "stats", "list", "raycast", "render"} <= sync
     for name in aio - {"aclose"}:
         assert inspect.iscoroutinefunction(getattr(svdag.AsyncClient, name)), name
         s_params = list(inspect.signature(getattr(svdag.Client, name)).parameters)
@@ -105,6 +105,15 @@ def test_signatures() -> None:
         assert isinstance(inspect.getattr_static(svdag.DAG, name), property), name
     ray = inspect.signature(svdag.DAG.raycast).parameters
     assert list(ray) == ["self", "origins", "directions", "t_max"]
+    for cls in (svdag.Client, svdag.AsyncClient):
+        remote = inspect.signature(cls.raycast).parameters
+        assert list(remote) == ["self", "dag_id", "origins", "directions"]
+        render = inspect.signature(cls.render).parameters
+        names = ["width", "height", "azimuth", "elevation", "fov", "shadows", "ao"]
+        assert list(render) == ["self", "dag_id", *names]
+        for name in names:
+            assert render[name].kind is inspect.Parameter.KEYWORD_ONLY, name
+            assert render[name].default is None, name  # the server's default
 
 
 def test_import_needs_only_the_light_dependencies() -> None:
