@@ -140,11 +140,9 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
     if os.getppid() != parent:
         return
     from svdag_service.build import BuildOptions, build_mesh
-    from svdag_service.mesh import MeshError
-
-    warm = build_mesh(_WARMUP_OBJ, BuildOptions(depth=2), file_type="obj")
     from svdag_service.testrays import check_build
 
+    warm = build_mesh(_WARMUP_OBJ, BuildOptions(depth=2), file_type="obj")
     if warm.triangles is not None:  # the tracer's program and Embree loaded too
         check_build(warm.data, warm.triangles, count=64, sample=8)
     conn.send(("ready", _device_name(warm.stats.get("device", "unknown"))))
@@ -155,40 +153,50 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
             return
         if message[0] != "build":
             continue
-        request: dict[str, Any] = message[1]
-        test_rays = int(request.get("test_rays") or 0)
-        test_ray_sample = int(request.get("test_ray_sample") or 0)
-        progress = _ProgressSender(conn, _BUILD_SHARE if test_rays > 0 else 1.0)
+        conn.send(_build_reply(message[1], conn))
 
-        bounds = request.get("bounds")
+
+def _build_reply(
+    request: dict[str, Any], conn: multiprocessing.connection.Connection
+) -> tuple[Any, ...]:
+    """Build one request in the builder child, sending its progress on ``conn``.
+
+    Returns:
+        The one reply to send: ``("done", data, stats)`` (``stats["rays"]`` when test
+        rays were asked for) or ``("error", message)``.
+    """
+    from svdag_service.build import BuildOptions, build_mesh
+    from svdag_service.mesh import MeshError
+
+    test_rays = int(request.get("test_rays") or 0)
+    test_ray_sample = int(request.get("test_ray_sample") or 0)
+    progress = _ProgressSender(conn, _BUILD_SHARE if test_rays > 0 else 1.0)
+    bounds = request.get("bounds")
+    try:
+        data = Path(request["path"]).read_bytes()
+        result = build_mesh(
+            data,
+            BuildOptions(depth=int(request["depth"]), bounds=tuple(bounds) if bounds else None),
+            file_type=request.get("file_type"),
+            progress=progress,
+        )
+    except MeshError as exc:
+        return ("error", f"the mesh cannot be built: {exc}")
+    except MemoryError:
+        return ("error", "the build ran out of memory; try a smaller depth")
+    except ValueError as exc:
+        return ("error", f"bad build options: {exc}")
+    except Exception as exc:
+        return ("error", f"the build failed: {type(exc).__name__}: {exc}")
+    if test_rays > 0:
         try:
-            data = Path(request["path"]).read_bytes()
-            result = build_mesh(
-                data,
-                BuildOptions(depth=int(request["depth"]), bounds=tuple(bounds) if bounds else None),
-                file_type=request.get("file_type"),
-                progress=progress,
-            )
-        except MeshError as exc:
-            conn.send(("error", f"the mesh cannot be built: {exc}"))
+            rays = _trace_test_rays(result, test_rays, test_ray_sample, progress)
         except MemoryError:
-            conn.send(("error", "the build ran out of memory; try a smaller depth"))
-        except ValueError as exc:
-            conn.send(("error", f"bad build options: {exc}"))
+            return ("error", "the test rays ran out of memory; try fewer (SVDAG_TEST_RAYS)")
         except Exception as exc:
-            conn.send(("error", f"the build failed: {type(exc).__name__}: {exc}"))
-            continue
-        if test_rays > 0:
-            try:
-                rays = _trace_test_rays(result, test_rays, test_ray_sample, progress)
-            except MemoryError:
-                conn.send(("error", "the test rays ran out of memory; try fewer (SVDAG_TEST_RAYS)"))
-                continue
-            except Exception as exc:
-                conn.send(("error", f"tracing the test rays failed: {type(exc).__name__}: {exc}"))
-                continue
-            result.stats["rays"] = rays
-        conn.send(("done", result.data, result.stats))
+            return ("error", f"tracing the test rays failed: {type(exc).__name__}: {exc}")
+        result.stats["rays"] = rays
+    return ("done", result.data, result.stats)
 
 
 @dataclass

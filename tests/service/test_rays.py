@@ -18,7 +18,7 @@ from svdag_service import testrays, trace
 from svdag_service.mesh import load_triangles
 from svdag_service.reduce import dag_from_voxels
 from svdag_service.store import DagStore
-from svdag_service.worker import rays_failure
+from svdag_service.worker import Builder, rays_failure
 from tests.trace.test_render import read_png
 
 from .conftest import MESHES, Service, variant
@@ -116,6 +116,43 @@ def test_a_dag_missing_part_of_the_mesh_fails_its_test_rays(built: dict[str, Any
     message = rays_failure({"rays": bad})
     assert message is not None
     assert f"{bad['violations']} of {bad['checked']} rays" in message
+
+
+def test_the_builder_answers_each_build_once(tmp_path: Any) -> None:
+    """A real builder child: builds with and without test rays, and a failed build
+    between them, each get their own answer (no reply left over for the next one)."""
+    bad = tmp_path / "bad.obj"
+    bad.write_bytes(b"v 1 2 3\nno faces\n")
+    stages: list[str] = []
+
+    def tick(stage: str, progress: float) -> bool:
+        stages.append(stage)
+        return True
+
+    def request(path: Any, depth: int, rays: int) -> dict[str, Any]:
+        return {
+            "path": str(path),
+            "file_type": "obj",
+            "depth": depth,
+            "bounds": None,
+            "test_rays": rays,
+            "test_ray_sample": rays // 2,
+        }
+
+    builder = Builder()
+    try:
+        first = builder.run(request(MESHES / "suzanne.obj", 4, 3000), 60, tick, 0.01)
+        assert first.kind == "done", first.message
+        assert first.stats["rays"]["count"] == 3000 and first.stats["rays"]["checked"] == 1500
+        assert first.stats["rays"]["violations"] == 0
+        failed = builder.run(request(bad, 4, 3000), 60, tick, 0.01)
+        assert failed.kind == "error" and "no triangles" in failed.message
+        second = builder.run(request(MESHES / "suzanne.obj", 5, 0), 60, tick, 0.01)
+        assert second.kind == "done", second.message
+        assert svdag_format.decode(second.data).header["depth"] == 5
+        assert "rays" not in second.stats  # SVDAG_TEST_RAYS=0: none traced
+    finally:
+        builder.stop()
 
 
 # ----------------------------------------------------------------------------- rays
