@@ -164,26 +164,31 @@ inline uint leaf_code(int x, int y, int z) {
   return spread3((uint)x) | (spread3((uint)y) << 1) | (spread3((uint)z) << 2);
 }
 
-// Where a brick's bits go: its leaf grid, the list of leaves touched so far,
-// and the brick's minimum corner in leaves (coordinates here are global).
+// Where a brick's bits go: its leaf grid; its occupancy, one bit per leaf, a
+// 64-bit word per block of 64 leaves (consecutive Morton codes: a 4x4x4 cube of
+// leaves); the list of blocks touched so far; the brick's minimum corner in
+// leaves (coordinates here are global).
 typedef struct {
   __global ulong *leaves;
+  __global ulong *occupancy;
   __global uint *touched;
   __global uint *touched_count;
   uint capacity;
   int3 origin;
 } Target;
 
-// OR bits into the leaf at global leaf coordinates `leaf`; the first writer to
-// an empty leaf lists it.
+// OR bits into the leaf at global leaf coordinates `leaf`. The first writer to
+// an empty leaf marks it in the occupancy; the first to mark a block lists it.
 inline void flush_leaf(const Target *out, int3 leaf, ulong bits) {
   const int3 at = leaf - out->origin;
   const uint code = leaf_code(at.x, at.y, at.z);
   const ulong old = __atomic_fetch_or(&out->leaves[code], bits, __ATOMIC_RELAXED);
-  if (old == 0) {
-    const uint slot = __atomic_fetch_add(out->touched_count, 1u, __ATOMIC_RELAXED);
-    if (slot < out->capacity) out->touched[slot] = code;
-  }
+  if (old != 0) return;
+  const ulong was = __atomic_fetch_or(&out->occupancy[code >> 6], (ulong)1 << (code & 63),
+                                      __ATOMIC_RELAXED);
+  if (was != 0) return;
+  const uint slot = __atomic_fetch_add(out->touched_count, 1u, __ATOMIC_RELAXED);
+  if (slot < out->capacity) out->touched[slot] = code >> 6;
 }
 
 inline Setup load_setup(__global const double *d) {
@@ -402,10 +407,12 @@ __kernel void voxelize_tiles(__global const double *tri_d,
                              int segment,
                              int4 brick,
                              __global ulong *leaves,
+                             __global ulong *occupancy,
                              __global uint *touched,
                              __global uint *touched_count,
                              uint touched_capacity) {
-  const Target out = {leaves, touched, touched_count, touched_capacity, brick.xyz >> 2};
+  const Target out = {leaves, occupancy, touched, touched_count, touched_capacity,
+                      brick.xyz >> 2};
   const uint item = get_global_id(0);
   if (item >= first[n_tri]) return;
   // The triangle: the last t with first[t] <= item.
@@ -446,15 +453,41 @@ __kernel void voxelize_tiles(__global const double *tri_d,
   pending_flush(&p, &out);
 }
 
-// Read back the occupied leaves and clear them for the next brick:
-// masks[i] = leaves[touched[i]], then leaves[touched[i]] = 0.
-__kernel void collect_leaves(__global ulong *leaves,
-                             __global const uint *touched,
-                             __global ulong *masks,
-                             uint count) {
+// ------------------------------------------------------------------ read back
+
+// The number of occupied leaves of each touched block (blocks sorted by the host).
+__kernel void block_counts(__global const ulong *occupancy,
+                           __global const uint *blocks,
+                           __global uint *counts,
+                           uint n) {
   const uint i = get_global_id(0);
-  if (i >= count) return;
-  const uint leaf = touched[i];
-  masks[i] = leaves[leaf];
-  leaves[leaf] = 0;
+  if (i >= n) return;
+  counts[i] = (uint)__builtin_popcountl(occupancy[blocks[i]]);
+}
+
+// The occupied leaves of each block, in increasing Morton code, at first[i] ..
+// first[i] + counts[i] - 1 of codes and masks; the leaves and the occupancy are
+// cleared for the next brick. Blocks sorted, so the output is sorted.
+__kernel void collect_blocks(__global ulong *leaves,
+                             __global ulong *occupancy,
+                             __global const uint *blocks,
+                             __global const uint *first,
+                             __global uint *codes,
+                             __global ulong *masks,
+                             uint n) {
+  const uint i = get_global_id(0);
+  if (i >= n) return;
+  const uint block = blocks[i];
+  ulong word = occupancy[block];
+  occupancy[block] = 0;
+  uint at = first[i];
+  while (word) {
+    const uint bit = (uint)__builtin_ctzl(word);
+    word &= word - 1;
+    const uint code = (block << 6) | bit;
+    codes[at] = code;
+    masks[at] = leaves[code];
+    leaves[code] = 0;
+    ++at;
+  }
 }

@@ -184,22 +184,28 @@ class BrickVoxelizer:
         ctx = device.context
         self._setup = device.kernel("voxelize", "setup_triangles")
         self._voxelize = device.kernel("voxelize", "voxelize_tiles")
-        self._collect = device.kernel("voxelize", "collect_leaves")
+        self._counts = device.kernel("voxelize", "block_counts")
+        self._collect = device.kernel("voxelize", "collect_blocks")
         n_leaves = 1 << (3 * (brick_depth - 2))
+        n_blocks = max(n_leaves // 64, 1)
+        zero = np.zeros(1, np.uint64)
         self.leaves = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * n_leaves)
-        cl.enqueue_fill_buffer(device.queue, self.leaves, np.zeros(1, np.uint64), 0, 8 * n_leaves)
+        self.occupancy = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * n_blocks)
+        cl.enqueue_fill_buffer(device.queue, self.leaves, zero, 0, 8 * n_leaves)
+        cl.enqueue_fill_buffer(device.queue, self.occupancy, zero, 0, 8 * n_blocks)
         self.count = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4)
-        self._capacity = min(n_leaves, 1 << 16)
+        self._capacity = min(n_blocks, 1 << 14)
         self._touched = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * self._capacity)
-        self._masks = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * self._capacity)
+        self._out_capacity = 0
+        self._grow_output(1 << 16)
 
-    def _ensure_capacity(self, capacity: int) -> None:
-        if capacity <= self._capacity:
+    def _grow_output(self, leaves: int) -> None:
+        if leaves <= self._out_capacity:
             return
         ctx = self.device.context
-        self._capacity = capacity
-        self._touched = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * capacity)
-        self._masks = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * capacity)
+        self._out_capacity = max(leaves, 2 * self._out_capacity)
+        self._codes = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * self._out_capacity)
+        self._masks = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * self._out_capacity)
 
     def voxelize(
         self, tri: NDArray[np.float64], corner: tuple[int, int, int] = (0, 0, 0)
@@ -248,6 +254,7 @@ class BrickVoxelizer:
                 np.int32(self.segment),
                 np.array([*corner, 0], dtype=np.int32),
                 self.leaves,
+                self.occupancy,
                 self._touched,
                 self.count,
                 np.uint32(self._capacity),
@@ -258,17 +265,42 @@ class BrickVoxelizer:
             if n <= self._capacity:
                 break
             # The list overflowed: the bits are all in the grid, but not every
-            # occupied leaf is listed. Clear the grid, grow the list, run again.
-            cl.enqueue_fill_buffer(queue, self.leaves, np.zeros(1, np.uint64), 0, self.leaves.size)
-            self._ensure_capacity(max(n, 2 * self._capacity))
+            # touched block is listed. Clear the grid, grow the list, run again.
+            zero = np.zeros(1, np.uint64)
+            cl.enqueue_fill_buffer(queue, self.leaves, zero, 0, self.leaves.size)
+            cl.enqueue_fill_buffer(queue, self.occupancy, zero, 0, self.occupancy.size)
+            self._capacity = max(n, 2 * self._capacity)
+            self._touched = cl.Buffer(ctx, mf.READ_WRITE, 4 * self._capacity)
+        return self._collect_leaves(n)
+
+    def _collect_leaves(self, n_blocks: int) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
+        """The occupied leaves of the ``n_blocks`` touched blocks, in Morton order; clears them."""
+        if n_blocks == 0:
+            return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
+        queue, ctx, mf = self.device.queue, self.device.context, cl.mem_flags
+        blocks = np.empty(n_blocks, dtype=np.uint32)
+        cl.enqueue_copy(queue, blocks, self._touched)
+        blocks.sort()
+        b_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=blocks)
+        c_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * n_blocks)
+        launch = ((_round_up(n_blocks, 64),), (64,))
+        self._counts(queue, *launch, self.occupancy, b_buf, c_buf, np.uint32(n_blocks))
+        counts = np.empty(n_blocks, dtype=np.uint32)
+        cl.enqueue_copy(queue, counts, c_buf)
+        first = np.zeros(n_blocks, dtype=np.int64)
+        np.cumsum(counts[:-1], out=first[1:])
+        n = int(first[-1] + counts[-1])
+        self._grow_output(n)
+        f_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=first.astype(np.uint32))
+        self._collect(
+            queue, *launch, self.leaves, self.occupancy, b_buf, f_buf, self._codes, self._masks,
+            np.uint32(n_blocks),
+        )  # fmt: skip
         codes = np.empty(n, dtype=np.uint32)
         masks = np.empty(n, dtype=np.uint64)
-        if n:
-            self._collect(queue, (n,), None, self.leaves, self._touched, self._masks, np.uint32(n))
-            cl.enqueue_copy(queue, codes, self._touched)
-            cl.enqueue_copy(queue, masks, self._masks)
-        order = np.argsort(codes)
-        return codes[order].astype(np.uint64), masks[order]
+        cl.enqueue_copy(queue, codes, self._codes)
+        cl.enqueue_copy(queue, masks, self._masks)
+        return codes.astype(np.uint64), masks
 
 
 def _round_up(n: int, multiple: int) -> int:
