@@ -80,21 +80,35 @@ __kernel void probe(__global int *slots,
   }
 }
 
-// Make the batch's new keys table entries: batch item winners[k] becomes id
-// first_id + k, in its claimed slot and in rows.
+// Make each batch key that won its claim a table entry: the next id (the
+// order among a batch's new keys is arbitrary; the reducer numbers the final
+// DAG canonically), stored in its slot and in rows.
 __kernel void publish(__global int *slots,
                       __global uint *rows,
                       __global const uint *batch,
-                      __global const uint *winners,
+                      __global const int *result,
                       __global const uint *where,
-                      uint n,
-                      uint first_id) {
-  const uint k = get_global_id(0);
-  if (k >= n) return;
-  const uint i = winners[k];
-  const uint id = first_id + k;
+                      __global int *new_id,
+                      __global uint *count,
+                      uint m) {
+  const uint i = get_global_id(0);
+  if (i >= m) return;
+  if (result[i] != CLAIM(i)) return;
+  const uint id = __atomic_fetch_add(count, 1u, __ATOMIC_RELAXED);
+  new_id[i] = (int)id;
   slots[where[i]] = (int)id;
   for (int w = 0; w < WIDTH; ++w) rows[(size_t)id * WIDTH + w] = batch[(size_t)i * WIDTH + w];
+}
+
+// The id of every batch key: found in the table, or its claimant's new id.
+__kernel void resolve(__global const int *result,
+                      __global const int *new_id,
+                      __global int *ids,
+                      uint m) {
+  const uint i = get_global_id(0);
+  if (i >= m) return;
+  const int r = result[i];
+  ids[i] = r >= 0 ? r : new_id[CLAIMANT(r)];
 }
 
 // Put ids 0 .. n - 1 (distinct keys) into an empty, larger table.

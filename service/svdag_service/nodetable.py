@@ -4,9 +4,9 @@ The same contract as :class:`svdag_service.reduce.NodeTable` (which stays the
 plain-numpy reference): :meth:`DeviceNodeTable.insert` maps a batch of keys to
 dense ids, adding the new ones, and equal keys get equal ids. Each key's probe
 runs as one work-item (hash, compare whole keys, claim an empty slot with an
-atomic compare-and-swap); the host then numbers the batch's new keys and the
-``publish`` kernel stores them. The keys stay on the device until :attr:`rows`
-is read.
+atomic compare-and-swap); ``publish`` gives each winning claim the next id and
+``resolve`` hands every key its id. The keys stay on the device until
+:attr:`rows` is read.
 """
 
 from __future__ import annotations
@@ -42,7 +42,10 @@ class DeviceNodeTable:
         options = (f"-DWIDTH={width}",)
         self._probe = device.kernel("nodetable", "probe", options)
         self._publish = device.kernel("nodetable", "publish", options)
+        self._resolve = device.kernel("nodetable", "resolve", options)
         self._reinsert = device.kernel("nodetable", "reinsert", options)
+        self._count = cl.Buffer(device.context, cl.mem_flags.READ_WRITE, 4)
+        cl.enqueue_fill_buffer(device.queue, self._count, np.zeros(1, np.uint32), 0, 4)
         self._capacity = 0
         self._rows: Any = None
         self._slots: Any = None
@@ -91,27 +94,21 @@ class DeviceNodeTable:
         batch_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=batch)
         result_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
         where_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
+        new_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
+        ids_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
+        launch = _launch(m)
         self._probe(
-            queue, *_launch(m), self._slots, np.uint32(2 * self._capacity - 1), self._rows,
+            queue, *launch, self._slots, np.uint32(2 * self._capacity - 1), self._rows,
             batch_buf, np.uint32(m), result_buf, where_buf,
         )  # fmt: skip
-        result = np.empty(m, dtype=np.int32)
-        cl.enqueue_copy(queue, result, result_buf)
-        item = np.arange(m, dtype=np.int64)
-        claim = -2 - result.astype(np.int64)  # the claiming item where result < -1
-        winners = np.flatnonzero(claim == item)
-        new_id = np.full(m, -1, dtype=np.int64)
-        new_id[winners] = self.count + np.arange(winners.shape[0], dtype=np.int64)
-        if winners.shape[0]:
-            winners_buf = cl.Buffer(
-                ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=winners.astype(np.uint32)
-            )
-            self._publish(
-                queue, *_launch(int(winners.shape[0])), self._slots, self._rows, batch_buf,
-                winners_buf, where_buf, np.uint32(winners.shape[0]), np.uint32(self.count),
-            )  # fmt: skip
-            self.count += int(winners.shape[0])
-        ids = result.astype(np.int64)
-        claimed = ids < -1
-        ids[claimed] = new_id[claim[claimed]]
-        return ids
+        self._publish(
+            queue, *launch, self._slots, self._rows, batch_buf, result_buf, where_buf, new_buf,
+            self._count, np.uint32(m),
+        )  # fmt: skip
+        self._resolve(queue, *launch, result_buf, new_buf, ids_buf, np.uint32(m))
+        ids = np.empty(m, dtype=np.int32)
+        count = np.empty(1, dtype=np.uint32)
+        cl.enqueue_copy(queue, ids, ids_buf)
+        cl.enqueue_copy(queue, count, self._count)
+        self.count = int(count[0])
+        return ids.astype(np.int64)
