@@ -14,7 +14,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,6 +22,8 @@ SVDAG = Path(sys.executable).parent / "svdag"
 
 TRIMESH_SNIPPET = """
 import resource, sys, time, trimesh
+limit = int(sys.argv[3])
+resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 mesh = trimesh.load(sys.argv[1], force="mesh")
 pitch = float(mesh.extents.max()) / 2 ** int(sys.argv[2])
 t = time.perf_counter()
@@ -49,13 +50,24 @@ def build(mesh: Path, depth: int, repeat: int) -> dict:
     return best
 
 
-def trimesh_voxelized(mesh: Path, depth: int) -> tuple[float, int, int]:
-    run = subprocess.run(
-        [sys.executable, "-c", TRIMESH_SNIPPET, mesh, str(depth)],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+TRIMESH_MEMORY = 8 << 30  # bytes of address space trimesh may take
+TRIMESH_SECONDS = 300
+
+
+def trimesh_voxelized(mesh: Path, depth: int) -> tuple[float, int, int] | str:
+    """trimesh's time, voxel count and peak RSS; or why it did not finish."""
+    try:
+        run = subprocess.run(
+            [sys.executable, "-c", TRIMESH_SNIPPET, mesh, str(depth), str(TRIMESH_MEMORY)],
+            capture_output=True,
+            text=True,
+            timeout=TRIMESH_SECONDS,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        return f"over {TRIMESH_SECONDS} s"
+    if run.returncode != 0:
+        return f"failed within {TRIMESH_MEMORY >> 30} GB ({run.stderr.strip().splitlines()[-1]})"
     seconds, voxels, rss = run.stdout.split()
     return float(seconds), int(voxels), int(rss)
 
@@ -89,13 +101,16 @@ def main() -> None:
     if not args.no_trimesh:
         print("\ntrimesh mesh.voxelized(pitch) at depth 9 (surface subdivision, not conservative):")
         for name in names:
-            t0 = time.perf_counter()
-            seconds, voxels, rss = trimesh_voxelized(MESHES / name, 9)
+            got = trimesh_voxelized(MESHES / name, 9)
             s = build(MESHES / name, 9, 1)
+            ours = f"svdag {s['timings']['total']:6.3f} s {s['voxels']:>11,} voxels"
+            if isinstance(got, str):
+                print(f"{name:<22} trimesh {got}   {ours}", flush=True)
+                continue
+            seconds, voxels, rss = got
             print(
                 f"{name:<22} trimesh {seconds:7.3f} s {voxels:>11,} voxels {rss / 2**20:6.0f} MB"
-                f"   svdag {s['timings']['total']:6.3f} s {s['voxels']:>11,} voxels"
-                f"   ({time.perf_counter() - t0:.1f} s wall for both)",
+                f"   {ours}",
                 flush=True,
             )
     print(f"\ndevice: {s['device']['device']} ({s['device']['platform']})")
