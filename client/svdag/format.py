@@ -86,6 +86,9 @@ class DagNodes:
     depth: int
     interior: list[InteriorLevel]
     leaves: NDArray[np.uint64]
+    _paths: list[NDArray[np.float64]] | None = field(
+        default=None, init=False, repr=False, compare=False
+    )
 
     def level_nodes(self) -> list[int]:
         """Node count per level, root first, leaves last."""
@@ -100,7 +103,10 @@ class DagNodes:
         """Per level, root first: (nodes,) float64, how many octree nodes each DAG node stands for.
 
         Exact while counts stay below 2^53 (any grid up to depth 17 is far below).
+        Computed once (the levels are not to be changed after).
         """
+        if self._paths is not None:
+            return self._paths
         paths: list[NDArray[np.float64]] = [np.ones(1, dtype=np.float64)]
         below = [lvl.nodes for lvl in self.interior[1:]] + [int(self.leaves.shape[0])]
         if not self.interior:
@@ -109,6 +115,7 @@ class DagNodes:
             per_child = np.repeat(paths[-1], popcount8(lvl.masks))
             counts = np.bincount(lvl.children, weights=per_child, minlength=n_next)
             paths.append(counts.astype(np.float64, copy=False))
+        self._paths = paths
         return paths
 
     def voxel_count(self) -> int:
@@ -175,28 +182,25 @@ def to_payload(dag: DagNodes) -> tuple[NDArray[np.uint32], list[LevelInfo]]:
         LevelInfo(nodes=n, offset=int(offsets[i]), words=w)
         for i, (n, w) in enumerate(zip(dag.level_nodes(), level_words, strict=True))
     ]
-    # Word index of each node of each level (leaves: two words each).
+    # Word index of each node of each level (leaves: two words each): node j of
+    # a level starts after j masks and the children of the nodes before it.
     node_starts: list[NDArray[np.int64]] = []
     for i, lvl in enumerate(dag.interior):
-        sizes = 1 + popcount8(lvl.masks).astype(np.int64)
-        starts = np.empty(lvl.nodes, dtype=np.int64)
-        if lvl.nodes:
-            starts[0] = 0
-            np.cumsum(sizes[:-1], out=starts[1:])
-        node_starts.append(starts + offsets[i])
+        node_starts.append(
+            offsets[i] + np.arange(lvl.nodes, dtype=np.int64) + lvl.first_child()[:-1]
+        )
     node_starts.append(offsets[len(dag.interior)] + 2 * np.arange(len(dag.leaves), dtype=np.int64))
 
     for i, lvl in enumerate(dag.interior):
-        starts = node_starts[i]
-        words[starts] = lvl.masks.astype(np.uint32)
-        # Slot of each child: its node's start + 1 + rank among that node's children.
-        first = lvl.first_child()
-        owner = np.repeat(np.arange(lvl.nodes, dtype=np.int64), np.diff(first))
-        rank = np.arange(len(lvl.children), dtype=np.int64) - first[owner]
-        child_pos = node_starts[i + 1][lvl.children.astype(np.int64)]
+        level = words[offsets[i] : offsets[i + 1]]
+        is_mask = np.zeros(level.shape[0], dtype=bool)
+        is_mask[node_starts[i] - offsets[i]] = True
+        level[is_mask] = lvl.masks
+        # The other words are the child pointers, in node order, each node's in child order.
+        child_pos = node_starts[i + 1][lvl.children]
         if child_pos.size and child_pos.max() > np.iinfo(np.uint32).max:
             raise OverflowError("payload exceeds 2^32 words; version 1 cannot address it")
-        words[starts[owner] + 1 + rank] = child_pos.astype(np.uint32)
+        level[~is_mask] = child_pos
     leaf_base = offsets[len(dag.interior)]
     leaf_words = dag.leaves.astype("<u8").view("<u4")
     words[leaf_base : leaf_base + leaf_words.shape[0]] = leaf_words
