@@ -269,14 +269,15 @@ class DagReducer:
             below_rows = self.tables[level + 1].rows
             present = rows != 0
             masks = (present * bit).sum(axis=1, dtype=np.uint32).astype(np.uint8)
-            seq = rows[present].astype(np.int64) - 1
+            seq = rows[present] - np.uint32(1)  # child ids, node by node, in child order
             n_below = self.tables[level + 1].count
-            first = np.full(n_below, seq.shape[0], dtype=np.int64)
-            np.minimum.at(first, seq, np.arange(seq.shape[0], dtype=np.int64))
-            next_order = seq[first[seq] == np.arange(seq.shape[0])]
-            rank = np.zeros(n_below, dtype=np.int64)
-            rank[next_order] = np.arange(next_order.shape[0])
-            interior.append(InteriorLevel(masks=masks, children=rank[seq].astype(np.uint32)))
+            position = np.arange(seq.shape[0], dtype=np.uint32)
+            first = np.full(n_below, seq.shape[0], dtype=np.uint32)
+            np.minimum.at(first, seq, position)
+            next_order = seq[first[seq] == position]
+            rank = np.zeros(n_below, dtype=np.uint32)
+            rank[next_order] = position[: next_order.shape[0]]
+            interior.append(InteriorLevel(masks=masks, children=rank[seq]))
             order = next_order
         leaf_rows = np.ascontiguousarray(below_rows[order])
         leaves = leaf_rows.view("<u8").reshape(-1).astype(np.uint64)
