@@ -1,8 +1,17 @@
-// Ray tracing through a sparse voxel DAG, read straight from the `.svdag` payload
+// Ray tracing through a sparse voxel DAG, read from the `.svdag` payload
 // (shared/FORMAT.md): an interior node at word p is a child mask (bits 0-7)
 // followed by one word index per present child, in increasing child index
 // c = dx | dy << 1 | dz << 2; a leaf is a 4x4x4 block stored as a 64-bit mask in
 // two words, voxel (x, y, z) of the block at bit x + 4 y + 16 z.
+//
+// Device copy ("packed words", made by trace.py at upload): the payload with the
+// child's 8-bit mask in the top byte of every child pointer, ptr | mask << 24:
+// for an interior child its child mask, for a leaf child its block mask (bit c set
+// when the leaf's 2x2x2 block c, same child numbering, holds a set voxel). A
+// descent then costs one dependent load instead of two (pointer, then mask),
+// which is what the traversal waits on. It needs word indices below 2^24; larger
+// payloads are uploaded unchanged and the kernels built with -DTRACE_UNPACKED,
+// which loads the child's mask (or computes the leaf's block mask) instead.
 //
 // Rays are given in grid coordinates: the grid is the box [0, N]^3, N = 2^depth,
 // voxel (i, j, k) is the closed box [i, i+1] x [j, j+1] x [k, k+1]. A ray is
@@ -35,8 +44,13 @@
 //   grid makes that level negative.
 //
 // * Leaves. A 4x4x4 leaf is traversed as two more levels of the same loop: at
-//   the leaf level, a child (a 2x2x2 block) is occupied when any of its 8 bits is
-//   set, at the level below a child is a voxel.
+//   the leaf level the node's mask is the leaf's block mask (its children are the
+//   2x2x2 blocks), at the level below a child is a voxel, a bit of the leaf word
+//   (the z half of the leaf) loaded when descending into the block.
+//
+// * Stack. Descending from an interior node pushes node | mask << 24 (the node
+//   alone with -DTRACE_UNPACKED, which reloads the mask), so that an ascent
+//   restores both with one load from the private stack.
 //
 // * Robustness. A zero direction component is replaced by +-1e-20 (sign kept,
 //   -0.0 taken as +0.0), so 1/d is finite and no 0 * inf = NaN ever appears: a
@@ -58,8 +72,34 @@
 #define MAX_INTERIOR_LEVELS 22  // interior levels on the stack: depth - 2, depth <= 24
 #define TINY_DIRECTION 1e-20f    // what a zero direction component becomes
 
+// A packed child pointer or stack entry: word index (bits 0-23) and mask (24-31).
+#define NODE_INDEX(e) ((e) & 0xffffff)
+#define NODE_MASK(e) (((e) >> 24) & 0xff)
+#ifdef TRACE_UNPACKED
+#define STACK_ENTRY(node, mask) (node)
+#else
+#define STACK_ENTRY(node, mask) ((node) | ((mask) << 24))
+#endif
+
 // 2x2x2 block at the corner of a 4x4x4 leaf: bits x + 4y + 16z for x, y, z in {0, 1}.
-#define LEAF_BLOCK2 0x330033UL
+#define LEAF_BLOCK2 0x330033u
+
+// The block mask of a leaf (words lo, hi): bit c = bx | by << 1 | bz << 2 set when
+// the 2x2x2 block at (2 bx, 2 by, 2 bz) holds a set voxel. Block c lies in word bz,
+// at bit 2 bx + 8 by of the word.
+static inline uint leaf_blocks(uint lo, uint hi) {
+    uint m = 0;
+    for (int c = 0; c < 8; ++c) {
+        const uint w = (c & 4) ? hi : lo;
+        m |= (uint)(((w >> (2 * (c & 1) + 8 * ((c >> 1) & 1))) & LEAF_BLOCK2) != 0) << c;
+    }
+    return m;
+}
+
+// The root's mask: its child mask, or the block mask when the root is a leaf.
+static inline uint root_mask(global const uint *restrict words, const int depth) {
+    return depth == 2 ? leaf_blocks(words[0], words[1]) : words[0];
+}
 
 // Status of a traversal step.
 #define TRACE_GOING 0
@@ -89,10 +129,10 @@ typedef struct {
     int axis;    // axis of the last plane crossed (-1: none, the origin's cell)
     int level;   // level of the current node (0 = root); depth - 2 = leaf, depth - 1 = 2x2x2 block
     int px, py, pz;  // mirrored corner of the current node
-    uint node;   // word index of the current interior node (or leaf)
-    uint mask;   // child mask of the current interior node
-    ulong leaf;  // mask of the current leaf
-    uint stack[MAX_INTERIOR_LEVELS];  // word index of the interior node of each level above
+    uint node;   // word index of the current interior node or leaf (also in a block)
+    uint mask;   // child mask of the current interior node, block mask of the current leaf
+    uint leaf_word;  // in a 2x2x2 block: the leaf's word holding it (its z half)
+    uint stack[MAX_INTERIOR_LEVELS];  // STACK_ENTRY of the interior node of each level above
     // The result.
     int vx, vy, vz;  // hit voxel
 } Trace;
@@ -137,9 +177,8 @@ static inline int trace_start(Trace *tr, global const uint *restrict words, cons
     tr->level = 0;
     tr->px = tr->py = tr->pz = 0;
     tr->node = 0;
-    const uint w0 = words[0];
-    tr->mask = w0;
-    tr->leaf = (ulong)w0 | ((ulong)words[1] << 32);  // only read when the root is a leaf
+    tr->mask = root_mask(words, depth);
+    tr->leaf_word = 0;
     return (t <= t_max && t < t_leave) ? TRACE_GOING : TRACE_MISS;
 }
 
@@ -164,26 +203,23 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
     const int cz = tr->pz + (bz << shift_edge);
     const int child = (bx | (by << 1) | (bz << 2)) ^ tr->mirror;  // index in the file
 
-    // Occupancy: a bit of the child mask; inside a leaf, any bit of the child's
-    // 2x2x2 block (leaf level) or the voxel's bit (the level below).
-    ulong bits, block;
-    int shift;
-    if (level < leaf_level) {
-        bits = tr->mask;
-        block = 1;
-        shift = child;
+    // Occupancy: a bit of the node's (or leaf's block) mask; in a 2x2x2 block, the
+    // voxel's bit of the leaf word. Inside a leaf: the child's lower corner in the
+    // file's frame (b + s (c + edge) on mirrored axes is its lower face), local to
+    // the leaf.
+    int qx = 0, qy = 0, qz = 0, occupied;
+    if (level >= leaf_level) {
+        qx = (tr->bx + tr->sx * (tr->sx < 0 ? cx + edge : cx)) & 3;
+        qy = (tr->by + tr->sy * (tr->sy < 0 ? cy + edge : cy)) & 3;
+        qz = (tr->bz + tr->sz * (tr->sz < 0 ? cz + edge : cz)) & 3;
+    }
+    if (level < depth - 1) {
+        occupied = (tr->mask >> child) & 1;
     } else {
-        // The child's lower corner in the file's frame (b + s (c + edge) on mirrored
-        // axes is its lower face), local to the leaf.
-        const int qx = (tr->bx + tr->sx * (tr->sx < 0 ? cx + edge : cx)) & 3;
-        const int qy = (tr->by + tr->sy * (tr->sy < 0 ? cy + edge : cy)) & 3;
-        const int qz = (tr->bz + tr->sz * (tr->sz < 0 ? cz + edge : cz)) & 3;
-        bits = tr->leaf;
-        block = level == leaf_level ? LEAF_BLOCK2 : 1;
-        shift = qx + 4 * qy + 16 * qz;
+        occupied = (tr->leaf_word >> (qx + 4 * qy + 16 * (qz & 1))) & 1;
     }
 
-    if ((bits >> shift) & block) {
+    if (occupied) {
         if (level == depth - 1) {  // a set voxel
             tr->vx = tr->sx < 0 ? n - 1 - cx : cx;
             tr->vy = tr->sy < 0 ? n - 1 - cy : cy;
@@ -191,15 +227,17 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
             return TRACE_HIT;
         }
         if (level < leaf_level) {  // descend to an interior node or a leaf
-            tr->stack[level] = tr->node;
-            const uint node = words[tr->node + 1 + __builtin_popcount(tr->mask & ((1u << child) - 1u))];
-            tr->node = node;
-            const uint w0 = words[node];
-            if (level + 1 < leaf_level) {
-                tr->mask = w0;
-            } else {
-                tr->leaf = (ulong)w0 | ((ulong)words[node + 1] << 32);
-            }
+            tr->stack[level] = STACK_ENTRY(tr->node, tr->mask);
+            const uint p = words[tr->node + 1 + __builtin_popcount(tr->mask & ((1u << child) - 1u))];
+#ifdef TRACE_UNPACKED
+            tr->node = p;
+            tr->mask = level + 1 < leaf_level ? words[p] : leaf_blocks(words[p], words[p + 1]);
+#else
+            tr->node = NODE_INDEX(p);
+            tr->mask = NODE_MASK(p);
+#endif
+        } else {  // into a 2x2x2 block (qz is 0 or 2): the leaf word holding it
+            tr->leaf_word = words[tr->node + (qz >> 1)];
         }
         tr->level = level + 1;
         tr->px = cx;
@@ -231,8 +269,14 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
         return TRACE_MISS;
     }
     if (up != level && up < leaf_level) {  // back up into an interior node
-        tr->node = tr->stack[up];
-        tr->mask = words[tr->node];
+        const uint e = tr->stack[up];
+#ifdef TRACE_UNPACKED
+        tr->node = e;
+        tr->mask = words[e];
+#else
+        tr->node = NODE_INDEX(e);
+        tr->mask = NODE_MASK(e);
+#endif
     }
     tr->level = up;
     const int corner = -(2 << high);  // clears the bits below that node's edge
@@ -502,6 +546,18 @@ static inline floatw gather_float(global const float *base, intw index, intw m) 
     return as_float16(gather_global((global const uint *)base, index, m, (intw)(0)));
 }
 
+#ifdef TRACE_UNPACKED
+// leaf_blocks, lane by lane.
+static inline intw leaf_blocksw(intw lo, intw hi) {
+    intw m = 0;
+    for (int c = 0; c < 8; ++c) {
+        const intw w = (c & 4) ? hi : lo;
+        m |= (((w >> (2 * (c & 1) + 8 * ((c >> 1) & 1))) & (int)LEAF_BLOCK2) != 0) & (1 << c);
+    }
+    return m;
+}
+#endif
+
 static inline floatw nonzerow(floatw d) {
     const floatw tiny = (floatw)(TINY_DIRECTION);
     return (d > -tiny && d < tiny) ? (d < 0.0f ? -tiny : tiny) : d;
@@ -527,14 +583,13 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     global int *t_bits = (global int *)t_out;
     global int *hit_words = (global int *)hit_out;
-    const intw root_mask = (intw)((int)words[0]);
-    const intw root_hi = (intw)((int)words[1]);  // the root leaf's high word (depth 2)
+    const intw root = (intw)((int)root_mask(words, depth));
 
     // The lanes' state: the names of Trace, one lane per ray.
     floatw ox = 0, oy = 0, oz = 0, ix = 1, iy = 1, iz = 1, tmax = 0, t = 0;
     intw mx = 0, my = 0, mz = 0;  // -1 on mirrored axes
     intw bx = 0, by = 0, bz = 0, sx = 1, sy = 1, sz = 1, mirror = 0, axis = -1;
-    intw level = 0, px = 0, py = 0, pz = 0, node = 0, mask = 0, leaf_lo = 0, leaf_hi = 0;
+    intw level = 0, px = 0, py = 0, pz = 0, node = 0, mask = 0, leaf_word = 0;
     intw active = 0, ray = 0;
     int stack[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
     int next = first;                     // the next ray to start
@@ -580,9 +635,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
             py = fresh ? 0 : py;
             pz = fresh ? 0 : pz;
             node = fresh ? 0 : node;
-            mask = fresh ? root_mask : mask;
-            leaf_lo = fresh ? root_mask : leaf_lo;
-            leaf_hi = fresh ? root_hi : leaf_hi;
+            mask = fresh ? root : mask;
             ray = fresh ? r : ray;
             active |= enters;
             const intw missed = fresh & ~enters;
@@ -607,35 +660,41 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         const intw cbz = PT(z, pz + edge) <= t;
         const intw cx = px + (cbx & edge), cy = py + (cby & edge), cz = pz + (cbz & edge);
         const intw child = ((cbx & 1) | (cby & 2) | (cbz & 4)) ^ mirror;
-        const intw interior = lev < leaf_level;
-        // Occupancy: child mask bit, or the leaf bits of the child's block (a 2x2x2
-        // block never straddles the leaf's two words).
+        // Occupancy: a bit of the node's (or leaf's block) mask; in a 2x2x2 block, the
+        // voxel's bit of the leaf word (q: the child's corner in the file's frame,
+        // local to the leaf, as in trace_step).
+        const intw in_block = lev == depth - 1;
         const intw qx = (bx + sx * (mx ? cx + edge : cx)) & 3;
         const intw qy = (by + sy * (my ? cy + edge : cy)) & 3;
         const intw qz = (bz + sz * (mz ? cz + edge : cz)) & 3;
-        const intw shift = qx + 4 * qy + 16 * qz;
-        const intw leaf_word = (shift < 32 ? leaf_lo : leaf_hi) >> (shift & 31);
-        const intw bits = interior ? (mask >> child) : leaf_word;
-        const intw block = lev == leaf_level ? (intw)(LEAF_BLOCK2) : (intw)(1);
-        const intw occupied = active & ((bits & block) != 0);
-        const intw is_hit = occupied & (lev == depth - 1);
+        const intw bits = in_block ? leaf_word >> (qx + 4 * qy + 16 * (qz & 1)) : mask >> child;
+        const intw occupied = active & ((bits & 1) != 0);
+        const intw is_hit = occupied & in_block;
         const intw down = occupied & ~is_hit;
         const intw skip = active & ~occupied;
 
         // Descents into interior nodes and leaves: push the node, follow the child
         // pointer (the child's rank among the present children: popcount below it).
-        const intw fetch = down & interior;
+        const intw fetch = down & (lev < leaf_level);
         if (lane_bits(fetch)) {
-            scatter_private(stack, lev * W + lane_id, fetch, node);
+            scatter_private(stack, lev * W + lane_id, fetch, STACK_ENTRY(node, mask));
             const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
-            const intw nd = gather_global(words, node + 1 + rank, fetch, node);
-            node = nd;
-            const intw w0 = gather_global(words, nd, fetch, 0);
-            const intw to_leaf = fetch & (lev + 1 >= leaf_level);
-            const intw w1 = gather_global(words, nd + 1, to_leaf, 0);
-            mask = (fetch & ~to_leaf) ? w0 : mask;
-            leaf_lo = to_leaf ? w0 : leaf_lo;
-            leaf_hi = to_leaf ? w1 : leaf_hi;
+            const intw ptr = gather_global(words, node + 1 + rank, fetch, node);
+#ifdef TRACE_UNPACKED
+            const intw to_leaf = fetch & (lev + 1 == leaf_level);
+            const intw w0 = gather_global(words, ptr, fetch, 0);
+            const intw w1 = gather_global(words, ptr + 1, to_leaf, 0);
+            node = ptr;
+            mask = fetch ? (to_leaf ? leaf_blocksw(w0, w1) : w0) : mask;
+#else
+            node = fetch ? NODE_INDEX(ptr) : node;
+            mask = fetch ? NODE_MASK(ptr) : mask;
+#endif
+        }
+        // Descents into 2x2x2 blocks (qz is 0 or 2): the leaf word holding the block.
+        const intw into_block = down & (lev == leaf_level);
+        if (lane_bits(into_block)) {
+            leaf_word = gather_global(words, node + (qz >> 1), into_block, leaf_word);
         }
 
         // Skips: t moves to the child's exit, up to the deepest node holding the next cell.
@@ -651,8 +710,14 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         const intw corner = -((intw)(2) << high);
         const intw pop = moved & (up != lev) & (up < leaf_level);  // back into an interior node
         if (lane_bits(pop)) {
+#ifdef TRACE_UNPACKED
             node = gather_private(stack, up * W + lane_id, pop, node);
             mask = gather_global(words, node, pop, mask);
+#else
+            const intw e = gather_private(stack, up * W + lane_id, pop, STACK_ENTRY(node, mask));
+            node = NODE_INDEX(e);
+            mask = NODE_MASK(e);
+#endif
         }
         t = moved ? t_next : t;
         axis = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : axis;

@@ -126,7 +126,7 @@ def render_rgb(
     validate(width, height, azimuth, elevation, fov, ao)
     d_dag = trace.load_dag(dag)
     dev = get_context()
-    kernel = cl.Kernel(dev.program("trace"), "render")
+    kernel = cl.Kernel(dev.program("trace", d_dag.build_options), "render")
     mf = cl.mem_flags
     cam = camera(d_dag.grid, width, height, azimuth, elevation, fov)
     b_cam = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=cam)

@@ -1,9 +1,13 @@
 """Ray tracing through a ``.svdag`` on OpenCL (``opencl/trace.cl``).
 
-The kernel reads the file's payload words as they are (FORMAT.md). A DAG is
-uploaded once: :func:`load_dag` keeps a small per-process cache of payloads
-already on the device, keyed by the payload's content (depth, word count,
-CRC-32 and Adler-32).
+The kernels read the file's payload (FORMAT.md) with one change made at upload
+(:func:`pack_words`): every child pointer carries its child's 8-bit mask in its
+top byte, so that a descent is one dependent load rather than two. Payloads of
+``2^24`` words or more do not leave room for it: they are uploaded as they are
+and traced by the kernels built with ``-DTRACE_UNPACKED``. A DAG is uploaded
+once: :func:`load_dag` keeps a small per-process cache of payloads already on
+the device, keyed by the payload's content (depth, word count, CRC-32 and
+Adler-32) and the layout.
 
 Coordinates: rays are given in *mesh coordinates* (those of the uploaded mesh,
 the file's ``grid.origin`` / ``grid.voxel_size``). They are mapped on the host,
@@ -41,6 +45,9 @@ CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
 RAYS_PER_ITEM = 128  # rays per work-item of trace_rays_simd (16 lanes refilled)
 SIMD_GROUP = 16  # work-items per work-group of trace_rays_simd (private state ~2 KiB each)
 KERNELS = ("simd", "scalar")
+PACKED_WORDS = 1 << 24  # packed pointers hold word indices below this (bits 0-23)
+UNPACKED_OPTIONS = ("-DTRACE_UNPACKED",)
+_POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 
 DagSource = bytes | bytearray | memoryview | SvdagFile
 
@@ -103,19 +110,27 @@ class DeviceDag:
     Attributes:
         grid: depth and placement, from the file's header.
         words: the payload, ``payload_words`` uint32 on the device (shared by every
-            file with the same payload).
+            file with the same payload), packed by :func:`pack_words` when ``packed``.
         payload_words: ``W``.
         voxels: number of set voxels (from the header).
+        packed: whether ``words`` holds packed child pointers (else the kernels need
+            :attr:`build_options`).
     """
 
     grid: Grid
     words: Any  # pyopencl.Buffer
     payload_words: int
     voxels: int
+    packed: bool = True
 
     @property
     def depth(self) -> int:
         return self.grid.depth
+
+    @property
+    def build_options(self) -> tuple[str, ...]:
+        """OpenCL build options of ``opencl/trace.cl`` for this layout."""
+        return () if self.packed else UNPACKED_OPTIONS
 
 
 class Hits(NamedTuple):
@@ -148,12 +163,58 @@ def _payload_key(words: NDArray[np.uint32], depth: int, crc: int | None) -> tupl
     return (depth, int(words.shape[0]), zlib.crc32(raw) if crc is None else crc, zlib.adler32(raw))
 
 
-def load_dag(source: DagSource | DeviceDag) -> DeviceDag:
+def leaf_blocks(lo: NDArray[np.uint32], hi: NDArray[np.uint32]) -> NDArray[np.uint32]:
+    """Block masks of leaves (``words lo | hi << 32``): bit ``c = bx | by << 1 | bz << 2``
+    set when the 2x2x2 block at ``(2 bx, 2 by, 2 bz)`` holds a set voxel."""
+    blocks = np.zeros(lo.shape, dtype=np.uint32)
+    for c in range(8):
+        word = hi if c & 4 else lo
+        shift = 2 * (c & 1) + 8 * ((c >> 1) & 1)
+        blocks |= (((word >> np.uint32(shift)) & np.uint32(0x330033)) != 0).astype(
+            np.uint32
+        ) << np.uint32(c)
+    return blocks
+
+
+def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
+    """The device layout of a payload: each child pointer ``p`` becomes ``p | m << 24``,
+    ``m`` the child's mask (an interior child's child mask, a leaf's :func:`leaf_blocks`).
+
+    Expects a valid payload (FORMAT.md) of fewer than ``2^24`` words (``ValueError``
+    otherwise: no room for ``m``); nodes are found from the root down (every node
+    below the root is some pointer's target).
+    """
+    if words.shape[0] >= PACKED_WORDS:
+        raise ValueError(f"{words.shape[0]} words: packed pointers need fewer than 2^24")
+    out = words.astype(np.uint32, copy=True)
+    starts = np.zeros(1, dtype=np.int64)  # word indices of the nodes of level `level`
+    for level in range(depth - 2):
+        counts = _POPCOUNT8[words[starts] & 0xFF]
+        total = int(counts.sum())
+        if total == 0:
+            break
+        # Pointer slots: node start + 1 + rank, for every present child.
+        first = np.repeat(np.cumsum(counts) - counts, counts)
+        slots = np.repeat(starts, counts) + 1 + (np.arange(total) - first)
+        ptrs = words[slots].astype(np.int64)
+        if level + 1 < depth - 2:
+            child_masks = words[ptrs] & np.uint32(0xFF)
+        else:
+            child_masks = leaf_blocks(words[ptrs], words[ptrs + 1])
+        out[slots] = words[slots] | (child_masks << np.uint32(24))
+        starts = np.unique(ptrs)
+    return out
+
+
+def load_dag(source: DagSource | DeviceDag, *, packed: bool = True) -> DeviceDag:
     """The DAG of a ``.svdag`` file on the device, uploading its payload unless cached.
 
     Args:
         source: the file's bytes (checked, CRC included), a decoded :class:`SvdagFile`,
             or a :class:`DeviceDag` (returned as it is).
+        packed: upload the packed layout (:func:`pack_words`) where the payload allows;
+            ``False`` uploads the payload as it is (the ``-DTRACE_UNPACKED`` kernels,
+            which larger payloads always use).
     """
     if isinstance(source, DeviceDag):
         return source
@@ -168,19 +229,26 @@ def load_dag(source: DagSource | DeviceDag) -> DeviceDag:
         raise ValueError(f"depth {grid.depth} is above the tracer's limit of {MAX_DEPTH}")
     dev = get_context()
     words = np.ascontiguousarray(f.words, dtype=np.uint32)
-    key = (id(dev.context), *_payload_key(words, grid.depth, crc))
+    packed = packed and words.shape[0] < PACKED_WORDS
+    key = (id(dev.context), int(packed), *_payload_key(words, grid.depth, crc))
     with _cache_lock:
         buf = _cache.get(key)
         if buf is not None:
             _cache.move_to_end(key)
         else:
             host = words if words.size else np.zeros(2, dtype=np.uint32)
+            if packed:
+                host = pack_words(host, grid.depth)
             flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
             buf = cl.Buffer(dev.context, flags, hostbuf=host)
             _cache[key] = buf
             _evict()
     return DeviceDag(
-        grid=grid, words=buf, payload_words=int(words.shape[0]), voxels=int(f.header["voxels"])
+        grid=grid,
+        words=buf,
+        payload_words=int(words.shape[0]),
+        voxels=int(f.header["voxels"]),
+        packed=packed,
     )
 
 
@@ -245,7 +313,9 @@ def trace_grid(
         return Hits(t_out, hit_out[:, :3], hit_out[:, 3].astype(np.int8))
     dev = get_context()
     simd = kernel == "simd"
-    k = cl.Kernel(_program(options), "trace_rays_simd" if simd else "trace_rays")
+    k = cl.Kernel(
+        _program((*d_dag.build_options, *options)), "trace_rays_simd" if simd else "trace_rays"
+    )
     mf = cl.mem_flags
     for start in range(0, n, CHUNK_RAYS):
         stop = min(n, start + CHUNK_RAYS)

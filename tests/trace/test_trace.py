@@ -316,7 +316,18 @@ def test_scalar_and_simd_kernels_agree(depth: int) -> None:
     portable = trace.trace_grid(
         data, origins, directions, t_max, kernel="simd", options=("-DTRACE_NO_GATHER",)
     )
-    for other in (scalar, portable):
+    # The payload as it is (-DTRACE_UNPACKED, what payloads of 2^24 words and more get).
+    unpacked = trace.load_dag(data, packed=False)
+    assert not unpacked.packed and trace.load_dag(data).packed
+    others = [scalar, portable]
+    for kernel in trace.KERNELS:
+        others.append(trace.trace_grid(unpacked, origins, directions, t_max, kernel=kernel))
+    others.append(
+        trace.trace_grid(
+            unpacked, origins, directions, t_max, kernel="simd", options=("-DTRACE_NO_GATHER",)
+        )
+    )
+    for other in others:
         np.testing.assert_array_equal(simd.t, other.t)
         np.testing.assert_array_equal(simd.voxel, other.voxel)
         np.testing.assert_array_equal(simd.axis, other.axis)
