@@ -147,6 +147,9 @@ static inline int trace_start(Trace *tr, global const uint *restrict words, cons
                               float ox, float oy, float oz, float dx, float dy, float dz,
                               float t_max) {
     const int n = 1 << depth;
+    if (dx == 0.0f && dy == 0.0f && dz == 0.0f) {
+        t_max = -1.0f;  // no direction: no ray, a miss
+    }
     dx = nonzero(dx);
     dy = nonzero(dy);
     dz = nonzero(dz);
@@ -304,14 +307,17 @@ static inline float trace_one(global const uint *restrict words, const int depth
     return INFINITY;
 }
 
-// One ray per work-item. Rays are packed float triples (count, 3), grid coordinates.
-//   t_out[i]   : entry parameter of the hit voxel, INFINITY for a miss
-//   hit_out[i] : (i, j, k, axis) of the hit voxel, all -1 for a miss
+// One ray per work-item. Rays are packed float triples (count, 3), grid coordinates;
+// a zero direction is a miss.
+//   t_out[i]         : entry parameter of the hit voxel, INFINITY for a miss
+//   voxel_out[3 i..] : (i, j, k) of the hit voxel, all -1 for a miss
+//   axis_out[i]      : axis of the face entered through (-1: origin inside, or a miss)
 kernel void trace_rays(global const uint *restrict words, const int depth,
                        global const float *restrict origins,
                        global const float *restrict directions,
                        global const float *restrict t_max, const int count,
-                       global float *restrict t_out, global int4 *restrict hit_out) {
+                       global float *restrict t_out, global int *restrict voxel_out,
+                       global char *restrict axis_out) {
     const int i = get_global_id(0);
     if (i >= count) {
         return;
@@ -320,7 +326,10 @@ kernel void trace_rays(global const uint *restrict words, const int depth,
     t_out[i] = trace_one(words, depth, origins[3 * i], origins[3 * i + 1], origins[3 * i + 2],
                          directions[3 * i], directions[3 * i + 1], directions[3 * i + 2],
                          t_max[i], &hit);
-    hit_out[i] = hit;
+    voxel_out[3 * i] = hit.x;
+    voxel_out[3 * i + 1] = hit.y;
+    voxel_out[3 * i + 2] = hit.z;
+    axis_out[i] = (char)hit.w;
 }
 
 // ----------------------------------------------------------------------------- rendering
@@ -445,9 +454,11 @@ kernel void render(global const uint *restrict words, const int depth, const int
 // traces W = 16 rays in the lanes of OpenCL vectors (AVX-512 registers here, two
 // AVX2 ones elsewhere), every lane doing the very arithmetic of trace_start and
 // trace_step, so that the results are bit for bit those of trace_rays. Memory
-// accesses of single lanes (child pointers, the stack, rays in and results out)
-// are masked gathers and scatters: AVX-512 instructions where the compiler has
-// them, lane-by-lane loops otherwise (or when built with -DTRACE_NO_GATHER).
+// accesses of single lanes (child pointers, the stack) are masked gathers and
+// scatters: AVX-512 instructions where the compiler has them, lane-by-lane loops
+// otherwise (or when built with -DTRACE_NO_GATHER). New rays are consecutive:
+// masked loads expanded into the idle lanes (vexpandps). Results are written
+// lane by lane with plain stores (a few lanes finish per step; scatters cost more).
 
 #define W 16
 typedef int16 intw;
@@ -457,6 +468,11 @@ typedef union {
     intw v;
     int s[W];
 } lanes_i;
+
+typedef union {
+    floatw v;
+    float s[W];
+} lanes_f;
 
 static inline floatw to_float(intw x) { return __builtin_convertvector(x, floatw); }
 static inline floatw minw(floatw a, floatw b) { return a < b ? a : b; }
@@ -487,9 +503,6 @@ static inline intw gather_private(const int *base, intw index, intw m, intw src)
                                                  (ushort)lane_bits(m), 4));
 }
 static inline void scatter_private(int *base, intw index, intw m, intw value) {
-    __builtin_ia32_scattersiv16si(base, (ushort)lane_bits(m), (v16i)index, (v16i)value, 4);
-}
-static inline void scatter_global(global int *base, intw index, intw m, intw value) {
     __builtin_ia32_scattersiv16si(base, (ushort)lane_bits(m), (v16i)index, (v16i)value, 4);
 }
 #else
@@ -531,19 +544,100 @@ static inline void scatter_private(int *base, intw index, intw m, intw value) {
         base[i.s[l]] = v.s[l];
     }
 }
-static inline void scatter_global(global int *base, intw index, intw m, intw value) {
-    lanes_i i, v;
-    i.v = index;
-    v.v = value;
-    for (uint bits = lane_bits(m); bits; bits &= bits - 1) {
-        const int l = __builtin_ctz(bits);
-        base[i.s[l]] = v.s[l];
+#endif
+
+// Refill loads. The k fresh lanes (bits `fresh`, k = popcount) take the rays
+// first .. first + k - 1, in lane order: lane l takes ray first + rank, rank the
+// number of fresh lanes below l. The other lanes keep src.
+#if defined(__AVX512F__) && defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
+typedef float v16f __attribute__((vector_size(64)));
+// The first k <= 16 floats at p in lanes 0 .. k-1 (masked load: nothing read beyond).
+// The builtin takes a generic pointer: on the CPU device global memory is plain
+// memory, so the address is passed through an integer.
+static inline floatw load_first(global const float *p, int k) {
+    const ushort m = k >= 16 ? 0xffff : k <= 0 ? 0 : (ushort)((1u << k) - 1u);
+    const float *q = (const float *)(size_t)p;
+    return as_float16(__builtin_ia32_loadups512_mask(q, (v16f)(floatw)(0.0f), m));
+}
+// Lanes 0, 1, ... of v into the lanes of `fresh`, in order (vexpandps).
+static inline floatw expand(floatw v, uint fresh, floatw src) {
+    return as_float16(__builtin_ia32_expandsf512_mask((v16f)v, (v16f)src, (ushort)fresh));
+}
+// Component c of the packed triples of rays first .. first + k - 1: three masked
+// loads of 16 floats and a deinterleave (ray r's component c is float 3 r + c).
+static inline void load_triples(global const float *base, int first, uint fresh, floatw *x,
+                                floatw *y, floatw *z) {
+    const int k = __builtin_popcount(fresh);
+    global const float *p = base + 3 * first;
+    const floatw a = load_first(p, 3 * k), b = load_first(p + 16, 3 * k - 16),
+                 c = load_first(p + 32, 3 * k - 32);
+    // Floats 0, 3, ..., 30 of a:b (x of rays 0-10), then 33, ..., 45 from c.
+    const floatw ax = __builtin_shufflevector(a, b, 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, -1,
+                                              -1, -1, -1, -1);
+    const floatw ay = __builtin_shufflevector(a, b, 1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, -1,
+                                              -1, -1, -1, -1);
+    const floatw az = __builtin_shufflevector(a, b, 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, -1, -1,
+                                              -1, -1, -1, -1);
+    const floatw vx = __builtin_shufflevector(ax, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20,
+                                              23, 26, 29);
+    const floatw vy = __builtin_shufflevector(ay, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21,
+                                              24, 27, 30);
+    const floatw vz = __builtin_shufflevector(az, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22,
+                                              25, 28, 31);
+    *x = expand(vx, fresh, *x);
+    *y = expand(vy, fresh, *y);
+    *z = expand(vz, fresh, *z);
+}
+static inline floatw load_singles(global const float *base, int first, uint fresh, floatw src) {
+    return expand(load_first(base + first, __builtin_popcount(fresh)), fresh, src);
+}
+#else
+static inline void load_triples(global const float *base, int first, uint fresh, floatw *x,
+                                floatw *y, floatw *z) {
+    lanes_f ux, uy, uz;
+    ux.v = *x;
+    uy.v = *y;
+    uz.v = *z;
+    for (int r = first; fresh; fresh &= fresh - 1, ++r) {
+        const int l = __builtin_ctz(fresh);
+        ux.s[l] = base[3 * r];
+        uy.s[l] = base[3 * r + 1];
+        uz.s[l] = base[3 * r + 2];
     }
+    *x = ux.v;
+    *y = uy.v;
+    *z = uz.v;
+}
+static inline floatw load_singles(global const float *base, int first, uint fresh, floatw src) {
+    lanes_f u;
+    u.v = src;
+    for (int r = first; fresh; fresh &= fresh - 1, ++r) {
+        u.s[__builtin_ctz(fresh)] = base[r];
+    }
+    return u.v;
 }
 #endif
 
-static inline floatw gather_float(global const float *base, intw index, intw m) {
-    return as_float16(gather_global((global const uint *)base, index, m, (intw)(0)));
+// The results of the lanes `done` (a few at a time: plain stores, lane by lane).
+static inline void write_results(uint done, intw ray, floatw t, intw vx, intw vy, intw vz,
+                                 intw axis, global float *restrict t_out,
+                                 global int *restrict voxel_out, global char *restrict axis_out) {
+    lanes_i r, x, y, z, a;
+    lanes_f tt;
+    r.v = ray;
+    x.v = vx;
+    y.v = vy;
+    z.v = vz;
+    a.v = axis;
+    tt.v = t;
+    for (; done; done &= done - 1) {
+        const int l = __builtin_ctz(done), i = r.s[l];
+        t_out[i] = tt.s[l];
+        voxel_out[3 * i] = x.s[l];
+        voxel_out[3 * i + 1] = y.s[l];
+        voxel_out[3 * i + 2] = z.s[l];
+        axis_out[i] = (char)a.s[l];
+    }
 }
 
 #ifdef TRACE_UNPACKED
@@ -572,7 +666,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             global const float *restrict directions,
                             global const float *restrict t_maxs, const int count,
                             const int per_item, global float *restrict t_out,
-                            global int4 *restrict hit_out) {
+                            global int *restrict voxel_out, global char *restrict axis_out) {
     const int first = get_global_id(0) * per_item;
     const int end = count < first + per_item ? count : first + per_item;
     if (first >= end) {
@@ -581,8 +675,6 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     const int n = 1 << depth;
     const int leaf_level = depth - 2;
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    global int *t_bits = (global int *)t_out;
-    global int *hit_words = (global int *)hit_out;
     const intw root = (intw)((int)root_mask(words, depth));
 
     // The lanes' state: the names of Trace, one lane per ray.
@@ -604,14 +696,17 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
             const intw below = (intw)(idle) & (((intw)(1) << lane_id) - 1);
             const intw r = (intw)(next) + popcount16w(below);
             const intw fresh = ~active & (r < end);
-            next = min(end, next + __builtin_popcount(idle));
-            ox = fresh ? gather_float(origins, 3 * r, fresh) : ox;
-            oy = fresh ? gather_float(origins, 3 * r + 1, fresh) : oy;
-            oz = fresh ? gather_float(origins, 3 * r + 2, fresh) : oz;
-            const floatw dx = nonzerow(gather_float(directions, 3 * r, fresh));
-            const floatw dy = nonzerow(gather_float(directions, 3 * r + 1, fresh));
-            const floatw dz = nonzerow(gather_float(directions, 3 * r + 2, fresh));
-            tmax = fresh ? gather_float(t_maxs, r, fresh) : tmax;
+            const uint fresh_bits = lane_bits(fresh);
+            floatw dx = 0, dy = 0, dz = 0;
+            load_triples(origins, next, fresh_bits, &ox, &oy, &oz);
+            load_triples(directions, next, fresh_bits, &dx, &dy, &dz);
+            tmax = load_singles(t_maxs, next, fresh_bits, tmax);
+            next += __builtin_popcount(fresh_bits);
+            // A zero direction is a miss (as in trace_start).
+            tmax = (fresh & (dx == 0.0f) & (dy == 0.0f) & (dz == 0.0f)) ? (floatw)(-1.0f) : tmax;
+            dx = nonzerow(dx);
+            dy = nonzerow(dy);
+            dz = nonzerow(dz);
             ix = fresh ? 1.0f / dx : ix;
             iy = fresh ? 1.0f / dy : iy;
             iz = fresh ? 1.0f / dz : iz;
@@ -638,11 +733,9 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
             mask = fresh ? root : mask;
             ray = fresh ? r : ray;
             active |= enters;
-            const intw missed = fresh & ~enters;
-            scatter_global(t_bits, r, missed, as_int16((floatw)(INFINITY)));
-            for (int k = 0; k < 4; ++k) {
-                scatter_global(hit_words, 4 * r + k, missed, (intw)(-1));
-            }
+            const intw minus1 = -1;
+            write_results(lane_bits(fresh & ~enters), r, (floatw)(INFINITY), minus1, minus1,
+                          minus1, minus1, t_out, voxel_out, axis_out);
         }
         if (!lane_bits(active)) {
             if (next >= end) {
@@ -729,11 +822,11 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         // Finished lanes: write the hits and the misses.
         const intw done = is_hit | gone;
         if (lane_bits(done)) {
-            scatter_global(t_bits, ray, done, as_int16(is_hit ? t : (floatw)(INFINITY)));
-            scatter_global(hit_words, 4 * ray, done, is_hit ? (mx ? (n - 1) - cx : cx) : -1);
-            scatter_global(hit_words, 4 * ray + 1, done, is_hit ? (my ? (n - 1) - cy : cy) : -1);
-            scatter_global(hit_words, 4 * ray + 2, done, is_hit ? (mz ? (n - 1) - cz : cz) : -1);
-            scatter_global(hit_words, 4 * ray + 3, done, is_hit ? axis : -1);
+            write_results(lane_bits(done), ray, is_hit ? t : (floatw)(INFINITY),
+                          is_hit ? (mx ? (n - 1) - cx : cx) : -1,
+                          is_hit ? (my ? (n - 1) - cy : cy) : -1,
+                          is_hit ? (mz ? (n - 1) - cz : cz) : -1, is_hit ? axis : -1, t_out,
+                          voxel_out, axis_out);
             active &= ~done;
         }
     }

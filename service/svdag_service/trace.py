@@ -305,39 +305,48 @@ def trace_grid(
     if o.shape != d.shape:
         raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
     n = o.shape[0]
-    tm = np.array(np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,)))
-    tm[~np.any(d != 0, axis=1)] = -1.0  # a zero direction: no ray, a miss
+    # (A zero direction is a miss: the kernels see to it.)
+    tm = np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,)))
     t_out = np.empty(n, dtype=np.float32)
-    hit_out = np.empty((n, 4), dtype=np.int32)
+    voxel_out = np.empty((n, 3), dtype=np.int32)
+    axis_out = np.empty(n, dtype=np.int8)
     if n == 0:
-        return Hits(t_out, hit_out[:, :3], hit_out[:, 3].astype(np.int8))
+        return Hits(t_out, voxel_out, axis_out)
     dev = get_context()
     simd = kernel == "simd"
     k = cl.Kernel(
         _program((*d_dag.build_options, *options)), "trace_rays_simd" if simd else "trace_rays"
     )
+    # The device works in the host arrays themselves (a CPU device: no copies); mapping
+    # the outputs after the kernel makes its writes visible wherever that is not so.
     mf = cl.mem_flags
+    ins, outs = mf.READ_ONLY | mf.USE_HOST_PTR, mf.WRITE_ONLY | mf.USE_HOST_PTR
     for start in range(0, n, CHUNK_RAYS):
         stop = min(n, start + CHUNK_RAYS)
         m = stop - start
-        b_o = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o[start:stop])
-        b_d = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d[start:stop])
-        b_tm = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tm[start:stop])
-        b_t = cl.Buffer(dev.context, mf.WRITE_ONLY, size=4 * m)
-        b_hit = cl.Buffer(dev.context, mf.WRITE_ONLY, size=16 * m)
-        head = (d_dag.words, np.int32(d_dag.depth), b_o, b_d, b_tm, np.int32(m))
+        b_in = [cl.Buffer(dev.context, ins, hostbuf=a[start:stop]) for a in (o, d, tm)]
+        host_out: list[NDArray[Any]] = [
+            t_out[start:stop],
+            voxel_out[start:stop],
+            axis_out[start:stop],
+        ]
+        b_out = [cl.Buffer(dev.context, outs, hostbuf=a) for a in host_out]
+        head = (d_dag.words, np.int32(d_dag.depth), *b_in, np.int32(m))
         if simd:
-            k.set_args(*head, np.int32(RAYS_PER_ITEM), b_t, b_hit)
+            k.set_args(*head, np.int32(RAYS_PER_ITEM), *b_out)
             items = -(-m // RAYS_PER_ITEM)
             global_size = -(-items // SIMD_GROUP) * SIMD_GROUP
             cl.enqueue_nd_range_kernel(dev.queue, k, (global_size,), (SIMD_GROUP,))
         else:
-            k.set_args(*head, b_t, b_hit)
+            k.set_args(*head, *b_out)
             cl.enqueue_nd_range_kernel(dev.queue, k, (-(-m // 64) * 64,), (64,))
-        cl.enqueue_copy(dev.queue, t_out[start:stop], b_t)
-        cl.enqueue_copy(dev.queue, hit_out[start:stop], b_hit)
+        for buf, a in zip(b_out, host_out, strict=True):
+            mapped, _ = cl.enqueue_map_buffer(
+                dev.queue, buf, cl.map_flags.READ, 0, a.shape, a.dtype
+            )
+            mapped.base.release(dev.queue)
     dev.queue.finish()
-    return Hits(t_out, np.ascontiguousarray(hit_out[:, :3]), hit_out[:, 3].astype(np.int8))
+    return Hits(t_out, voxel_out, axis_out)
 
 
 def trace(
