@@ -255,22 +255,35 @@ class DagReducer:
     def finalize(self, root_id: int | None) -> DagNodes:
         """Number the nodes canonically and return the DAG.
 
+        The tables are handed over level by level and released as they are read
+        (to bound the peak memory): the reducer is spent afterwards.
+
         Args:
             root_id: the root's id in ``self.tables[0]``; ``None`` for an empty grid.
         """
+        tables: list[KeyTable | None] = list(self.tables)
+        self.tables = []
         if root_id is None:
             return empty_dag(self.depth)
+
+        def take(level: int) -> NDArray[np.uint32]:
+            table = tables[level]
+            assert table is not None
+            tables[level] = None
+            return table.rows
+
+        counts = [t.count for t in tables if t is not None]
         order = np.array([root_id], dtype=np.int64)
         interior: list[InteriorLevel] = []
-        below_rows = self.tables[0].rows
+        below_rows = take(0)
         bit = np.left_shift(np.uint8(1), np.arange(8, dtype=np.uint8))
         for level in range(self.leaf_level):
             rows = below_rows[order]
-            below_rows = self.tables[level + 1].rows
+            below_rows = take(level + 1)
             present = rows != 0
             masks = (present * bit).sum(axis=1, dtype=np.uint32).astype(np.uint8)
             seq = rows[present] - np.uint32(1)  # child ids, node by node, in child order
-            n_below = self.tables[level + 1].count
+            n_below = counts[level + 1]
             position = np.arange(seq.shape[0], dtype=np.uint32)
             first = np.full(n_below, seq.shape[0], dtype=np.uint32)
             np.minimum.at(first, seq, position)
