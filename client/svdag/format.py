@@ -226,14 +226,16 @@ def encode(
             deterministic for byte-identical rebuilds.
     """
     words, infos = to_payload(dag)
+    n_words = int(words.shape[0])
     payload = words.astype("<u4", copy=False).tobytes()
+    del words  # a deep DAG's payload is gigabytes: hold at most two copies at once
     header: dict[str, Any] = {
         "format": "svdag",
         "version": VERSION,
         "depth": dag.depth,
         "leaf": LEAF_KIND,
         "levels": [{"nodes": i.nodes, "offset": i.offset, "words": i.words} for i in infos],
-        "payload_words": int(words.shape[0]),
+        "payload_words": n_words,
         "payload_crc32": zlib.crc32(payload),
         "voxels": int(voxels),
         "grid": {"origin": [float(c) for c in origin], "voxel_size": float(voxel_size)},
@@ -244,7 +246,7 @@ def encode(
         header[key] = value
     text = json.dumps(header, separators=(",", ":"), allow_nan=False).encode("utf-8")
     text += b" " * (-len(text) % 8)
-    return MAGIC + struct.pack("<Q", len(text)) + text + payload
+    return b"".join((MAGIC, struct.pack("<Q", len(text)), text, payload))
 
 
 # ----------------------------------------------------------------------------- decode
