@@ -275,26 +275,48 @@ class DagReducer:
         counts = [t.count for t in tables if t is not None]
         order = np.array([root_id], dtype=np.int64)
         interior: list[InteriorLevel] = []
-        below_rows = take(0)
         bit = np.left_shift(np.uint8(1), np.arange(8, dtype=np.uint8))
         for level in range(self.leaf_level):
-            rows = below_rows[order]
-            below_rows = take(level + 1)
-            present = rows != 0
-            masks = (present * bit).sum(axis=1, dtype=np.uint32).astype(np.uint8)
-            seq = rows[present] - np.uint32(1)  # child ids, node by node, in child order
+            masks, seq = _masks_and_children(take(level), order, bit)
             n_below = counts[level + 1]
             position = np.arange(seq.shape[0], dtype=np.uint32)
             first = np.full(n_below, seq.shape[0], dtype=np.uint32)
             np.minimum.at(first, seq, position)
             next_order = seq[first[seq] == position]
+            del first
             rank = np.zeros(n_below, dtype=np.uint32)
             rank[next_order] = position[: next_order.shape[0]]
+            del position
             interior.append(InteriorLevel(masks=masks, children=rank[seq]))
             order = next_order
-        leaf_rows = np.ascontiguousarray(below_rows[order])
+        leaf_rows = np.ascontiguousarray(take(self.leaf_level)[order])
         leaves = leaf_rows.view("<u8").reshape(-1).astype(np.uint64)
         return DagNodes(depth=self.depth, interior=interior, leaves=leaves)
+
+
+def _masks_and_children(
+    rows: NDArray[np.uint32], order: NDArray[np.integer], bit: NDArray[np.uint8]
+) -> tuple[NDArray[np.uint8], NDArray[np.uint32]]:
+    """Child masks and child ids of the nodes ``order`` of a level, in that order.
+
+    Args:
+        rows: (n, 8) the level's keys by table id (child id + 1 per slot, 0 = none).
+        order: (n,) the table ids in storage order.
+        bit: (8,) uint8, ``1 << c``.
+
+    Returns:
+        masks: (n,) uint8; children: the child ids, node by node, each in child order.
+        Gathered in slices so the reordered rows never exist whole beside ``rows``.
+    """
+    step = 1 << 22
+    masks = np.empty(order.shape[0], dtype=np.uint8)
+    pieces: list[NDArray[np.uint32]] = []
+    for start in range(0, order.shape[0], step):
+        part = rows[order[start : start + step]]
+        present = part != 0
+        masks[start : start + step] = (present * bit).sum(axis=1, dtype=np.uint32)
+        pieces.append(part[present] - np.uint32(1))
+    return masks, np.concatenate(pieces) if pieces else np.zeros(0, np.uint32)
 
 
 def empty_dag(depth: int) -> DagNodes:
