@@ -225,6 +225,9 @@ def encode(
         extra: more header keys (``"stats"``, ``"builder"``, ...); must be JSON-able and
             deterministic for byte-identical rebuilds.
     """
+    problem = grid_problem(origin, voxel_size, dag.depth)
+    if problem is not None:
+        raise ValueError(problem)
     words, infos = to_payload(dag)
     n_words = int(words.shape[0])
     payload = words.astype("<u4", copy=False).tobytes()
@@ -247,6 +250,31 @@ def encode(
     text = json.dumps(header, separators=(",", ":"), allow_nan=False).encode("utf-8")
     text += b" " * (-len(text) % 8)
     return b"".join((MAGIC, struct.pack("<Q", len(text)), text, payload))
+
+
+#: A voxel must span at least this many float64 steps (ulps) of the grid's largest
+#: coordinate, or voxel centres and faces cannot be told apart in mesh coordinates.
+MIN_VOXEL_ULPS = 64
+
+
+def grid_problem(origin: tuple[float, float, float], voxel_size: float, depth: int) -> str | None:
+    """Why a grid cannot be used in float64 mesh coordinates, or None when it can.
+
+    Args:
+        origin: mesh coordinates of the grid's minimum corner.
+        voxel_size: edge of one voxel, in mesh units.
+        depth: the grid is ``2**depth`` voxels a side.
+    """
+    far = max(abs(float(c)) for c in origin) + float(voxel_size) * 2.0**depth
+    if not math.isfinite(far):
+        return f"the grid reaches beyond float64 (origin {list(origin)}, side 2^{depth} voxels)"
+    if voxel_size < MIN_VOXEL_ULPS * math.ulp(far):
+        return (
+            f"grid voxel_size {voxel_size:g} is too small for coordinates near {far:g}: "
+            f"float64 resolves only {math.ulp(far):g} there; move the origin closer to 0 "
+            "or use larger voxels"
+        )
+    return None
 
 
 # ----------------------------------------------------------------------------- decode
@@ -349,6 +377,9 @@ def _check_header(header: dict[str, Any]) -> tuple[int, list[LevelInfo], int]:
         isinstance(size, int | float) and _finite(size) and size > 0,
         "grid voxel_size must be a positive finite number",
     )
+    assert isinstance(origin, list) and isinstance(size, int | float)
+    problem = grid_problem((origin[0], origin[1], origin[2]), size, depth)
+    _need(problem is None, str(problem))
     return depth, levels, words
 
 

@@ -117,6 +117,9 @@ def grid_for(
     n = 1 << depth
     if bounds is not None:
         x, y, z, side = (float(b) for b in bounds)
+        problem = svdag_format.grid_problem((x, y, z), side / n, depth)
+        if problem is not None:
+            raise MeshError(f"bounds {list(bounds)} at depth {depth}: {problem}")
         return Grid(depth=depth, origin=(x, y, z), voxel_size=side / n)
     points = triangles.reshape(-1, 3)
     lo, hi = points.min(axis=0), points.max(axis=0)
@@ -125,6 +128,9 @@ def grid_for(
         raise MeshError("the mesh has zero extent (all vertices coincide); give explicit bounds")
     centre = (lo + hi) / 2
     origin = centre - side / 2
+    problem = svdag_format.grid_problem((origin[0], origin[1], origin[2]), side / n, depth)
+    if problem is not None:
+        raise MeshError(f"the mesh is too small for its distance from the origin: {problem}")
     return Grid(
         depth=depth,
         origin=(float(origin[0]), float(origin[1]), float(origin[2])),

@@ -168,6 +168,17 @@ def test_far_from_origin_build(tmp_path: Path) -> None:
     assert len(va ^ vb) <= 1e-3 * len(va)
 
 
+def test_tiny_mesh_far_from_origin_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mesh = tmp_path / "far.obj"
+    mesh.write_bytes(b"v 1e16 0 0\nv 1e16 1 0\nv 1e16 0 1\nf 1 2 3\n")
+    assert main(["build", str(mesh), "-d", "8", "-o", str(tmp_path / "o.svdag")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "too small" in err, err
+    assert not (tmp_path / "o.svdag").exists()
+
+
 @pytest.mark.parametrize(
     ("name", "content", "message"),
     [
@@ -200,7 +211,13 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(
 
 
 @pytest.mark.parametrize(
-    "args", [["-d", "1"], ["--bounds", "0", "0", "0", "0"], ["--bounds", "0", "0", "0", "nan"]]
+    "args",
+    [
+        ["-d", "1"],
+        ["--bounds", "0", "0", "0", "0"],
+        ["--bounds", "0", "0", "0", "nan"],
+        ["--bounds", "1e17", "0", "0", "1"],
+    ],
 )
 def test_bad_options(tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str]) -> None:
     out = tmp_path / "o.svdag"

@@ -113,6 +113,8 @@ def corrupt_cases(data: bytes) -> list[bytes]:
         with_header(dict(header, payload_words=header["payload_words"] + 1)),
         with_header({k: v for k, v in header.items() if k != "levels"}),
         with_header(fixed_crc, bytes(bad_ptr)),
+        with_header(dict(header, grid={"origin": [2.0**52, 0.0, 0.0], "voxel_size": 1.0})),
+        with_header(dict(header, grid={"origin": [0.0, 0.0, 0.0], "voxel_size": 1e308})),
         data[:8] + struct.pack("<Q", 7) + data[16:],
     ]
 
@@ -122,3 +124,14 @@ def test_malformed_files_raise_format_error() -> None:
     for case in corrupt_cases(data):
         with pytest.raises(FormatError):
             svdag_format.to_nodes(svdag_format.decode(case))
+
+
+def test_grid_must_be_resolvable_in_float64() -> None:
+    # A mesh at 1e5 with a unit extent at depth 17 is fine; voxels of one float64 step are not.
+    assert svdag_format.grid_problem((1e5, 1e5, -1e5), 1 / 2**17, 17) is None
+    assert svdag_format.grid_problem((0.0, 0.0, 0.0), 1e-300, 17) is None
+    problem = svdag_format.grid_problem((2.0**52, 0.0, 0.0), 1.0, 2)
+    assert problem is not None and "voxel_size" in problem
+    dag = dag_from_voxels(np.zeros((1, 3), np.int64), 2)
+    with pytest.raises(ValueError, match="too small"):
+        svdag_format.encode(dag, voxels=1, origin=(1e17, 0.0, 0.0), voxel_size=1.0)

@@ -74,6 +74,7 @@ def test_upload_over_limit_is_413(limited: Service) -> None:
         ({"bounds": "0,0,0,0"}, ["side must be positive"]),
         ({"bounds": "0,0,nan,1"}, ["finite"]),
         ({"bounds": "a,b,c,d"}, ["four numbers"]),
+        ({"bounds": "1e17,0,0,1", "depth": 4}, ["too small", "float64"]),
         ({"colour": "red"}, ["unknown form fields"]),
     ],
 )

@@ -14,6 +14,7 @@ from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
+from svdag import format as svdag_format
 from svdag_service import BUILDER_VERSION
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.models import JobOut
@@ -89,7 +90,7 @@ def parse_depth(text: str | None, services: Services) -> int:
     return depth
 
 
-def parse_bounds(text: str | None) -> list[float] | None:
+def parse_bounds(text: str | None, depth: int) -> list[float] | None:
     if text is None or text == "":
         return None
     parts = text.split(",")
@@ -105,6 +106,11 @@ def parse_bounds(text: str | None) -> list[float] | None:
         raise Problem(422, f"bounds must be finite numbers, not {text!r}")
     if values[3] <= 0:
         raise Problem(422, f"the bounds' side must be positive, not {values[3]:g}")
+    problem = svdag_format.grid_problem(
+        (values[0], values[1], values[2]), values[3] / 2**depth, depth
+    )
+    if problem is not None:
+        raise Problem(422, f"bounds {text!r} at depth {depth}: {problem}")
     return values
 
 
@@ -181,7 +187,7 @@ async def submit_build(request: Request, services: ServicesDep) -> Response:
                 422, f"unknown form fields {sorted(unknown)}; the form takes mesh, depth, bounds"
             )
         depth = parse_depth(upload.fields.get("depth"), services)
-        bounds = parse_bounds(upload.fields.get("bounds"))
+        bounds = parse_bounds(upload.fields.get("bounds"), depth)
         if upload.path is None:
             raise Problem(422, "the form has no file field named 'mesh'")
         if upload.size == 0:
