@@ -12,6 +12,7 @@ masks. Everything here is numpy-vectorized; nothing loops over nodes in Python.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import struct
@@ -86,9 +87,7 @@ class DagNodes:
     depth: int
     interior: list[InteriorLevel]
     leaves: NDArray[np.uint64]
-    _paths: list[NDArray[np.float64]] | None = field(
-        default=None, init=False, repr=False, compare=False
-    )
+    _totals: _PathTotals | None = field(default=None, init=False, repr=False, compare=False)
 
     def level_nodes(self) -> list[int]:
         """Node count per level, root first, leaves last."""
@@ -99,47 +98,81 @@ class DagNodes:
         words = [lvl.nodes + int(lvl.children.shape[0]) for lvl in self.interior]
         return [*words, 2 * int(self.leaves.shape[0])]
 
-    def path_counts(self) -> list[NDArray[np.float64]]:
-        """Per level, root first: (nodes,) float64, how many octree nodes each DAG node stands for.
+    def _path_totals(self) -> _PathTotals:
+        """The octree's counts, from one pass down the levels (computed once).
 
-        Exact while counts stay below 2^53 (any grid up to depth 17 is far below).
-        Computed once (the levels are not to be changed after).
+        A node's path count is how many octree nodes it stands for: the root's is 1 and
+        a node's is the sum of its parents' over every pointer to it. Only two levels'
+        counts (float64, exact below 2^53: any grid up to depth 17 is far below) are
+        held at a time, and the pointers are read in slices.
         """
-        if self._paths is not None:
-            return self._paths
-        paths: list[NDArray[np.float64]] = [np.ones(1, dtype=np.float64)]
+        if self._totals is not None:
+            return self._totals
+        nodes: list[int] = []
+        words = 0.0
+        paths = np.ones(1, dtype=np.float64)
         below = [lvl.nodes for lvl in self.interior[1:]] + [int(self.leaves.shape[0])]
-        if not self.interior:
-            below = []
-        for lvl, n_next in zip(self.interior, below, strict=True):
-            per_child = np.repeat(paths[-1], popcount8(lvl.masks))
-            counts = np.bincount(lvl.children, weights=per_child, minlength=n_next)
-            paths.append(counts.astype(np.float64, copy=False))
-        self._paths = paths
-        return paths
+        for lvl, n_next in zip(self.interior, below, strict=False):
+            counts = popcount8(lvl.masks)
+            nodes.append(round(float(paths.sum())))
+            words += float(np.dot(paths, 1.0 + counts))
+            paths = _spread(paths, counts, lvl.children, n_next)
+        nodes.append(round(float(paths.sum())) if paths.size else 0)
+        words += 2.0 * float(paths.sum())
+        voxels = round(float(np.dot(paths, popcount64(self.leaves)))) if self.leaves.size else 0
+        self._totals = _PathTotals(nodes=nodes, words=round(words), voxels=voxels)
+        return self._totals
 
     def voxel_count(self) -> int:
         """Number of set voxels: leaf popcounts weighted by the paths that reach them."""
-        leaf_paths = self.path_counts()[-1]
-        if self.leaves.shape[0] == 0:
-            return 0
-        return round(float(np.dot(leaf_paths, popcount64(self.leaves))))
+        return self._path_totals().voxels
 
     def svo_level_nodes(self) -> list[int]:
         """Node count per level of the octree this DAG reduces (no sharing), root first.
 
         An empty grid counts its (empty) root, as the file stores it.
         """
-        return [round(float(p.sum())) if p.size else 0 for p in self.path_counts()]
+        return list(self._path_totals().nodes)
 
     def svo_bytes(self) -> int:
         """Bytes of that octree in this layout without sharing (FORMAT.md, size accounting)."""
-        paths = self.path_counts()
-        total = 0.0
-        for lvl, p in zip(self.interior, paths, strict=False):
-            total += 4.0 * float(np.dot(p, 1.0 + popcount8(lvl.masks)))
-        total += 8.0 * float(paths[-1].sum())
-        return round(total)
+        return 4 * self._path_totals().words
+
+
+@dataclass(frozen=True)
+class _PathTotals:
+    nodes: list[int]  # octree nodes per level, root first
+    words: int  # the octree's payload words without sharing
+    voxels: int  # set voxels
+
+
+_SPREAD_SLICE = 1 << 26  # pointers per slice of _spread (bounds its float64 copies)
+
+
+def _spread(
+    paths: NDArray[np.float64],
+    counts: NDArray[np.uint8],
+    children: NDArray[np.uint32],
+    n_next: int,
+) -> NDArray[np.float64]:
+    """The next level's path counts: each node's count added to each of its children.
+
+    Args:
+        paths: (n,) the level's path counts.
+        counts: (n,) its nodes' child counts.
+        children: (sum(counts),) its child pointers, node-major.
+        n_next: nodes of the next level.
+    """
+    first = np.zeros(paths.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=first[1:])
+    # Node boundaries about _SPREAD_SLICE pointers apart.
+    cuts = np.searchsorted(first, np.arange(0, int(first[-1]), _SPREAD_SLICE, dtype=np.int64))
+    bounds = [*np.unique(cuts).tolist(), paths.shape[0]]
+    out = np.zeros(n_next, dtype=np.float64)
+    for a, b in itertools.pairwise(bounds):
+        per_child = np.repeat(paths[a:b], counts[a:b])
+        out += np.bincount(children[first[a] : first[b]], weights=per_child, minlength=n_next)
+    return out
 
 
 @dataclass(frozen=True)
@@ -167,41 +200,71 @@ class SvdagFile:
 # ----------------------------------------------------------------------------- encode
 
 
+_PAYLOAD_SLICE = 1 << 22  # nodes per slice of to_payload (bounds its temporaries)
+
+
+def _node_starts(offset: int, counts: NDArray[np.uint8]) -> NDArray[np.uint32]:
+    """Word index of each node of an interior level: node ``j`` starts after ``j`` masks
+    and the child pointers of the nodes before it. (n,) uint32."""
+    starts = np.empty(counts.shape[0], dtype=np.uint32)
+    carry = offset
+    for a in range(0, counts.shape[0], _PAYLOAD_SLICE):
+        part = counts[a : a + _PAYLOAD_SLICE]
+        before = np.cumsum(part, dtype=np.int64) - part
+        starts[a : a + part.shape[0]] = carry + np.arange(part.shape[0]) + before
+        carry += part.shape[0] + int(before[-1]) + int(part[-1])
+    return starts
+
+
 def to_payload(dag: DagNodes) -> tuple[NDArray[np.uint32], list[LevelInfo]]:
     """Lay out ``dag`` as payload words.
+
+    Level by level and in slices of nodes, so that the temporaries stay small beside
+    the payload (two levels' node positions, uint32, and one slice's).
 
     Returns:
         words: (W,) uint32, the payload.
         levels: one :class:`LevelInfo` per level, root first.
+
+    Raises:
+        OverflowError: the payload has 2^32 words or more (version 1 cannot address them).
     """
     level_words = dag.level_words()
-    offsets = np.concatenate([[0], np.cumsum(level_words)]).astype(np.int64)
+    offsets = [0, *np.cumsum(level_words).tolist()]
     total = int(offsets[-1])
+    if total > 1 << 32:
+        raise OverflowError("payload exceeds 2^32 words; version 1 cannot address it")
     words = np.zeros(total, dtype=np.uint32)
     infos = [
         LevelInfo(nodes=n, offset=int(offsets[i]), words=w)
         for i, (n, w) in enumerate(zip(dag.level_nodes(), level_words, strict=True))
     ]
-    # Word index of each node of each level (leaves: two words each): node j of
-    # a level starts after j masks and the children of the nodes before it.
-    node_starts: list[NDArray[np.int64]] = []
-    for i, lvl in enumerate(dag.interior):
-        node_starts.append(
-            offsets[i] + np.arange(lvl.nodes, dtype=np.int64) + lvl.first_child()[:-1]
-        )
-    node_starts.append(offsets[len(dag.interior)] + 2 * np.arange(len(dag.leaves), dtype=np.int64))
+    leaf_base = int(offsets[len(dag.interior)])
 
+    def starts_of(i: int) -> NDArray[np.uint32]:
+        if i == len(dag.interior):  # leaves: two words each
+            leaf_starts = np.arange(dag.leaves.shape[0], dtype=np.uint32) * np.uint32(2)
+            leaf_starts += np.uint32(leaf_base)
+            return leaf_starts
+        return _node_starts(offsets[i], popcount8(dag.interior[i].masks))
+
+    starts = starts_of(0) if dag.interior else np.zeros(0, np.uint32)
     for i, lvl in enumerate(dag.interior):
+        below = starts_of(i + 1)
         level = words[offsets[i] : offsets[i + 1]]
-        is_mask = np.zeros(level.shape[0], dtype=bool)
-        is_mask[node_starts[i] - offsets[i]] = True
-        level[is_mask] = lvl.masks
-        # The other words are the child pointers, in node order, each node's in child order.
-        child_pos = node_starts[i + 1][lvl.children]
-        if child_pos.size and child_pos.max() > np.iinfo(np.uint32).max:
-            raise OverflowError("payload exceeds 2^32 words; version 1 cannot address it")
-        level[~is_mask] = child_pos
-    leaf_base = offsets[len(dag.interior)]
+        for a in range(0, lvl.nodes, _PAYLOAD_SLICE):
+            b = min(a + _PAYLOAD_SLICE, lvl.nodes)
+            local = starts[a:b].astype(np.int64) - offsets[i]
+            lo = int(local[0])
+            hi = int(starts[b]) - offsets[i] if b < lvl.nodes else level.shape[0]
+            seg = level[lo:hi]
+            is_mask = np.zeros(hi - lo, dtype=bool)
+            is_mask[local - lo] = True
+            seg[is_mask] = lvl.masks[a:b]
+            # The other words are the child pointers, in node order, each node's in
+            # child order: node j's first child is pointer number start_j - j.
+            seg[~is_mask] = below[lvl.children[lo - a : hi - b]]
+        starts = below
     leaf_words = dag.leaves.astype("<u8").view("<u4")
     words[leaf_base : leaf_base + leaf_words.shape[0]] = leaf_words
     return words, infos

@@ -29,10 +29,17 @@ def _launch(n: int) -> tuple[tuple[int], tuple[int]]:
 class DeviceNodeTable:
     """Distinct keys of ``width`` uint32 words, each with a dense id (insertion order).
 
+    The hash slots grow by doubling (load at most 1/2) and are rebuilt from the rows
+    when they do. On a device whose buffers live in host memory (PoCL's CPU device)
+    the rows are one buffer reserved at the device's largest allocation: its pages
+    are committed only as rows are written, so the rows are never copied to grow and
+    take ``count * 4 * width`` bytes, not a power of two above it. Elsewhere the
+    rows grow with the slots (copied, old and new side by side for a moment).
+
     Args:
         device: the OpenCL device.
         width: words per key (2 for leaves, 8 for interior nodes).
-        capacity: ids to make room for at first (grows by doubling).
+        capacity: ids to make room for at first.
     """
 
     def __init__(self, device: Device, width: int, capacity: int = 1 << 14) -> None:
@@ -46,32 +53,57 @@ class DeviceNodeTable:
         self._reinsert = device.kernel("nodetable", "reinsert", options)
         self._count = cl.Buffer(device.context, cl.mem_flags.READ_WRITE, 4)
         cl.enqueue_fill_buffer(device.queue, self._count, np.zeros(1, np.uint32), 0, 4)
+        # Ids are int32 in the slots; the capacity is a power of two that one buffer holds.
+        fits = min(device.max_alloc_bytes // (4 * width), 1 << 30)
+        self._max_ids = 1 << (fits.bit_length() - 1)
+        self._reserved = device.host_memory
         self._capacity = 0
         self._rows: Any = None
         self._slots: Any = None
+        if self._reserved:
+            self._rows = cl.Buffer(
+                device.context, cl.mem_flags.READ_WRITE, 4 * width * self._max_ids
+            )
         self._allocate(capacity)
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the table's device buffers."""
-        return self._capacity * (4 * self.width + 8)
+        """Bytes of the table's device buffers (the rows in use where they are reserved)."""
+        rows = self.count if self._reserved else self._capacity
+        return rows * 4 * self.width + self._capacity * 8
 
     @property
     def rows(self) -> NDArray[np.uint32]:
-        """(count, width) uint32: the key of each id (copied from the device)."""
+        """(count, width) uint32: the key of each id.
+
+        Where buffers live in host memory this maps the rows (no copy; the array keeps
+        the buffer alive), elsewhere it copies them from the device.
+        """
+        if self.count == 0:
+            return np.empty((0, self.width), dtype=np.uint32)
+        if self._reserved:
+            mapped: Any = cl.enqueue_map_buffer(
+                self.device.queue, self._rows, cl.map_flags.READ, 0,
+                (self.count, self.width), np.dtype(np.uint32), is_blocking=True,
+            )  # fmt: skip
+            rows: NDArray[np.uint32] = mapped[0]
+            return rows
         out = np.empty((self.count, self.width), dtype=np.uint32)
-        if self.count:
-            cl.enqueue_copy(self.device.queue, out, self._rows)
+        cl.enqueue_copy(self.device.queue, out, self._rows)
         return out
 
     def _allocate(self, capacity: int) -> None:
         """Make room for ``capacity`` ids (2 * capacity slots) and re-place the keys."""
         ctx, queue = self.device.context, self.device.queue
-        rows = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * self.width * capacity)
+        rows = self._rows
+        if not self._reserved:
+            rows = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * self.width * capacity)
+            if self.count:
+                cl.enqueue_copy(queue, rows, self._rows, byte_count=4 * self.width * self.count)
+        self._slots = None  # the old slots go before the new ones are filled
         slots = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * 2 * capacity)
         cl.enqueue_fill_buffer(queue, slots, np.full(1, -1, np.int32), 0, 4 * 2 * capacity)
         if self.count:
-            cl.enqueue_copy(queue, rows, self._rows, byte_count=4 * self.width * self.count)
             self._reinsert(
                 queue, *_launch(self.count), slots, np.uint32(2 * capacity - 1), rows,
                 np.uint32(self.count),
@@ -84,6 +116,11 @@ class DeviceNodeTable:
         if m == 0:
             return np.zeros(0, dtype=np.int64)
         if self.count + m > self._capacity:
+            if self.count + m > self._max_ids:
+                raise MemoryError(
+                    f"a DAG level would hold up to {self.count + m:,} nodes; the device's "
+                    f"largest buffer holds {self._max_ids:,}"
+                )
             capacity = self._capacity
             while capacity < self.count + m:
                 capacity *= 2

@@ -48,6 +48,18 @@ class Device:
             "version": str(self.device.version).strip(),
         }
 
+    @property
+    def host_memory(self) -> bool:
+        """True when buffers live in this process's memory (a CPU device, as PoCL's):
+        a buffer's pages are committed only as they are first written, and mapping it
+        gives the host the same memory without a copy."""
+        return bool(self.device.type & cl.device_type.CPU)
+
+    @property
+    def max_alloc_bytes(self) -> int:
+        """The largest buffer the device allows, in bytes."""
+        return int(self.device.max_mem_alloc_size)
+
     def program(self, name: str, options: tuple[str, ...] = ()) -> Any:
         """The built program of ``opencl/<name>.cl`` with ``options`` (cached)."""
         key = (name, options)

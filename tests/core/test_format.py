@@ -135,3 +135,21 @@ def test_grid_must_be_resolvable_in_float64() -> None:
     dag = dag_from_voxels(np.zeros((1, 3), np.int64), 2)
     with pytest.raises(ValueError, match="too small"):
         svdag_format.encode(dag, voxels=1, origin=(1e17, 0.0, 0.0), voxel_size=1.0)
+
+
+@pytest.mark.parametrize("depth", [3, 5, 7])
+def test_payload_and_counts_do_not_depend_on_slices(
+    monkeypatch: pytest.MonkeyPatch, depth: int
+) -> None:
+    rng = np.random.default_rng(depth)
+    voxels = np.unique(rng.integers(0, 1 << depth, (3000, 3)), axis=0)
+    whole, _ = svdag_format.to_payload(dag_from_voxels(voxels, depth))
+    svo = dag_from_voxels(voxels, depth).svo_level_nodes()
+    for step in (1, 3, 7):
+        monkeypatch.setattr(svdag_format, "_PAYLOAD_SLICE", step)
+        monkeypatch.setattr(svdag_format, "_SPREAD_SLICE", step)
+        dag = dag_from_voxels(voxels, depth)
+        sliced, _ = svdag_format.to_payload(dag)
+        assert np.array_equal(sliced, whole)
+        assert dag.voxel_count() == len(voxels)
+        assert dag.svo_level_nodes() == svo
