@@ -8,9 +8,11 @@ one brick; the top of the tree is built from the brick roots at the end.
 from __future__ import annotations
 
 import math
+import queue
 import resource
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +34,52 @@ def default_brick_depth(depth: int) -> int:
     """Bricks of 1024^3 voxels (a 128 MB leaf grid) up to depth 12, 2048^3 (1 GB) above:
     fewer, larger bricks amortize the per-brick reduction where grids are large."""
     return min(depth, 10 if depth <= 12 else 11)
+
+
+BRICKS_AHEAD = 1  # voxelized bricks that may wait for the reduction
+
+
+def in_background(make: Callable[[], Iterator[Any]], ahead: int) -> Iterator[Any]:
+    """The items of the iterator ``make()``, produced in a thread of their own.
+
+    At most ``ahead`` items wait between the two threads. An exception in the producer
+    is raised here; closing this generator early stops the producer.
+    """
+    items: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=max(ahead, 1))
+    stop = threading.Event()
+
+    def put(entry: tuple[str, Any]) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in make():
+                if not put(("item", item)):
+                    return
+        except BaseException as exc:  # handed to the consumer, raised there
+            put(("error", exc))
+            return
+        put(("end", None))
+
+    thread = threading.Thread(target=produce, name="svdag-voxelize", daemon=True)
+    thread.start()
+    try:
+        while True:
+            kind, value = items.get()
+            if kind == "end":
+                return
+            if kind == "error":
+                raise value
+            yield value
+    finally:
+        stop.set()
+        thread.join()
 
 
 Progress = Callable[[str, float], None]
@@ -209,24 +257,39 @@ def build_triangles(
     reducer = DagReducer(depth, table=lambda width: DeviceNodeTable(device, width))
     brick_codes: list[int] = []
     brick_ids: list[int] = []
-    t_reduce = 0.0
     done_share = _STAGE_END["load"]
     span = _STAGE_END["voxelize"] - done_share
+    # Bricks are voxelized in a thread of their own, on a queue of their own, while
+    # the reduction of the one before goes on: the host's numpy work on one side and
+    # the kernels on the other then overlap.
+    vox_device = device.fork()
+    vox_seconds = [0.0]
 
-    def on_brick(fraction: float) -> None:
-        if progress is not None:
-            progress("voxelize", done_share + span * fraction)
+    def bricks() -> Iterator[tuple[float, int, NDArray[np.uint64], NDArray[np.uint64]]]:
+        fraction = [0.0]
 
-    t_vox_start = time.perf_counter()
-    for brick_code, codes, masks in voxelize_grid(
-        device, tri, depth, brick_depth, progress=on_brick
-    ):
+        def on_brick(f: float) -> None:
+            fraction[0] = f
+
+        stream = voxelize_grid(vox_device, tri, depth, brick_depth, progress=on_brick)
+        while True:
+            t0 = time.perf_counter()
+            item = next(stream, None)
+            vox_seconds[0] += time.perf_counter() - t0
+            if item is None:
+                return
+            yield (fraction[0], *item)
+
+    t_reduce = 0.0
+    for fraction, brick_code, codes, masks in in_background(bricks, BRICKS_AHEAD):
         t0 = time.perf_counter()
         _, ids = reducer.add_leaves(codes, masks, brick_level)
         brick_codes.append(brick_code)
         brick_ids.append(int(ids[0]))
         t_reduce += time.perf_counter() - t0
-    t_vox = time.perf_counter() - t_vox_start - t_reduce
+        if progress is not None:
+            progress("voxelize", done_share + span * fraction)
+    t_vox = vox_seconds[0]
 
     t0 = time.perf_counter()
     if progress is not None:

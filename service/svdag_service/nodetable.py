@@ -57,6 +57,8 @@ class DeviceNodeTable:
         fits = min(device.max_alloc_bytes // (4 * width), 1 << 30)
         self._max_ids = 1 << (fits.bit_length() - 1)
         self._reserved = device.host_memory
+        self._scratch_words = 0
+        self._scratch_bufs: list[Any] = []
         self._capacity = 0
         self._rows: Any = None
         self._slots: Any = None
@@ -110,11 +112,21 @@ class DeviceNodeTable:
             )  # fmt: skip
         self._rows, self._slots, self._capacity = rows, slots, capacity
 
-    def insert(self, keys: NDArray[np.uint32]) -> NDArray[np.int64]:
-        """Ids of (m, width) keys, adding the new ones: (m,) int64."""
+    def _scratch(self, m: int) -> list[Any]:
+        """Three device buffers of at least ``m`` words for a batch (kept for the next)."""
+        if m > self._scratch_words:
+            self._scratch_words = max(m, 2 * self._scratch_words)
+            ctx = self.device.context
+            self._scratch_bufs = [
+                cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * self._scratch_words) for _ in range(3)
+            ]
+        return self._scratch_bufs
+
+    def insert(self, keys: NDArray[np.uint32]) -> NDArray[np.int32]:
+        """Ids of (m, width) keys, adding the new ones: (m,) int32."""
         m = int(keys.shape[0])
         if m == 0:
-            return np.zeros(0, dtype=np.int64)
+            return np.zeros(0, dtype=np.int32)
         if self.count + m > self._capacity:
             if self.count + m > self._max_ids:
                 raise MemoryError(
@@ -125,14 +137,15 @@ class DeviceNodeTable:
             while capacity < self.count + m:
                 capacity *= 2
             self._allocate(capacity)
-        ctx, queue = self.device.context, self.device.queue
+        queue = self.device.queue
         mf = cl.mem_flags
         batch = np.ascontiguousarray(keys, dtype=np.uint32)
-        batch_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=batch)
-        result_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
-        where_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
-        new_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
-        ids_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * m)
+        result_buf, where_buf, new_buf = self._scratch(m)
+        # The device reads the keys and writes the ids in the host arrays themselves
+        # where it can (a CPU device); mapping the ids afterwards makes them visible.
+        ids = np.empty(m, dtype=np.int32)
+        batch_buf = cl.Buffer(self.device.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=batch)
+        ids_buf = cl.Buffer(self.device.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=ids)
         launch = _launch(m)
         self._probe(
             queue, *launch, self._slots, np.uint32(2 * self._capacity - 1), self._rows,
@@ -143,9 +156,9 @@ class DeviceNodeTable:
             self._count, np.uint32(m),
         )  # fmt: skip
         self._resolve(queue, *launch, result_buf, new_buf, ids_buf, np.uint32(m))
-        ids = np.empty(m, dtype=np.int32)
+        mapped, _ = cl.enqueue_map_buffer(queue, ids_buf, cl.map_flags.READ, 0, (m,), ids.dtype)
+        mapped.base.release(queue)
         count = np.empty(1, dtype=np.uint32)
-        cl.enqueue_copy(queue, ids, ids_buf)
         cl.enqueue_copy(queue, count, self._count)
         self.count = int(count[0])
-        return ids.astype(np.int64)
+        return ids

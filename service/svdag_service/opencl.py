@@ -60,6 +60,17 @@ class Device:
         """The largest buffer the device allows, in bytes."""
         return int(self.device.max_mem_alloc_size)
 
+    def fork(self) -> Device:
+        """The same device and context with a queue of its own (and kernel objects of its
+        own), for another thread: commands on the two queues may run side by side."""
+        return Device(
+            context=self.context,
+            queue=cl.CommandQueue(self.context),
+            device=self.device,
+            _programs=self._programs,
+            _lock=self._lock,
+        )
+
     def program(self, name: str, options: tuple[str, ...] = ()) -> Any:
         """The built program of ``opencl/<name>.cl`` with ``options`` (cached)."""
         key = (name, options)

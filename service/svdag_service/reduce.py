@@ -16,7 +16,7 @@ depend on the voxels alone, not on how the grid was cut into bricks.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,7 +56,9 @@ class KeyTable(Protocol):
     @property
     def nbytes(self) -> int: ...
 
-    def insert(self, keys: NDArray[np.uint32]) -> NDArray[np.int64]: ...
+    def insert(self, keys: NDArray[np.uint32]) -> NDArray[np.integer[Any]]:
+        """Ids (int32 or int64) of (m, width) keys, adding the new ones."""
+        ...
 
 
 class NodeTable:
@@ -207,7 +209,7 @@ class DagReducer:
 
     def add_leaves(
         self, codes: NDArray[np.uint64], masks: NDArray[np.uint64], top_level: int
-    ) -> tuple[NDArray[np.uint64], NDArray[np.int64]]:
+    ) -> tuple[NDArray[np.uint64], NDArray[np.integer[Any]]]:
         """Reduce leaves up to ``top_level``.
 
         Args:
@@ -228,26 +230,35 @@ class DagReducer:
         self,
         level: int,
         codes: NDArray[np.uint64],
-        ids: NDArray[np.int64],
+        ids: NDArray[np.integer[Any]],
         top_level: int,
-    ) -> tuple[NDArray[np.uint64], NDArray[np.int64]]:
+    ) -> tuple[NDArray[np.uint64], NDArray[np.integer[Any]]]:
         """Build the levels above nodes of ``level`` up to ``top_level``.
 
         Args:
             level: the level of the given nodes.
             codes: (n,) uint64, their strictly increasing Morton codes.
-            ids: (n,) int64, their ids in ``self.tables[level]``.
+            ids: (n,) integer, their ids in ``self.tables[level]``.
             top_level: the level to stop at, ``<= level``.
         """
-        while level > top_level:
+        while level > top_level and codes.shape[0]:
             parent = codes >> np.uint64(3)
-            octant = (codes & np.uint64(7)).astype(np.int64)
-            starts = np.concatenate([[True], parent[1:] != parent[:-1]])
-            group = np.cumsum(starts) - 1
-            keys = np.zeros((int(group[-1]) + 1 if group.size else 0, 8), dtype=np.uint32)
-            keys[group, octant] = (ids + 1).astype(np.uint32)
-            level -= 1
+            starts = np.empty(codes.shape[0], dtype=bool)
+            starts[0] = True
+            np.not_equal(parent[1:], parent[:-1], out=starts[1:])
+            # Each node's slot in the flat (parents, 8) keys: parent rank * 8 + octant.
+            slot = np.cumsum(starts, dtype=np.int64)
+            slot -= 1
+            slot <<= 3
+            slot |= (codes & np.uint64(7)).view(np.int64)
             codes = parent[starts]
+            del parent, starts
+            keys = np.zeros((codes.shape[0], 8), dtype=np.uint32)
+            values = ids.astype(np.uint32)
+            values += np.uint32(1)
+            keys.reshape(-1)[slot] = values
+            del slot, values
+            level -= 1
             ids = self.tables[level].insert(keys)
             self.svo_nodes[level] += int(codes.shape[0])
         return codes, ids
