@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from svdag import format as svdag_format
 from svdag_service import BUILDER_VERSION
+from svdag_service.grid import Grid
 from svdag_service.mesh import MeshError, load_triangles
 from svdag_service.reduce import DagReducer
 
@@ -137,23 +138,6 @@ class BuildResult:
     data: bytes
     stats: dict[str, Any] = field(default_factory=dict)
     triangles: NDArray[np.float64] | None = field(default=None, repr=False)
-
-
-@dataclass(frozen=True)
-class Grid:
-    """The voxel grid in mesh coordinates: voxel ``(i, j, k)`` spans
-    ``origin + voxel_size * (i, j, k)`` to ``origin + voxel_size * (i+1, j+1, k+1)``."""
-
-    depth: int
-    origin: tuple[float, float, float]
-    voxel_size: float
-
-    @property
-    def resolution(self) -> int:
-        return 1 << self.depth
-
-    def to_json(self) -> dict[str, Any]:
-        return {"origin": list(self.origin), "voxel_size": self.voxel_size}
 
 
 def grid_for(

@@ -21,6 +21,7 @@ import pyopencl as cl
 from numpy.typing import NDArray
 
 from svdag_service import trace
+from svdag_service.grid import Grid
 from svdag_service.opencl import get_context
 
 MAX_SIZE = 4096
@@ -54,7 +55,7 @@ def validate(
 
 
 def camera(
-    grid: trace.Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
+    grid: Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
 ) -> NDArray[np.float32]:
     """The kernel's 16 camera floats, grid coordinates (see ``render`` in trace.cl).
 
@@ -92,7 +93,7 @@ def camera(
 
 
 def camera_rays(
-    grid: trace.Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
+    grid: Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """The primary rays of the kernel's camera, computed on the host.
 

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag_service import trace
+from svdag_service.grid import Grid
 
 DEFAULT_COUNT = 1_000_000
 DEFAULT_SAMPLE = 10_000
@@ -42,9 +43,7 @@ def count_from_env(default: int = DEFAULT_COUNT) -> int:
     return value
 
 
-def make_rays(
-    grid: trace.Grid, count: int, seed: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def make_rays(grid: Grid, count: int, seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Rays aimed at the grid, mesh coordinates.
 
     Origins are uniform on a sphere around the grid's centre, of radius the grid's

@@ -15,6 +15,7 @@ import pytest
 from svdag import DAG
 from svdag import format as svdag_format
 from svdag_service import testrays, trace
+from svdag_service.grid import Grid
 from svdag_service.mesh import load_triangles
 from svdag_service.reduce import dag_from_voxels
 from svdag_service.store import DagStore
@@ -59,7 +60,7 @@ def npy(a: np.ndarray) -> bytes:
 
 def rays_of(data: bytes, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Random rays aimed at the DAG's grid, mesh coordinates, float32."""
-    grid = trace.Grid.from_header(svdag_format.decode(data).header)
+    grid = Grid.from_header(svdag_format.decode(data).header)
     o, d = testrays.make_rays(grid, count, seed)
     return o.astype(np.float32), d.astype(np.float32)
 
@@ -178,7 +179,7 @@ def test_npy_rays_answer_the_tracer(service: Service, built: dict[str, Any]) -> 
     dense = dag.to_dense()
     v = out["voxel"][hit]
     assert dense[v[:, 0], v[:, 1], v[:, 2]].all()
-    g = trace.Grid.from_header(dag.header)
+    g = Grid.from_header(dag.header)
     point = (o[hit] + out["t"][hit, None] * d[hit] - np.asarray(g.origin)) / g.voxel_size
     assert np.all(point >= v - 1e-3) and np.all(point <= v + 1 + 1e-3)
 

@@ -10,6 +10,7 @@ import pytest
 
 from svdag import format as svdag_format
 from svdag_service import render, trace
+from svdag_service.grid import Grid
 from svdag_service.reduce import dag_from_voxels
 
 
@@ -62,7 +63,7 @@ def test_png_and_hits_match_the_tracer() -> None:
         voxel_size=1.0,
     )
     empty = render.render_rgb(empty_data, w, h, 30.0, 25.0, 50.0, shadows=False)
-    grid = trace.Grid.from_header(svdag_format.decode(data).header)
+    grid = Grid.from_header(svdag_format.decode(data).header)
     o, d = render.camera_rays(grid, w, h, 30.0, 25.0, 50.0)
     missed = np.isinf(trace.trace_grid(data, o, d).t).reshape(h, w)
     agree = background_mask(img, empty) == missed

@@ -11,6 +11,7 @@ from svdag import format as svdag_format
 from svdag.dag import DAG
 from svdag_service import testrays, trace
 from svdag_service.build import BuildOptions, build_mesh
+from svdag_service.grid import Grid
 from svdag_service.mesh import load_triangles
 from svdag_service.reduce import dag_from_voxels
 from tests.trace.dda_reference import dda
@@ -55,7 +56,7 @@ def rebuilt(data: bytes, voxels: np.ndarray) -> bytes:
 def test_tracer_on_a_mesh_build(bunny_6: bytes) -> None:
     """Rays in mesh coordinates through a real build, against the DDA on its dense grid."""
     dag = DAG(bunny_6)
-    grid = trace.Grid.from_header(dag.header)
+    grid = Grid.from_header(dag.header)
     origins, directions = testrays.make_rays(grid, 20_000, seed=5)
     hits = trace.trace(bunny_6, origins, directions)
     g_o, g_d = grid.to_grid(origins, directions)
@@ -64,7 +65,7 @@ def test_tracer_on_a_mesh_build(bunny_6: bytes) -> None:
 
 
 def test_make_rays_aim_at_the_grid() -> None:
-    grid = trace.Grid(depth=5, origin=(-1.0, 2.0, 3.0), voxel_size=0.25)
+    grid = Grid(depth=5, origin=(-1.0, 2.0, 3.0), voxel_size=0.25)
     origins, directions = testrays.make_rays(grid, 5000, seed=1)
     np.testing.assert_allclose(np.linalg.norm(directions, axis=1), 1.0)
     # All start outside the grid, and every one meets its box (a full grid: all hit).
@@ -75,7 +76,7 @@ def test_make_rays_aim_at_the_grid() -> None:
     np.testing.assert_array_equal(again[0], origins)
 
 
-def rebuilt_full(grid: trace.Grid) -> bytes:
+def rebuilt_full(grid: Grid) -> bytes:
     n = grid.size
     ijk = np.argwhere(np.ones((n, n, n), dtype=bool))
     return svdag_format.encode(
@@ -107,7 +108,7 @@ def test_check_build_catches_missing_voxels(bunny: np.ndarray, bunny_6: bytes) -
     # An empty grid: every checked ray that hits the mesh is a violation.
     empty = rebuilt(bunny_6, np.zeros((0, 3), dtype=np.int64))
     stats = testrays.check_build(empty, bunny, count=3000, sample=3000, seed=2)
-    grid = trace.Grid.from_header(DAG(empty).header)
+    grid = Grid.from_header(DAG(empty).header)
     o, d = testrays.make_rays(grid, 3000, seed=2)
     mesh_hits = np.isfinite(testrays.mesh_first_hits(bunny, o, d)).sum()
     assert stats["hit_fraction"] == 0.0

@@ -8,6 +8,7 @@ from numpy.typing import NDArray
 
 from svdag.format import decode, encode
 from svdag_service import trace
+from svdag_service.grid import Grid
 from svdag_service.reduce import dag_from_voxels
 from tests.trace.dda_reference import box_gap, dda, dense_grid
 
@@ -251,7 +252,7 @@ def test_mesh_coordinates_and_cache() -> None:
     trace.clear_cache()
     hits = trace.trace(data, mesh_o, mesh_d)
     assert trace.cached_payloads() == 1
-    grid_rays = trace.Grid.from_header(decode(data).header).to_grid(mesh_o, mesh_d)
+    grid_rays = Grid.from_header(decode(data).header).to_grid(mesh_o, mesh_d)
     check(dense_grid(ijk, depth), grid_rays[0], grid_rays[1], hits)
     np.testing.assert_allclose(
         hits.t[np.isfinite(hits.t)] * 3.0,
