@@ -23,35 +23,14 @@ from numpy.typing import NDArray
 from svdag_service import trace
 from svdag_service.grid import Grid
 from svdag_service.opencl import get_context
-
-MAX_SIZE = 4096
-MAX_AO = 256
-
-
-def _check(name: str, ok: bool, value: object) -> None:
-    if not ok:
-        raise ValueError(f"bad {name}: {value!r}")
-
-
-def validate(
-    width: int, height: int, azimuth: float, elevation: float, fov: float, ao: int
-) -> None:
-    """Raise :class:`ValueError` naming the first bad parameter.
-
-    Args:
-        width, height: pixels, 1..4096.
-        azimuth: degrees, any finite value.
-        elevation: degrees, -90..90.
-        fov: vertical field of view, degrees, strictly between 0 and 180.
-        ao: ambient-occlusion rays per pixel, 0..256.
-    """
-    for name, size in (("width", width), ("height", height)):
-        _check(name, isinstance(size, int) and not isinstance(size, bool), size)
-        _check(name, 1 <= size <= MAX_SIZE, size)
-    _check("azimuth", math.isfinite(azimuth), azimuth)
-    _check("elevation", math.isfinite(elevation) and -90.0 <= elevation <= 90.0, elevation)
-    _check("fov", math.isfinite(fov) and 0.0 < fov < 180.0, fov)
-    _check("ao", isinstance(ao, int) and not isinstance(ao, bool) and 0 <= ao <= MAX_AO, ao)
+from svdag_service.view import (
+    DEFAULT_AZIMUTH,
+    DEFAULT_ELEVATION,
+    DEFAULT_FOV,
+    DEFAULT_HEIGHT,
+    DEFAULT_WIDTH,
+    validate,
+)
 
 
 def camera(
@@ -112,11 +91,11 @@ def camera_rays(
 
 def render_rgb(
     dag: trace.DagSource | trace.DeviceDag,
-    width: int,
-    height: int,
-    azimuth: float = 30.0,
-    elevation: float = 20.0,
-    fov: float = 40.0,
+    width: int = DEFAULT_WIDTH,
+    height: int = DEFAULT_HEIGHT,
+    azimuth: float = DEFAULT_AZIMUTH,
+    elevation: float = DEFAULT_ELEVATION,
+    fov: float = DEFAULT_FOV,
     shadows: bool = True,
     ao: int = 0,
 ) -> NDArray[np.uint8]:
@@ -177,11 +156,11 @@ def png_bytes(rgb: NDArray[np.uint8]) -> bytes:
 
 def render_png(
     dag: trace.DagSource | trace.DeviceDag,
-    width: int,
-    height: int,
-    azimuth: float = 30.0,
-    elevation: float = 20.0,
-    fov: float = 40.0,
+    width: int = DEFAULT_WIDTH,
+    height: int = DEFAULT_HEIGHT,
+    azimuth: float = DEFAULT_AZIMUTH,
+    elevation: float = DEFAULT_ELEVATION,
+    fov: float = DEFAULT_FOV,
     shadows: bool = True,
     ao: int = 0,
 ) -> bytes:

@@ -28,6 +28,7 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from numpy.typing import NDArray
 
+from svdag_service import view
 from svdag_service.api.dags import _matches, _not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
 from svdag_service.api.problems import Problem, problem_responses
@@ -376,17 +377,17 @@ async def get_render(
     request: Request,
     services: ServicesDep,
     tracer: TracerDep,
-    width: Annotated[int, Query(ge=1, le=4096, description="pixels")] = 640,
-    height: Annotated[int, Query(ge=1, le=4096, description="pixels")] = 480,
+    width: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_WIDTH,
+    height: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_HEIGHT,
     azimuth: Annotated[
         float, Query(description="degrees about the vertical (y) axis; 0 looks from +z")
-    ] = 45.0,
+    ] = view.DEFAULT_AZIMUTH,
     elevation: Annotated[
         float, Query(ge=-90, le=90, description="degrees above the horizon")
-    ] = 30.0,
+    ] = view.DEFAULT_ELEVATION,
     fov: Annotated[
         float, Query(gt=0, lt=180, description="vertical field of view, degrees")
-    ] = 40.0,
+    ] = view.DEFAULT_FOV,
     shadows: Annotated[bool, Query(description="hard shadows of a directional light")] = True,
     ao: Annotated[int, Query(ge=0, le=256, description="ambient-occlusion rays per pixel")] = 0,
 ) -> Response:
@@ -440,10 +441,8 @@ def _check_render(max_size: int, max_ao: int, width: int, height: int, ao: int) 
 def _check_angles(
     azimuth: float, elevation: float, fov: float, width: int, height: int, ao: int
 ) -> None:
-    from svdag_service import render
-
     try:
-        render.validate(width, height, azimuth, elevation, fov, ao)
+        view.validate(width, height, azimuth, elevation, fov, ao)
     except ValueError as exc:
         raise Problem(
             422, f"{exc} (angles are finite degrees)", title="Bad render parameters"
