@@ -28,6 +28,7 @@ from __future__ import annotations
 import threading
 import zlib
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -126,33 +127,62 @@ def leaf_blocks(lo: NDArray[np.uint32], hi: NDArray[np.uint32]) -> NDArray[np.ui
     return blocks
 
 
-def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
-    """The device layout of a payload: each child pointer ``p`` becomes ``p | m << 24``,
-    ``m`` the child's mask (an interior child's child mask, a leaf's :func:`leaf_blocks`).
+def pointer_levels(
+    words: NDArray[np.uint32], depth: int
+) -> Iterator[tuple[int, NDArray[np.int64], NDArray[np.int64]]]:
+    """Every child pointer of a payload, level by level from the root down.
 
-    Expects a valid payload (FORMAT.md) of fewer than ``2^24`` words (``ValueError``
-    otherwise: no room for ``m``); nodes are found from the root down (every node
-    below the root is some pointer's target).
+    Yields ``(level, slots, targets)``: the word indices of the pointers of the
+    interior nodes of ``level`` and the word indices they point to. Checks, on the
+    way, everything the kernels rely on to stay inside the payload: each node
+    reached lies within it (its mask word and pointers, or a leaf's two words) and
+    each interior mask uses bits 0-7 only.
+
+    Raises:
+        ValueError: a node reached lies outside the payload or has a bad mask.
     """
-    if words.shape[0] >= PACKED_WORDS:
-        raise ValueError(f"{words.shape[0]} words: packed pointers need fewer than 2^24")
-    out = words.astype(np.uint32, copy=True)
-    starts = np.zeros(1, dtype=np.int64)  # word indices of the nodes of level `level`
+    n = int(words.shape[0])
+    starts = np.zeros(1, dtype=np.int64)  # word indices of the nodes of `level`
     for level in range(depth - 2):
-        counts = _POPCOUNT8[words[starts] & 0xFF]
+        masks = words[starts]
+        if np.any(masks >> np.uint32(8)):
+            raise ValueError(f"level {level}: a child mask uses bits 8-31")
+        counts = _POPCOUNT8[masks & 0xFF]
+        if np.any(starts + counts >= n):
+            raise ValueError(f"level {level}: a node runs past the payload's {n} words")
         total = int(counts.sum())
         if total == 0:
-            break
+            return
         # Pointer slots: node start + 1 + rank, for every present child.
         first = np.repeat(np.cumsum(counts) - counts, counts)
         slots = np.repeat(starts, counts) + 1 + (np.arange(total) - first)
         ptrs = words[slots].astype(np.int64)
+        last = 2 if level + 1 == depth - 2 else 1  # a leaf is two words
+        if np.any(ptrs > n - last):
+            raise ValueError(f"level {level}: a pointer points past the payload's {n} words")
+        yield level, slots, ptrs
+        starts = np.unique(ptrs)
+    if depth > 2 and starts.size and int(starts.max()) > n - 2:
+        raise ValueError(f"a leaf runs past the payload's {n} words")
+
+
+def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
+    """The device layout of a payload: each child pointer ``p`` becomes ``p | m << 24``,
+    ``m`` the child's mask (an interior child's child mask, a leaf's :func:`leaf_blocks`).
+
+    Expects a payload of fewer than ``2^24`` words (``ValueError`` otherwise: no room
+    for ``m``); nodes are found from the root down (every node below the root is some
+    pointer's target), checked by :func:`pointer_levels`.
+    """
+    if words.shape[0] >= PACKED_WORDS:
+        raise ValueError(f"{words.shape[0]} words: packed pointers need fewer than 2^24")
+    out = words.astype(np.uint32, copy=True)
+    for level, slots, ptrs in pointer_levels(words, depth):
         if level + 1 < depth - 2:
             child_masks = words[ptrs] & np.uint32(0xFF)
         else:
             child_masks = leaf_blocks(words[ptrs], words[ptrs + 1])
         out[slots] = words[slots] | (child_masks << np.uint32(24))
-        starts = np.unique(ptrs)
     return out
 
 
@@ -189,6 +219,9 @@ def load_dag(source: DagSource | DeviceDag, *, packed: bool = True) -> DeviceDag
             host = words if words.size else np.zeros(2, dtype=np.uint32)
             if packed:
                 host = pack_words(host, grid.depth)
+            else:
+                for _ in pointer_levels(host, grid.depth):  # checks the pointers
+                    pass
             flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
             buf = cl.Buffer(dev.context, flags, hostbuf=host)
             _cache[key] = buf

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from svdag.format import decode, encode
+from svdag.format import SvdagFile, decode, encode
 from svdag_service import trace
 from svdag_service.grid import Grid
 from svdag_service.reduce import dag_from_voxels
@@ -343,3 +345,25 @@ def test_zero_direction_is_a_miss() -> None:
     hits = trace.trace_grid(data, [[4.5, 4.5, 4.5], [4.5, 4.5, 4.5]], [[0, 0, 0], [0, 0, 1]])
     assert np.isinf(hits.t[0]) and hits.voxel[0].tolist() == [-1, -1, -1]
     assert hits.t[1] == 0 and hits.voxel[1].tolist() == [4, 4, 4]
+
+
+@pytest.mark.parametrize("packed", [True, False])
+@pytest.mark.parametrize(
+    ("corrupt", "words"),
+    [
+        (lambda w: w.__setitem__(1, len(w) + 5), "past the payload"),  # root's first pointer
+        (lambda w: w.__setitem__(1, len(w) - 1), "past the payload"),  # onto the last word
+        (lambda w: w.__setitem__(0, w[0] | 0x100), "bits 8-31"),  # the root's mask
+    ],
+)
+def test_wild_pointers_are_refused_before_the_kernels(
+    packed: bool, corrupt: Callable[[NDArray[np.uint32]], None], words: str
+) -> None:
+    # A payload with a valid CRC but pointers out of bounds must never reach a kernel
+    # (it would read outside the buffer).
+    rng = np.random.default_rng(5)
+    f = decode(make_file(random_voxels(rng, 5, 0.05), 5))
+    bad = f.words.copy()
+    corrupt(bad)
+    with pytest.raises(ValueError, match=words):
+        trace.load_dag(SvdagFile(header=f.header, words=bad, levels=f.levels), packed=packed)
