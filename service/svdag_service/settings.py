@@ -92,6 +92,11 @@ class Settings(BaseSettings):
     render_max_ao: int = Field(
         default=64, ge=0, le=256, description="most ambient-occlusion rays per pixel of a render"
     )
+    render_max_rays: int = Field(
+        default=100_000_000,
+        ge=1,
+        description="most rays one render may trace: width * height * (1 + shadows + ao)",
+    )
     trace_threads: int = Field(
         default=2, ge=1, description="rays and render requests an API process traces at once"
     )

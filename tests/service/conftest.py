@@ -192,7 +192,7 @@ def variant(name: str, tag: str) -> bytes:
 @pytest.fixture(scope="session")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     """The shared service: API plus two workers; small uploads are parsed at upload;
-    at most 5000 rays per npy request (100 per JSON one)."""
+    at most 5000 rays per npy request (100 per JSON one), 2,000,000 per render."""
     svc = Service(
         tmp_path_factory.mktemp("svc") / "data",
         {
@@ -200,6 +200,7 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
             "SVDAG_MAX_RAYS_PER_REQUEST": "5000",
             "SVDAG_MAX_JSON_RAYS": "100",
             "SVDAG_RENDER_MAX_AO": "16",
+            "SVDAG_RENDER_MAX_RAYS": "2000000",
         },
     )
     try:

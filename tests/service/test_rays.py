@@ -403,6 +403,7 @@ def test_render_parameters(service: Service, built: dict[str, Any]) -> None:
         {"azimuth": "nan"},
         {"ao": -1},
         {"ao": 17},  # SVDAG_RENDER_MAX_AO of the session service is 16
+        {"width": 1024, "height": 1024, "ao": 1},  # 3.1M rays; SVDAG_RENDER_MAX_RAYS is 2M
         {"ao": 1.5},
         {"shadows": "maybe"},
     ],

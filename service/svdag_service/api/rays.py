@@ -393,6 +393,14 @@ async def get_render(
 ) -> Response:
     settings = services.settings
     _check_render(settings.render_max_size, settings.render_max_ao, width, height, ao)
+    rays = width * height * (1 + int(shadows) + ao)
+    if rays > settings.render_max_rays:
+        raise Problem(
+            422,
+            f"this render would trace {rays:,} rays (width * height * (1 + shadows + ao)); "
+            f"the most is {settings.render_max_rays:,}: make it smaller or use fewer ao rays",
+            title="Bad render parameters",
+        )
     _check_angles(azimuth, elevation, fov, width, height, ao)
     dag = await _acquire(services, dag_id)
     try:
