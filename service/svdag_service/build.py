@@ -12,7 +12,7 @@ import queue
 import resource
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,7 +40,7 @@ def default_brick_depth(depth: int) -> int:
 BRICKS_AHEAD = 1  # voxelized bricks that may wait for the reduction
 
 
-def in_background(make: Callable[[], Iterator[Any]], ahead: int) -> Iterator[Any]:
+def in_background(make: Callable[[], Iterator[Any]], ahead: int) -> Generator[Any, None, None]:
     """The items of the iterator ``make()``, produced in a thread of their own.
 
     At most ``ahead`` items wait between the two threads. An exception in the producer

@@ -25,7 +25,8 @@ from svdag import (
     TransportError,
 )
 from svdag.cli import main as svdag_main
-from tests.client.conftest import Live, mesh_path, unique_obj
+from tests.client.conftest import mesh_path, unique_obj
+from tests.live_service import Service as Live
 
 SUZANNE = mesh_path("suzanne.obj")
 UNKNOWN = "0" * 64

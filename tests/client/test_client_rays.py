@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from svdag import DAG, APIError, AsyncClient, BuildFailed, Client, NotFound
-from tests.client.conftest import Live, mesh_path, unique_obj
+from tests.client.conftest import mesh_path, unique_obj
+from tests.live_service import Service as Live
 
 SUZANNE = mesh_path("suzanne.obj")
 BASE = "http://svdag.test"

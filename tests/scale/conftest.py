@@ -3,7 +3,7 @@
 The session's Redis is Debian's ``redis-server``, installed with apt-get when it is
 missing (as root), started on a free loopback port with a temporary directory and
 no persistence. Each test gets a database of its own (flushed first). The API and
-worker processes are the service tests' :class:`~tests.service.conftest.Service`
+worker processes are the service tests' :class:`~tests.live_service.Service`
 with ``SVDAG_QUEUE_URL`` pointing at that database; several of them on one data
 directory stand for hosts sharing one file system.
 """
@@ -21,8 +21,7 @@ from pathlib import Path
 import pytest
 
 from svdag_service.redis_state import RedisJobState
-
-from ..service.conftest import Service, free_port
+from tests.live_service import Service, free_port
 
 _DATABASES = itertools.count(1)
 

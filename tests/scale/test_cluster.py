@@ -172,7 +172,7 @@ def test_two_apis_three_workers_forty_builds_one_worker_killed(
 
 
 def test_redis_down_answers_503(tmp_path: Path, redis_server: str) -> None:
-    from ..service.conftest import free_port
+    from tests.live_service import free_port
 
     svc = RedisService(tmp_path / "data", f"redis://127.0.0.1:{free_port()}/0")
     try:

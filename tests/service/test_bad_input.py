@@ -12,7 +12,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from .conftest import Service, mesh_bytes
+from tests.live_service import Service
+
+from .conftest import mesh_bytes
 
 PROBLEM = "application/problem+json"
 TRIANGLE_OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"

@@ -6,8 +6,9 @@ import hashlib
 from concurrent.futures import ThreadPoolExecutor
 
 from svdag import format as svdag_format
+from tests.live_service import Service
 
-from .conftest import Service, mesh_bytes, variant
+from .conftest import mesh_bytes, variant
 
 PROBLEM = "application/problem+json"
 

@@ -20,9 +20,10 @@ from svdag_service.mesh import load_triangles
 from svdag_service.reduce import dag_from_voxels
 from svdag_service.store import DagStore
 from svdag_service.worker import Builder, rays_failure
+from tests.live_service import MESHES, Service
 from tests.trace.test_render import read_png
 
-from .conftest import MESHES, Service, variant
+from .conftest import variant
 
 PROBLEM = "application/problem+json"
 NPY = "application/x-npy"

@@ -9,8 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from svdag import format as svdag_format
+from tests.live_service import Service
 
-from .conftest import Service, builder_of, mesh_bytes, variant
+from .conftest import builder_of, mesh_bytes, variant
 
 
 def _wait_running(svc: Service, job_id: str, timeout: float = 60) -> dict[str, Any]:

@@ -12,8 +12,9 @@ import pytest
 from svdag import FormatError
 from svdag_service.build import BuildOptions, build_mesh
 from svdag_service.store import DagCache, DagStore
+from tests.live_service import MESHES, Service
 
-from .conftest import MESHES, Service, variant
+from .conftest import variant
 
 
 @pytest.fixture(scope="module")
