@@ -657,6 +657,178 @@ static inline floatw nonzerow(floatw d) {
     return (d > -tiny && d < tiny) ? (d < 0.0f ? -tiny : tiny) : d;
 }
 
+// The state of W rays in the lanes of one group: the names of Trace, one lane per ray.
+typedef struct {
+    floatw ox, oy, oz, ix, iy, iz, tmax, t;
+    intw mx, my, mz;  // -1 on mirrored axes
+    intw bx, by, bz, sx, sy, sz, mirror, axis;
+    intw level, px, py, pz, node, mask, leaf_word;
+    intw active, ray;
+    int stack[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
+} Lanes;
+
+#define PT(a, xm) ((to_float(g->b##a + g->s##a * (xm)) - g->o##a) * g->i##a)
+
+// Idle lanes start the next rays (trace_start, vectorized); those that miss the
+// grid are written at once and stay idle for this step.
+static inline void lanes_refill(Lanes *g, int *next, const int end, const int depth,
+                                const intw root, global const float *restrict origins,
+                                global const float *restrict directions,
+                                global const float *restrict t_maxs,
+                                global float *restrict t_out, global int *restrict voxel_out,
+                                global char *restrict axis_out) {
+    const int n = 1 << depth;
+    const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    const uint idle = lane_bits(~g->active);
+    if (!idle || *next >= end) {
+        return;
+    }
+    const intw below = (intw)(idle) & (((intw)(1) << lane_id) - 1);
+    const intw r = (intw)(*next) + popcount16w(below);
+    const intw fresh = ~g->active & (r < end);
+    const uint fresh_bits = lane_bits(fresh);
+    floatw dx = 0, dy = 0, dz = 0;
+    load_triples(origins, *next, fresh_bits, &g->ox, &g->oy, &g->oz);
+    load_triples(directions, *next, fresh_bits, &dx, &dy, &dz);
+    g->tmax = load_singles(t_maxs, *next, fresh_bits, g->tmax);
+    *next += __builtin_popcount(fresh_bits);
+    // A zero direction is a miss (as in trace_start).
+    g->tmax = (fresh & (dx == 0.0f) & (dy == 0.0f) & (dz == 0.0f)) ? (floatw)(-1.0f) : g->tmax;
+    dx = nonzerow(dx);
+    dy = nonzerow(dy);
+    dz = nonzerow(dz);
+    g->ix = fresh ? 1.0f / dx : g->ix;
+    g->iy = fresh ? 1.0f / dy : g->iy;
+    g->iz = fresh ? 1.0f / dz : g->iz;
+    g->mx = g->ix < 0.0f;
+    g->my = g->iy < 0.0f;
+    g->mz = g->iz < 0.0f;
+    g->mirror = (g->mx & 1) | (g->my & 2) | (g->mz & 4);
+    g->bx = g->mx & n, g->by = g->my & n, g->bz = g->mz & n;
+    g->sx = g->mx | 1, g->sy = g->my | 1, g->sz = g->mz | 1;
+    const floatw ex = PT(x, 0), ey = PT(y, 0), ez = PT(z, 0);
+    const floatw lx = PT(x, n), ly = PT(y, n), lz = PT(z, n);
+    const floatw t_enter = maxw(maxw(ex, ey), ez);
+    const floatw t_leave = minw(minw(lx, ly), lz);
+    const floatw t0 = maxw(t_enter, (floatw)(0.0f));
+    const intw axis0 = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
+    const intw enters = fresh & (t0 <= g->tmax) & (t0 < t_leave);
+    g->t = fresh ? t0 : g->t;
+    g->axis = fresh ? axis0 : g->axis;
+    g->level = fresh ? 0 : g->level;
+    g->px = fresh ? 0 : g->px;
+    g->py = fresh ? 0 : g->py;
+    g->pz = fresh ? 0 : g->pz;
+    g->node = fresh ? 0 : g->node;
+    g->mask = fresh ? root : g->mask;
+    g->ray = fresh ? r : g->ray;
+    g->active |= enters;
+    const intw minus1 = -1;
+    write_results(lane_bits(fresh & ~enters), r, (floatw)(INFINITY), minus1, minus1, minus1,
+                  minus1, t_out, voxel_out, axis_out);
+}
+
+// One step of every active lane (trace_step).
+static inline void lanes_step(Lanes *g, global const uint *restrict words, const int depth,
+                              global float *restrict t_out, global int *restrict voxel_out,
+                              global char *restrict axis_out) {
+    const int n = 1 << depth;
+    const int leaf_level = depth - 2;
+    const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    const intw active = g->active;
+    const intw lev = g->level;
+    const intw edge = (intw)(1) << ((intw)(depth - 1) - lev);
+    const intw px = g->px, py = g->py, pz = g->pz, mask = g->mask, node = g->node;
+    const floatw t = g->t;
+    // The child holding the ray at t (bit set: the mid plane is behind).
+    const intw cbx = PT(x, px + edge) <= t;
+    const intw cby = PT(y, py + edge) <= t;
+    const intw cbz = PT(z, pz + edge) <= t;
+    const intw cx = px + (cbx & edge), cy = py + (cby & edge), cz = pz + (cbz & edge);
+    const intw child = ((cbx & 1) | (cby & 2) | (cbz & 4)) ^ g->mirror;
+    // Occupancy: a bit of the node's (or leaf's block) mask; in a 2x2x2 block, the
+    // voxel's bit of the leaf word (q: the child's corner in the file's frame,
+    // local to the leaf, as in trace_step).
+    const intw in_block = lev == depth - 1;
+    const intw qx = (g->bx + g->sx * (g->mx ? cx + edge : cx)) & 3;
+    const intw qy = (g->by + g->sy * (g->my ? cy + edge : cy)) & 3;
+    const intw qz = (g->bz + g->sz * (g->mz ? cz + edge : cz)) & 3;
+    const intw bits = in_block ? g->leaf_word >> (qx + 4 * qy + 16 * (qz & 1)) : mask >> child;
+    const intw occupied = active & ((bits & 1) != 0);
+    const intw is_hit = occupied & in_block;
+    const intw down = occupied & ~is_hit;
+    const intw skip = active & ~occupied;
+
+    // Descents into interior nodes and leaves: push the node, follow the child
+    // pointer (the child's rank among the present children: popcount below it).
+    intw new_node = node, new_mask = mask;
+    const intw fetch = down & (lev < leaf_level);
+    if (lane_bits(fetch)) {
+        scatter_private(g->stack, lev * W + lane_id, fetch, STACK_ENTRY(node, mask));
+        const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
+        const intw ptr = gather_global(words, node + 1 + rank, fetch, node);
+#ifdef TRACE_UNPACKED
+        const intw to_leaf = fetch & (lev + 1 == leaf_level);
+        const intw w0 = gather_global(words, ptr, fetch, 0);
+        const intw w1 = gather_global(words, ptr + 1, to_leaf, 0);
+        new_node = ptr;
+        new_mask = fetch ? (to_leaf ? leaf_blocksw(w0, w1) : w0) : mask;
+#else
+        new_node = fetch ? NODE_INDEX(ptr) : node;
+        new_mask = fetch ? NODE_MASK(ptr) : mask;
+#endif
+    }
+    // Descents into 2x2x2 blocks (qz is 0 or 2): the leaf word holding the block.
+    const intw into_block = down & (lev == leaf_level);
+    if (lane_bits(into_block)) {
+        g->leaf_word = gather_global(words, node + (qz >> 1), into_block, g->leaf_word);
+    }
+
+    // Skips: t moves to the child's exit, up to the deepest node holding the next cell.
+    const floatw fx = PT(x, cx + edge), fy = PT(y, cy + edge), fz = PT(z, cz + edge);
+    const floatw t_next = minw(minw(fx, fy), fz);
+    const intw stx = fx == t_next, sty = fy == t_next, stz = fz == t_next;
+    const intw nx = cx + (stx & edge), ny = cy + (sty & edge), nz = cz + (stz & edge);
+    const intw diff = (cx ^ nx) | (cy ^ ny) | (cz ^ nz);
+    const intw high = ilog2w(diff > 0 ? diff : (intw)(1));
+    const intw up = (intw)(depth - 1) - high;
+    const intw gone = skip & ((up < 0) | ~(t_next <= g->tmax));
+    const intw moved = skip & ~gone;
+    const intw corner = -((intw)(2) << high);
+    const intw pop = moved & (up != lev) & (up < leaf_level);  // back into an interior node
+    if (lane_bits(pop)) {
+#ifdef TRACE_UNPACKED
+        new_node = gather_private(g->stack, up * W + lane_id, pop, new_node);
+        new_mask = gather_global(words, new_node, pop, new_mask);
+#else
+        const intw e =
+            gather_private(g->stack, up * W + lane_id, pop, STACK_ENTRY(new_node, new_mask));
+        new_node = NODE_INDEX(e);
+        new_mask = NODE_MASK(e);
+#endif
+    }
+    g->node = new_node;
+    g->mask = new_mask;
+    g->t = moved ? t_next : t;
+    g->axis = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : g->axis;
+    g->level = down ? lev + 1 : moved ? up : lev;
+    g->px = down ? cx : moved ? (nx & corner) : px;
+    g->py = down ? cy : moved ? (ny & corner) : py;
+    g->pz = down ? cz : moved ? (nz & corner) : pz;
+
+    // Finished lanes: write the hits and the misses.
+    const intw done = is_hit | gone;
+    if (lane_bits(done)) {
+        write_results(lane_bits(done), g->ray, is_hit ? t : (floatw)(INFINITY),
+                      is_hit ? (g->mx ? (n - 1) - cx : cx) : -1,
+                      is_hit ? (g->my ? (n - 1) - cy : cy) : -1,
+                      is_hit ? (g->mz ? (n - 1) - cz : cz) : -1, is_hit ? g->axis : -1, t_out,
+                      voxel_out, axis_out);
+        g->active = active & ~done;
+    }
+}
+#undef PT
+
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
 // busy whatever the rays' lengths. Arguments as trace_rays, plus per_item; launch
@@ -672,163 +844,26 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     if (first >= end) {
         return;
     }
-    const int n = 1 << depth;
-    const int leaf_level = depth - 2;
-    const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     const intw root = (intw)((int)root_mask(words, depth));
-
-    // The lanes' state: the names of Trace, one lane per ray.
-    floatw ox = 0, oy = 0, oz = 0, ix = 1, iy = 1, iz = 1, tmax = 0, t = 0;
-    intw mx = 0, my = 0, mz = 0;  // -1 on mirrored axes
-    intw bx = 0, by = 0, bz = 0, sx = 1, sy = 1, sz = 1, mirror = 0, axis = -1;
-    intw level = 0, px = 0, py = 0, pz = 0, node = 0, mask = 0, leaf_word = 0;
-    intw active = 0, ray = 0;
-    int stack[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
-    int next = first;                     // the next ray to start
-
-#define PT(a, xm) ((to_float(b##a + s##a * (xm)) - o##a) * i##a)
-
+    Lanes g;
+    g.ox = g.oy = g.oz = g.tmax = g.t = 0;
+    g.ix = g.iy = g.iz = 1;
+    g.mx = g.my = g.mz = g.bx = g.by = g.bz = 0;
+    g.sx = g.sy = g.sz = 1;
+    g.mirror = 0;
+    g.axis = -1;
+    g.level = g.px = g.py = g.pz = g.node = g.mask = g.leaf_word = 0;
+    g.active = g.ray = 0;
+    int next = first;  // the next ray to start
     for (;;) {
-        // Idle lanes start the next rays (trace_start, vectorized); those that miss
-        // the grid are written at once and stay idle for this step.
-        const uint idle = lane_bits(~active);
-        if (idle && next < end) {
-            const intw below = (intw)(idle) & (((intw)(1) << lane_id) - 1);
-            const intw r = (intw)(next) + popcount16w(below);
-            const intw fresh = ~active & (r < end);
-            const uint fresh_bits = lane_bits(fresh);
-            floatw dx = 0, dy = 0, dz = 0;
-            load_triples(origins, next, fresh_bits, &ox, &oy, &oz);
-            load_triples(directions, next, fresh_bits, &dx, &dy, &dz);
-            tmax = load_singles(t_maxs, next, fresh_bits, tmax);
-            next += __builtin_popcount(fresh_bits);
-            // A zero direction is a miss (as in trace_start).
-            tmax = (fresh & (dx == 0.0f) & (dy == 0.0f) & (dz == 0.0f)) ? (floatw)(-1.0f) : tmax;
-            dx = nonzerow(dx);
-            dy = nonzerow(dy);
-            dz = nonzerow(dz);
-            ix = fresh ? 1.0f / dx : ix;
-            iy = fresh ? 1.0f / dy : iy;
-            iz = fresh ? 1.0f / dz : iz;
-            mx = ix < 0.0f;
-            my = iy < 0.0f;
-            mz = iz < 0.0f;
-            mirror = (mx & 1) | (my & 2) | (mz & 4);
-            bx = mx & n, by = my & n, bz = mz & n;
-            sx = mx | 1, sy = my | 1, sz = mz | 1;
-            const floatw ex = PT(x, 0), ey = PT(y, 0), ez = PT(z, 0);
-            const floatw lx = PT(x, n), ly = PT(y, n), lz = PT(z, n);
-            const floatw t_enter = maxw(maxw(ex, ey), ez);
-            const floatw t_leave = minw(minw(lx, ly), lz);
-            const floatw t0 = maxw(t_enter, (floatw)(0.0f));
-            const intw axis0 = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
-            const intw enters = fresh & (t0 <= tmax) & (t0 < t_leave);
-            t = fresh ? t0 : t;
-            axis = fresh ? axis0 : axis;
-            level = fresh ? 0 : level;
-            px = fresh ? 0 : px;
-            py = fresh ? 0 : py;
-            pz = fresh ? 0 : pz;
-            node = fresh ? 0 : node;
-            mask = fresh ? root : mask;
-            ray = fresh ? r : ray;
-            active |= enters;
-            const intw minus1 = -1;
-            write_results(lane_bits(fresh & ~enters), r, (floatw)(INFINITY), minus1, minus1,
-                          minus1, minus1, t_out, voxel_out, axis_out);
-        }
-        if (!lane_bits(active)) {
+        lanes_refill(&g, &next, end, depth, root, origins, directions, t_maxs, t_out, voxel_out,
+                     axis_out);
+        if (!lane_bits(g.active)) {
             if (next >= end) {
                 break;
             }
             continue;
         }
-
-        // One step of every active lane (trace_step).
-        const intw lev = level;
-        const intw edge = (intw)(1) << ((intw)(depth - 1) - lev);
-        // The child holding the ray at t (bit set: the mid plane is behind).
-        const intw cbx = PT(x, px + edge) <= t;
-        const intw cby = PT(y, py + edge) <= t;
-        const intw cbz = PT(z, pz + edge) <= t;
-        const intw cx = px + (cbx & edge), cy = py + (cby & edge), cz = pz + (cbz & edge);
-        const intw child = ((cbx & 1) | (cby & 2) | (cbz & 4)) ^ mirror;
-        // Occupancy: a bit of the node's (or leaf's block) mask; in a 2x2x2 block, the
-        // voxel's bit of the leaf word (q: the child's corner in the file's frame,
-        // local to the leaf, as in trace_step).
-        const intw in_block = lev == depth - 1;
-        const intw qx = (bx + sx * (mx ? cx + edge : cx)) & 3;
-        const intw qy = (by + sy * (my ? cy + edge : cy)) & 3;
-        const intw qz = (bz + sz * (mz ? cz + edge : cz)) & 3;
-        const intw bits = in_block ? leaf_word >> (qx + 4 * qy + 16 * (qz & 1)) : mask >> child;
-        const intw occupied = active & ((bits & 1) != 0);
-        const intw is_hit = occupied & in_block;
-        const intw down = occupied & ~is_hit;
-        const intw skip = active & ~occupied;
-
-        // Descents into interior nodes and leaves: push the node, follow the child
-        // pointer (the child's rank among the present children: popcount below it).
-        const intw fetch = down & (lev < leaf_level);
-        if (lane_bits(fetch)) {
-            scatter_private(stack, lev * W + lane_id, fetch, STACK_ENTRY(node, mask));
-            const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
-            const intw ptr = gather_global(words, node + 1 + rank, fetch, node);
-#ifdef TRACE_UNPACKED
-            const intw to_leaf = fetch & (lev + 1 == leaf_level);
-            const intw w0 = gather_global(words, ptr, fetch, 0);
-            const intw w1 = gather_global(words, ptr + 1, to_leaf, 0);
-            node = ptr;
-            mask = fetch ? (to_leaf ? leaf_blocksw(w0, w1) : w0) : mask;
-#else
-            node = fetch ? NODE_INDEX(ptr) : node;
-            mask = fetch ? NODE_MASK(ptr) : mask;
-#endif
-        }
-        // Descents into 2x2x2 blocks (qz is 0 or 2): the leaf word holding the block.
-        const intw into_block = down & (lev == leaf_level);
-        if (lane_bits(into_block)) {
-            leaf_word = gather_global(words, node + (qz >> 1), into_block, leaf_word);
-        }
-
-        // Skips: t moves to the child's exit, up to the deepest node holding the next cell.
-        const floatw fx = PT(x, cx + edge), fy = PT(y, cy + edge), fz = PT(z, cz + edge);
-        const floatw t_next = minw(minw(fx, fy), fz);
-        const intw stx = fx == t_next, sty = fy == t_next, stz = fz == t_next;
-        const intw nx = cx + (stx & edge), ny = cy + (sty & edge), nz = cz + (stz & edge);
-        const intw diff = (cx ^ nx) | (cy ^ ny) | (cz ^ nz);
-        const intw high = ilog2w(diff > 0 ? diff : (intw)(1));
-        const intw up = (intw)(depth - 1) - high;
-        const intw gone = skip & ((up < 0) | ~(t_next <= tmax));
-        const intw moved = skip & ~gone;
-        const intw corner = -((intw)(2) << high);
-        const intw pop = moved & (up != lev) & (up < leaf_level);  // back into an interior node
-        if (lane_bits(pop)) {
-#ifdef TRACE_UNPACKED
-            node = gather_private(stack, up * W + lane_id, pop, node);
-            mask = gather_global(words, node, pop, mask);
-#else
-            const intw e = gather_private(stack, up * W + lane_id, pop, STACK_ENTRY(node, mask));
-            node = NODE_INDEX(e);
-            mask = NODE_MASK(e);
-#endif
-        }
-        t = moved ? t_next : t;
-        axis = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : axis;
-        level = down ? lev + 1 : moved ? up : lev;
-        px = down ? cx : moved ? (nx & corner) : px;
-        py = down ? cy : moved ? (ny & corner) : py;
-        pz = down ? cz : moved ? (nz & corner) : pz;
-
-        // Finished lanes: write the hits and the misses.
-        const intw done = is_hit | gone;
-        if (lane_bits(done)) {
-            write_results(lane_bits(done), ray, is_hit ? t : (floatw)(INFINITY),
-                          is_hit ? (mx ? (n - 1) - cx : cx) : -1,
-                          is_hit ? (my ? (n - 1) - cy : cy) : -1,
-                          is_hit ? (mz ? (n - 1) - cz : cz) : -1, is_hit ? axis : -1, t_out,
-                          voxel_out, axis_out);
-            active &= ~done;
-        }
+        lanes_step(&g, words, depth, t_out, voxel_out, axis_out);
     }
-#undef PT
 }
