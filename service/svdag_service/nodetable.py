@@ -26,6 +26,16 @@ def _launch(n: int) -> tuple[tuple[int], tuple[int]]:
     return (max((n + _LOCAL - 1) // _LOCAL * _LOCAL, _LOCAL),), (_LOCAL,)
 
 
+def _overcommits() -> bool:
+    """Whether this system lets a process reserve address space beyond what it commits
+    (Linux unless ``vm.overcommit_memory`` is 2, strict accounting)."""
+    try:
+        with open("/proc/sys/vm/overcommit_memory") as f:
+            return f.read().strip() != "2"
+    except OSError:
+        return False
+
+
 class DeviceNodeTable:
     """Distinct keys of ``width`` uint32 words, each with a dense id (insertion order).
 
@@ -33,8 +43,9 @@ class DeviceNodeTable:
     when they do. On a device whose buffers live in host memory (PoCL's CPU device)
     the rows are one buffer reserved at the device's largest allocation: its pages
     are committed only as rows are written, so the rows are never copied to grow and
-    take ``count * 4 * width`` bytes, not a power of two above it. Elsewhere the
-    rows grow with the slots (copied, old and new side by side for a moment).
+    take ``count * 4 * width`` bytes, not a power of two above it. Elsewhere (other
+    devices, or a system with strict overcommit accounting) the rows grow with the
+    slots (copied, old and new side by side for a moment).
 
     Args:
         device: the OpenCL device.
@@ -56,7 +67,7 @@ class DeviceNodeTable:
         # Ids are int32 in the slots; the capacity is a power of two that one buffer holds.
         fits = min(device.max_alloc_bytes // (4 * width), 1 << 30)
         self._max_ids = 1 << (fits.bit_length() - 1)
-        self._reserved = device.host_memory
+        self._reserved = device.host_memory and _overcommits()
         self._scratch_words = 0
         self._scratch_bufs: list[Any] = []
         self._capacity = 0

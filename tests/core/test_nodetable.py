@@ -6,13 +6,19 @@ import numpy as np
 import pytest
 
 from svdag import format as svdag_format
+from svdag_service import nodetable
 from svdag_service.nodetable import DeviceNodeTable
 from svdag_service.opencl import Device
 from svdag_service.reduce import DagReducer, NodeTable, leaves_from_voxels, reduce_leaves
 
 
+@pytest.mark.parametrize("reserved", [True, False])
 @pytest.mark.parametrize("width", [2, 8])
-def test_same_partition_as_numpy(device: Device, width: int) -> None:
+def test_same_partition_as_numpy(
+    device: Device, width: int, reserved: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Both ways of growing: rows in reserved address space, and rows copied to grow.
+    monkeypatch.setattr(nodetable, "_overcommits", lambda: reserved)
     rng = np.random.default_rng(width)
     dev, ref = DeviceNodeTable(device, width, capacity=16), NodeTable(width, capacity=16)
     for size in (1, 7, 500, 3000, 20_000):
@@ -26,6 +32,7 @@ def test_same_partition_as_numpy(device: Device, width: int) -> None:
         assert np.array_equal(dev.rows[a], keys)
     assert dev.count == ref.count
     assert len(np.unique(dev.rows, axis=0)) == dev.count
+    assert dev._reserved == reserved
 
 
 def test_reduction_gives_the_same_bytes(device: Device) -> None:
