@@ -661,13 +661,15 @@ static inline floatw nonzerow(floatw d) {
 typedef struct {
     floatw ox, oy, oz, ix, iy, iz, tmax, t;
     intw mx, my, mz;  // -1 on mirrored axes
-    intw bx, by, bz, sx, sy, sz, mirror, axis;
+    intw bx, by, bz, mirror, axis;  // b: N on mirrored axes, else 0
     intw level, px, py, pz, node, mask, leaf_word;
     intw active, ray;
     int stack[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
 } Lanes;
 
-#define PT(a, xm) ((to_float(g->b##a + g->s##a * (xm)) - g->o##a) * g->i##a)
+// s * xm with s = m | 1 (m = -1 on mirrored axes, else 0) is (xm ^ m) - m: no multiply.
+#define SIGNED(a, xm) ((((xm) ^ g->m##a) - g->m##a))
+#define PT(a, xm) ((to_float(g->b##a + SIGNED(a, xm)) - g->o##a) * g->i##a)
 
 // Idle lanes start the next rays (trace_start, vectorized); those that miss the
 // grid are written at once and stay idle for this step.
@@ -705,7 +707,6 @@ static inline void lanes_refill(Lanes *g, int *next, const int end, const int de
     g->mz = g->iz < 0.0f;
     g->mirror = (g->mx & 1) | (g->my & 2) | (g->mz & 4);
     g->bx = g->mx & n, g->by = g->my & n, g->bz = g->mz & n;
-    g->sx = g->mx | 1, g->sy = g->my | 1, g->sz = g->mz | 1;
     const floatw ex = PT(x, 0), ey = PT(y, 0), ez = PT(z, 0);
     const floatw lx = PT(x, n), ly = PT(y, n), lz = PT(z, n);
     const floatw t_enter = maxw(maxw(ex, ey), ez);
@@ -750,9 +751,9 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     // voxel's bit of the leaf word (q: the child's corner in the file's frame,
     // local to the leaf, as in trace_step).
     const intw in_block = lev == depth - 1;
-    const intw qx = (g->bx + g->sx * (g->mx ? cx + edge : cx)) & 3;
-    const intw qy = (g->by + g->sy * (g->my ? cy + edge : cy)) & 3;
-    const intw qz = (g->bz + g->sz * (g->mz ? cz + edge : cz)) & 3;
+    const intw qx = (g->bx + SIGNED(x, g->mx ? cx + edge : cx)) & 3;
+    const intw qy = (g->by + SIGNED(y, g->my ? cy + edge : cy)) & 3;
+    const intw qz = (g->bz + SIGNED(z, g->mz ? cz + edge : cz)) & 3;
     const intw bits = in_block ? g->leaf_word >> (qx + 4 * qy + 16 * (qz & 1)) : mask >> child;
     const intw occupied = active & ((bits & 1) != 0);
     const intw is_hit = occupied & in_block;
@@ -828,6 +829,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     }
 }
 #undef PT
+#undef SIGNED
 
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
@@ -849,7 +851,6 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     g.ox = g.oy = g.oz = g.tmax = g.t = 0;
     g.ix = g.iy = g.iz = 1;
     g.mx = g.my = g.mz = g.bx = g.by = g.bz = 0;
-    g.sx = g.sy = g.sz = 1;
     g.mirror = 0;
     g.axis = -1;
     g.level = g.px = g.py = g.pz = g.node = g.mask = g.leaf_word = 0;
