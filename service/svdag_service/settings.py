@@ -34,7 +34,11 @@ class Settings(BaseSettings):
         "under the data directory (one host); redis://[:password@]host:port/db (or rediss://, "
         "unix://) for a Redis server shared by API processes and workers on many hosts",
     )
-    job_timeout: float = Field(default=600.0, gt=0, description="seconds one build may run")
+    job_timeout: float = Field(
+        default=1800.0,
+        gt=0,
+        description="seconds one build may run (a depth-17 build takes 10-15 minutes here)",
+    )
     lease_seconds: float = Field(
         default=30.0,
         gt=0,

@@ -135,7 +135,7 @@ def check_build(
         never: must be 0); ``median_gap_voxels``, the median of ``t_mesh - t`` over the
         checked rays that hit the mesh, in voxels (``None`` when there is none).
     """
-    dag = trace.load_dag(svdag)
+    dag = trace.load_dag(svdag, trusted=True)  # a build of this project
     grid = dag.grid
     origins, directions = make_rays(grid, count, seed)
     start = time.perf_counter()

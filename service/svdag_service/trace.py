@@ -186,7 +186,9 @@ def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
     return out
 
 
-def load_dag(source: DagSource | DeviceDag, *, packed: bool = True) -> DeviceDag:
+def load_dag(
+    source: DagSource | DeviceDag, *, packed: bool = True, trusted: bool = False
+) -> DeviceDag:
     """The DAG of a ``.svdag`` file on the device, uploading its payload unless cached.
 
     Args:
@@ -195,6 +197,14 @@ def load_dag(source: DagSource | DeviceDag, *, packed: bool = True) -> DeviceDag
         packed: upload the packed layout (:func:`pack_words`) where the payload allows;
             ``False`` uploads the payload as it is (the ``-DTRACE_UNPACKED`` kernels,
             which larger payloads always use).
+        trusted: the payload was written by this project's builder (a build's own
+            result, a DAG from the store), so an unpacked one goes up without the
+            pointer walk of :func:`pointer_levels` (which costs minutes and gigabytes
+            on a depth-17 payload). The packed layout walks the pointers anyway.
+
+    Raises:
+        ValueError: the depth is beyond the tracer, or (untrusted) a pointer or mask
+            would take the kernels outside the payload.
     """
     if isinstance(source, DeviceDag):
         return source
@@ -219,7 +229,7 @@ def load_dag(source: DagSource | DeviceDag, *, packed: bool = True) -> DeviceDag
             host = words if words.size else np.zeros(2, dtype=np.uint32)
             if packed:
                 host = pack_words(host, grid.depth)
-            else:
+            elif not trusted:
                 for _ in pointer_levels(host, grid.depth):  # checks the pointers
                     pass
             flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR

@@ -62,7 +62,7 @@ class Tracer:
                 self._dags.move_to_end(key)
                 return handle
         try:
-            handle = trace.load_dag(dag.view)
+            handle = trace.load_dag(dag.view, trusted=True)  # built by the workers
         except OpenCLUnavailable as exc:
             raise TracerUnavailable(str(exc)) from None
         with self._lock:
