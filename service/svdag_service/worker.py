@@ -118,9 +118,14 @@ def _trace_test_rays(
     if result.triangles is None:
         raise ValueError("the build returned no triangles to check the test rays against")
     progress.job("trace", _BUILD_SHARE)
-    rays = check_build(
-        result.data, result.triangles, count=count, sample=sample, seed=_TEST_RAY_SEED
-    )
+    from svdag_service import trace
+
+    try:
+        rays = check_build(
+            result.data, result.triangles, count=count, sample=sample, seed=_TEST_RAY_SEED
+        )
+    finally:
+        trace.clear_cache()  # the next build is another DAG: free this one's device copy
     progress.job("trace", 1.0)
     return rays
 
@@ -153,7 +158,14 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
             return
         if message[0] != "build":
             continue
-        conn.send(_build_reply(message[1], conn))
+        reply = _build_reply(message[1], conn)
+        if reply[0] == "done":
+            # The DAG goes as raw bytes after its stats: pickled, a gigabyte-sized
+            # file would be copied once more on each side.
+            conn.send(("done", reply[2]))
+            conn.send_bytes(reply[1])
+        else:
+            conn.send(reply)
 
 
 def _build_reply(
@@ -319,7 +331,12 @@ class Builder:
             if message[0] == "progress":
                 stage, progress = str(message[1]), float(message[2])
             elif message[0] == "done":
-                return Outcome("done", data=message[1], stats=message[2])
+                try:
+                    data = conn.recv_bytes()  # the DAG follows its stats
+                except (EOFError, OSError):
+                    self.stop()
+                    return Outcome("crashed", "the build process died while sending the DAG")
+                return Outcome("done", data=data, stats=message[1])
             elif message[0] == "error":
                 return Outcome("error", str(message[1]))
 
