@@ -2,7 +2,8 @@
 
 ``svdag submit MESH --server URL [-d DEPTH] [-o OUT.svdag]`` uploads a mesh, shows
 the build's progress and saves the DAG; ``svdag get ID --server URL [-o OUT]``
-downloads a built DAG. Both print one line about the DAG on stdout; errors go to
+downloads a built DAG, both streamed to the file (a DAG is never whole in memory).
+Both print one line about the DAG on stdout; errors go to
 stderr with exit status 1 (2 for bad arguments).
 """
 
@@ -14,8 +15,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from svdag import format as fmt
 from svdag.client import DEFAULT_BASE_URL, Client
-from svdag.dag import DAG
 from svdag.exceptions import SvdagError
 
 
@@ -90,13 +91,19 @@ def _client(args: argparse.Namespace) -> Client:
     return Client(args.server, token=args.token)
 
 
-def _summary(dag: DAG, path: Path, dag_id: str | None) -> str:
+def _summary(path: Path, dag_id: str | None) -> str:
+    with open(path, "rb") as f:
+        preamble = f.read(16)
+        length = int.from_bytes(preamble[8:16], "little") if len(preamble) == 16 else 0
+        header, _ = fmt.read_header(preamble + f.read(length))
+    depth = int(header["depth"])
     parts = [f"{path}:"]
     if dag_id:
         parts.append(f"id {dag_id}")
     parts.append(
-        f"depth {dag.depth} ({dag.resolution}^3), {dag.voxels} voxels, "
-        f"{sum(dag.nodes.level_nodes())} nodes, {dag.nbytes} bytes"
+        f"depth {depth} ({1 << depth}^3), {header['voxels']} voxels, "
+        f"{sum(int(level['nodes']) for level in header['levels'])} nodes, "
+        f"{4 * int(header['payload_words'])} bytes"
     )
     return " ".join(parts)
 
@@ -117,29 +124,29 @@ def run_submit(args: argparse.Namespace) -> int:
             if args.no_wait:
                 print(job.id)
                 return 0
-            dag = job.wait(timeout=args.timeout, progress=not args.quiet)
+            out: Path = args.output or Path(mesh.stem + ".svdag")
+            job.download(out, timeout=args.timeout, progress=not args.quiet)
     except (SvdagError, OSError) as exc:
         return _fail(exc)
-    out: Path = args.output or Path(mesh.stem + ".svdag")
-    return _save(dag, out, job.id, args)
+    return _report(out, job.id, args)
 
 
 def run_get(args: argparse.Namespace) -> int:
     """``svdag get``; returns the exit status."""
+    out: Path = args.output or Path(f"{args.id}.svdag")
     try:
         with _client(args) as client:
-            dag = client.dag(args.id, progress=not args.quiet)
-    except SvdagError as exc:
+            client.download(args.id, out, progress=not args.quiet)
+    except (SvdagError, OSError) as exc:
         return _fail(exc)
-    out: Path = args.output or Path(f"{args.id}.svdag")
-    return _save(dag, out, args.id, args)
+    return _report(out, args.id, args)
 
 
-def _save(dag: DAG, out: Path, dag_id: str, args: Any) -> int:
-    try:
-        dag.save(out)
-    except OSError as exc:
-        return _fail(exc)
+def _report(out: Path, dag_id: str, args: Any) -> int:
+    """Print the summary of a saved file (from its header: the file is not loaded)."""
     if not args.quiet:
-        print(_summary(dag, out, dag_id))
+        try:
+            print(_summary(out, dag_id))
+        except (SvdagError, OSError) as exc:
+            return _fail(exc)
     return 0

@@ -85,6 +85,8 @@ class _Call:
     """A raw request body (give its ``Content-Type`` in ``headers``)."""
     progress: str | None = None
     """Show a progress bar with this label while the body downloads."""
+    sink: Path | None = None
+    """Write a 200 answer's body to this file as it arrives, not to memory."""
 
 
 @dataclass(frozen=True)
@@ -420,6 +422,27 @@ class _Core:
             self.cache.write(entry_path, etag, data)
         return dag
 
+    def download(self, dag_id: str, target: Path, progress: bool = False) -> _Flow[Path]:
+        """Save a DAG's file at ``target``, streamed to disk (never whole in memory) and
+        checked (magic, header, crc) before it replaces ``target``."""
+        path = self._id_path("/dag", dag_id)
+        label = f"{dag_id[:12]} download" if progress else None
+        part = target.with_name(f".{target.name}.part")
+        try:
+            response = yield from _request(_Call("GET", path, progress=label, sink=part))
+            _raise_for_status(response, build_failed_on_422=True)
+            if response.status_code != 200:
+                raise APIError(
+                    response.status_code,
+                    "Unexpected answer",
+                    f"GET {path} answered {response.status_code}, not 200",
+                )
+            _check_file(part, dag_id)
+            os.replace(part, target)
+        finally:
+            part.unlink(missing_ok=True)
+        return target
+
     def build(
         self,
         mesh: MeshInput,
@@ -559,15 +582,62 @@ def _progress_bar(job_id: str) -> tqdm[Any]:
     return bar
 
 
-def _download_bar(label: str, response: httpx.Response) -> tqdm[Any]:
+def _download_bar(label: str | None, response: httpx.Response) -> tqdm[Any]:
+    """A byte progress bar of a download (a disabled one without a label)."""
     from tqdm.auto import tqdm
 
     length = response.headers.get("content-length")
     total = int(length) if length and length.isdigit() else None
     bar: tqdm[Any] = tqdm(
-        total=total, desc=label, unit="B", unit_scale=True, unit_divisor=1024, file=sys.stderr
+        total=total,
+        desc=label,
+        unit="B",
+        unit_scale=True,
+        unit_divisor=1024,
+        file=sys.stderr,
+        disable=label is None,
     )
     return bar
+
+
+class _Sink:
+    """Where a streamed body goes: a file (``write`` is True), or nowhere (False: the
+    caller keeps the chunks)."""
+
+    def __init__(self, path: Path | None) -> None:
+        self._file: IO[bytes] | None = open(path, "wb") if path is not None else None  # noqa: SIM115
+
+    def write(self, chunk: bytes) -> bool:
+        if self._file is None:
+            return False
+        self._file.write(chunk)
+        return True
+
+    def __enter__(self) -> _Sink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._file is not None:
+            self._file.close()
+
+
+def _check_file(path: Path, dag_id: str) -> None:
+    """Magic, header and crc of a downloaded file, read through a memory map."""
+    import mmap
+
+    from svdag import format as fmt
+
+    try:
+        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            view = memoryview(m)
+            try:
+                fmt.decode(view)  # the result (a view of the map) is dropped at once
+            finally:
+                view.release()
+    except FormatError as exc:
+        raise FormatError(f"the server sent a malformed .svdag file for {dag_id}: {exc}") from exc
+    except (ValueError, OSError) as exc:  # an empty file cannot be mapped
+        raise FormatError(f"the server sent a malformed .svdag file for {dag_id}: {exc}") from None
 
 
 def _streamed(response: httpx.Response, chunks: list[bytes]) -> httpx.Response:
@@ -670,17 +740,19 @@ class Client:
             data=call.data,
             content=call.content,
         )
-        response = self._http.send(request, stream=call.progress is not None)
-        if call.progress is None:
+        streamed = call.progress is not None or call.sink is not None
+        response = self._http.send(request, stream=streamed)
+        if not streamed:
             return response
         try:
             if response.status_code != 200:
                 response.read()
                 return response
             chunks: list[bytes] = []
-            with _download_bar(call.progress, response) as bar:
+            with _download_bar(call.progress, response) as bar, _Sink(call.sink) as sink:
                 for chunk in response.iter_raw():
-                    chunks.append(chunk)
+                    if not sink.write(chunk):
+                        chunks.append(chunk)
                     bar.update(len(chunk))
             return _streamed(response, chunks)
         finally:
@@ -758,6 +830,20 @@ class Client:
             APIError: 409 while it is not built yet.
         """
         return self._run(self._core.dag(dag_id, progress))
+
+    def download(
+        self, dag_id: str, path: str | os.PathLike[str], *, progress: bool = False
+    ) -> Path:
+        """Save the DAG file ``dag_id`` at ``path`` without holding it in memory.
+
+        The body is streamed to a file beside ``path``, checked (magic, header, crc)
+        and renamed over ``path``; for DAGs too large to load, or to keep as files.
+
+        Raises:
+            NotFound: no such DAG. BuildFailed: its build failed. APIError: 409 while it
+            is not built yet. FormatError: the file that came is malformed.
+        """
+        return self._run(self._core.download(dag_id, Path(path), progress))
 
     def stats(self, dag_id: str) -> dict[str, Any]:
         """The DAG's statistics: ``{"id", "size", "etag", "options", "stats", ...times}``."""
@@ -903,17 +989,19 @@ class AsyncClient:
             data=call.data,
             content=call.content,
         )
-        response = await self._http.send(request, stream=call.progress is not None)
-        if call.progress is None:
+        streamed = call.progress is not None or call.sink is not None
+        response = await self._http.send(request, stream=streamed)
+        if not streamed:
             return response
         try:
             if response.status_code != 200:
                 await response.aread()
                 return response
             chunks: list[bytes] = []
-            with _download_bar(call.progress, response) as bar:
+            with _download_bar(call.progress, response) as bar, _Sink(call.sink) as sink:
                 async for chunk in response.aiter_raw():
-                    chunks.append(chunk)
+                    if not sink.write(chunk):
+                        chunks.append(chunk)
                     bar.update(len(chunk))
             return _streamed(response, chunks)
         finally:
@@ -965,6 +1053,12 @@ class AsyncClient:
     async def dag(self, dag_id: str, *, progress: bool = False) -> DAG:
         """Download the DAG ``dag_id`` (see :meth:`Client.dag`)."""
         return await self._run(self._core.dag(dag_id, progress))
+
+    async def download(
+        self, dag_id: str, path: str | os.PathLike[str], *, progress: bool = False
+    ) -> Path:
+        """Save the DAG file ``dag_id`` at ``path``, streamed (see :meth:`Client.download`)."""
+        return await self._run(self._core.download(dag_id, Path(path), progress))
 
     async def stats(self, dag_id: str) -> dict[str, Any]:
         """The DAG's statistics (see :meth:`Client.stats`)."""
@@ -1039,6 +1133,27 @@ class Job(_JobFields):
 
         return self._client._run(flow())
 
+    def download(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        timeout: float | None = None,
+        progress: bool = False,
+    ) -> Path:
+        """Poll until the job ends, then save its DAG file at ``path`` (streamed: never
+        whole in memory; see :meth:`Client.download`).
+
+        Raises:
+            BuildFailed: the job failed. Timeout: not ended within ``timeout`` seconds.
+        """
+        core = self._client._core
+
+        def flow() -> _Flow[Path]:
+            yield from core.wait(dict(self.data), timeout, progress, self._update)
+            return (yield from core.download(self.id, Path(path), progress))
+
+        return self._client._run(flow())
+
     def result(self) -> DAG:
         """The DAG of the finished job, without waiting.
 
@@ -1070,6 +1185,22 @@ class AsyncJob(_JobFields):
         def flow() -> _Flow[DAG]:
             yield from core.wait(dict(self.data), timeout, progress, self._update)
             return (yield from core.dag(self.id, progress))
+
+        return await self._client._run(flow())
+
+    async def download(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        timeout: float | None = None,
+        progress: bool = False,
+    ) -> Path:
+        """Poll until the job ends, then save its DAG file (see :meth:`Job.download`)."""
+        core = self._client._core
+
+        def flow() -> _Flow[Path]:
+            yield from core.wait(dict(self.data), timeout, progress, self._update)
+            return (yield from core.download(self.id, Path(path), progress))
 
         return await self._client._run(flow())
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
 import socket
 from collections.abc import Iterator
@@ -16,6 +17,7 @@ import svdag.client
 from svdag import (
     DAG,
     APIError,
+    AsyncClient,
     BuildFailed,
     Client,
     FormatError,
@@ -139,6 +141,28 @@ def test_dag_download_is_cached_by_etag(live: Live, tmp_path: Path) -> None:
         third = c.dag(job.id)
     assert [status for _, status in recording.seen] == [304, 200]
     assert third.to_bytes() == first.to_bytes()
+
+
+def test_download_streams_the_file(live: Live, tmp_path: Path) -> None:
+    with Client(live.url, cache_dir=False) as c:
+        job = c.build(SUZANNE, depth=6, wait=False)
+        saved = job.download(tmp_path / "job.svdag", timeout=120)
+        again = c.download(job.id, tmp_path / "again.svdag", progress=True)
+        assert saved.read_bytes() == again.read_bytes() == c.dag(job.id).to_bytes()
+        with pytest.raises(NotFound):
+            c.download(UNKNOWN, tmp_path / "missing.svdag")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again.svdag", "job.svdag"]
+
+
+def test_async_download(live: Live, tmp_path: Path) -> None:
+    async def run() -> tuple[Path, bytes]:
+        async with AsyncClient(live.url, cache_dir=False) as c:
+            job = await c.build(SUZANNE, depth=5, wait=False)
+            saved = await job.download(tmp_path / "a.svdag", timeout=120)
+            return saved, (await c.dag(job.id)).to_bytes()
+
+    saved, data = asyncio.run(run())
+    assert saved.read_bytes() == data
 
 
 def test_no_cache(live: Live, tmp_path: Path) -> None:

@@ -64,7 +64,7 @@ def _public_methods(cls: type) -> set[str]:
 def test_sync_and_async_have_the_same_methods() -> None:
     sync, aio = _public_methods(svdag.Client), _public_methods(svdag.AsyncClient)
     assert sync - {"close"} == aio - {"aclose"}
-    assert {"build", "job", "dag", "stats", "list", "raycast", "render"} <= sync
+    assert {"build", "job", "dag", "download", "stats", "list", "raycast", "render"} <= sync
     for name in aio - {"aclose"}:
         assert inspect.iscoroutinefunction(getattr(svdag.AsyncClient, name)), name
         s_params = list(inspect.signature(getattr(svdag.Client, name)).parameters)
@@ -76,6 +76,7 @@ def test_sync_and_async_have_the_same_methods() -> None:
         == {
             "refresh",
             "wait",
+            "download",
             "result",
         }
     )
