@@ -76,7 +76,7 @@ class Grid(NamedTuple):
 class _Level(NamedTuple):
     masks: NDArray[np.uint8]  # (n,) child masks
     first: NDArray[np.int64]  # (n + 1,) children[first[i]:first[i+1]] are node i's
-    children: NDArray[np.int64]  # (sum popcount,) indices into the next level
+    children: NDArray[np.uint32]  # (sum popcount,) indices into the next level
 
 
 def _as_points(a: ArrayLike, name: str) -> NDArray[np.float64]:
@@ -98,7 +98,8 @@ class DAG:
     """
 
     def __init__(self, data: bytes | bytearray | memoryview) -> None:
-        raw = bytes(memoryview(data).cast("B"))
+        # bytes are immutable: kept as they are; anything else is copied once.
+        raw = data if isinstance(data, bytes) else bytes(memoryview(data).cast("B"))
         file = fmt.decode(raw)
         nodes = fmt.to_nodes(file)
         if not fmt.is_minimal(nodes):
@@ -110,7 +111,7 @@ class DAG:
         ox, oy, oz = (float(c) for c in grid["origin"])
         self._grid = Grid(origin=(ox, oy, oz), voxel_size=float(grid["voxel_size"]))
         self._levels = [
-            _Level(lvl.masks, lvl.first_child(), lvl.children.astype(np.int64))
+            _Level(lvl.masks, lvl.first_child(), lvl.children)  # uint32: half the memory
             for lvl in nodes.interior
         ]
         self._stats: dict[str, Any] | None = None

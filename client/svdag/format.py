@@ -548,16 +548,49 @@ def to_nodes(f: SvdagFile) -> DagNodes:
 
 
 def is_minimal(dag: DagNodes) -> bool:
-    """True when no two nodes of one level are equal (same mask and children, or leaf)."""
-    if len(np.unique(dag.leaves)) != len(dag.leaves):
+    """True when no two nodes of one level are equal (same mask and children, or leaf).
+
+    Nodes are compared by a 64-bit hash first (a sort of 8 bytes a node) and in full
+    only where hashes meet, so that a level of 10^8 nodes is checked in seconds.
+    """
+    leaves = np.sort(dag.leaves)
+    if np.any(leaves[1:] == leaves[:-1]):
         return False
+    del leaves
     for lvl in dag.interior:
+        if lvl.nodes < 2:
+            continue
         first = lvl.first_child()
-        keys = np.zeros((lvl.nodes, 9), dtype=np.int64)
-        keys[:, 0] = lvl.masks
-        owner = np.repeat(np.arange(lvl.nodes), np.diff(first))
-        rank = np.arange(len(lvl.children)) - first[owner]
-        keys[owner, 1 + rank] = lvl.children.astype(np.int64) + 1
-        if len(np.unique(keys, axis=0)) != lvl.nodes:
-            return False
+        hashes = _node_hashes(lvl, first)
+        order = np.argsort(hashes, kind="stable")
+        hashes = hashes[order]
+        meet = np.flatnonzero(hashes[1:] == hashes[:-1])
+        for i in meet.tolist():  # rare: equal nodes, or a hash collision
+            a, b = int(order[i]), int(order[i + 1])
+            if lvl.masks[a] == lvl.masks[b] and np.array_equal(
+                lvl.children[first[a] : first[a + 1]], lvl.children[first[b] : first[b + 1]]
+            ):
+                return False
     return True
+
+
+def _node_hashes(lvl: InteriorLevel, first: NDArray[np.int64]) -> NDArray[np.uint64]:
+    """A 64-bit hash of each node of a level: of its mask and its children in order.
+
+    (n,) uint64: a mixed mask plus the sum of one mixed term per child (child index and
+    rank), so equal nodes hash equal; every node but an empty root has a child.
+    """
+    with np.errstate(over="ignore"):
+        counts = np.diff(first)
+        owner_first = np.repeat(first[:-1], counts)
+        rank = (np.arange(lvl.children.shape[0], dtype=np.int64) - owner_first).astype(np.uint64)
+        term = lvl.children.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+        term ^= (rank + np.uint64(1)) * np.uint64(0xBF58476D1CE4E5B9)
+        term ^= term >> np.uint64(31)
+        term *= np.uint64(0x94D049BB133111EB)
+        h = lvl.masks.astype(np.uint64) * np.uint64(0xD6E8FEB86659FD93)
+        has = counts > 0
+        if lvl.children.shape[0]:
+            h[has] += np.add.reduceat(term, first[:-1][has])
+        h ^= h >> np.uint64(29)
+    return h

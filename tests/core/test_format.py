@@ -153,3 +153,35 @@ def test_payload_and_counts_do_not_depend_on_slices(
         assert np.array_equal(sliced, whole)
         assert dag.voxel_count() == len(voxels)
         assert dag.svo_level_nodes() == svo
+
+
+def _two_nodes(
+    children_a: list[int], children_b: list[int], mask: int = 0b11
+) -> svdag_format.DagNodes:
+    level = svdag_format.InteriorLevel(
+        masks=np.array([mask, mask], dtype=np.uint8),
+        children=np.array(children_a + children_b, dtype=np.uint32),
+    )
+    leaves = np.array([1, 2, 3], dtype=np.uint64)
+    return svdag_format.DagNodes(depth=4, interior=[level, level], leaves=leaves)
+
+
+def test_is_minimal_compares_whole_nodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(9)
+    dag = dag_from_voxels(rng.integers(0, 64, (2000, 3)), 6)
+    assert svdag_format.is_minimal(dag)
+    equal = _two_nodes([0, 1], [0, 1])
+    swapped = _two_nodes([0, 1], [1, 0])  # same children, other order: different nodes
+    assert not svdag_format.is_minimal(equal)
+    assert svdag_format.is_minimal(swapped)
+    twin_leaves = svdag_format.DagNodes(
+        depth=4, interior=dag.interior[:2], leaves=np.array([5, 5], dtype=np.uint64)
+    )
+    assert not svdag_format.is_minimal(twin_leaves)
+    # Every hash equal: the full comparison alone decides.
+    monkeypatch.setattr(
+        svdag_format, "_node_hashes", lambda lvl, first: np.zeros(lvl.nodes, np.uint64)
+    )
+    assert svdag_format.is_minimal(dag)
+    assert svdag_format.is_minimal(swapped)
+    assert not svdag_format.is_minimal(equal)
