@@ -388,6 +388,18 @@ class _Core:
             if bar is not None:
                 bar.close()
 
+    def wait_then(
+        self,
+        body: dict[str, Any],
+        timeout: float | None,
+        progress: bool,
+        observe: Callable[[dict[str, Any]], None],
+        then: _Flow[T],
+    ) -> _Flow[T]:
+        """:meth:`wait` for the job, then the flow ``then`` (not started before)."""
+        yield from self.wait(body, timeout, progress, observe)
+        return (yield from then)
+
     def dag(self, dag_id: str, progress: bool = False) -> _Flow[DAG]:
         """Download a DAG, sending the cached ETag; a 304 reads the cached file."""
         path = self._id_path("/dag", dag_id)
@@ -1126,12 +1138,10 @@ class Job(_JobFields):
             BuildFailed: the job failed. Timeout: not ended within ``timeout`` seconds.
         """
         core = self._client._core
-
-        def flow() -> _Flow[DAG]:
-            yield from core.wait(dict(self.data), timeout, progress, self._update)
-            return (yield from core.dag(self.id, progress))
-
-        return self._client._run(flow())
+        then = core.dag(self.id, progress)
+        return self._client._run(
+            core.wait_then(dict(self.data), timeout, progress, self._update, then)
+        )
 
     def download(
         self,
@@ -1147,12 +1157,10 @@ class Job(_JobFields):
             BuildFailed: the job failed. Timeout: not ended within ``timeout`` seconds.
         """
         core = self._client._core
-
-        def flow() -> _Flow[Path]:
-            yield from core.wait(dict(self.data), timeout, progress, self._update)
-            return (yield from core.download(self.id, Path(path), progress))
-
-        return self._client._run(flow())
+        then = core.download(self.id, Path(path), progress)
+        return self._client._run(
+            core.wait_then(dict(self.data), timeout, progress, self._update, then)
+        )
 
     def result(self) -> DAG:
         """The DAG of the finished job, without waiting.
@@ -1181,12 +1189,10 @@ class AsyncJob(_JobFields):
     async def wait(self, timeout: float | None = None, progress: bool = False) -> DAG:
         """Poll until the job ends; then download and return its DAG (see :meth:`Job.wait`)."""
         core = self._client._core
-
-        def flow() -> _Flow[DAG]:
-            yield from core.wait(dict(self.data), timeout, progress, self._update)
-            return (yield from core.dag(self.id, progress))
-
-        return await self._client._run(flow())
+        then = core.dag(self.id, progress)
+        return await self._client._run(
+            core.wait_then(dict(self.data), timeout, progress, self._update, then)
+        )
 
     async def download(
         self,
@@ -1197,12 +1203,10 @@ class AsyncJob(_JobFields):
     ) -> Path:
         """Poll until the job ends, then save its DAG file (see :meth:`Job.download`)."""
         core = self._client._core
-
-        def flow() -> _Flow[Path]:
-            yield from core.wait(dict(self.data), timeout, progress, self._update)
-            return (yield from core.download(self.id, Path(path), progress))
-
-        return await self._client._run(flow())
+        then = core.download(self.id, Path(path), progress)
+        return await self._client._run(
+            core.wait_then(dict(self.data), timeout, progress, self._update, then)
+        )
 
     async def result(self) -> DAG:
         """The DAG of the finished job, without waiting (see :meth:`Job.result`)."""
