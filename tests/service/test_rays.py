@@ -22,6 +22,7 @@ from svdag_service.store import DagStore
 from svdag_service.worker import Builder, rays_failure
 from tests.live_service import MESHES, Service
 from tests.trace.test_render import read_png
+from tests.trace.test_testrays import STATS_KEYS
 
 from .conftest import variant
 
@@ -75,15 +76,7 @@ def post_npy(service: Service, dag_id: str, body: bytes) -> Any:
 
 def test_every_build_traces_test_rays(built: dict[str, Any]) -> None:
     rays = built["stats"]["stats"]["rays"]
-    assert set(rays) == {
-        "count",
-        "seconds",
-        "mrays_per_s",
-        "hit_fraction",
-        "checked",
-        "violations",
-        "median_gap_voxels",
-    }
+    assert set(rays) == STATS_KEYS
     assert rays["count"] == 20000  # SVDAG_TEST_RAYS of the tests
     assert rays["checked"] >= 10000
     assert rays["violations"] == 0
