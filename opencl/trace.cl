@@ -31,26 +31,33 @@
 //   before the one float subtraction. The same plane always gives the same t,
 //   bit for bit, which is what keeps the traversal consistent.
 //
-// * Descent. In the current node (mirrored corner P, size S) the child holding
-//   the ray at the current t has bit a set exactly when the ray has crossed the
-//   node's mid plane P_a + S/2 at or before t. Occupied child: descend (push the
-//   node's word index on a small private stack). Empty child: advance t to the
-//   child's exit, the nearest of its three far planes.
+// * Search. In the current node (mirrored corner P, children of edge S) the
+//   ray, at t, runs through at most four children, in order: the child holding
+//   it at t (bit a set when the mid plane P_a + S is crossed at or before t),
+//   then one more at each mid plane crossed later but before the node's exit
+//   t_exit, the nearest of its three far planes P_a + 2S. The child entered at
+//   tau has bit a set exactly when mid_a <= tau, so all four are found without a
+//   loop (two mid planes crossed at the same t give one child: the ray only
+//   touches the one between). The first of them that is occupied (and entered
+//   at or before t_max) is descended into: push the node's word index on a small
+//   private stack, t moves to the child's entry. None: the ray leaves the node.
 //
-// * Ascent. After an advance the integer corner of the next cell is known (the
-//   child's corner plus S/2 along the axes whose far plane was the exit). The
-//   highest bit in which it differs from the child's corner gives, in one step,
-//   the level of the deepest node that holds both (ESVO's "pop"); leaving the
-//   grid makes that level negative.
+// * Ascent. Leaving at t_exit, the integer corner of the next cell is known (the
+//   last child's corner plus S along the axes whose far plane is t_exit). The
+//   highest bit in which it differs from that child's corner gives, in one step,
+//   the level of the deepest node that holds both (ESVO's "pop"), whose entry is
+//   on the stack; leaving the grid makes that level negative.
 //
-// * Leaves. A 4x4x4 leaf is traversed as two more levels of the same loop: at
-//   the leaf level the node's mask is the leaf's block mask (its children are the
-//   2x2x2 blocks), at the level below a child is a voxel, a bit of the leaf word
-//   (the z half of the leaf) loaded when descending into the block.
+// * Leaves. A 4x4x4 leaf is two more levels of the same search: at the leaf
+//   level the node's mask is the leaf's block mask (its children are the 2x2x2
+//   blocks), at the level below (a block) the mask is the block's 8 voxels,
+//   taken from the leaf word holding them (the z half of the leaf) on descending.
+//   An occupied child of a block is the hit.
 //
-// * Stack. Descending from an interior node pushes node | mask << 24 (the node
-//   alone with -DTRACE_UNPACKED, which reloads the mask), so that an ascent
-//   restores both with one load from the private stack.
+// * Stack. Descending from a node pushes node | mask << 24 (the node alone with
+//   -DTRACE_UNPACKED, which reloads the mask), so that an ascent restores both
+//   with one load from the private stack. Leaves are pushed too (their block
+//   mask), for the ascent from a block.
 //
 // * Robustness. A zero direction component is replaced by +-1e-20 (sign kept,
 //   -0.0 taken as +0.0), so 1/d is finite and no 0 * inf = NaN ever appears: a
@@ -69,7 +76,7 @@
 // the fast one, bit-identical results) and render (camera, shadow and ambient
 // occlusion rays per pixel, through trace_one).
 
-#define MAX_INTERIOR_LEVELS 22  // interior levels on the stack: depth - 2, depth <= 24
+#define MAX_STACK_LEVELS 23  // levels on the stack: interior nodes and leaves, depth - 1 <= 23
 #define TINY_DIRECTION 1e-20f    // what a zero direction component becomes
 
 // A packed child pointer or stack entry: word index (bits 0-23) and mask (24-31).
@@ -94,6 +101,14 @@ static inline uint leaf_blocks(uint lo, uint hi) {
         m |= (uint)(((w >> (2 * (c & 1) + 8 * ((c >> 1) & 1))) & LEAF_BLOCK2) != 0) << c;
     }
     return m;
+}
+
+// The voxel mask of the leaf's 2x2x2 block c (bit v = vx | vy << 1 | vz << 2, the
+// numbering of a node's children), from the leaf word w holding it (word c >> 2):
+// its voxels are bits 0, 1, 4, 5, 16, 17, 20, 21 of w >> (2 bx + 8 by).
+static inline uint block_voxels(uint w, uint c) {
+    const uint s = w >> (((c & 1) << 1) | ((c & 2) << 2));
+    return (s & 3) | ((s >> 2) & 0xc) | ((s >> 12) & 0x30) | ((s >> 14) & 0xc0);
 }
 
 // The root's mask: its child mask, or the block mask when the root is a leaf.
@@ -130,9 +145,8 @@ typedef struct {
     int level;   // level of the current node (0 = root); depth - 2 = leaf, depth - 1 = 2x2x2 block
     int px, py, pz;  // mirrored corner of the current node
     uint node;   // word index of the current interior node or leaf (also in a block)
-    uint mask;   // child mask of the current interior node, block mask of the current leaf
-    uint leaf_word;  // in a 2x2x2 block: the leaf's word holding it (its z half)
-    uint stack[MAX_INTERIOR_LEVELS];  // STACK_ENTRY of the interior node of each level above
+    uint mask;   // child mask of an interior node, block mask of a leaf, voxel mask of a block
+    uint stack[MAX_STACK_LEVELS];  // STACK_ENTRY of the node of each level above
     // The result.
     int vx, vy, vz;  // hit voxel
 } Trace;
@@ -181,13 +195,12 @@ static inline int trace_start(Trace *tr, global const uint *restrict words, cons
     tr->px = tr->py = tr->pz = 0;
     tr->node = 0;
     tr->mask = root_mask(words, depth);
-    tr->leaf_word = 0;
     return (t <= t_max && t < t_leave) ? TRACE_GOING : TRACE_MISS;
 }
 
-// One step of the descent: into the child that holds the ray at t when it is
-// occupied, past it otherwise. Returns TRACE_GOING, TRACE_HIT (the voxel is in
-// tr->v*, its entry in tr->t) or TRACE_MISS.
+// One step of the descent: into the first occupied child along the ray, or out
+// of the node. Returns TRACE_GOING, TRACE_HIT (the voxel is in tr->v*, its entry
+// in tr->t) or TRACE_MISS.
 static inline int trace_step(Trace *tr, global const uint *restrict words, const int depth) {
     const int n = 1 << depth;
     const int leaf_level = depth - 2;
@@ -195,43 +208,47 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
     const int shift_edge = depth - 1 - level;
     const int edge = 1 << shift_edge;  // edge of a child, in voxels
     const float t = tr->t;
-    // The child that holds the ray at t: bit a is set when the mid plane is behind.
-    // (Branch-free on purpose: these bits are unpredictable; shifts rather than
-    // selects keep the compiler from turning them into branches.)
-    const int bx = PLANE_T(tr, x, tr->px + edge) <= t;
-    const int by = PLANE_T(tr, y, tr->py + edge) <= t;
-    const int bz = PLANE_T(tr, z, tr->pz + edge) <= t;
-    const int cx = tr->px + (bx << shift_edge);  // its mirrored corner
-    const int cy = tr->py + (by << shift_edge);
-    const int cz = tr->pz + (bz << shift_edge);
-    const int child = (bx | (by << 1) | (bz << 2)) ^ tr->mirror;  // index in the file
+    const uint mask = tr->mask;
+    const float mx = PLANE_T(tr, x, tr->px + edge);  // the mid planes
+    const float my = PLANE_T(tr, y, tr->py + edge);
+    const float mz = PLANE_T(tr, z, tr->pz + edge);
+    const float fx = PLANE_T(tr, x, tr->px + 2 * edge);  // the far planes
+    const float fy = PLANE_T(tr, y, tr->py + 2 * edge);
+    const float fz = PLANE_T(tr, z, tr->pz + 2 * edge);
+    const float t_exit = min2(min2(fx, fy), fz);
 
-    // Occupancy: a bit of the node's (or leaf's block) mask; in a 2x2x2 block, the
-    // voxel's bit of the leaf word. Inside a leaf: the child's lower corner in the
-    // file's frame (b + s (c + edge) on mirrored axes is its lower face), local to
-    // the leaf.
-    int qx = 0, qy = 0, qz = 0, occupied;
-    if (level >= leaf_level) {
-        qx = (tr->bx + tr->sx * (tr->sx < 0 ? cx + edge : cx)) & 3;
-        qy = (tr->by + tr->sy * (tr->sy < 0 ? cy + edge : cy)) & 3;
-        qz = (tr->bz + tr->sz * (tr->sz < 0 ? cz + edge : cz)) & 3;
-    }
-    if (level < depth - 1) {
-        occupied = (tr->mask >> child) & 1;
+    // The first occupied child along the ray: its entry tc (INFINITY: none).
+    // CHILD_AT(tau): the index in the file of the child entered at tau.
+#define CHILD_AT(tau) ((((mx <= (tau)) | ((my <= (tau)) << 1) | ((mz <= (tau)) << 2)) ^ tr->mirror))
+#define AHEAD(tau) \
+    ((tau) > t && (tau) < t_exit && (tau) <= tr->t_max && ((mask >> CHILD_AT(tau)) & 1))
+    float tc = INFINITY;
+    int axis = tr->axis;  // of the face the ray enters that child through
+    if ((mask >> CHILD_AT(t)) & 1) {
+        tc = t;
     } else {
-        occupied = (tr->leaf_word >> (qx + 4 * qy + 16 * (qz & 1))) & 1;
+        if (AHEAD(mx)) tc = mx;
+        if (AHEAD(my)) tc = min2(tc, my);
+        if (AHEAD(mz)) tc = min2(tc, mz);
+        axis = mx == tc ? 0 : my == tc ? 1 : 2;
     }
-
-    if (occupied) {
+    if (tc < INFINITY) {
+        const int bx = mx <= tc, by = my <= tc, bz = mz <= tc;
+        const int cx = tr->px + (bx << shift_edge);  // its mirrored corner
+        const int cy = tr->py + (by << shift_edge);
+        const int cz = tr->pz + (bz << shift_edge);
+        const int child = CHILD_AT(tc);
+        tr->t = tc;
+        tr->axis = axis;
         if (level == depth - 1) {  // a set voxel
             tr->vx = tr->sx < 0 ? n - 1 - cx : cx;
             tr->vy = tr->sy < 0 ? n - 1 - cy : cy;
             tr->vz = tr->sz < 0 ? n - 1 - cz : cz;
             return TRACE_HIT;
         }
-        if (level < leaf_level) {  // descend to an interior node or a leaf
-            tr->stack[level] = STACK_ENTRY(tr->node, tr->mask);
-            const uint p = words[tr->node + 1 + __builtin_popcount(tr->mask & ((1u << child) - 1u))];
+        tr->stack[level] = STACK_ENTRY(tr->node, mask);
+        if (level < leaf_level) {  // to an interior node or a leaf: the child pointer
+            const uint p = words[tr->node + 1 + __builtin_popcount(mask & ((1u << child) - 1u))];
 #ifdef TRACE_UNPACKED
             tr->node = p;
             tr->mask = level + 1 < leaf_level ? words[p] : leaf_blocks(words[p], words[p + 1]);
@@ -239,8 +256,9 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
             tr->node = NODE_INDEX(p);
             tr->mask = NODE_MASK(p);
 #endif
-        } else {  // into a 2x2x2 block (qz is 0 or 2): the leaf word holding it
-            tr->leaf_word = words[tr->node + (qz >> 1)];
+        } else {  // to a 2x2x2 block of the leaf: its voxels
+            const uint w = words[tr->node + (child >> 2)];
+            tr->mask = block_voxels(w, child);
         }
         tr->level = level + 1;
         tr->px = cx;
@@ -248,39 +266,40 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
         tr->pz = cz;
         return TRACE_GOING;
     }
+#undef AHEAD
+#undef CHILD_AT
 
-    // An empty child: skip it. t moves to its exit, the nearest far plane.
-    const float fx = PLANE_T(tr, x, cx + edge);
-    const float fy = PLANE_T(tr, y, cy + edge);
-    const float fz = PLANE_T(tr, z, cz + edge);
-    const float t_next = min2(min2(fx, fy), fz);
-    if (!(t_next <= tr->t_max)) {
+    // Out of the node at t_exit, into the next cell: the last child's corner plus
+    // an edge along the axes whose far plane is crossed.
+    if (!(t_exit <= tr->t_max)) {
         return TRACE_MISS;
     }
-    // The axes crossed (several at an edge or corner) and the next cell's corner.
-    const int sx = fx == t_next, sy = fy == t_next, sz = fz == t_next;
-    tr->axis = (1 - sx) * (2 - sy);  // the first crossed of x, y, z
-    tr->t = t_next;
-    const int nx = cx + (sx << shift_edge);
-    const int ny = cy + (sy << shift_edge);
-    const int nz = cz + (sz << shift_edge);
+    const int ahead = t < t_exit;  // (mid planes crossed at t_exit, not before)
+    const int sx = fx == t_exit || (ahead && mx == t_exit);
+    const int sy = fy == t_exit || (ahead && my == t_exit);
+    const int lx = tr->px + ((mx <= t_exit) << shift_edge);
+    const int ly = tr->py + ((my <= t_exit) << shift_edge);
+    const int lz = tr->pz + ((mz <= t_exit) << shift_edge);
+    const int nx = lx + ((fx == t_exit) << shift_edge);
+    const int ny = ly + ((fy == t_exit) << shift_edge);
+    const int nz = lz + ((fz == t_exit) << shift_edge);
     // The deepest node holding both cells: its edge is above the highest bit in
     // which they differ. Reaching N (bit `depth`) means leaving the grid.
-    const int high = 31 - __builtin_clz((cx ^ nx) | (cy ^ ny) | (cz ^ nz));  // >= log2(edge)
+    const int high = 31 - __builtin_clz((lx ^ nx) | (ly ^ ny) | (lz ^ nz));  // > log2(edge)
     const int up = depth - 1 - high;                                         // its level
     if (up < 0) {
         return TRACE_MISS;
     }
-    if (up != level && up < leaf_level) {  // back up into an interior node
-        const uint e = tr->stack[up];
+    const uint e = tr->stack[up];
 #ifdef TRACE_UNPACKED
-        tr->node = e;
-        tr->mask = words[e];
+    tr->node = e;
+    tr->mask = up == leaf_level ? leaf_blocks(words[e], words[e + 1]) : words[e];
 #else
-        tr->node = NODE_INDEX(e);
-        tr->mask = NODE_MASK(e);
+    tr->node = NODE_INDEX(e);
+    tr->mask = NODE_MASK(e);
 #endif
-    }
+    tr->axis = sx ? 0 : sy ? 1 : 2;  // the first crossed of x, y, z
+    tr->t = t_exit;
     tr->level = up;
     const int corner = -(2 << high);  // clears the bits below that node's edge
     tr->px = nx & corner;
@@ -652,6 +671,23 @@ static inline intw leaf_blocksw(intw lo, intw hi) {
 }
 #endif
 
+// block_voxels, lane by lane.
+static inline intw block_voxelsw(intw w, intw c) {
+    const intw s = w >> (((c & 1) << 1) | ((c & 2) << 2));
+    return (s & 3) | ((s >> 2) & 0xc) | ((s >> 12) & 0x30) | ((s >> 14) & 0xc0);
+}
+
+// Asks the cache for words[index] of every lane (lanes with nothing to fetch pass 0).
+// A descent's next step reads the new node's child pointers: on DAGs larger than
+// the L2 cache the load is issued one step ahead instead of waited for then.
+static inline void prefetch_lanes(global const uint *words, intw index) {
+    lanes_i u;
+    u.v = index;
+    for (int l = 0; l < W; ++l) {
+        __builtin_prefetch((const void *)(size_t)(words + u.s[l]));
+    }
+}
+
 static inline floatw nonzerow(floatw d) {
     const floatw tiny = (floatw)(TINY_DIRECTION);
     return (d > -tiny && d < tiny) ? (d < 0.0f ? -tiny : tiny) : d;
@@ -662,9 +698,9 @@ typedef struct {
     floatw ox, oy, oz, ix, iy, iz, tmax, t;
     intw mx, my, mz;  // -1 on mirrored axes
     intw bx, by, bz, mirror, axis;  // b: N on mirrored axes, else 0
-    intw level, px, py, pz, node, mask, leaf_word;
+    intw level, px, py, pz, node, mask;
     intw active, ray;
-    int stack[MAX_INTERIOR_LEVELS * W];  // lane l's node of level L at L * W + l
+    int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
 } Lanes;
 
 // s * xm with s = m | 1 (m = -1 on mirrored axes, else 0) is (xm ^ m) - m: no multiply.
@@ -740,78 +776,92 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     const intw lev = g->level;
     const intw edge = (intw)(1) << ((intw)(depth - 1) - lev);
     const intw px = g->px, py = g->py, pz = g->pz, mask = g->mask, node = g->node;
-    const floatw t = g->t;
-    // The child holding the ray at t (bit set: the mid plane is behind).
-    const intw cbx = PT(x, px + edge) <= t;
-    const intw cby = PT(y, py + edge) <= t;
-    const intw cbz = PT(z, pz + edge) <= t;
-    const intw cx = px + (cbx & edge), cy = py + (cby & edge), cz = pz + (cbz & edge);
-    const intw child = ((cbx & 1) | (cby & 2) | (cbz & 4)) ^ g->mirror;
-    // Occupancy: a bit of the node's (or leaf's block) mask; in a 2x2x2 block, the
-    // voxel's bit of the leaf word (q: the child's corner in the file's frame,
-    // local to the leaf, as in trace_step).
+    const intw mirror = g->mirror;
+    const floatw t = g->t, tmax = g->tmax;
+    const floatw midx = PT(x, px + edge), midy = PT(y, py + edge), midz = PT(z, pz + edge);
+    const intw edge2 = edge + edge;
+    const floatw farx = PT(x, px + edge2), fary = PT(y, py + edge2), farz = PT(z, pz + edge2);
+    const floatw t_exit = minw(minw(farx, fary), farz);
+    // The first occupied child along the ray: o0 for the child holding it at t,
+    // o1..o3 for those entered at the mid planes x, y, z ahead; tc its entry
+    // (INFINITY: none), axc the axis of the face it is entered through.
+#define CHILD_AT(tau) \
+    ((((midx <= (tau)) & 1) | ((midy <= (tau)) & 2) | ((midz <= (tau)) & 4)) ^ mirror)
+#define OCCUPIED(c) (((mask >> (c)) & 1) != 0)
+    const intw o0 = OCCUPIED(CHILD_AT(t));
+    const intw o1 = OCCUPIED(CHILD_AT(midx)) & (midx > t) & (midx < t_exit) & (midx <= tmax);
+    const intw o2 = OCCUPIED(CHILD_AT(midy)) & (midy > t) & (midy < t_exit) & (midy <= tmax);
+    const intw o3 = OCCUPIED(CHILD_AT(midz)) & (midz > t) & (midz < t_exit) & (midz <= tmax);
+    const floatw inf = (floatw)(INFINITY);
+    const floatw tc = o0 ? t : minw(minw(o1 ? midx : inf, o2 ? midy : inf), o3 ? midz : inf);
+    const intw found = active & (o0 | o1 | o2 | o3);
+    const intw bx = midx <= tc, by = midy <= tc, bz = midz <= tc;
+    const intw axc = o0 ? g->axis : midx == tc ? (intw)(0) : midy == tc ? (intw)(1) : (intw)(2);
+    const intw cx = px + (bx & edge), cy = py + (by & edge), cz = pz + (bz & edge);
+    const intw child = ((bx & 1) | (by & 2) | (bz & 4)) ^ mirror;
+#undef CHILD_AT
+#undef OCCUPIED
     const intw in_block = lev == depth - 1;
-    const intw qx = (g->bx + SIGNED(x, g->mx ? cx + edge : cx)) & 3;
-    const intw qy = (g->by + SIGNED(y, g->my ? cy + edge : cy)) & 3;
-    const intw qz = (g->bz + SIGNED(z, g->mz ? cz + edge : cz)) & 3;
-    const intw bits = in_block ? g->leaf_word >> (qx + 4 * qy + 16 * (qz & 1)) : mask >> child;
-    const intw occupied = active & ((bits & 1) != 0);
-    const intw is_hit = occupied & in_block;
-    const intw down = occupied & ~is_hit;
-    const intw skip = active & ~occupied;
-
-    // Descents into interior nodes and leaves: push the node, follow the child
-    // pointer (the child's rank among the present children: popcount below it).
+    const intw is_hit = found & in_block;
+    const intw down = found & ~in_block;
+    // Descents: push the node, then to an interior node or a leaf follow the child
+    // pointer (the child's rank among the present children: popcount below it);
+    // to a 2x2x2 block take its voxels from the leaf word holding it (its z half).
     intw new_node = node, new_mask = mask;
-    const intw fetch = down & (lev < leaf_level);
-    if (lane_bits(fetch)) {
-        scatter_private(g->stack, lev * W + lane_id, fetch, STACK_ENTRY(node, mask));
+    if (lane_bits(down)) {
+        scatter_private(g->stack, lev * W + lane_id, down, STACK_ENTRY(node, mask));
+        const intw fetch = down & (lev < leaf_level);
         const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
-        const intw ptr = gather_global(words, node + 1 + rank, fetch, node);
+        const intw into_block = down & (lev == leaf_level);
+        const intw at = fetch ? node + 1 + rank : node + (child >> 2);
+        const intw w = gather_global(words, at, down, node);
 #ifdef TRACE_UNPACKED
         const intw to_leaf = fetch & (lev + 1 == leaf_level);
-        const intw w0 = gather_global(words, ptr, fetch, 0);
-        const intw w1 = gather_global(words, ptr + 1, to_leaf, 0);
-        new_node = ptr;
+        const intw w0 = gather_global(words, w, fetch, 0);
+        const intw w1 = gather_global(words, w + 1, to_leaf, 0);
+        new_node = fetch ? w : node;
         new_mask = fetch ? (to_leaf ? leaf_blocksw(w0, w1) : w0) : mask;
 #else
-        new_node = fetch ? NODE_INDEX(ptr) : node;
-        new_mask = fetch ? NODE_MASK(ptr) : mask;
+        new_node = fetch ? NODE_INDEX(w) : node;
+        new_mask = fetch ? NODE_MASK(w) : mask;
 #endif
+        new_mask = into_block ? block_voxelsw(w, child) : new_mask;
     }
-    // Descents into 2x2x2 blocks (qz is 0 or 2): the leaf word holding the block.
-    const intw into_block = down & (lev == leaf_level);
-    if (lane_bits(into_block)) {
-        g->leaf_word = gather_global(words, node + (qz >> 1), into_block, g->leaf_word);
-    }
-
-    // Skips: t moves to the child's exit, up to the deepest node holding the next cell.
-    const floatw fx = PT(x, cx + edge), fy = PT(y, cy + edge), fz = PT(z, cz + edge);
-    const floatw t_next = minw(minw(fx, fy), fz);
-    const intw stx = fx == t_next, sty = fy == t_next, stz = fz == t_next;
-    const intw nx = cx + (stx & edge), ny = cy + (sty & edge), nz = cz + (stz & edge);
-    const intw diff = (cx ^ nx) | (cy ^ ny) | (cz ^ nz);
+    // No occupied child ahead: out of the node at t_exit, up to the deepest node
+    // holding the next cell (as trace_step).
+    const intw ahead = t < t_exit;
+    const intw sx = (farx == t_exit) | (ahead & (midx == t_exit));
+    const intw sy = (fary == t_exit) | (ahead & (midy == t_exit));
+    const intw lx = px + ((midx <= t_exit) & edge), ly = py + ((midy <= t_exit) & edge),
+               lz = pz + ((midz <= t_exit) & edge);  // the last child's corner
+    const intw nx = lx + ((farx == t_exit) & edge), ny = ly + ((fary == t_exit) & edge),
+               nz = lz + ((farz == t_exit) & edge);
+    const intw diff = (lx ^ nx) | (ly ^ ny) | (lz ^ nz);
     const intw high = ilog2w(diff > 0 ? diff : (intw)(1));
     const intw up = (intw)(depth - 1) - high;
-    const intw gone = skip & ((up < 0) | ~(t_next <= g->tmax));
-    const intw moved = skip & ~gone;
+    const intw ended = active & ~found;
+    const intw gone = ended & ((up < 0) | ~(t_exit <= tmax));
+    const intw moved = ended & ~gone;
     const intw corner = -((intw)(2) << high);
-    const intw pop = moved & (up != lev) & (up < leaf_level);  // back into an interior node
-    if (lane_bits(pop)) {
+    if (lane_bits(moved)) {
 #ifdef TRACE_UNPACKED
-        new_node = gather_private(g->stack, up * W + lane_id, pop, new_node);
-        new_mask = gather_global(words, new_node, pop, new_mask);
+        new_node = gather_private(g->stack, up * W + lane_id, moved, new_node);
+        const intw at_leaf = moved & (up == leaf_level);
+        const intw w0 = gather_global(words, new_node, moved, new_mask);
+        const intw w1 = gather_global(words, new_node + 1, at_leaf, 0);
+        new_mask = moved ? (at_leaf ? leaf_blocksw(w0, w1) : w0) : new_mask;
 #else
         const intw e =
-            gather_private(g->stack, up * W + lane_id, pop, STACK_ENTRY(new_node, new_mask));
+            gather_private(g->stack, up * W + lane_id, moved, STACK_ENTRY(new_node, new_mask));
         new_node = NODE_INDEX(e);
         new_mask = NODE_MASK(e);
 #endif
     }
+    prefetch_lanes(words, down ? new_node : 0);
     g->node = new_node;
     g->mask = new_mask;
-    g->t = moved ? t_next : t;
-    g->axis = moved ? (stx ? (intw)(0) : sty ? (intw)(1) : (intw)(2)) : g->axis;
+    g->t = found ? tc : moved ? t_exit : t;
+    g->axis = found ? axc : moved ? (sx ? (intw)(0) : sy ? (intw)(1) : (intw)(2)) : g->axis;
     g->level = down ? lev + 1 : moved ? up : lev;
     g->px = down ? cx : moved ? (nx & corner) : px;
     g->py = down ? cy : moved ? (ny & corner) : py;
@@ -820,10 +870,10 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     // Finished lanes: write the hits and the misses.
     const intw done = is_hit | gone;
     if (lane_bits(done)) {
-        write_results(lane_bits(done), g->ray, is_hit ? t : (floatw)(INFINITY),
+        write_results(lane_bits(done), g->ray, is_hit ? tc : (floatw)(INFINITY),
                       is_hit ? (g->mx ? (n - 1) - cx : cx) : -1,
                       is_hit ? (g->my ? (n - 1) - cy : cy) : -1,
-                      is_hit ? (g->mz ? (n - 1) - cz : cz) : -1, is_hit ? g->axis : -1, t_out,
+                      is_hit ? (g->mz ? (n - 1) - cz : cz) : -1, is_hit ? axc : -1, t_out,
                       voxel_out, axis_out);
         g->active = active & ~done;
     }
@@ -853,7 +903,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     g.mx = g.my = g.mz = g.bx = g.by = g.bz = 0;
     g.mirror = 0;
     g.axis = -1;
-    g.level = g.px = g.py = g.pz = g.node = g.mask = g.leaf_word = 0;
+    g.level = g.px = g.py = g.pz = g.node = g.mask = 0;
     g.active = g.ray = 0;
     int next = first;  // the next ray to start
     for (;;) {
