@@ -497,6 +497,15 @@ static inline floatw to_float(intw x) { return __builtin_convertvector(x, floatw
 static inline floatw minw(floatw a, floatw b) { return a < b ? a : b; }
 static inline floatw maxw(floatw a, floatw b) { return a > b ? a : b; }
 
+#if defined(__AVX512CD__) && defined(__AVX512VPOPCNTDQ__) && !defined(TRACE_NO_GATHER)
+typedef int v16i_ __attribute__((vector_size(64)));
+// floor(log2(x)) of positive integers (vplzcntd).
+static inline intw ilog2w(intw x) { return 31 - as_int16(__builtin_ia32_vplzcntd_512((v16i_)x)); }
+// Number of set bits of each lane's low 16 bits (vpopcntd).
+static inline intw popcount16w(intw x) {
+    return as_int16(__builtin_ia32_vpopcntd_512((v16i_)(x & 0xffff)));
+}
+#else
 // floor(log2(x)) of positive integers below 2^24, from the float's exponent.
 static inline intw ilog2w(intw x) { return ((as_int16(to_float(x)) >> 23) & 0xff) - 127; }
 
@@ -507,6 +516,7 @@ static inline intw popcount16w(intw x) {
     x = (x + (x >> 4)) & 0x0f0f;
     return (x + (x >> 8)) & 0x1f;
 }
+#endif
 
 #if defined(__AVX512F__) && defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
 typedef int v16i __attribute__((vector_size(64)));
@@ -697,15 +707,15 @@ static inline floatw nonzerow(floatw d) {
 typedef struct {
     floatw ox, oy, oz, ix, iy, iz, tmax, t;
     intw mx, my, mz;  // -1 on mirrored axes
-    intw bx, by, bz, mirror, axis;  // b: N on mirrored axes, else 0
+    intw bx, by, bz, mirror, axis;  // b - m: N + 1 on mirrored axes, else 0
     intw level, px, py, pz, node, mask;
     intw active, ray;
     int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
 } Lanes;
 
-// s * xm with s = m | 1 (m = -1 on mirrored axes, else 0) is (xm ^ m) - m: no multiply.
-#define SIGNED(a, xm) ((((xm) ^ g->m##a) - g->m##a))
-#define PT(a, xm) ((to_float(g->b##a + SIGNED(a, xm)) - g->o##a) * g->i##a)
+// The file's plane b + s xm with s = m | 1 (m = -1 on mirrored axes, else 0) is
+// (xm ^ m) + (b - m): no multiply. The lanes keep b - m.
+#define PT(a, xm) ((to_float(((xm) ^ g->m##a) + g->b##a) - g->o##a) * g->i##a)
 
 // Idle lanes start the next rays (trace_start, vectorized); those that miss the
 // grid are written at once and stay idle for this step.
@@ -742,7 +752,7 @@ static inline void lanes_refill(Lanes *g, int *next, const int end, const int de
     g->my = g->iy < 0.0f;
     g->mz = g->iz < 0.0f;
     g->mirror = (g->mx & 1) | (g->my & 2) | (g->mz & 4);
-    g->bx = g->mx & n, g->by = g->my & n, g->bz = g->mz & n;
+    g->bx = g->mx & (n + 1), g->by = g->my & (n + 1), g->bz = g->mz & (n + 1);
     const floatw ex = PT(x, 0), ey = PT(y, 0), ez = PT(z, 0);
     const floatw lx = PT(x, n), ly = PT(y, n), lz = PT(z, n);
     const floatw t_enter = maxw(maxw(ex, ey), ez);
@@ -879,7 +889,6 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     }
 }
 #undef PT
-#undef SIGNED
 
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
