@@ -303,6 +303,21 @@ def test_negative_zero_and_exact_planes() -> None:
     assert np.isinf(hits.t[0])
 
 
+def test_the_last_child_along_the_ray() -> None:
+    """In the root the ray runs through children 0, 1, 3 and 7; only the last is set."""
+    depth = 4
+    # o + t d crosses x = 8 at t = 7.5, y = 8 at 10, z = 8 at 15 and leaves at x = 16,
+    # t = 15.5: it enters voxel (15, 11, 8) through its z face at t = 15. The other
+    # voxels fill children 2, 4, 5 and 6, off the ray.
+    ijk = np.array([[15, 11, 8], [0, 15, 0], [0, 0, 15], [15, 0, 15], [0, 15, 15]])
+    data = make_file(ijk, depth)
+    origins, directions = [[0.5, 0.5, 0.5]] * 2, [[1.0, 0.75, 0.5]] * 2
+    for kernel in trace.KERNELS:
+        hits = trace.trace_grid(data, origins, directions, [np.inf, 14.9], kernel=kernel)
+        assert hits.t[0] == 15.0 and hits.voxel[0].tolist() == [15, 11, 8] and hits.axis[0] == 2
+        assert np.isinf(hits.t[1]) and hits.voxel[1].tolist() == [-1, -1, -1]  # ends before
+
+
 @pytest.mark.parametrize("depth", [2, 4, 6])
 def test_scalar_and_simd_kernels_agree(depth: int) -> None:
     """trace_rays (one ray per work-item) and trace_rays_simd (16 lanes) agree bit for bit."""
