@@ -687,9 +687,9 @@ static inline intw block_voxelsw(intw w, intw c) {
     return (s & 3) | ((s >> 2) & 0xc) | ((s >> 12) & 0x30) | ((s >> 14) & 0xc0);
 }
 
-// Asks the cache for words[index] of every lane (lanes with nothing to fetch pass 0).
-// A descent's next step reads the new node's child pointers: on DAGs larger than
-// the L2 cache the load is issued one step ahead instead of waited for then.
+// Asks the cache for words[index] of every lane. A descent's next step reads the
+// new node's child pointers: on DAGs larger than the L2 cache that load is issued
+// as soon as the node is known instead of waited for then.
 static inline void prefetch_lanes(global const uint *words, intw index) {
     lanes_i u;
     u.v = index;
@@ -835,6 +835,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
         new_node = fetch ? NODE_INDEX(w) : node;
         new_mask = fetch ? NODE_MASK(w) : mask;
 #endif
+        prefetch_lanes(words, new_node);  // (the other lanes' nodes are cached)
         new_mask = into_block ? block_voxelsw(w, child) : new_mask;
     }
     // No occupied child ahead: out of the node at t_exit, up to the deepest node
@@ -867,7 +868,6 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
         new_mask = NODE_MASK(e);
 #endif
     }
-    prefetch_lanes(words, down ? new_node : 0);
     g->node = new_node;
     g->mask = new_mask;
     g->t = found ? tc : moved ? t_exit : t;
