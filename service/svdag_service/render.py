@@ -1,4 +1,4 @@
-"""Pictures of a DAG, rendered by the OpenCL tracer (kernel ``render`` of ``opencl/trace.cl``).
+"""Pictures of a DAG, rendered by the OpenCL tracer (``opencl/trace.cl``).
 
 A camera orbits the grid's centre, looking at it, far enough for the grid's
 bounding sphere to fit the vertical field of view. ``y`` is up: azimuth turns about
@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
+from typing import Any
 
 import numpy as np
 import pyopencl as cl
@@ -31,6 +32,8 @@ from svdag_service.view import (
     DEFAULT_WIDTH,
     validate,
 )
+
+SLICE_RAYS = 1 << 20  # rays of one slice of a picture (camera and secondary rays)
 
 
 def camera(
@@ -102,30 +105,67 @@ def render_rgb(
     """Render a DAG: (height, width, 3) uint8 RGB, rows top to bottom.
 
     Args: see :func:`validate`; ``shadows`` casts a shadow ray from each lit hit.
+
+    The picture is traced a slice of pixels at a time, each slice in three passes
+    (``render_primary``, ``render_secondary``, ``render_shade`` of trace.cl) whose
+    rays go through ``trace_rays_simd``; a slice holds at most :data:`SLICE_RAYS`
+    rays.
     """
     validate(width, height, azimuth, elevation, fov, ao)
     d_dag = trace.load_dag(dag)
     dev = get_context()
-    kernel = cl.Kernel(dev.program("trace", d_dag.build_options), "render")
-    mf = cl.mem_flags
-    cam = camera(d_dag.grid, width, height, azimuth, elevation, fov)
-    b_cam = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=cam)
-    out = np.empty((height, width, 3), dtype=np.uint8)
-    b_out = cl.Buffer(dev.context, mf.WRITE_ONLY, size=out.nbytes)
-    kernel.set_args(
-        d_dag.words,
-        np.int32(d_dag.depth),
-        np.int32(width),
-        np.int32(height),
-        b_cam,
-        np.int32(1 if shadows else 0),
-        np.int32(ao),
-        b_out,
+    program = dev.program("trace", d_dag.build_options)
+    primary, secondary, shade, simd = (
+        cl.Kernel(program, name)
+        for name in ("render_primary", "render_secondary", "render_shade", "trace_rays_simd")
     )
-    tile = 16
-    global_size = (-(-width // tile) * tile, -(-height // tile) * tile)
-    cl.enqueue_nd_range_kernel(dev.queue, kernel, global_size, None)
-    cl.enqueue_copy(dev.queue, out, b_out)
+    cam = camera(d_dag.grid, width, height, azimuth, elevation, fov)
+    k = int(shadows) + ao  # secondary rays per pixel
+    pixels = width * height
+    per_slice = min(pixels, max(1, SLICE_RAYS // (1 + k)))
+    mf = cl.mem_flags
+
+    def rays(count: int) -> list[Any]:
+        """Buffers of ``count`` rays and their hits: o, d, t_max, t, voxel, axis."""
+        return [
+            cl.Buffer(dev.context, mf.READ_WRITE, size=s * count) for s in (12, 12, 4, 4, 12, 1)
+        ]
+
+    b_cam = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=cam)
+    first_rays = rays(per_slice)
+    cl.enqueue_fill_buffer(
+        dev.queue, first_rays[2], np.full(1, np.inf, np.float32), 0, 4 * per_slice
+    )
+    second_rays = rays(per_slice * k) if k else first_rays  # (unused without any)
+    b_rgb = cl.Buffer(dev.context, mf.WRITE_ONLY, size=3 * pixels)
+    w, h, sh, ao32 = np.int32(width), np.int32(height), np.int32(k - ao), np.int32(ao)
+    for first in range(0, pixels, per_slice):
+        count = min(per_slice, pixels - first)
+        f, c = np.int32(first), np.int32(count)
+        primary.set_args(w, h, f, c, b_cam, first_rays[0], first_rays[1])
+        cl.enqueue_nd_range_kernel(dev.queue, primary, (count,), None)
+        trace.enqueue_simd(simd, d_dag, count, first_rays[:3], first_rays[3:])
+        if k:
+            secondary.set_args(
+                np.int32(d_dag.depth),
+                w,
+                h,
+                f,
+                c,
+                b_cam,
+                sh,
+                ao32,
+                *first_rays[3:],
+                *second_rays[:3],
+            )
+            cl.enqueue_nd_range_kernel(dev.queue, secondary, (count,), None)
+            trace.enqueue_simd(simd, d_dag, count * k, second_rays[:3], second_rays[3:])
+        shade.set_args(
+            w, h, f, c, b_cam, sh, ao32, first_rays[3], first_rays[5], second_rays[3], b_rgb
+        )
+        cl.enqueue_nd_range_kernel(dev.queue, shade, (count,), None)
+    out = np.empty((height, width, 3), dtype=np.uint8)
+    cl.enqueue_copy(dev.queue, out, b_rgb)
     dev.queue.finish()
     return out
 

@@ -28,7 +28,7 @@ from __future__ import annotations
 import threading
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -324,14 +324,10 @@ def trace_grid(
             axis_out[start:stop],
         ]
         b_out = [cl.Buffer(dev.context, outs, hostbuf=a) for a in host_out]
-        head = (d_dag.words, np.int32(d_dag.depth), *b_in, np.int32(m))
         if simd:
-            k.set_args(*head, np.int32(RAYS_PER_ITEM), *b_out)
-            items = -(-m // RAYS_PER_ITEM)
-            global_size = -(-items // SIMD_GROUP) * SIMD_GROUP
-            cl.enqueue_nd_range_kernel(dev.queue, k, (global_size,), (SIMD_GROUP,))
+            enqueue_simd(k, d_dag, m, b_in, b_out)
         else:
-            k.set_args(*head, *b_out)
+            k.set_args(d_dag.words, np.int32(d_dag.depth), *b_in, np.int32(m), *b_out)
             cl.enqueue_nd_range_kernel(dev.queue, k, (-(-m // 64) * 64,), (64,))
         for buf, a in zip(b_out, host_out, strict=True):
             mapped, _ = cl.enqueue_map_buffer(
@@ -340,6 +336,26 @@ def trace_grid(
             mapped.base.release(dev.queue)
     dev.queue.finish()
     return Hits(t_out, voxel_out, axis_out)
+
+
+def enqueue_simd(
+    kernel: Any, d_dag: DeviceDag, count: int, rays: Sequence[Any], hits: Sequence[Any]
+) -> None:
+    """Enqueue ``trace_rays_simd`` (``kernel``, of ``d_dag``'s program) on device buffers.
+
+    Args:
+        count: the number of rays.
+        rays: buffers of the origins and directions ((count, 3) float32, grid
+            coordinates) and of t_max ((count,) float32).
+        hits: buffers for t, voxel and axis ((count,) float32, (count, 3) int32,
+            (count,) int8: as :class:`Hits`).
+    """
+    items = -(-count // RAYS_PER_ITEM)
+    kernel.set_args(
+        d_dag.words, np.int32(d_dag.depth), *rays, np.int32(count), np.int32(RAYS_PER_ITEM), *hits
+    )
+    global_size = -(-items // SIMD_GROUP) * SIMD_GROUP
+    cl.enqueue_nd_range_kernel(get_context().queue, kernel, (global_size,), (SIMD_GROUP,))
 
 
 def trace(

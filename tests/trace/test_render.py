@@ -1,4 +1,4 @@
-"""render.py: PNG pictures from the tracer's render kernel."""
+"""render.py: PNG pictures traced by the render passes and trace_rays_simd."""
 
 from __future__ import annotations
 
@@ -84,6 +84,17 @@ def test_shadows_and_ao_only_darken() -> None:
     # Deterministic.
     again = render.render_rgb(data, *args, shadows=False, ao=16).astype(int)
     np.testing.assert_array_equal(again, occluded)
+
+
+def test_slices_give_the_same_picture(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A picture traced a few pixels at a time is the picture traced at once."""
+    data = scene()
+    args = (37, 29, 40.0, 35.0, 45.0)
+    whole = render.render_rgb(data, *args, shadows=True, ao=3)
+    monkeypatch.setattr(render, "SLICE_RAYS", 97)  # 24 pixels a slice, the last one short
+    np.testing.assert_array_equal(render.render_rgb(data, *args, shadows=True, ao=3), whole)
+    monkeypatch.setattr(render, "SLICE_RAYS", 1)  # one pixel a slice
+    np.testing.assert_array_equal(render.render_rgb(data, *args, shadows=True, ao=3), whole)
 
 
 def test_views_from_above_and_below() -> None:
