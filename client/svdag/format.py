@@ -507,21 +507,28 @@ def to_nodes(f: SvdagFile) -> DagNodes:
                 )
             break
         _need(bool(np.all(masks != 0)), f"level {li}: a node below the root has no children")
-        owner = np.repeat(np.arange(len(starts), dtype=np.int64), sizes - 1)
-        first = np.concatenate([[0], np.cumsum(sizes - 1)])
-        slot = starts[owner] + 1 + (np.arange(len(owner)) - first[owner])
-        ptrs = words[slot].astype(np.int64)
+        # The nodes tile the level: its pointers are the words that are not masks, in
+        # storage order (node by node, each node's children in order).
+        is_ptr = np.ones(info.words, dtype=bool)
+        is_ptr[starts - info.offset] = False
         nxt = levels[li + 1]
-        _need(
-            bool(np.all((ptrs >= nxt.offset) & (ptrs < nxt.offset + nxt.words))),
-            f"level {li}: a child pointer leaves level {li + 1}",
-        )
-        child_starts, child_index = np.unique(ptrs, return_inverse=True)
+        # Relative to the next level (uint32: a pointer below it wraps past its end).
+        rel = words[info.offset : end][is_ptr] - np.uint32(nxt.offset)
+        del is_ptr
+        _need(bool(np.all(rel < nxt.words)), f"level {li}: a child pointer leaves level {li + 1}")
+        # The pointed-to words, in order, are the next level's node starts.
+        pointed = np.zeros(nxt.words, dtype=bool)
+        pointed[rel] = True
+        child_starts = np.flatnonzero(pointed) + nxt.offset
         _need(
             len(child_starts) == nxt.nodes,
             f"level {li + 1}: {len(child_starts)} nodes are pointed to, header says {nxt.nodes}",
         )
-        interior.append(InteriorLevel(masks=masks, children=child_index.astype(np.uint32)))
+        node_of_word = np.cumsum(pointed, dtype=np.uint32)
+        del pointed
+        node_of_word -= np.uint32(1)
+        interior.append(InteriorLevel(masks=masks, children=node_of_word[rel]))
+        del node_of_word, rel
         starts = child_starts
     leaf_info = levels[-1]
     if depth == 2:
