@@ -5,7 +5,8 @@ For each mesh and depth: 1024 x 1024 primary camera rays (the render camera) and
 same rays for both. Tracer: ``trace.trace_grid`` (host arrays in and out: copies
 and kernel), after one warm-up call. Embree: embreex through trimesh's
 ``RayMeshIntersector.intersects_first``, first hit of the triangle mesh. Each figure
-is the best of ``--repeat`` runs. Builds are cached under ``build/bench-trace/``.
+is the best of ``--repeat`` runs, the two taking turns. Builds are cached under
+``build/bench-trace/``.
 
     .venv/bin/python bench/bench_trace.py [--meshes bunny sponza] [--depths 10 12]
 """
@@ -33,13 +34,16 @@ MESHES = {
 CACHE = ROOT / "build" / "bench-trace"
 
 
-def best_of(repeat: int, fn: Callable[[], Any]) -> tuple[float, Any]:
-    best, result = np.inf, None
+def best_of(repeat: int, *fns: Callable[[], Any]) -> list[tuple[float, Any]]:
+    """The best time (seconds) and last result of each of ``fns``, run in turn
+    ``repeat`` times (alternating, so that all of them meet the same machine)."""
+    best, results = [np.inf] * len(fns), [None] * len(fns)
     for _ in range(repeat):
-        start = time.perf_counter()
-        result = fn()
-        best = min(best, time.perf_counter() - start)
-    return best, result
+        for i, fn in enumerate(fns):
+            start = time.perf_counter()
+            results[i] = fn()
+            best[i] = min(best[i], time.perf_counter() - start)
+    return list(zip(best, results, strict=True))
 
 
 def built(name: str, depth: int) -> bytes:
@@ -84,8 +88,11 @@ def main() -> None:
             for kind, grid_rays, mesh_rays in cases:
                 count = grid_rays[0].shape[0]
                 trace.trace_grid(dag, grid_rays[0][:4096], grid_rays[1][:4096])  # warm up
-                t_dag, hits = best_of(args.repeat, partial(trace.trace_grid, dag, *grid_rays))
-                t_emb, first = best_of(args.repeat, partial(embree.intersects_first, *mesh_rays))
+                (t_dag, hits), (t_emb, first) = best_of(
+                    args.repeat,
+                    partial(trace.trace_grid, dag, *grid_rays),
+                    partial(embree.intersects_first, *mesh_rays),
+                )
                 print(
                     f"{name:8} {depth:>5} {kind:8} {count:>9} {count / t_dag / 1e6:>14.2f} "
                     f"{count / t_emb / 1e6:>15.2f} {t_emb / t_dag:>6.2f} "
