@@ -47,6 +47,7 @@ CACHE_BYTES = 2 << 30
 CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
 RAYS_PER_ITEM = 256  # rays per work-item of trace_rays_simd (16 lanes refilled)
 SIMD_GROUP = 16  # work-items per work-group of trace_rays_simd (private state ~2 KiB each)
+HUGE_PAGE = 1 << 21  # bytes: the alignment of the DAG's device words on CPU devices
 KERNELS = ("simd", "scalar")
 PACKED_WORDS = 1 << 24  # packed pointers hold word indices below this (bits 0-23)
 UNPACKED_OPTIONS = ("-DTRACE_UNPACKED",)
@@ -243,9 +244,6 @@ def load_dag(
         voxels=int(f.header["voxels"]),
         packed=packed,
     )
-
-
-HUGE_PAGE = 1 << 21  # bytes
 
 
 def _device_words(dev: Any, host: NDArray[np.uint32]) -> Any:
