@@ -969,7 +969,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
 // busy whatever the rays' lengths. Arguments as trace_rays, plus per_item; launch
-// with a small work-group (the private state is about 2 KiB a work-item).
+// with a small work-group (the private state is about 3.5 KiB a work-item).
 kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             global const float *restrict origins,
                             global const float *restrict directions,
