@@ -569,6 +569,10 @@ def is_minimal(dag: DagNodes) -> bool:
             continue
         first = lvl.first_child()
         hashes = _node_hashes(lvl, first)
+        ordered = np.sort(hashes)  # (cheaper than the argsort, needed only where hashes meet)
+        if not np.any(ordered[1:] == ordered[:-1]):
+            continue
+        del ordered
         order = np.argsort(hashes, kind="stable")
         hashes = hashes[order]
         meet = np.flatnonzero(hashes[1:] == hashes[:-1])
