@@ -142,6 +142,18 @@ def _raise_for_status(response: httpx.Response, *, build_failed_on_422: bool = F
     raise cls(status, title, None if detail is None else str(detail), type=kind, body=body)
 
 
+def _raise_for_dag_status(response: httpx.Response, path: str) -> None:
+    """The checks of a ``GET /dag/{id}`` answer: an error (422: the build failed), or
+    anything but 200 (a 304 is dealt with before)."""
+    _raise_for_status(response, build_failed_on_422=True)
+    if response.status_code != 200:
+        raise APIError(
+            response.status_code,
+            "Unexpected answer",
+            f"GET {path} answered {response.status_code}, not 200",
+        )
+
+
 def _json_object(response: httpx.Response, **kwargs: bool) -> dict[str, Any]:
     _raise_for_status(response, **kwargs)
     try:
@@ -415,13 +427,7 @@ class _Core:
                 assert self.cache is not None and entry_path is not None
                 self.cache.drop(entry_path)
                 response = yield from _request(_Call("GET", path, progress=label))
-        _raise_for_status(response, build_failed_on_422=True)
-        if response.status_code != 200:
-            raise APIError(
-                response.status_code,
-                "Unexpected answer",
-                f"GET {path} answered {response.status_code}, not 200",
-            )
+        _raise_for_dag_status(response, path)
         data = response.content
         try:
             dag = DAG(data)
@@ -442,13 +448,7 @@ class _Core:
         part = target.with_name(f".{target.name}.part")
         try:
             response = yield from _request(_Call("GET", path, progress=label, sink=part))
-            _raise_for_status(response, build_failed_on_422=True)
-            if response.status_code != 200:
-                raise APIError(
-                    response.status_code,
-                    "Unexpected answer",
-                    f"GET {path} answered {response.status_code}, not 200",
-                )
+            _raise_for_dag_status(response, path)
             _check_file(part, dag_id)
             os.replace(part, target)
         finally:
