@@ -29,7 +29,7 @@ def test_sigkill_worker_mid_build_then_done(fresh_service: Service) -> None:
     svc = fresh_service
     worker = svc.start_worker()
     builder = builder_of(worker.pid)
-    r = svc.upload(variant("stanford_bunny.obj", "kill"), "bunny.obj", depth=11)
+    r = svc.upload(variant("stanford_bunny.obj", "kill"), "bunny.obj", depth=12)
     job_id = r.json()["id"]
     running = _wait_running(svc, job_id)
     assert running["attempts"] == 1
@@ -72,11 +72,12 @@ def test_api_restart_with_jobs_queued(fresh_service: Service) -> None:
 
 
 def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
-    svc = Service(tmp_path / "data", {"SVDAG_JOB_TIMEOUT": "1"})
+    svc = Service(tmp_path / "data", {"SVDAG_JOB_TIMEOUT": "1", "SVDAG_MAX_DEPTH": "13"})
     try:
         svc.start_api()
         svc.start_worker()
-        slow = svc.upload(variant("stanford_bunny.obj", "slow"), "b.obj", depth=11).json()["id"]
+        # depth 13: several seconds of build whatever the tracer's speed (11 now takes ~1 s)
+        slow = svc.upload(variant("stanford_bunny.obj", "slow"), "b.obj", depth=13).json()["id"]
         quick = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
         failed = svc.wait_job(slow)
         assert failed["status"] == "failed"
@@ -90,7 +91,7 @@ def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
 def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Service) -> None:
     svc = fresh_service
     worker = svc.start_worker()
-    r = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=11)
+    r = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=12)
     job_id = r.json()["id"]
     _wait_running(svc, job_id)
     # SIGKILL, as the kernel's OOM killer sends it (PoCL's LLVM catches a sent SIGSEGV).
@@ -102,5 +103,5 @@ def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Servi
     after = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
     assert svc.wait_job(after)["status"] == "done"
     # uploading the failed mesh again builds it again (a crash may not repeat)
-    again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=11)
+    again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=12)
     assert again.status_code == 202 and again.json()["id"] == job_id
