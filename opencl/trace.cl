@@ -21,6 +21,15 @@
 //
 // Traversal (in the spirit of Laine & Karras' ESVO and of HashDAG's tracer):
 //
+// * Box. A ray is traced only where it crosses the box of the set voxels
+//   (box_lo <= (i, j, k) < box_hi, trace.py's occupied_box; the whole grid at
+//   most): it starts at the box's entry, which is the t of one of its planes,
+//   computed as every plane's (below), so that the traversal from there gives
+//   the very t and voxel it would from the grid's entry; and t_max becomes at
+//   most the t of the box's exit planes moved out by one voxel (a set voxel is
+//   entered before that even when its plane's t and the box plane's round apart),
+//   the grid's at most (a ray must start inside the grid).
+//
 // * Mirroring. Along every axis where d < 0 the grid is mirrored (x -> N - x),
 //   so that in the mirrored frame the ray runs towards larger coordinates on all
 //   axes: children are then visited front to back simply by turning child bits
@@ -159,8 +168,8 @@ typedef struct {
 // Sets up the ray o + t d (grid coordinates) and enters the grid. Returns
 // TRACE_GOING, or TRACE_MISS when the ray does not meet the grid within t_max.
 static inline int trace_start(Trace *tr, global const uint *restrict words, const int depth,
-                              float ox, float oy, float oz, float dx, float dy, float dz,
-                              float t_max) {
+                              const int4 box_lo, const int4 box_hi, float ox, float oy,
+                              float oz, float dx, float dy, float dz, float t_max) {
     const int n = 1 << depth;
     if (dx == 0.0f && dy == 0.0f && dz == 0.0f) {
         t_max = -1.0f;  // no direction: no ray, a miss
@@ -182,14 +191,20 @@ static inline int trace_start(Trace *tr, global const uint *restrict words, cons
     tr->sx = mx ? -1 : 1;
     tr->sy = my ? -1 : 1;
     tr->sz = mz ? -1 : 1;
-    tr->t_max = t_max;
 
-    // Ray / grid box slabs: enter at the last entry plane, leave at the first exit.
-    const float ex = PLANE_T(tr, x, 0), ey = PLANE_T(tr, y, 0), ez = PLANE_T(tr, z, 0);
-    const float lx = PLANE_T(tr, x, n), ly = PLANE_T(tr, y, n), lz = PLANE_T(tr, z, n);
+    // Ray / box slabs: enter at the last entry plane, leave at the first exit plane
+    // (one voxel out, within the grid). The box's mirrored corners lo_m, hi_m:
+    const int lo_mx = mx ? n - box_hi.x : box_lo.x, hi_mx = mx ? n - box_lo.x : box_hi.x;
+    const int lo_my = my ? n - box_hi.y : box_lo.y, hi_my = my ? n - box_lo.y : box_hi.y;
+    const int lo_mz = mz ? n - box_hi.z : box_lo.z, hi_mz = mz ? n - box_lo.z : box_hi.z;
+    const float ex = PLANE_T(tr, x, lo_mx), ey = PLANE_T(tr, y, lo_my), ez = PLANE_T(tr, z, lo_mz);
+    const float lx = PLANE_T(tr, x, hi_mx < n ? hi_mx + 1 : n);
+    const float ly = PLANE_T(tr, y, hi_my < n ? hi_my + 1 : n);
+    const float lz = PLANE_T(tr, z, hi_mz < n ? hi_mz + 1 : n);
     const float t_enter = max2(max2(ex, ey), ez);
     const float t_leave = min2(min2(lx, ly), lz);
     const float t = max2(t_enter, 0.0f);
+    tr->t_max = min2(t_max, t_leave);
     tr->t = t;
     tr->axis = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
     tr->level = 0;
@@ -311,11 +326,11 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
 
 // The first set voxel along o + t d, 0 <= t <= t_max (grid coordinates):
 // t (INFINITY for a miss) and (i, j, k, axis), all -1 for a miss.
-static inline float trace_one(global const uint *restrict words, const int depth, float ox,
-                              float oy, float oz, float dx, float dy, float dz, float t_max,
-                              int4 *hit) {
+static inline float trace_one(global const uint *restrict words, const int depth,
+                              const int4 box_lo, const int4 box_hi, float ox, float oy,
+                              float oz, float dx, float dy, float dz, float t_max, int4 *hit) {
     Trace tr;
-    int status = trace_start(&tr, words, depth, ox, oy, oz, dx, dy, dz, t_max);
+    int status = trace_start(&tr, words, depth, box_lo, box_hi, ox, oy, oz, dx, dy, dz, t_max);
     while (status == TRACE_GOING) {
         status = trace_step(&tr, words, depth);
     }
@@ -328,11 +343,13 @@ static inline float trace_one(global const uint *restrict words, const int depth
 }
 
 // One ray per work-item. Rays are packed float triples (count, 3), grid coordinates;
-// a zero direction is a miss.
+// a zero direction is a miss. box_lo, box_hi (x, y, z; w unused): the box of the set
+// voxels, lo <= (i, j, k) < hi (lo = hi = 0 for an empty grid).
 //   t_out[i]         : entry parameter of the hit voxel, INFINITY for a miss
 //   voxel_out[3 i..] : (i, j, k) of the hit voxel, all -1 for a miss
 //   axis_out[i]      : axis of the face entered through (-1: origin inside, or a miss)
 kernel void trace_rays(global const uint *restrict words, const int depth,
+                       const int4 box_lo, const int4 box_hi,
                        global const float *restrict origins,
                        global const float *restrict directions,
                        global const float *restrict t_max, const int count,
@@ -343,9 +360,9 @@ kernel void trace_rays(global const uint *restrict words, const int depth,
         return;
     }
     int4 hit;
-    t_out[i] = trace_one(words, depth, origins[3 * i], origins[3 * i + 1], origins[3 * i + 2],
-                         directions[3 * i], directions[3 * i + 1], directions[3 * i + 2],
-                         t_max[i], &hit);
+    t_out[i] = trace_one(words, depth, box_lo, box_hi, origins[3 * i], origins[3 * i + 1],
+                         origins[3 * i + 2], directions[3 * i], directions[3 * i + 1],
+                         directions[3 * i + 2], t_max[i], &hit);
     voxel_out[3 * i] = hit.x;
     voxel_out[3 * i + 1] = hit.y;
     voxel_out[3 * i + 2] = hit.z;
@@ -784,12 +801,17 @@ typedef struct {
     intw bx, by, bz, mirror, axis;  // b - m: N + 1 on mirrored axes, else 0
     intw level, px, py, pz, node, mask;
     intw active, ray;
+    // box_lo, box_hi: read by each refill from here (as kernel arguments the compiler
+    // keeps them in vector registers across the loop, and the step spills more).
+    int box[6];
     int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
 } Lanes;
 
 // The file's plane b + s xm with s = m | 1 (m = -1 on mirrored axes, else 0) is
 // (xm ^ m) + (b - m): no multiply. The lanes keep b - m.
 #define PT(a, xm) ((to_float(((xm) ^ g->m##a) + g->b##a) - g->o##a) * g->i##a)
+// The same for the plane of unmirrored coordinate x.
+#define RT(a, x) ((to_float(x) - g->o##a) * g->i##a)
 
 // Idle lanes start the next rays (trace_start, vectorized); those that miss the
 // grid are written at once and stay idle for this step.
@@ -827,13 +849,25 @@ static inline void lanes_refill(Lanes *g, int *next, const int end, const int de
     g->mz = g->iz < 0.0f;
     g->mirror = (g->mx & 1) | (g->my & 2) | (g->mz & 4);
     g->bx = g->mx & (n + 1), g->by = g->my & (n + 1), g->bz = g->mz & (n + 1);
-    const floatw ex = PT(x, 0), ey = PT(y, 0), ez = PT(z, 0);
-    const floatw lx = PT(x, n), ly = PT(y, n), lz = PT(z, n);
+    // The box's entry and exit planes (one voxel out), by their unmirrored
+    // coordinates: the t of trace_start's mirrored ones, bit for bit.
+    const int *lo = g->box, *hi = g->box + 3;
+#define OUT_LO(a) (lo[a] > 0 ? lo[a] - 1 : 0)
+#define OUT_HI(a) (hi[a] < n ? hi[a] + 1 : n)
+    const floatw ex = RT(x, g->mx ? (intw)(hi[0]) : (intw)(lo[0]));
+    const floatw ey = RT(y, g->my ? (intw)(hi[1]) : (intw)(lo[1]));
+    const floatw ez = RT(z, g->mz ? (intw)(hi[2]) : (intw)(lo[2]));
+    const floatw lx = RT(x, g->mx ? (intw)(OUT_LO(0)) : (intw)(OUT_HI(0)));
+    const floatw ly = RT(y, g->my ? (intw)(OUT_LO(1)) : (intw)(OUT_HI(1)));
+    const floatw lz = RT(z, g->mz ? (intw)(OUT_LO(2)) : (intw)(OUT_HI(2)));
+#undef OUT_LO
+#undef OUT_HI
     const floatw t_enter = maxw(maxw(ex, ey), ez);
     const floatw t_leave = minw(minw(lx, ly), lz);
     const floatw t0 = maxw(t_enter, (floatw)(0.0f));
     const intw axis0 = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
     const intw enters = fresh & (t0 <= g->tmax) & (t0 < t_leave);
+    g->tmax = fresh ? minw(g->tmax, t_leave) : g->tmax;
     g->t = fresh ? t0 : g->t;
     g->axis = fresh ? axis0 : g->axis;
     g->level = fresh ? 0 : g->level;
@@ -965,12 +999,14 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     }
 }
 #undef PT
+#undef RT
 
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
 // busy whatever the rays' lengths. Arguments as trace_rays, plus per_item; launch
 // with a small work-group (the private state is about 3.5 KiB a work-item).
 kernel void trace_rays_simd(global const uint *restrict words, const int depth,
+                            const int4 box_lo, const int4 box_hi,
                             global const float *restrict origins,
                             global const float *restrict directions,
                             global const float *restrict t_maxs, const int count,
@@ -990,6 +1026,8 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     g.axis = -1;
     g.level = g.px = g.py = g.pz = g.node = g.mask = 0;
     g.active = g.ray = 0;
+    g.box[0] = box_lo.x, g.box[1] = box_lo.y, g.box[2] = box_lo.z;
+    g.box[3] = box_hi.x, g.box[4] = box_hi.y, g.box[5] = box_hi.z;
     int next = first;  // the next ray to start
     for (;;) {
         lanes_refill(&g, &next, end, depth, root, origins, directions, t_maxs, t_out, voxel_out,

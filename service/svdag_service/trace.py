@@ -7,7 +7,8 @@ top byte, so that a descent is one dependent load rather than two. Payloads of
 and traced by the kernels built with ``-DTRACE_UNPACKED``. A DAG is uploaded
 once: :func:`load_dag` keeps a small per-process cache of payloads already on
 the device, keyed by the payload's content (depth, word count, CRC-32 and
-Adler-32) and the layout.
+Adler-32) and the layout, with the box of their set voxels (:func:`occupied_box`):
+the kernels trace a ray only where it crosses that box.
 
 Coordinates: rays are given in *mesh coordinates* (those of the uploaded mesh,
 the file's ``grid.origin`` / ``grid.voxel_size``). They are mapped on the host,
@@ -52,8 +53,29 @@ KERNELS = ("simd", "scalar")
 PACKED_WORDS = 1 << 24  # packed pointers hold word indices below this (bits 0-23)
 UNPACKED_OPTIONS = ("-DTRACE_UNPACKED",)
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
+# Child masks of the lower and the upper half of a node along each axis (child
+# index bit a set: the upper half along a).
+_HALVES = tuple(
+    tuple(sum(1 << c for c in range(8) if (c >> a) & 1 == upper) for upper in (0, 1))
+    for a in range(3)
+)
+# Leaf mask bits (x + 4 y + 16 z) of the voxels at coordinate v (0..3) along each axis.
+_LEAF_PLANES = tuple(
+    tuple(
+        sum(
+            1 << (x + 4 * y + 16 * z)
+            for x in range(4)
+            for y in range(4)
+            for z in range(4)
+            if (x, y, z)[a] == v
+        )
+        for v in range(4)
+    )
+    for a in range(3)
+)
 
 DagSource = bytes | bytearray | memoryview | SvdagFile
+Box = tuple[tuple[int, int, int], tuple[int, int, int]]  # voxels lo <= (i, j, k) < hi
 
 
 @dataclass(frozen=True)
@@ -66,6 +88,8 @@ class DeviceDag:
             file with the same payload), packed by :func:`pack_words` when ``packed``.
         payload_words: ``W``.
         voxels: number of set voxels (from the header).
+        box: :func:`occupied_box` of the payload, ``(lo, hi)``: the kernels trace each
+            ray only where it crosses that box.
         packed: whether ``words`` holds packed child pointers (else the kernels need
             :attr:`build_options`).
     """
@@ -74,6 +98,7 @@ class DeviceDag:
     words: Any  # pyopencl.Buffer
     payload_words: int
     voxels: int
+    box: Box
     packed: bool = True
 
     @property
@@ -103,7 +128,7 @@ class Hits(NamedTuple):
     axis: NDArray[np.int8]
 
 
-_cache: OrderedDict[tuple[int, ...], Any] = OrderedDict()
+_cache: OrderedDict[tuple[int, ...], tuple[Any, Box]] = OrderedDict()  # (buffer, box)
 _cache_lock = threading.Lock()
 
 
@@ -168,6 +193,48 @@ def pointer_levels(
         raise ValueError(f"a leaf runs past the payload's {n} words")
 
 
+def occupied_box(words: NDArray[np.uint32], depth: int) -> Box:
+    """The smallest box of voxels that holds every set voxel of a payload.
+
+    Returns:
+        ``(lo, hi)``: per axis the lowest coordinate of a set voxel and one more than
+        the highest (voxels ``lo <= (i, j, k) < hi``); ``((0, 0, 0), (0, 0, 0))`` for
+        an empty grid.
+    """
+    w = np.asarray(words, dtype=np.uint32)
+    empty = w.size < 2 or (w[0] == 0 and (depth > 2 or w[1] == 0))
+    if empty:
+        return (0, 0, 0), (0, 0, 0)
+    lo = tuple(_extreme(w, depth, a, upper=False) for a in range(3))
+    hi = tuple(_extreme(w, depth, a, upper=True) + 1 for a in range(3))
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
+
+
+def _extreme(words: NDArray[np.uint32], depth: int, axis: int, *, upper: bool) -> int:
+    """The lowest (``upper``: highest) coordinate along ``axis`` of a set voxel of a
+    non-empty payload: from the root down, keeping the nodes that hold it."""
+    nodes = np.zeros(1, dtype=np.int64)  # word indices of those nodes at `level`
+    coord = 0
+    for level in range(depth - 2):
+        masks = words[nodes].astype(np.int64) & 0xFF
+        near, far = _HALVES[axis][int(upper)], _HALVES[axis][1 - int(upper)]
+        side = near if np.any(masks & near) else far
+        if side == _HALVES[axis][1]:
+            coord += 1 << (depth - 1 - level)
+        targets = []
+        for c in range(8):
+            if (side >> c) & 1:
+                has = ((masks >> c) & 1) == 1
+                slots = nodes[has] + 1 + _POPCOUNT8[masks[has] & ((1 << c) - 1)]
+                targets.append(words[slots].astype(np.int64))
+        nodes = np.unique(np.concatenate(targets))
+    leaves = words[nodes].astype(np.uint64) | (words[nodes + 1].astype(np.uint64) << np.uint64(32))
+    for v in (3, 2, 1, 0) if upper else (0, 1, 2, 3):
+        if np.any(leaves & np.uint64(_LEAF_PLANES[axis][v])):
+            return coord + v
+    raise AssertionError("a non-empty node with no set voxel")
+
+
 def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
     """The device layout of a payload: each child pointer ``p`` becomes ``p | m << 24``,
     ``m`` the child's mask (an interior child's child mask, a leaf's :func:`leaf_blocks`).
@@ -224,9 +291,10 @@ def load_dag(
     packed = packed and words.shape[0] < PACKED_WORDS
     key = (id(dev.context), int(packed), *_payload_key(words, grid.depth, crc))
     with _cache_lock:
-        buf = _cache.get(key)
-        if buf is not None:
+        entry = _cache.get(key)
+        if entry is not None:
             _cache.move_to_end(key)
+            buf, box = entry
         else:
             host = words if words.size else np.zeros(2, dtype=np.uint32)
             if packed:
@@ -235,13 +303,15 @@ def load_dag(
                 for _ in pointer_levels(host, grid.depth):  # checks the pointers
                     pass
             buf = _device_words(dev, host)
-            _cache[key] = buf
+            box = occupied_box(words, grid.depth)
+            _cache[key] = (buf, box)
             _evict()
     return DeviceDag(
         grid=grid,
         words=buf,
         payload_words=int(words.shape[0]),
         voxels=int(f.header["voxels"]),
+        box=box,
         packed=packed,
     )
 
@@ -267,9 +337,9 @@ def _device_words(dev: Any, host: NDArray[np.uint32]) -> Any:
 
 def _evict() -> None:
     """Drop the least recently used payloads beyond the cache's limits (lock held)."""
-    total = sum(int(b.size) for b in _cache.values())
+    total = sum(int(b.size) for b, _ in _cache.values())
     while len(_cache) > 1 and (len(_cache) > CACHE_ENTRIES or total > CACHE_BYTES):
-        _, old = _cache.popitem(last=False)
+        _, (old, _) = _cache.popitem(last=False)
         total -= int(old.size)
 
 
@@ -347,7 +417,9 @@ def trace_grid(
         if simd:
             enqueue_simd(k, d_dag, m, b_in, b_out)
         else:
-            k.set_args(d_dag.words, np.int32(d_dag.depth), *b_in, np.int32(m), *b_out)
+            k.set_args(
+                d_dag.words, np.int32(d_dag.depth), *box_args(d_dag), *b_in, np.int32(m), *b_out
+            )
             cl.enqueue_nd_range_kernel(dev.queue, k, (-(-m // 64) * 64,), (64,))
         for buf, a in zip(b_out, host_out, strict=True):
             mapped, _ = cl.enqueue_map_buffer(
@@ -356,6 +428,12 @@ def trace_grid(
             mapped.base.release(dev.queue)
     dev.queue.finish()
     return Hits(t_out, voxel_out, axis_out)
+
+
+def box_args(d_dag: DeviceDag) -> tuple[NDArray[Any], NDArray[Any]]:
+    """The kernels' ``box_lo`` and ``box_hi`` arguments (``int4``) of a DAG's box."""
+    lo, hi = d_dag.box
+    return np.array([*lo, 0], dtype=np.int32), np.array([*hi, 0], dtype=np.int32)
 
 
 def enqueue_simd(
@@ -372,7 +450,13 @@ def enqueue_simd(
     """
     items = -(-count // RAYS_PER_ITEM)
     kernel.set_args(
-        d_dag.words, np.int32(d_dag.depth), *rays, np.int32(count), np.int32(RAYS_PER_ITEM), *hits
+        d_dag.words,
+        np.int32(d_dag.depth),
+        *box_args(d_dag),
+        *rays,
+        np.int32(count),
+        np.int32(RAYS_PER_ITEM),
+        *hits,
     )
     global_size = -(-items // SIMD_GROUP) * SIMD_GROUP
     cl.enqueue_nd_range_kernel(get_context().queue, kernel, (global_size,), (SIMD_GROUP,))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -316,6 +317,68 @@ def test_the_last_child_along_the_ray() -> None:
         hits = trace.trace_grid(data, origins, directions, [np.inf, 14.9], kernel=kernel)
         assert hits.t[0] == 15.0 and hits.voxel[0].tolist() == [15, 11, 8] and hits.axis[0] == 2
         assert np.isinf(hits.t[1]) and hits.voxel[1].tolist() == [-1, -1, -1]  # ends before
+
+
+@pytest.mark.parametrize("depth", [2, 3, 5, 7])
+def test_occupied_box(depth: int) -> None:
+    rng = np.random.default_rng(40 + depth)
+    n = 1 << depth
+    for count in (1, 2, 5, 40):
+        corner = rng.integers(0, n, 3)
+        ijk = corner + rng.integers(0, n, (count, 3)) % (n - corner)
+        box = trace.occupied_box(decode(make_file(ijk, depth)).words, depth)
+        assert box == (tuple(ijk.min(axis=0).tolist()), tuple((ijk.max(axis=0) + 1).tolist()))
+    full = np.array([[0, 0, 0], [n - 1, n - 1, n - 1]])
+    assert trace.occupied_box(decode(make_file(full, depth)).words, depth) == ((0,) * 3, (n,) * 3)
+    empty = decode(make_file(np.zeros((0, 3), dtype=np.int64), depth)).words
+    assert trace.occupied_box(empty, depth) == ((0,) * 3, (0,) * 3)
+
+
+def tie_rays(rng: np.random.Generator, count: int, n: int) -> tuple[F64, F64]:
+    """Integer and half-integer origins, directions of small integers: rays through
+    voxel edges and corners, along faces, and starting on planes."""
+    origins = rng.integers(-2, 2 * n + 3, (count, 3)) / 2.0
+    directions = rng.integers(-2, 3, (count, 3)).astype(np.float64)
+    return origins, directions
+
+
+@pytest.mark.parametrize("depth", [3, 5])
+def test_the_box_changes_no_hit(depth: int) -> None:
+    """Tracing only the box of the set voxels gives what tracing the whole grid gives:
+    the same t and voxel; the same face axis but where the ray enters through an edge
+    (the hit point on two faces) or starts on the voxel's face (axis -1, origin in the
+    closed voxel, or that face's axis)."""
+    rng = np.random.default_rng(60 + depth)
+    n = 1 << depth
+    lo = rng.integers(1, n // 4 + 1, 3)
+    ijk = lo + np.argwhere(rng.random((n // 2, n // 2 + 1, n // 2 - 1)) < 0.3)
+    dag = trace.load_dag(make_file(ijk, depth))
+    assert dag.box == (tuple(ijk.min(axis=0).tolist()), tuple((ijk.max(axis=0) + 1).tolist()))
+    whole = dataclasses.replace(dag, box=((0, 0, 0), (n, n, n)))
+    parts = [RAY_KINDS[kind](rng, 2000, n) for kind in sorted(RAY_KINDS)]
+    parts.append(tie_rays(rng, 20000, n))
+    origins = np.concatenate([p[0] for p in parts])
+    directions = np.concatenate([p[1] for p in parts])
+    t_max = np.where(rng.random(len(origins)) < 0.5, np.inf, rng.uniform(0, 2 * n, len(origins)))
+    for kernel in trace.KERNELS:
+        boxed = trace.trace_grid(dag, origins, directions, t_max, kernel=kernel)
+        full = trace.trace_grid(whole, origins, directions, t_max, kernel=kernel)
+        np.testing.assert_array_equal(boxed.t, full.t)
+        np.testing.assert_array_equal(boxed.voxel, full.voxel)
+        assert 0.05 < np.isfinite(boxed.t).mean() < 0.9
+        differ = boxed.axis != full.axis
+        assert differ.mean() < 0.01
+        inside = differ & ((boxed.axis < 0) | (full.axis < 0))
+        assert np.all(boxed.t[inside] == 0)
+        edge = np.flatnonzero(differ & ~inside)
+        o = origins[edge].astype(np.float32).astype(np.float64)
+        d = directions[edge].astype(np.float32).astype(np.float64)
+        t = boxed.t[edge].astype(np.float64)
+        rows = np.arange(edge.size)
+        for axis in (boxed.axis[edge], full.axis[edge]):
+            a = axis.astype(np.int64)
+            plane = boxed.voxel[edge, a] + (d[rows, a] < 0)
+            np.testing.assert_allclose(o[rows, a] + t * d[rows, a], plane, atol=1e-4)
 
 
 @pytest.mark.parametrize("depth", [2, 4, 6])
