@@ -566,8 +566,10 @@ kernel void render_shade(const int width, const int height, const int first, con
 // trace_step, so that the results are bit for bit those of trace_rays. Memory
 // accesses of single lanes (child pointers, the stack) are masked gathers and
 // scatters: AVX-512 instructions where the compiler has them, lane-by-lane loops
-// otherwise (or when built with -DTRACE_NO_GATHER). New rays are consecutive:
-// masked loads expanded into the idle lanes (vexpandps). Results are written
+// otherwise (or when built with -DTRACE_NO_GATHER). New rays are set up W at a
+// time (a queue of rays that meet the box: queue_rays) and taken by the idle
+// lanes a few at a time (expanding loads, vexpandps): a lane ends every few steps,
+// and setting up one ray at a time cost as much as all 16. Results are written
 // lane by lane with plain stores (a few lanes finish per step; scatters cost more).
 
 #define W 16
@@ -666,7 +668,7 @@ static inline void scatter_private(int *base, intw index, intw m, intw value) {
 }
 #endif
 
-// Refill loads. The k fresh lanes (bits `fresh`, k = popcount) take the rays
+// Ray loads. The k fresh lanes (bits `fresh`, k = popcount) take the rays
 // first .. first + k - 1, in lane order: lane l takes ray first + rank, rank the
 // number of fresh lanes below l. The other lanes keep src.
 #if defined(__AVX512F__) && defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
@@ -735,6 +737,59 @@ static inline floatw load_singles(global const float *base, int first, uint fres
         u.s[__builtin_ctz(fresh)] = base[r];
     }
     return u.v;
+}
+#endif
+
+// Lanes of m packed into lanes 0, 1, ... (the others undefined), and the reverse
+// from private memory: the lanes of m, in order, take p[0], p[1], ... (the others
+// keep src).
+#if defined(__AVX512F__) && defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
+static inline floatw compress_f(floatw v, uint m) {
+    return as_float16(__builtin_ia32_compresssf512_mask((v16f)v, (v16f)v, (ushort)m));
+}
+static inline intw compress_i(intw v, uint m) {
+    return as_int16(__builtin_ia32_compresssi512_mask((v16i)v, (v16i)v, (ushort)m));
+}
+static inline floatw expand_load_f(const float *p, uint m, floatw src) {
+    return as_float16(__builtin_ia32_expandloadsf512_mask((const v16f *)p, (v16f)src, (ushort)m));
+}
+static inline intw expand_load_i(const int *p, uint m, intw src) {
+    return as_int16(__builtin_ia32_expandloadsi512_mask((const v16i *)p, (v16i)src, (ushort)m));
+}
+#else
+static inline floatw compress_f(floatw v, uint m) {
+    lanes_f u, r;
+    u.v = v;
+    r.v = v;
+    for (int k = 0; m; m &= m - 1, ++k) {
+        r.s[k] = u.s[__builtin_ctz(m)];
+    }
+    return r.v;
+}
+static inline intw compress_i(intw v, uint m) {
+    lanes_i u, r;
+    u.v = v;
+    r.v = v;
+    for (int k = 0; m; m &= m - 1, ++k) {
+        r.s[k] = u.s[__builtin_ctz(m)];
+    }
+    return r.v;
+}
+static inline floatw expand_load_f(const float *p, uint m, floatw src) {
+    lanes_f r;
+    r.v = src;
+    for (; m; m &= m - 1) {
+        r.s[__builtin_ctz(m)] = *p++;
+    }
+    return r.v;
+}
+static inline intw expand_load_i(const int *p, uint m, intw src) {
+    lanes_i r;
+    r.v = src;
+    for (; m; m &= m - 1) {
+        r.s[__builtin_ctz(m)] = *p++;
+    }
+    return r.v;
 }
 #endif
 
@@ -807,15 +862,114 @@ typedef struct {
     int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
 } Lanes;
 
+// Rays set up for the lanes (trace_start's work, done W rays at a time) and not yet
+// in one: entries head .. tail - 1 of each array, in ray order. The lanes take
+// them a few at a time; set-up fills all W lanes at once. tail stays below 2 W, so
+// that W more entries fit.
+#define QUEUE (3 * W)
+typedef struct {
+    float ox[QUEUE], oy[QUEUE], oz[QUEUE], ix[QUEUE], iy[QUEUE], iz[QUEUE];
+    float t[QUEUE], tmax[QUEUE];  // the entry into the box, t_max (the box's exit at most)
+    int axis[QUEUE], ray[QUEUE];
+    int head, tail;
+} Queue;
+
 // The file's plane b + s xm with s = m | 1 (m = -1 on mirrored axes, else 0) is
 // (xm ^ m) + (b - m): no multiply. The lanes keep b - m.
 #define PT(a, xm) ((to_float(((xm) ^ g->m##a) + g->b##a) - g->o##a) * g->i##a)
-// The same for the plane of unmirrored coordinate x.
-#define RT(a, x) ((to_float(x) - g->o##a) * g->i##a)
 
-// Idle lanes start the next rays (trace_start, vectorized); those that miss the
-// grid are written at once and stay idle for this step.
-static inline void lanes_refill(Lanes *g, int *next, const int end, const int depth,
+#define STORE(p, v) __builtin_memcpy((p), &(v), sizeof(v))  // W entries from p on
+
+// Sets up the next rays, up to W of them (trace_start, vectorized, one ray a lane):
+// those that meet the box go to the queue's tail, the others are written as misses.
+// Returns how many rays it took. (Not inlined: the refill loop then keeps fewer
+// vectors in registers, and the step spills less.)
+__attribute__((noinline)) static int queue_rays(Queue *q, const int next, const int end,
+                                                const int depth, const int *box,
+                                                global const float *restrict origins,
+                                                global const float *restrict directions,
+                                                global const float *restrict t_maxs,
+                                                global float *restrict t_out,
+                                                global int *restrict voxel_out,
+                                                global char *restrict axis_out) {
+    const int n = 1 << depth;
+    const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    const int k = end - next < W ? end - next : W;
+    const uint fresh = k >= 32 ? ~0u : (1u << k) - 1u;
+    floatw ox = 0, oy = 0, oz = 0, dx = 0, dy = 0, dz = 0;
+    load_triples(origins, next, fresh, &ox, &oy, &oz);
+    load_triples(directions, next, fresh, &dx, &dy, &dz);
+    floatw tmax = load_singles(t_maxs, next, fresh, (floatw)(0.0f));
+    // A zero direction is a miss (as in trace_start).
+    tmax = ((dx == 0.0f) & (dy == 0.0f) & (dz == 0.0f)) ? (floatw)(-1.0f) : tmax;
+    const floatw ix = 1.0f / nonzerow(dx), iy = 1.0f / nonzerow(dy), iz = 1.0f / nonzerow(dz);
+    const intw mx = ix < 0.0f, my = iy < 0.0f, mz = iz < 0.0f;
+    // The box's entry and exit planes (one voxel out, within the grid), by their
+    // unmirrored coordinates: the t of trace_start's mirrored ones, bit for bit.
+    const int *lo = box, *hi = box + 3;
+#define RT(a, x) ((to_float(x) - o##a) * i##a)
+#define OUT_LO(a) (lo[a] > 0 ? lo[a] - 1 : 0)
+#define OUT_HI(a) (hi[a] < n ? hi[a] + 1 : n)
+    const floatw ex = RT(x, mx ? (intw)(hi[0]) : (intw)(lo[0]));
+    const floatw ey = RT(y, my ? (intw)(hi[1]) : (intw)(lo[1]));
+    const floatw ez = RT(z, mz ? (intw)(hi[2]) : (intw)(lo[2]));
+    const floatw lx = RT(x, mx ? (intw)(OUT_LO(0)) : (intw)(OUT_HI(0)));
+    const floatw ly = RT(y, my ? (intw)(OUT_LO(1)) : (intw)(OUT_HI(1)));
+    const floatw lz = RT(z, mz ? (intw)(OUT_LO(2)) : (intw)(OUT_HI(2)));
+#undef RT
+#undef OUT_LO
+#undef OUT_HI
+    const floatw t_enter = maxw(maxw(ex, ey), ez);
+    const floatw t_leave = minw(minw(lx, ly), lz);
+    const floatw t0 = maxw(t_enter, (floatw)(0.0f));
+    const intw axis0 = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
+    const intw ray = (intw)(next) + lane_id;
+    const uint enters = fresh & lane_bits((t0 <= tmax) & (t0 < t_leave));
+    const intw minus1 = -1;
+    if (fresh & ~enters) {
+        write_results(fresh & ~enters, ray, (floatw)(INFINITY), minus1, minus1, minus1, minus1,
+                      t_out, voxel_out, axis_out);
+    }
+    const int at = q->tail;
+    floatw f;
+    intw i;
+    f = compress_f(ox, enters), STORE(q->ox + at, f);
+    f = compress_f(oy, enters), STORE(q->oy + at, f);
+    f = compress_f(oz, enters), STORE(q->oz + at, f);
+    f = compress_f(ix, enters), STORE(q->ix + at, f);
+    f = compress_f(iy, enters), STORE(q->iy + at, f);
+    f = compress_f(iz, enters), STORE(q->iz + at, f);
+    f = compress_f(t0, enters), STORE(q->t + at, f);
+    f = compress_f(minw(tmax, t_leave), enters), STORE(q->tmax + at, f);
+    i = compress_i(axis0, enters), STORE(q->axis + at, i);
+    i = compress_i(ray, enters), STORE(q->ray + at, i);
+    q->tail = at + __builtin_popcount(enters);
+    return k;
+}
+
+// Moves the queue's entries to its start (fewer than W: one vector each).
+static inline void queue_compact(Queue *q) {
+    const int h = q->head;
+    floatw f;
+    intw i;
+    __builtin_memcpy(&f, q->ox + h, sizeof(f)), STORE(q->ox, f);
+    __builtin_memcpy(&f, q->oy + h, sizeof(f)), STORE(q->oy, f);
+    __builtin_memcpy(&f, q->oz + h, sizeof(f)), STORE(q->oz, f);
+    __builtin_memcpy(&f, q->ix + h, sizeof(f)), STORE(q->ix, f);
+    __builtin_memcpy(&f, q->iy + h, sizeof(f)), STORE(q->iy, f);
+    __builtin_memcpy(&f, q->iz + h, sizeof(f)), STORE(q->iz, f);
+    __builtin_memcpy(&f, q->t + h, sizeof(f)), STORE(q->t, f);
+    __builtin_memcpy(&f, q->tmax + h, sizeof(f)), STORE(q->tmax, f);
+    __builtin_memcpy(&i, q->axis + h, sizeof(i)), STORE(q->axis, i);
+    __builtin_memcpy(&i, q->ray + h, sizeof(i)), STORE(q->ray, i);
+    q->tail -= h;
+    q->head = 0;
+}
+#undef STORE
+
+// Idle lanes take the queue's next rays (the queue set up W more first when it
+// holds fewer than there are idle lanes).
+static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end, const int depth,
                                 const intw root, global const float *restrict origins,
                                 global const float *restrict directions,
                                 global const float *restrict t_maxs,
@@ -824,63 +978,49 @@ static inline void lanes_refill(Lanes *g, int *next, const int end, const int de
     const int n = 1 << depth;
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     const uint idle = lane_bits(~g->active);
-    if (!idle || *next >= end) {
+    if (!idle) {
         return;
     }
-    const intw below = (intw)(idle) & (((intw)(1) << lane_id) - 1);
-    const intw r = (intw)(*next) + popcount16w(below);
-    const intw fresh = ~g->active & (r < end);
-    const uint fresh_bits = lane_bits(fresh);
-    floatw dx = 0, dy = 0, dz = 0;
-    load_triples(origins, *next, fresh_bits, &g->ox, &g->oy, &g->oz);
-    load_triples(directions, *next, fresh_bits, &dx, &dy, &dz);
-    g->tmax = load_singles(t_maxs, *next, fresh_bits, g->tmax);
-    *next += __builtin_popcount(fresh_bits);
-    // A zero direction is a miss (as in trace_start).
-    g->tmax = (fresh & (dx == 0.0f) & (dy == 0.0f) & (dz == 0.0f)) ? (floatw)(-1.0f) : g->tmax;
-    dx = nonzerow(dx);
-    dy = nonzerow(dy);
-    dz = nonzerow(dz);
-    g->ix = fresh ? 1.0f / dx : g->ix;
-    g->iy = fresh ? 1.0f / dy : g->iy;
-    g->iz = fresh ? 1.0f / dz : g->iz;
+    const int want = __builtin_popcount(idle);
+    while (q->tail - q->head < want && *next < end) {
+        if (q->head > 0) {
+            queue_compact(q);
+        }
+        *next += queue_rays(q, *next, end, depth, g->box, origins, directions, t_maxs, t_out,
+                            voxel_out, axis_out);
+    }
+    const int have = q->tail - q->head;
+    if (!have) {
+        return;
+    }
+    // The first min(want, have) idle lanes: those with fewer idle lanes below them.
+    const intw below = popcount16w((intw)(idle) & (((intw)(1) << lane_id) - 1));
+    const intw take = ~g->active & (below < have);
+    const uint m = lane_bits(take);
+    const int h = q->head;
+    g->ox = expand_load_f(q->ox + h, m, g->ox);
+    g->oy = expand_load_f(q->oy + h, m, g->oy);
+    g->oz = expand_load_f(q->oz + h, m, g->oz);
+    g->ix = expand_load_f(q->ix + h, m, g->ix);
+    g->iy = expand_load_f(q->iy + h, m, g->iy);
+    g->iz = expand_load_f(q->iz + h, m, g->iz);
+    g->t = expand_load_f(q->t + h, m, g->t);
+    g->tmax = expand_load_f(q->tmax + h, m, g->tmax);
+    g->axis = expand_load_i(q->axis + h, m, g->axis);
+    g->ray = expand_load_i(q->ray + h, m, g->ray);
+    q->head = h + __builtin_popcount(m);
     g->mx = g->ix < 0.0f;
     g->my = g->iy < 0.0f;
     g->mz = g->iz < 0.0f;
     g->mirror = (g->mx & 1) | (g->my & 2) | (g->mz & 4);
     g->bx = g->mx & (n + 1), g->by = g->my & (n + 1), g->bz = g->mz & (n + 1);
-    // The box's entry and exit planes (one voxel out), by their unmirrored
-    // coordinates: the t of trace_start's mirrored ones, bit for bit.
-    const int *lo = g->box, *hi = g->box + 3;
-#define OUT_LO(a) (lo[a] > 0 ? lo[a] - 1 : 0)
-#define OUT_HI(a) (hi[a] < n ? hi[a] + 1 : n)
-    const floatw ex = RT(x, g->mx ? (intw)(hi[0]) : (intw)(lo[0]));
-    const floatw ey = RT(y, g->my ? (intw)(hi[1]) : (intw)(lo[1]));
-    const floatw ez = RT(z, g->mz ? (intw)(hi[2]) : (intw)(lo[2]));
-    const floatw lx = RT(x, g->mx ? (intw)(OUT_LO(0)) : (intw)(OUT_HI(0)));
-    const floatw ly = RT(y, g->my ? (intw)(OUT_LO(1)) : (intw)(OUT_HI(1)));
-    const floatw lz = RT(z, g->mz ? (intw)(OUT_LO(2)) : (intw)(OUT_HI(2)));
-#undef OUT_LO
-#undef OUT_HI
-    const floatw t_enter = maxw(maxw(ex, ey), ez);
-    const floatw t_leave = minw(minw(lx, ly), lz);
-    const floatw t0 = maxw(t_enter, (floatw)(0.0f));
-    const intw axis0 = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
-    const intw enters = fresh & (t0 <= g->tmax) & (t0 < t_leave);
-    g->tmax = fresh ? minw(g->tmax, t_leave) : g->tmax;
-    g->t = fresh ? t0 : g->t;
-    g->axis = fresh ? axis0 : g->axis;
-    g->level = fresh ? 0 : g->level;
-    g->px = fresh ? 0 : g->px;
-    g->py = fresh ? 0 : g->py;
-    g->pz = fresh ? 0 : g->pz;
-    g->node = fresh ? 0 : g->node;
-    g->mask = fresh ? root : g->mask;
-    g->ray = fresh ? r : g->ray;
-    g->active |= enters;
-    const intw minus1 = -1;
-    write_results(lane_bits(fresh & ~enters), r, (floatw)(INFINITY), minus1, minus1, minus1,
-                  minus1, t_out, voxel_out, axis_out);
+    g->level = take ? 0 : g->level;
+    g->px = take ? 0 : g->px;
+    g->py = take ? 0 : g->py;
+    g->pz = take ? 0 : g->pz;
+    g->node = take ? 0 : g->node;
+    g->mask = take ? root : g->mask;
+    g->active |= take;
 }
 
 // One step of every active lane (trace_step).
@@ -999,12 +1139,11 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     }
 }
 #undef PT
-#undef RT
 
 // Each work-item traces the rays [first, first + per_item), W at a time: a lane
 // takes the next untraced ray as soon as its own ends, so that the lanes stay
 // busy whatever the rays' lengths. Arguments as trace_rays, plus per_item; launch
-// with a small work-group (the private state is about 3.5 KiB a work-item).
+// with a small work-group (the private state is about 5.5 KiB a work-item).
 kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             const int4 box_lo, const int4 box_hi,
                             global const float *restrict origins,
@@ -1028,15 +1167,14 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     g.active = g.ray = 0;
     g.box[0] = box_lo.x, g.box[1] = box_lo.y, g.box[2] = box_lo.z;
     g.box[3] = box_hi.x, g.box[4] = box_hi.y, g.box[5] = box_hi.z;
-    int next = first;  // the next ray to start
+    Queue q;
+    q.head = q.tail = 0;
+    int next = first;  // the next ray to set up
     for (;;) {
-        lanes_refill(&g, &next, end, depth, root, origins, directions, t_maxs, t_out, voxel_out,
-                     axis_out);
+        lanes_refill(&g, &q, &next, end, depth, root, origins, directions, t_maxs, t_out,
+                     voxel_out, axis_out);
         if (!lane_bits(g.active)) {
-            if (next >= end) {
-                break;
-            }
-            continue;
+            break;  // (no ray left: the refill takes every queued one)
         }
         lanes_step(&g, words, depth, t_out, voxel_out, axis_out);
     }
