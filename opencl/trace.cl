@@ -573,6 +573,11 @@ kernel void render_shade(const int width, const int height, const int first, con
 // lane by lane with plain stores (a few lanes finish per step; scatters cost more).
 
 #define W 16
+// Groups of W lanes per work-item, stepped in turn. The nodes that one group's
+// descents prefetch arrive while the other steps: on a DAG larger than the caches
+// a single group's step waits for them (bunny at depth 12, random rays: +30 %;
+// on DAGs that the caches hold, within -9 % .. +5 %).
+#define GROUPS 2
 typedef int16 intw;
 typedef float16 floatw;
 
@@ -862,6 +867,19 @@ typedef struct {
     int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
 } Lanes;
 
+// No ray, box_lo .. box_hi.
+static inline void lanes_init(Lanes *g, const int4 box_lo, const int4 box_hi) {
+    g->ox = g->oy = g->oz = g->tmax = g->t = 0;
+    g->ix = g->iy = g->iz = 1;
+    g->mx = g->my = g->mz = g->bx = g->by = g->bz = 0;
+    g->mirror = 0;
+    g->axis = -1;
+    g->level = g->px = g->py = g->pz = g->node = g->mask = 0;
+    g->active = g->ray = 0;
+    g->box[0] = box_lo.x, g->box[1] = box_lo.y, g->box[2] = box_lo.z;
+    g->box[3] = box_hi.x, g->box[4] = box_hi.y, g->box[5] = box_hi.z;
+}
+
 // Rays set up for the lanes (trace_start's work, done W rays at a time) and not yet
 // in one: entries head .. tail - 1 of each array, in ray order. The lanes take
 // them a few at a time; set-up fills all W lanes at once. tail stays below 2 W, so
@@ -1140,10 +1158,11 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
 }
 #undef PT
 
-// Each work-item traces the rays [first, first + per_item), W at a time: a lane
-// takes the next untraced ray as soon as its own ends, so that the lanes stay
-// busy whatever the rays' lengths. Arguments as trace_rays, plus per_item; launch
-// with a small work-group (the private state is about 5.5 KiB a work-item).
+// Each work-item traces the rays [first, first + per_item), GROUPS W at a time,
+// the groups stepping in turn: a lane takes the next untraced ray as soon as its
+// own ends, so that the lanes stay busy whatever the rays' lengths. Arguments as
+// trace_rays, plus per_item; launch with a small work-group (the private state is
+// about 9 KiB a work-item).
 kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             const int4 box_lo, const int4 box_hi,
                             global const float *restrict origins,
@@ -1157,25 +1176,23 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         return;
     }
     const intw root = (intw)((int)root_mask(words, depth));
-    Lanes g;
-    g.ox = g.oy = g.oz = g.tmax = g.t = 0;
-    g.ix = g.iy = g.iz = 1;
-    g.mx = g.my = g.mz = g.bx = g.by = g.bz = 0;
-    g.mirror = 0;
-    g.axis = -1;
-    g.level = g.px = g.py = g.pz = g.node = g.mask = 0;
-    g.active = g.ray = 0;
-    g.box[0] = box_lo.x, g.box[1] = box_lo.y, g.box[2] = box_lo.z;
-    g.box[3] = box_hi.x, g.box[4] = box_hi.y, g.box[5] = box_hi.z;
+    Lanes groups[GROUPS];
+    for (int k = 0; k < GROUPS; ++k) {
+        lanes_init(groups + k, box_lo, box_hi);
+    }
     Queue q;
     q.head = q.tail = 0;
     int next = first;  // the next ray to set up
-    for (;;) {
-        lanes_refill(&g, &q, &next, end, depth, root, origins, directions, t_maxs, t_out,
-                     voxel_out, axis_out);
-        if (!lane_bits(g.active)) {
-            break;  // (no ray left: the refill takes every queued one)
+    for (int busy = 1; busy;) {
+        busy = 0;
+        for (int k = 0; k < GROUPS; ++k) {
+            Lanes *g = groups + k;
+            lanes_refill(g, &q, &next, end, depth, root, origins, directions, t_maxs, t_out,
+                         voxel_out, axis_out);
+            if (lane_bits(g->active)) {  // (else no ray is left: it took every queued one)
+                busy = 1;
+                lanes_step(g, words, depth, t_out, voxel_out, axis_out);
+            }
         }
-        lanes_step(&g, words, depth, t_out, voxel_out, axis_out);
     }
 }
