@@ -4,14 +4,18 @@
 // c = dx | dy << 1 | dz << 2; a leaf is a 4x4x4 block stored as a 64-bit mask in
 // two words, voxel (x, y, z) of the block at bit x + 4 y + 16 z.
 //
-// Device copy ("packed words", made by trace.py at upload): the payload with the
-// child's 8-bit mask in the top byte of every child pointer, ptr | mask << 24:
-// for an interior child its child mask, for a leaf child its block mask (bit c set
-// when the leaf's 2x2x2 block c, same child numbering, holds a set voxel). A
+// Device copy ("packed words", made by trace.py's pack_words at upload): the
+// child's 8-bit mask moves into the top byte of every child pointer, ptr | mask <<
+// 24: for an interior child its child mask, for a leaf child its block mask (bit c
+// set when the leaf's 2x2x2 block c, same child numbering, holds a set voxel). A
 // descent then costs one dependent load instead of two (pointer, then mask),
-// which is what the traversal waits on. It needs word indices below 2^24; larger
-// payloads are uploaded unchanged and the kernels built with -DTRACE_UNPACKED,
-// which loads the child's mask (or computes the leaf's block mask) instead.
+// which is what the traversal waits on, and an interior node below the root is
+// its child pointers alone (no mask word: a sixth fewer words to cache); ptr is
+// the index of its first pointer (of a leaf, its first word). The root's mask
+// stays at word 0, its pointers from word 1. It needs word indices below 2^24;
+// larger payloads are uploaded unchanged and the kernels built with
+// -DTRACE_UNPACKED, which loads the child's mask (or computes the leaf's block
+// mask) instead.
 //
 // Rays are given in grid coordinates: the grid is the box [0, N]^3, N = 2^depth,
 // voxel (i, j, k) is the closed box [i, i+1] x [j, j+1] x [k, k+1]. A ray is
@@ -121,6 +125,15 @@ static inline uint block_voxels(uint w, uint c) {
     return (s & 3) | ((s >> 2) & 0xc) | ((s >> 12) & 0x30) | ((s >> 14) & 0xc0);
 }
 
+// Where a node's child pointers start (from the word index that names it), and the
+// root's index.
+#ifdef TRACE_UNPACKED
+#define POINTERS_AT 1  // after the mask word
+#else
+#define POINTERS_AT 0
+#endif
+static inline int root_node(const int depth) { return POINTERS_AT == 0 && depth > 2 ? 1 : 0; }
+
 // The root's mask: its child mask, or the block mask when the root is a leaf.
 static inline uint root_mask(global const uint *restrict words, const int depth) {
     return depth == 2 ? leaf_blocks(words[0], words[1]) : words[0];
@@ -209,7 +222,7 @@ static inline int trace_start(Trace *tr, global const uint *restrict words, cons
     tr->axis = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
     tr->level = 0;
     tr->px = tr->py = tr->pz = 0;
-    tr->node = 0;
+    tr->node = root_node(depth);
     tr->mask = root_mask(words, depth);
     return (t <= t_max && t < t_leave) ? TRACE_GOING : TRACE_MISS;
 }
@@ -264,7 +277,8 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
         }
         tr->stack[level] = STACK_ENTRY(tr->node, mask);
         if (level < leaf_level) {  // to an interior node or a leaf: the child pointer
-            const uint p = words[tr->node + 1 + __builtin_popcount(mask & ((1u << child) - 1u))];
+            const uint p =
+                words[tr->node + POINTERS_AT + __builtin_popcount(mask & ((1u << child) - 1u))];
 #ifdef TRACE_UNPACKED
             tr->node = p;
             tr->mask = level + 1 < leaf_level ? words[p] : leaf_blocks(words[p], words[p + 1]);
@@ -1036,7 +1050,7 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end, co
     g->px = take ? 0 : g->px;
     g->py = take ? 0 : g->py;
     g->pz = take ? 0 : g->pz;
-    g->node = take ? 0 : g->node;
+    g->node = take ? root_node(depth) : g->node;
     g->mask = take ? root : g->mask;
     g->active |= take;
 }
@@ -1091,7 +1105,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
         const intw fetch = down & (lev < leaf_level);
         const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
         const intw into_block = down & (lev == leaf_level);
-        const intw at = fetch ? node + 1 + rank : node + (child >> 2);
+        const intw at = fetch ? node + POINTERS_AT + rank : node + (child >> 2);
         const intw w = gather_global(words, at, down, node);
 #ifdef TRACE_UNPACKED
         const intw to_leaf = fetch & (lev + 1 == leaf_level);

@@ -2,9 +2,10 @@
 
 The kernels read the file's payload (FORMAT.md) with one change made at upload
 (:func:`pack_words`): every child pointer carries its child's 8-bit mask in its
-top byte, so that a descent is one dependent load rather than two. Payloads of
-``2^24`` words or more do not leave room for it: they are uploaded as they are
-and traced by the kernels built with ``-DTRACE_UNPACKED``. A DAG is uploaded
+top byte, so that a descent is one dependent load rather than two, and the nodes
+below the root lose their mask words. Payloads of ``2^24`` words or more do not
+leave room for it: they are uploaded as they are and traced by the kernels built
+with ``-DTRACE_UNPACKED``. A DAG is uploaded
 once: :func:`load_dag` keeps a small per-process cache of payloads already on
 the device, keyed by the payload's content (depth, word count, CRC-32 and
 Adler-32) and the layout, with the box of their set voxels (:func:`occupied_box`):
@@ -236,8 +237,16 @@ def _extreme(words: NDArray[np.uint32], depth: int, axis: int, *, upper: bool) -
 
 
 def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
-    """The device layout of a payload: each child pointer ``p`` becomes ``p | m << 24``,
-    ``m`` the child's mask (an interior child's child mask, a leaf's :func:`leaf_blocks`).
+    """The device layout of a payload: the child masks of the interior nodes move into
+    the pointers to them, and out of the nodes.
+
+    Each child pointer becomes ``q | m << 24``, ``m`` the child's mask (an interior
+    child's child mask, a leaf's :func:`leaf_blocks`) and ``q`` the child's index in
+    the new layout: an interior node is its child pointers alone (its mask word is
+    dropped: about a sixth of the words), ``q`` the index of its first pointer; a
+    leaf keeps its two words, ``q`` the first. The root keeps its mask at word 0, its
+    pointers from word 1 (its index). Order is kept: the kernels see the same nodes
+    at the same relative places.
 
     Expects a payload of fewer than ``2^24`` words (``ValueError`` otherwise: no room
     for ``m``); nodes are found from the root down (every node below the root is some
@@ -245,14 +254,22 @@ def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
     """
     if words.shape[0] >= PACKED_WORDS:
         raise ValueError(f"{words.shape[0]} words: packed pointers need fewer than 2^24")
+    levels = list(pointer_levels(words, depth))
+    keep = np.ones(words.shape[0], dtype=bool)
+    for level, _, ptrs in levels:
+        if level + 1 < depth - 2:
+            keep[ptrs] = False  # the mask words of the interior nodes below the root
+    index = np.cumsum(keep) - 1  # of each kept word in the new layout
     out = words.astype(np.uint32, copy=True)
-    for level, slots, ptrs in pointer_levels(words, depth):
+    for level, slots, ptrs in levels:
         if level + 1 < depth - 2:
             child_masks = words[ptrs] & np.uint32(0xFF)
+            targets = index[ptrs + 1]  # the child's first pointer
         else:
             child_masks = leaf_blocks(words[ptrs], words[ptrs + 1])
-        out[slots] = words[slots] | (child_masks << np.uint32(24))
-    return out
+            targets = index[ptrs]
+        out[slots] = targets.astype(np.uint32) | (child_masks << np.uint32(24))
+    return out[keep]
 
 
 def load_dag(
