@@ -47,8 +47,13 @@ MAX_DEPTH = 24  # integer plane coordinates stay exact in float32 (2^24)
 CACHE_ENTRIES = 8
 CACHE_BYTES = 2 << 30
 CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
-RAYS_PER_ITEM = 1024  # rays per work-item of trace_rays_simd (2 x 16 lanes refilled)
-SIMD_GROUP = 16  # work-items per work-group of trace_rays_simd (private state ~9 KiB each)
+# Rays per work-item of trace_rays_simd (2 x 16 lanes refilled, ~9 KiB of private
+# state): at most RAYS_PER_ITEM (fewer lanes idle at the ends), at least
+# MIN_RAYS_PER_ITEM, so that each compute unit gets ITEMS_PER_UNIT work-items. One
+# work-item a work-group: under PoCL's CPU driver larger ones ran slower (4-14 %).
+RAYS_PER_ITEM = 4096
+MIN_RAYS_PER_ITEM = 256
+ITEMS_PER_UNIT = 8
 HUGE_PAGE = 1 << 21  # bytes: the alignment of the DAG's device words on CPU devices
 KERNELS = ("simd", "scalar")
 PACKED_WORDS = 1 << 24  # packed pointers hold word indices below this (bits 0-23)
@@ -465,18 +470,25 @@ def enqueue_simd(
         hits: buffers for t, voxel and axis ((count,) float32, (count, 3) int32,
             (count,) int8: as :class:`Hits`).
     """
-    items = -(-count // RAYS_PER_ITEM)
+    dev = get_context()
+    per_item = rays_per_item(count, int(dev.device.max_compute_units))
     kernel.set_args(
         d_dag.words,
         np.int32(d_dag.depth),
         *box_args(d_dag),
         *rays,
         np.int32(count),
-        np.int32(RAYS_PER_ITEM),
+        np.int32(per_item),
         *hits,
     )
-    global_size = -(-items // SIMD_GROUP) * SIMD_GROUP
-    cl.enqueue_nd_range_kernel(get_context().queue, kernel, (global_size,), (SIMD_GROUP,))
+    cl.enqueue_nd_range_kernel(dev.queue, kernel, (-(-count // per_item),), (1,))
+
+
+def rays_per_item(count: int, units: int) -> int:
+    """Rays per work-item of ``trace_rays_simd`` for ``count`` rays on ``units`` compute
+    units (see :data:`RAYS_PER_ITEM`)."""
+    share = -(-count // (ITEMS_PER_UNIT * max(units, 1)))
+    return max(MIN_RAYS_PER_ITEM, min(RAYS_PER_ITEM, share))
 
 
 def trace(
