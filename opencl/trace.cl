@@ -863,6 +863,9 @@ static inline void prefetch_lanes(global const uint *words, intw index) {
     }
 }
 
+// Asks the cache for the line of p, to be written.
+#define prefetch_write(p) __builtin_prefetch((const void *)(size_t)(p), 1)
+
 static inline floatw nonzerow(floatw d) {
     const floatw tiny = (floatw)(TINY_DIRECTION);
     return (d > -tiny && d < tiny) ? (d < 0.0f ? -tiny : tiny) : d;
@@ -957,6 +960,15 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
     const intw axis0 = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
     const intw ray = (intw)(next) + lane_id;
     const uint enters = fresh & lane_bits((t0 <= tmax) & (t0 < t_leave));
+    // The lines of these rays' results, for writing (they are written a few steps
+    // from now, a few at a time: stores that miss hold the step up).
+    const int last = next + k - 1;
+    prefetch_write(t_out + next), prefetch_write(t_out + last);
+    for (int w = 3 * next; w < 3 * last + 3; w += 16) {
+        prefetch_write(voxel_out + w);
+    }
+    prefetch_write(voxel_out + 3 * last + 2);
+    prefetch_write(axis_out + next), prefetch_write(axis_out + last);
     const intw minus1 = -1;
     if (fresh & ~enters) {
         write_results(fresh & ~enters, ray, (floatw)(INFINITY), minus1, minus1, minus1, minus1,
