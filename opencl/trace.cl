@@ -358,7 +358,8 @@ static inline float trace_one(global const uint *restrict words, const int depth
 
 // One ray per work-item. Rays are packed float triples (count, 3), grid coordinates;
 // a zero direction is a miss. box_lo, box_hi (x, y, z; w unused): the box of the set
-// voxels, lo <= (i, j, k) < hi (lo = hi = 0 for an empty grid).
+// voxels, lo <= (i, j, k) < hi (lo = hi = 0 for an empty grid). t_max[t_max_step i]:
+// ray i's t_max (t_max_step 0: t_max[0] for every ray).
 //   t_out[i]         : entry parameter of the hit voxel, INFINITY for a miss
 //   voxel_out[3 i..] : (i, j, k) of the hit voxel, all -1 for a miss
 //   axis_out[i]      : axis of the face entered through (-1: origin inside, or a miss)
@@ -366,7 +367,8 @@ kernel void trace_rays(global const uint *restrict words, const int depth,
                        const int4 box_lo, const int4 box_hi,
                        global const float *restrict origins,
                        global const float *restrict directions,
-                       global const float *restrict t_max, const int count,
+                       global const float *restrict t_max, const int t_max_step,
+                       const int count,
                        global float *restrict t_out, global int *restrict voxel_out,
                        global char *restrict axis_out) {
     const int i = get_global_id(0);
@@ -376,7 +378,7 @@ kernel void trace_rays(global const uint *restrict words, const int depth,
     int4 hit;
     t_out[i] = trace_one(words, depth, box_lo, box_hi, origins[3 * i], origins[3 * i + 1],
                          origins[3 * i + 2], directions[3 * i], directions[3 * i + 1],
-                         directions[3 * i + 2], t_max[i], &hit);
+                         directions[3 * i + 2], t_max[t_max_step * i], &hit);
     voxel_out[3 * i] = hit.x;
     voxel_out[3 * i + 1] = hit.y;
     voxel_out[3 * i + 2] = hit.z;
@@ -924,6 +926,7 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
                                                 global const float *restrict origins,
                                                 global const float *restrict directions,
                                                 global const float *restrict t_maxs,
+                                                const int t_max_step,
                                                 global float *restrict t_out,
                                                 global int *restrict voxel_out,
                                                 global char *restrict axis_out) {
@@ -934,7 +937,8 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
     floatw ox = 0, oy = 0, oz = 0, dx = 0, dy = 0, dz = 0;
     load_triples(origins, next, fresh, &ox, &oy, &oz);
     load_triples(directions, next, fresh, &dx, &dy, &dz);
-    floatw tmax = load_singles(t_maxs, next, fresh, (floatw)(0.0f));
+    floatw tmax = t_max_step ? load_singles(t_maxs, next, fresh, (floatw)(0.0f))
+                             : (floatw)(t_maxs[0]);
     // A zero direction is a miss (as in trace_start).
     tmax = ((dx == 0.0f) & (dy == 0.0f) & (dz == 0.0f)) ? (floatw)(-1.0f) : tmax;
     const floatw ix = 1.0f / nonzerow(dx), iy = 1.0f / nonzerow(dy), iz = 1.0f / nonzerow(dz);
@@ -1016,7 +1020,7 @@ static inline void queue_compact(Queue *q) {
 static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end, const int depth,
                                 const intw root, global const float *restrict origins,
                                 global const float *restrict directions,
-                                global const float *restrict t_maxs,
+                                global const float *restrict t_maxs, const int t_max_step,
                                 global float *restrict t_out, global int *restrict voxel_out,
                                 global char *restrict axis_out) {
     const int n = 1 << depth;
@@ -1030,8 +1034,8 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end, co
         if (q->head > 0) {
             queue_compact(q);
         }
-        *next += queue_rays(q, *next, end, depth, g->box, origins, directions, t_maxs, t_out,
-                            voxel_out, axis_out);
+        *next += queue_rays(q, *next, end, depth, g->box, origins, directions, t_maxs,
+                            t_max_step, t_out, voxel_out, axis_out);
     }
     const int have = q->tail - q->head;
     if (!have) {
@@ -1193,7 +1197,8 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             const int4 box_lo, const int4 box_hi,
                             global const float *restrict origins,
                             global const float *restrict directions,
-                            global const float *restrict t_maxs, const int count,
+                            global const float *restrict t_maxs, const int t_max_step,
+                            const int count,
                             const int per_item, global float *restrict t_out,
                             global int *restrict voxel_out, global char *restrict axis_out) {
     const int first = get_global_id(0) * per_item;
@@ -1213,8 +1218,8 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         busy = 0;
         for (int k = 0; k < GROUPS; ++k) {
             Lanes *g = groups + k;
-            lanes_refill(g, &q, &next, end, depth, root, origins, directions, t_maxs, t_out,
-                         voxel_out, axis_out);
+            lanes_refill(g, &q, &next, end, depth, root, origins, directions, t_maxs,
+                         t_max_step, t_out, voxel_out, axis_out);
             if (lane_bits(g->active)) {  // (else no ray is left: it took every queued one)
                 busy = 1;
                 lanes_step(g, words, depth, t_out, voxel_out, axis_out);

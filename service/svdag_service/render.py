@@ -114,9 +114,8 @@ def render_rgb(
     validate(width, height, azimuth, elevation, fov, ao)
     d_dag = trace.load_dag(dag)
     dev = get_context()
-    program = dev.program("trace", d_dag.build_options)
     primary, secondary, shade, simd = (
-        cl.Kernel(program, name)
+        trace.get_kernel(name, d_dag.build_options)
         for name in ("render_primary", "render_secondary", "render_shade", "trace_rays_simd")
     )
     cam = camera(d_dag.grid, width, height, azimuth, elevation, fov)

@@ -138,8 +138,21 @@ _cache: OrderedDict[tuple[int, ...], tuple[Any, Box]] = OrderedDict()  # (buffer
 _cache_lock = threading.Lock()
 
 
-def _program(options: tuple[str, ...] = ()) -> Any:
-    return get_context().program("trace", options)
+_kernels = threading.local()  # this thread's kernel objects, by (name, options)
+
+
+def get_kernel(name: str, options: tuple[str, ...] = ()) -> Any:
+    """The kernel ``name`` of ``opencl/trace.cl`` built with ``options``: one object per
+    thread (a kernel's arguments are state, so threads must not share it), kept for
+    the thread's next calls (creating one costs about half a millisecond)."""
+    cache: dict[tuple[str, tuple[str, ...]], Any] | None = getattr(_kernels, "cache", None)
+    if cache is None:
+        cache = _kernels.cache = {}
+    kern = cache.get((name, options))
+    if kern is None:
+        kern = cl.Kernel(get_context().program("trace", options), name)
+        cache[(name, options)] = kern
+    return kern
 
 
 def _payload_key(words: NDArray[np.uint32], depth: int, crc: int | None) -> tuple[int, ...]:
@@ -411,7 +424,10 @@ def trace_grid(
         raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
     n = o.shape[0]
     # (A zero direction is a miss: the kernels see to it.)
-    tm = np.ascontiguousarray(np.broadcast_to(np.asarray(t_max, dtype=np.float32), (n,)))
+    limit = np.asarray(t_max, dtype=np.float32)
+    # One t_max for all (the kernels' t_max_step 0), or one a ray.
+    each = limit.ndim > 0
+    tm = np.ascontiguousarray(np.broadcast_to(limit, (n,))) if each else limit.reshape(1)
     t_out = np.empty(n, dtype=np.float32)
     voxel_out = np.empty((n, 3), dtype=np.int32)
     axis_out = np.empty(n, dtype=np.int8)
@@ -419,9 +435,7 @@ def trace_grid(
         return Hits(t_out, voxel_out, axis_out)
     dev = get_context()
     simd = kernel == "simd"
-    k = cl.Kernel(
-        _program((*d_dag.build_options, *options)), "trace_rays_simd" if simd else "trace_rays"
-    )
+    k = get_kernel("trace_rays_simd" if simd else "trace_rays", (*d_dag.build_options, *options))
     # The device works in the host arrays themselves (a CPU device: no copies); mapping
     # the outputs after the kernel makes its writes visible wherever that is not so.
     mf = cl.mem_flags
@@ -429,7 +443,10 @@ def trace_grid(
     for start in range(0, n, CHUNK_RAYS):
         stop = min(n, start + CHUNK_RAYS)
         m = stop - start
-        b_in = [cl.Buffer(dev.context, ins, hostbuf=a[start:stop]) for a in (o, d, tm)]
+        b_in = [
+            cl.Buffer(dev.context, ins, hostbuf=a)
+            for a in (o[start:stop], d[start:stop], tm[start:stop] if each else tm)
+        ]
         host_out: list[NDArray[Any]] = [
             t_out[start:stop],
             voxel_out[start:stop],
@@ -437,10 +454,16 @@ def trace_grid(
         ]
         b_out = [cl.Buffer(dev.context, outs, hostbuf=a) for a in host_out]
         if simd:
-            enqueue_simd(k, d_dag, m, b_in, b_out)
+            enqueue_simd(k, d_dag, m, b_in, b_out, t_max_each=each)
         else:
             k.set_args(
-                d_dag.words, np.int32(d_dag.depth), *box_args(d_dag), *b_in, np.int32(m), *b_out
+                d_dag.words,
+                np.int32(d_dag.depth),
+                *box_args(d_dag),
+                *b_in,
+                np.int32(each),
+                np.int32(m),
+                *b_out,
             )
             cl.enqueue_nd_range_kernel(dev.queue, k, (-(-m // 64) * 64,), (64,))
         for buf, a in zip(b_out, host_out, strict=True):
@@ -459,14 +482,21 @@ def box_args(d_dag: DeviceDag) -> tuple[NDArray[Any], NDArray[Any]]:
 
 
 def enqueue_simd(
-    kernel: Any, d_dag: DeviceDag, count: int, rays: Sequence[Any], hits: Sequence[Any]
+    kernel: Any,
+    d_dag: DeviceDag,
+    count: int,
+    rays: Sequence[Any],
+    hits: Sequence[Any],
+    *,
+    t_max_each: bool = True,
 ) -> None:
     """Enqueue ``trace_rays_simd`` (``kernel``, of ``d_dag``'s program) on device buffers.
 
     Args:
         count: the number of rays.
         rays: buffers of the origins and directions ((count, 3) float32, grid
-            coordinates) and of t_max ((count,) float32).
+            coordinates) and of t_max ((count,) float32, or (1,) for every ray when not
+            ``t_max_each``).
         hits: buffers for t, voxel and axis ((count,) float32, (count, 3) int32,
             (count,) int8: as :class:`Hits`).
     """
@@ -477,6 +507,7 @@ def enqueue_simd(
         np.int32(d_dag.depth),
         *box_args(d_dag),
         *rays,
+        np.int32(t_max_each),
         np.int32(count),
         np.int32(per_item),
         *hits,
