@@ -236,9 +236,14 @@ def test_t_max() -> None:
     assert 0.1 < kept.mean() < 0.9 and np.isfinite(full.t[~kept]).any()
     np.testing.assert_array_equal(hits.t[kept], full.t[kept])
     assert np.all(np.isinf(hits.t[~kept]))
-    # A scalar t_max is broadcast.
-    hits = trace.trace_grid(data, origins, directions, 1.6 * n)
-    check(grid, origins, directions, hits, 1.6 * n)
+    # A scalar t_max is broadcast (the kernels read one value for all).
+    for kernel in trace.KERNELS:
+        one = trace.trace_grid(data, origins, directions, 1.6 * n, kernel=kernel)
+        check(grid, origins, directions, one, 1.6 * n)
+        each = trace.trace_grid(data, origins, directions, np.full(5000, 1.6 * n), kernel=kernel)
+        np.testing.assert_array_equal(one.t, each.t)
+        np.testing.assert_array_equal(one.voxel, each.voxel)
+        assert 0.1 < np.isfinite(one.t).mean() < np.isfinite(full.t).mean()
 
 
 def test_mesh_coordinates_and_cache() -> None:
@@ -317,6 +322,49 @@ def test_the_last_child_along_the_ray() -> None:
         hits = trace.trace_grid(data, origins, directions, [np.inf, 14.9], kernel=kernel)
         assert hits.t[0] == 15.0 and hits.voxel[0].tolist() == [15, 11, 8] and hits.axis[0] == 2
         assert np.isinf(hits.t[1]) and hits.voxel[1].tolist() == [-1, -1, -1]  # ends before
+
+
+@pytest.mark.parametrize("depth", [2, 3, 4, 6])
+def test_pack_words(depth: int) -> None:
+    """The device layout: nodes below the root lose their mask words, each pointer
+    names its child's first pointer (a leaf's first word) and carries its mask."""
+    rng = np.random.default_rng(30 + depth)
+    words = decode(make_file(random_voxels(rng, depth, 0.05), depth)).words
+    packed = trace.pack_words(words, depth)
+    levels = list(trace.pointer_levels(words, depth))
+    interior = sum(len(np.unique(p)) for lv, _, p in levels if lv + 1 < depth - 2)
+    assert len(packed) == len(words) - interior
+    assert packed[0] == words[0]  # the root's mask
+    # Walk both layouts from the root (old: file, new: device) and compare each child
+    # (an interior child's pointers at the next level).
+    old, new = np.zeros(1, dtype=np.int64), np.ones(1, dtype=np.int64)
+    for lv, _, _ in levels:
+        masks = words[old] & 0xFF
+        old_next, new_next = [], []
+        for c in range(8):
+            has = (masks >> c) & 1 == 1
+            rank = trace._POPCOUNT8[masks[has] & ((1 << c) - 1)]
+            child = words[old[has] + 1 + rank].astype(np.int64)
+            pointer = packed[new[has] + rank]
+            at = (pointer & 0xFFFFFF).astype(np.int64)
+            if lv + 1 < depth - 2:
+                np.testing.assert_array_equal(pointer >> 24, words[child] & 0xFF)
+            else:
+                blocks = trace.leaf_blocks(words[child], words[child + 1])
+                np.testing.assert_array_equal(pointer >> 24, blocks)
+                np.testing.assert_array_equal(packed[at], words[child])
+                np.testing.assert_array_equal(packed[at + 1], words[child + 1])
+            old_next.append(child)
+            new_next.append(at)
+        old, new = np.concatenate(old_next), np.concatenate(new_next)
+    assert depth > 2 or np.array_equal(packed, words)
+
+
+def test_rays_per_item() -> None:
+    assert trace.rays_per_item(1_000_000, 2) == trace.RAYS_PER_ITEM  # long work-items
+    assert trace.rays_per_item(40_000, 2) == 2500  # 16 work-items: 8 a compute unit
+    assert trace.rays_per_item(1000, 2) == trace.MIN_RAYS_PER_ITEM
+    assert trace.rays_per_item(0, 0) == trace.MIN_RAYS_PER_ITEM
 
 
 @pytest.mark.parametrize("depth", [2, 3, 5, 7])
