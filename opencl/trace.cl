@@ -763,44 +763,21 @@ static inline floatw load_singles(global const float *base, int first, uint fres
 
 // Lanes of m packed into lanes 0, 1, ... (the others undefined), and the reverse
 // from private memory: the lanes of m, in order, take p[0], p[1], ... (the others
-// keep src).
+// keep src). Floats go through as their bits.
 #if defined(__AVX512F__) && defined(__AVX512DQ__) && !defined(TRACE_NO_GATHER)
-static inline floatw compress_f(floatw v, uint m) {
-    return as_float16(__builtin_ia32_compresssf512_mask((v16f)v, (v16f)v, (ushort)m));
-}
 static inline intw compress_i(intw v, uint m) {
     return as_int16(__builtin_ia32_compresssi512_mask((v16i)v, (v16i)v, (ushort)m));
-}
-static inline floatw expand_load_f(const float *p, uint m, floatw src) {
-    return as_float16(__builtin_ia32_expandloadsf512_mask((const v16f *)p, (v16f)src, (ushort)m));
 }
 static inline intw expand_load_i(const int *p, uint m, intw src) {
     return as_int16(__builtin_ia32_expandloadsi512_mask((const v16i *)p, (v16i)src, (ushort)m));
 }
 #else
-static inline floatw compress_f(floatw v, uint m) {
-    lanes_f u, r;
-    u.v = v;
-    r.v = v;
-    for (int k = 0; m; m &= m - 1, ++k) {
-        r.s[k] = u.s[__builtin_ctz(m)];
-    }
-    return r.v;
-}
 static inline intw compress_i(intw v, uint m) {
     lanes_i u, r;
     u.v = v;
     r.v = v;
     for (int k = 0; m; m &= m - 1, ++k) {
         r.s[k] = u.s[__builtin_ctz(m)];
-    }
-    return r.v;
-}
-static inline floatw expand_load_f(const float *p, uint m, floatw src) {
-    lanes_f r;
-    r.v = src;
-    for (; m; m &= m - 1) {
-        r.s[__builtin_ctz(m)] = *p++;
     }
     return r.v;
 }
@@ -813,6 +790,10 @@ static inline intw expand_load_i(const int *p, uint m, intw src) {
     return r.v;
 }
 #endif
+static inline floatw compress_f(floatw v, uint m) { return as_float16(compress_i(as_int16(v), m)); }
+static inline floatw expand_load_f(const float *p, uint m, floatw src) {
+    return as_float16(expand_load_i((const int *)p, m, as_int16(src)));
+}
 
 // The results of the lanes `done` (a few at a time: plain stores, lane by lane).
 static inline void write_results(uint done, intw ray, floatw t, intw vx, intw vy, intw vz,
