@@ -884,11 +884,19 @@ static inline void lanes_init(Lanes *g, const int4 box_lo, const int4 box_hi) {
 // in one: entries head .. tail - 1 of each array, in ray order. The lanes take
 // them a few at a time; set-up fills all W lanes at once. tail stays below 2 W, so
 // that W more entries fit.
+//
+// Set-up also makes each ray's first descents (trace_step's own, into the child
+// that holds the ray at its entry, for at most START_LEVELS levels and down to
+// interior nodes only): the queue keeps the node a ray starts in and the stack
+// entries above it.
 #define QUEUE (3 * W)
+#define START_LEVELS 4
 typedef struct {
     float ox[QUEUE], oy[QUEUE], oz[QUEUE], ix[QUEUE], iy[QUEUE], iz[QUEUE];
     float t[QUEUE], tmax[QUEUE];  // the entry into the box, t_max (the box's exit at most)
     int axis[QUEUE], ray[QUEUE];
+    int level[QUEUE], px[QUEUE], py[QUEUE], pz[QUEUE], node[QUEUE], mask[QUEUE];
+    int stack[START_LEVELS][QUEUE];
     int head, tail;
 } Queue;
 
@@ -903,7 +911,9 @@ typedef struct {
 // Returns how many rays it took. (Not inlined: the refill loop then keeps fewer
 // vectors in registers, and the step spills less.)
 __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const int end,
-                                                const int depth, const int *box,
+                                                global const uint *restrict words,
+                                                const int depth, const intw root,
+                                                const int *box,
                                                 global const float *restrict origins,
                                                 global const float *restrict directions,
                                                 global const float *restrict t_maxs,
@@ -959,9 +969,53 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
         write_results(fresh & ~enters, ray, (floatw)(INFINITY), minus1, minus1, minus1, minus1,
                       t_out, voxel_out, axis_out);
     }
+    // The first descents, while the child holding the ray at t0 is occupied.
+    const intw mirror = (mx & 1) | (my & 2) | (mz & 4);
+    const intw bx = mx & (n + 1), by = my & (n + 1), bz = mz & (n + 1);
+#define PTQ(a, xm) ((to_float(((xm) ^ m##a) + b##a) - o##a) * i##a)  // Lanes' PT
+    intw level = 0, px = 0, py = 0, pz = 0, node = root_node(depth), mask = root;
+    intw entries[START_LEVELS];
+    intw going = (intw)(enters) >> lane_id << 31 >> 31;  // -1 in the lanes of `enters`
+    const int levels = depth - 3 < START_LEVELS ? depth - 3 : START_LEVELS;
+    for (int l = 0; l < START_LEVELS; ++l) {
+        entries[l] = STACK_ENTRY(node, mask);
+        if (l >= levels || !lane_bits(going)) {
+            continue;
+        }
+        const intw edge = (intw)(1 << (depth - 1 - l));
+        const intw atx = PTQ(x, px + edge) <= t0, aty = PTQ(y, py + edge) <= t0,
+                   atz = PTQ(z, pz + edge) <= t0;
+        const intw child = ((atx & 1) | (aty & 2) | (atz & 4)) ^ mirror;
+        const intw down = going & (((mask >> child) & 1) != 0);
+        const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
+        const intw w = gather_global(words, node + POINTERS_AT + rank, down, node);
+#ifdef TRACE_UNPACKED
+        mask = down ? gather_global(words, w, down, 0) : mask;
+        node = down ? w : node;
+#else
+        mask = down ? NODE_MASK(w) : mask;
+        node = down ? NODE_INDEX(w) : node;
+#endif
+        px = down ? px + (atx & edge) : px;
+        py = down ? py + (aty & edge) : py;
+        pz = down ? pz + (atz & edge) : pz;
+        level = down ? l + 1 : level;
+        going = down;
+    }
+#undef PTQ
+    prefetch_lanes(words, node);  // (read by the lane's first step)
     const int at = q->tail;
     floatw f;
     intw i;
+    i = compress_i(level, enters), STORE(q->level + at, i);
+    i = compress_i(px, enters), STORE(q->px + at, i);
+    i = compress_i(py, enters), STORE(q->py + at, i);
+    i = compress_i(pz, enters), STORE(q->pz + at, i);
+    i = compress_i(node, enters), STORE(q->node + at, i);
+    i = compress_i(mask, enters), STORE(q->mask + at, i);
+    for (int l = 0; l < START_LEVELS; ++l) {
+        i = compress_i(entries[l], enters), STORE(q->stack[l] + at, i);
+    }
     f = compress_f(ox, enters), STORE(q->ox + at, f);
     f = compress_f(oy, enters), STORE(q->oy + at, f);
     f = compress_f(oz, enters), STORE(q->oz + at, f);
@@ -991,6 +1045,15 @@ static inline void queue_compact(Queue *q) {
     __builtin_memcpy(&f, q->tmax + h, sizeof(f)), STORE(q->tmax, f);
     __builtin_memcpy(&i, q->axis + h, sizeof(i)), STORE(q->axis, i);
     __builtin_memcpy(&i, q->ray + h, sizeof(i)), STORE(q->ray, i);
+    __builtin_memcpy(&i, q->level + h, sizeof(i)), STORE(q->level, i);
+    __builtin_memcpy(&i, q->px + h, sizeof(i)), STORE(q->px, i);
+    __builtin_memcpy(&i, q->py + h, sizeof(i)), STORE(q->py, i);
+    __builtin_memcpy(&i, q->pz + h, sizeof(i)), STORE(q->pz, i);
+    __builtin_memcpy(&i, q->node + h, sizeof(i)), STORE(q->node, i);
+    __builtin_memcpy(&i, q->mask + h, sizeof(i)), STORE(q->mask, i);
+    for (int l = 0; l < START_LEVELS; ++l) {
+        __builtin_memcpy(&i, q->stack[l] + h, sizeof(i)), STORE(q->stack[l], i);
+    }
     q->tail -= h;
     q->head = 0;
 }
@@ -998,7 +1061,8 @@ static inline void queue_compact(Queue *q) {
 
 // Idle lanes take the queue's next rays (the queue set up W more first when it
 // holds fewer than there are idle lanes).
-static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end, const int depth,
+static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end,
+                                global const uint *restrict words, const int depth,
                                 const intw root, global const float *restrict origins,
                                 global const float *restrict directions,
                                 global const float *restrict t_maxs, const int t_max_step,
@@ -1015,8 +1079,8 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end, co
         if (q->head > 0) {
             queue_compact(q);
         }
-        *next += queue_rays(q, *next, end, depth, g->box, origins, directions, t_maxs,
-                            t_max_step, t_out, voxel_out, axis_out);
+        *next += queue_rays(q, *next, end, words, depth, root, g->box, origins, directions,
+                            t_maxs, t_max_step, t_out, voxel_out, axis_out);
     }
     const int have = q->tail - q->head;
     if (!have) {
@@ -1043,12 +1107,19 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end, co
     g->mz = g->iz < 0.0f;
     g->mirror = (g->mx & 1) | (g->my & 2) | (g->mz & 4);
     g->bx = g->mx & (n + 1), g->by = g->my & (n + 1), g->bz = g->mz & (n + 1);
-    g->level = take ? 0 : g->level;
-    g->px = take ? 0 : g->px;
-    g->py = take ? 0 : g->py;
-    g->pz = take ? 0 : g->pz;
-    g->node = take ? root_node(depth) : g->node;
-    g->mask = take ? root : g->mask;
+    g->level = expand_load_i(q->level + h, m, g->level);
+    g->px = expand_load_i(q->px + h, m, g->px);
+    g->py = expand_load_i(q->py + h, m, g->py);
+    g->pz = expand_load_i(q->pz + h, m, g->pz);
+    g->node = expand_load_i(q->node + h, m, g->node);
+    g->mask = expand_load_i(q->mask + h, m, g->mask);
+    // (A lane's rows from its own level down are its descents' to write.)
+    for (int l = 0; l < START_LEVELS; ++l) {
+        intw row;
+        __builtin_memcpy(&row, g->stack + l * W, sizeof(row));
+        row = expand_load_i(q->stack[l] + h, m, row);
+        __builtin_memcpy(g->stack + l * W, &row, sizeof(row));
+    }
     g->active |= take;
 }
 
@@ -1173,7 +1244,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
 // the groups stepping in turn: a lane takes the next untraced ray as soon as its
 // own ends, so that the lanes stay busy whatever the rays' lengths. Arguments as
 // trace_rays, plus per_item; launch with a small work-group (the private state is
-// about 9 KiB a work-item).
+// about 11 KiB a work-item).
 kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             const int4 box_lo, const int4 box_hi,
                             global const float *restrict origins,
@@ -1199,7 +1270,7 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
         busy = 0;
         for (int k = 0; k < GROUPS; ++k) {
             Lanes *g = groups + k;
-            lanes_refill(g, &q, &next, end, depth, root, origins, directions, t_maxs,
+            lanes_refill(g, &q, &next, end, words, depth, root, origins, directions, t_maxs,
                          t_max_step, t_out, voxel_out, axis_out);
             if (lane_bits(g->active)) {  // (else no ray is left: it took every queued one)
                 busy = 1;

@@ -47,7 +47,7 @@ MAX_DEPTH = 24  # integer plane coordinates stay exact in float32 (2^24)
 CACHE_ENTRIES = 8
 CACHE_BYTES = 2 << 30
 CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
-# Rays per work-item of trace_rays_simd (2 x 16 lanes refilled, ~9 KiB of private
+# Rays per work-item of trace_rays_simd (2 x 16 lanes refilled, ~11 KiB of private
 # state): at most RAYS_PER_ITEM (fewer lanes idle at the ends), at least
 # MIN_RAYS_PER_ITEM, so that each compute unit gets ITEMS_PER_UNIT work-items. One
 # work-item a work-group: under PoCL's CPU driver larger ones ran slower (4-14 %).
