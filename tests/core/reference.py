@@ -89,12 +89,12 @@ def minimal_dag_counts(ijk: NDArray[np.integer], depth: int) -> list[int]:
         for x in range(m):
             for y in range(m):
                 for z in range(m):
-                    key = tuple(
+                    children = tuple(
                         int(ids[2 * x + (c & 1), 2 * y + ((c >> 1) & 1), 2 * z + (c >> 2)])
                         for c in range(8)
                     )
-                    if any(k >= 0 for k in key):
-                        up[x, y, z] = table.setdefault(key, len(table))
+                    if any(k >= 0 for k in children):
+                        up[x, y, z] = table.setdefault(children, len(table))
         tables.append(table)
         ids = up
     counts = [len(t) for t in reversed(tables)]

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ STATS_KEYS = {
 }  # fmt: skip
 
 
-def build(tmp_path: Path, mesh: Path, *args: str) -> tuple[bytes, dict]:
+def build(tmp_path: Path, mesh: Path, *args: str) -> tuple[bytes, dict[str, Any]]:
     out = tmp_path / "out.svdag"
     stats = tmp_path / "stats.json"
     assert main(["build", str(mesh), "-o", str(out), "--stats", str(stats), *args]) == 0
@@ -136,7 +137,7 @@ def test_formats_and_scenes(tmp_path: Path) -> None:
     path = tmp_path / "box.gltf"
     path.write_bytes(gltf["model.gltf"])
     data, _ = build(tmp_path, path, "-d", "5")
-    assert np.array_equal(voxels_of(data), reference)
+    assert reference is not None and np.array_equal(voxels_of(data), reference)
     # A scene of two boxes placed by transforms: flattened with the transforms applied.
     scene = trimesh.Scene()
     scene.add_geometry(box, transform=trimesh.transformations.translation_matrix([10, 0, 0]))
@@ -156,12 +157,18 @@ def test_bounds_clip(tmp_path: Path) -> None:
 
 
 def test_far_from_origin_build(tmp_path: Path) -> None:
-    mesh = trimesh.load(MESHES / "suzanne.obj", force="mesh")
+    mesh = trimesh.load_mesh(MESHES / "suzanne.obj")
     near = tmp_path / "near.ply"
     far = tmp_path / "far.ply"
-    near.write_bytes(mesh.export(file_type="ply"))
+
+    def write_ply(path: Path) -> None:
+        ply = mesh.export(file_type="ply")
+        assert isinstance(ply, bytes)
+        path.write_bytes(ply)
+
+    write_ply(near)
     mesh.apply_translation([1e5, 1e5, -1e5])
-    far.write_bytes(mesh.export(file_type="ply"))
+    write_ply(far)
     a, _ = build(tmp_path, near, "-d", "7")
     b, _ = build(tmp_path, far, "-d", "7")
     va, vb = {tuple(v) for v in voxels_of(a).tolist()}, {tuple(v) for v in voxels_of(b).tolist()}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import struct
 import zlib
+from typing import Any
 
 import numpy as np
 import pytest
@@ -93,7 +94,7 @@ def corrupt_cases(data: bytes) -> list[bytes]:
     header = json.loads(data[16 : 16 + hlen])
     payload = data[16 + hlen :]
 
-    def with_header(h: dict, body: bytes = payload) -> bytes:
+    def with_header(h: dict[str, Any], body: bytes = payload) -> bytes:
         text = json.dumps(h).encode()
         text += b" " * (-len(text) % 8)
         return data[:8] + struct.pack("<Q", len(text)) + text + body

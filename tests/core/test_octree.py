@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -45,7 +46,7 @@ def write_octree(path: Path, voxels: np.ndarray, depth: int) -> None:
     )
 
 
-def reduce(tmp_path: Path, octree: Path) -> tuple[bytes, dict]:
+def reduce(tmp_path: Path, octree: Path) -> tuple[bytes, dict[str, Any]]:
     out, stats = tmp_path / "r.svdag", tmp_path / "r.json"
     assert main(["reduce", str(octree), "-o", str(out), "--stats", str(stats)]) == 0
     return out.read_bytes(), json.loads(stats.read_text())

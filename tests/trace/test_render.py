@@ -17,7 +17,7 @@ from svdag_service.reduce import dag_from_voxels
 def read_png(data: bytes) -> np.ndarray:
     """Decode the PNGs render.png_bytes writes (8-bit RGB, filter 0): (h, w, 3) uint8."""
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, chunks = 8, {}
+    pos, chunks = 8, {}  # type: tuple[int, dict[bytes, bytes]]
     while pos < len(data):
         (length,) = struct.unpack(">I", data[pos : pos + 4])
         kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + length]
@@ -47,7 +47,7 @@ def scene(depth: int = 5) -> bytes:
 
 
 def background_mask(img: np.ndarray, empty: np.ndarray) -> np.ndarray:
-    return np.all(img == empty, axis=2)
+    return np.asarray(np.all(img == empty, axis=2))
 
 
 def test_png_and_hits_match_the_tracer() -> None:

@@ -48,7 +48,8 @@ def clustered_voxels(rng: np.random.Generator, depth: int) -> NDArray[np.int64]:
 
 
 def unit(v: F64) -> F64:
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
+    out: F64 = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return out
 
 
 def rays_from_outside(rng: np.random.Generator, count: int, n: int) -> tuple[F64, F64]:
@@ -261,7 +262,8 @@ def test_mesh_coordinates_and_cache() -> None:
     hits = trace.trace(data, mesh_o, mesh_d)
     assert trace.cached_payloads() == 1
     grid_rays = Grid.from_header(decode(data).header).to_grid(mesh_o, mesh_d)
-    check(dense_grid(ijk, depth), grid_rays[0], grid_rays[1], hits)
+    g_origins, g_directions = (r.astype(np.float64) for r in grid_rays)
+    check(dense_grid(ijk, depth), g_origins, g_directions, hits)
     np.testing.assert_allclose(
         hits.t[np.isfinite(hits.t)] * 3.0,
         trace.trace_grid(data, g_o, g_d).t[np.isfinite(hits.t)],
