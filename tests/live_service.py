@@ -32,6 +32,10 @@ BASE_ENV = {
 }
 
 
+STARTUP_SECONDS = 600
+"""Longest wait for a worker to get ready: no test may depend on the machine's speed."""
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -42,8 +46,12 @@ def free_port() -> int:
 class Service:
     """One API process and its workers on one data directory."""
 
-    def __init__(self, data: Path, env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, data: Path, env: dict[str, str] | None = None, program: list[str] | None = None
+    ) -> None:
+        """``program``: the ``svdag`` command to run (default: this interpreter's)."""
         self.data = data
+        self.program = program or [sys.executable, "-m", "svdag.cli"]
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {**os.environ, **BASE_ENV, **(env or {}), "SVDAG_DATA": str(data)}
@@ -56,13 +64,14 @@ class Service:
     def _spawn(self, name: str, *args: str) -> subprocess.Popen[bytes]:
         log = open(self._logs / f"{name}-{time.monotonic_ns()}.log", "wb")  # noqa: SIM115
         return subprocess.Popen(
-            [sys.executable, "-m", "svdag.cli", *args],
+            [*self.program, *args],
             env=self.env,
+            cwd=self.data.parent,
             stdout=log,
             stderr=subprocess.STDOUT,
         )
 
-    def start_api(self, workers: int = 0, timeout: float = 30) -> None:
+    def start_api(self, workers: int = 0, timeout: float = 300) -> None:
         """Start ``svdag serve --workers N``: until it is alive (``/healthz``), or, when it
         starts workers of its own, until it is ready (``/readyz``)."""
         self.api = self._spawn(
@@ -93,18 +102,22 @@ class Service:
         self.api = None
 
     def start_worker(self, wait: bool = True) -> subprocess.Popen[bytes]:
-        """Start ``svdag worker``; with ``wait``, until it reports its OpenCL device."""
+        """Start ``svdag worker``; with ``wait``, until it reports its OpenCL device.
+
+        The wait is long: a builder child on a cold PoCL cache and a busy machine compiles
+        its kernels for minutes; a healthy start returns as soon as it is ready.
+        """
         proc = self._spawn("worker", "worker")
         self.workers.append(proc)
         if wait:
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + STARTUP_SECONDS
             while time.monotonic() < deadline:
                 if proc.poll() is not None:
                     raise RuntimeError(f"the worker exited with {proc.returncode}: {self.logs()}")
                 if self._worker_registered(proc.pid):
                     return proc
                 time.sleep(0.1)
-            raise RuntimeError("the worker did not get ready in 60 s")
+            raise RuntimeError(f"the worker did not get ready in {STARTUP_SECONDS} s")
         return proc
 
     def _worker_registered(self, pid: int) -> bool:
@@ -154,7 +167,7 @@ class Service:
         return self.http.post("/build", files={"mesh": (filename, content)}, data=data)
 
     def wait_job(
-        self, job_id: str, until: tuple[str, ...] = ("done", "failed"), timeout: float = 90
+        self, job_id: str, until: tuple[str, ...] = ("done", "failed"), timeout: float = 600
     ) -> dict[str, Any]:
         deadline = time.monotonic() + timeout
         while True:

@@ -45,6 +45,12 @@ class Settings(BaseSettings):
         description="a running job whose worker has not renewed its lease for "
         "this long is given to another worker",
     )
+    builder_start_timeout: float = Field(
+        default=600.0,
+        gt=0,
+        description="seconds a worker's builder process may take to start (OpenCL programs "
+        "compiled on a cold PoCL cache); not counted in job_timeout",
+    )
     max_attempts: int = Field(
         default=3, ge=1, description="builds of one job lost with their worker"
     )

@@ -25,11 +25,11 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeAlias
 
 from svdag.exceptions import FormatError
 from svdag_service.queue import JobQueue, JobState, Lease, WorkerInfo, open_job_state
@@ -40,6 +40,9 @@ if TYPE_CHECKING:
     from svdag_service.build import BuildResult
 
 log = logging.getLogger("svdag.worker")
+
+Tick: TypeAlias = Callable[[str, float], bool]
+"""``tick(stage, progress) -> bool``: renew the lease; ``False`` once it is lost."""
 
 _WARMUP_OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 _PROGRESS_EVERY = 0.2  # seconds between progress messages from the builder
@@ -224,7 +227,7 @@ class Outcome:
 class Builder:
     """The worker's builder child process: started on demand, replaced when it dies."""
 
-    def __init__(self, startup_timeout: float = 120.0) -> None:
+    def __init__(self, startup_timeout: float) -> None:
         self._ctx = multiprocessing.get_context("spawn")
         self._proc: BaseProcess | None = None
         self._conn: multiprocessing.connection.Connection | None = None
@@ -238,8 +241,20 @@ class Builder:
     def alive(self) -> bool:
         return self._proc is not None and self._proc.is_alive()
 
-    def start(self) -> None:
-        """Start the child and wait until its OpenCL programs are loaded."""
+    def start(self, tick: Tick | None = None, tick_seconds: float = 1.0) -> bool:
+        """Start a fresh child and wait until its OpenCL programs are loaded.
+
+        Args:
+            tick: ``tick("start", 0.0) -> bool`` called every ``tick_seconds`` while the
+                child starts (a worker holding a lease renews it there); ``False``
+                abandons the start.
+
+        Returns:
+            ``True`` once the child is ready; ``False`` when ``tick`` abandoned it.
+
+        Raises:
+            RuntimeError: the child exited or did not get ready in ``startup_timeout``.
+        """
         self.stop()
         parent_conn, child_conn = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
@@ -248,9 +263,17 @@ class Builder:
         proc.start()
         child_conn.close()
         self._proc, self._conn = proc, parent_conn
-        if not parent_conn.poll(self.startup_timeout):
-            self.stop()
-            raise RuntimeError(f"the build process did not start in {self.startup_timeout:.0f} s")
+        deadline = time.monotonic() + self.startup_timeout
+        while not parent_conn.poll(max(0.0, min(tick_seconds, deadline - time.monotonic()))):
+            if time.monotonic() >= deadline:
+                self.stop()
+                raise RuntimeError(
+                    f"the build process did not start in {self.startup_timeout:.0f} s "
+                    "(SVDAG_BUILDER_START_TIMEOUT)"
+                )
+            if tick is not None and not tick("start", 0.0):
+                self.stop()
+                return False
         try:
             message = parent_conn.recv()
         except EOFError:
@@ -262,6 +285,7 @@ class Builder:
             ) from None
         self.device = str(message[1])
         log.info("builder pid %s ready on %s", proc.pid, self.device)
+        return True
 
     def stop(self) -> None:
         """Kill the child (if any)."""
@@ -277,19 +301,20 @@ class Builder:
         self,
         request: dict[str, Any],
         timeout: float,
-        tick: Any,
+        tick: Tick,
         tick_seconds: float,
     ) -> Outcome:
-        """Build ``request`` in the child.
+        """Build ``request`` in the child (started first if it is not running).
 
         Args:
             request: what :func:`builder_main` expects.
-            timeout: seconds the build may take.
-            tick: ``tick(stage, progress) -> bool`` called every ``tick_seconds`` and on
-                progress; returning ``False`` abandons the build (the lease was lost).
+            timeout: seconds the build may take, counted once the child is ready.
+            tick: ``tick(stage, progress) -> bool`` called every ``tick_seconds``, while
+                a child starts too; returning ``False`` abandons the build (the lease
+                was lost).
         """
-        if not self.alive():
-            self.start()
+        if not self.alive() and not self.start(tick, tick_seconds):
+            return Outcome("lost", "the job's lease was taken over by another worker")
         assert self._conn is not None and self._proc is not None
         conn = self._conn
         conn.send(("build", request))
@@ -362,17 +387,29 @@ class Worker:
         self.state: JobState = open_job_state(settings)
         self.queue = JobQueue(settings, handler=self.handle)
         self.store = DagStore(settings.dags_dir, settings.tmp_dir, settings.store_max_bytes)
-        self.builder = Builder()
+        self.builder = Builder(settings.builder_start_timeout)
         self.current: Lease | None = None
         self._stop = threading.Event()
         self._stale_after = max(60.0, 4 * settings.lease_seconds)
+        self._start_backoff = 1.0
 
     @property
     def _tick_seconds(self) -> float:
         return max(0.05, min(self.settings.lease_seconds / 4, 5.0))
 
     def handle(self, job_id: str) -> None:
-        """Build one job, if it is still queued (the queue's task)."""
+        """Build one job, if it is still queued (the queue's task).
+
+        The builder child is made ready before the job is claimed, so that its start-up
+        (seconds to minutes with a cold OpenCL cache) never eats into the job's lease or
+        its time limit; it is started again as soon as a build kills it.
+        """
+        if not self._builder_ready():
+            self.queue.enqueue(job_id)  # not claimed: another worker (or this one later)
+            self._stop.wait(self._start_backoff)
+            self._start_backoff = min(2 * self._start_backoff, 60.0)
+            return
+        self._start_backoff = 1.0
         lease = self.state.claim(job_id, self.id, self.settings.lease_seconds)
         if lease is None:
             log.info("job %s is not queued any more; message dropped", job_id)
@@ -390,6 +427,17 @@ class Worker:
             raise
         finally:
             self.current = None
+        self._builder_ready()
+
+    def _builder_ready(self) -> bool:
+        """Start the builder child unless it runs; ``False`` (logged) when it cannot start."""
+        if self.builder.alive():
+            return True
+        try:
+            return self.builder.start()
+        except RuntimeError as exc:
+            log.error("%s; retrying before the next job", exc)
+            return False
 
     def _give_back(self, lease: Lease) -> None:
         self.builder.stop()
@@ -514,7 +562,7 @@ class Worker:
 
     def run(self) -> int:
         """Serve the queue until SIGTERM or SIGINT; returns the exit status."""
-        self.builder.start()
+        self._builder_ready()
         self.maintain_once()
         self.requeue_lost_messages()
         thread = threading.Thread(target=self._maintenance, name="svdag-maintenance", daemon=True)

@@ -134,7 +134,7 @@ def test_the_builder_answers_each_build_once(tmp_path: Any) -> None:
             "test_ray_sample": rays // 2,
         }
 
-    builder = Builder()
+    builder = Builder(startup_timeout=600)
     try:
         first = builder.run(request(MESHES / "suzanne.obj", 4, 3000), 60, tick, 0.01)
         assert first.kind == "done", first.message

@@ -71,8 +71,16 @@ def test_api_restart_with_jobs_queued(fresh_service: Service) -> None:
     assert svc.wait_job(r.json()["id"])["status"] == "done"
 
 
+# A lease far shorter than any builder start-up (spawn, OpenCL programs, a warm-up
+# build): a worker that started its child while holding a lease would lose the job.
+SHORT_LEASE = "0.5"
+
+
 def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
-    svc = Service(tmp_path / "data", {"SVDAG_JOB_TIMEOUT": "1", "SVDAG_MAX_DEPTH": "13"})
+    svc = Service(
+        tmp_path / "data",
+        {"SVDAG_JOB_TIMEOUT": "1", "SVDAG_MAX_DEPTH": "13", "SVDAG_LEASE_SECONDS": SHORT_LEASE},
+    )
     try:
         svc.start_api()
         svc.start_worker()
@@ -82,8 +90,26 @@ def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
         failed = svc.wait_job(slow)
         assert failed["status"] == "failed"
         assert "time limit" in failed["error"] and "SVDAG_JOB_TIMEOUT" in failed["error"]
-        assert svc.wait_job(quick)["status"] == "done"
+        done = svc.wait_job(quick)
+        assert done["status"] == "done", done
+        assert done["attempts"] == 1
         assert svc.http.get(f"/dag/{slow}").status_code == 422
+    finally:
+        svc.close()
+
+
+def test_builder_dead_while_idle_is_restarted_before_the_next_claim(tmp_path: Path) -> None:
+    svc = Service(tmp_path / "data", {"SVDAG_LEASE_SECONDS": SHORT_LEASE})
+    try:
+        svc.start_api()
+        worker = svc.start_worker()
+        old = builder_of(worker.pid)
+        os.kill(old, signal.SIGKILL)  # idle: no job holds a lease
+        job_id = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
+        done = svc.wait_job(job_id)
+        assert done["status"] == "done", done
+        assert done["attempts"] == 1  # the lease was never lost to the start-up
+        assert builder_of(worker.pid) != old
     finally:
         svc.close()
 
@@ -101,7 +127,9 @@ def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Servi
     assert "crashed" in failed["error"] and "SIGKILL" in failed["error"], failed
     assert worker.poll() is None  # the worker itself lives on
     after = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
-    assert svc.wait_job(after)["status"] == "done"
+    done = svc.wait_job(after)
+    assert done["status"] == "done", done
+    assert done["attempts"] == 1
     # uploading the failed mesh again builds it again (a crash may not repeat)
     again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=12)
     assert again.status_code == 202 and again.json()["id"] == job_id
