@@ -1,5 +1,5 @@
 // Ray tracing through a sparse voxel DAG, read from the `.svdag` payload
-// (shared/FORMAT.md): an interior node at word p is a child mask (bits 0-7)
+// (docs/format.md): an interior node at word p is a child mask (bits 0-7)
 // followed by one word index per present child, in increasing child index
 // c = dx | dy << 1 | dz << 2; a leaf is a 4x4x4 block stored as a 64-bit mask in
 // two words, voxel (x, y, z) of the block at bit x + 4 y + 16 z.

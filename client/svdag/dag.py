@@ -1,6 +1,6 @@
 """A sparse voxel DAG read from a ``.svdag`` file, and the queries it answers.
 
-:class:`DAG` holds the validated nodes of one file (``shared/FORMAT.md``) and
+:class:`DAG` holds the validated nodes of one file (``docs/format.md``) and
 answers point membership, ray casts and voxel enumeration with numpy, vectorized
 over the queries: every step processes all pending points or rays as arrays.
 
@@ -209,7 +209,7 @@ class DAG:
 
     @property
     def nbytes(self) -> int:
-        """Size of the DAG: ``4 W`` bytes of payload (FORMAT.md, size accounting)."""
+        """Size of the DAG: ``4 W`` bytes of payload (docs/format.md, size accounting)."""
         return 4 * int(self._file.words.shape[0])
 
     @property
@@ -219,8 +219,8 @@ class DAG:
         Computed from the nodes: ``depth``, ``resolution``, ``voxels``, ``grid``
         (``origin``, ``voxel_size``), ``levels`` (per level, root first: ``level``,
         ``svo_nodes``, ``dag_nodes``), ``svo_nodes`` and ``dag_nodes`` (totals; the SVO is
-        the octree the DAG reduces), ``svo_bytes`` and ``dag_bytes`` (FORMAT.md size
-        accounting), ``reduction`` (``svo_nodes / dag_nodes``) and ``bits_per_voxel``
+        the octree the DAG reduces), ``svo_bytes`` and ``dag_bytes`` (docs/format.md
+        size accounting), ``reduction`` (``svo_nodes / dag_nodes``) and ``bits_per_voxel``
         (``8 dag_bytes / voxels``). Other members of the header's ``"stats"`` object, if
         the file has one (the builder's ``triangles``), are kept.
         """

@@ -21,7 +21,7 @@ class SvdagError(Exception):
 
 
 class FormatError(SvdagError, ValueError):
-    """A file that does not follow its format (FORMAT.md for .svdag)."""
+    """A file that does not follow its format (docs/format.md for .svdag)."""
 
 
 class TransportError(SvdagError):

@@ -1,4 +1,4 @@
-"""The ``.svdag`` file, version 1: encode, decode and validate (``shared/FORMAT.md``).
+"""The ``.svdag`` file, version 1: encode, decode and validate (``docs/format.md``).
 
 A file is ``magic | u64 H | JSON header (H bytes, space padded to H % 8 == 0) |
 payload (W little-endian u32 words)``. The payload stores the DAG level by level,
@@ -135,7 +135,7 @@ class DagNodes:
         return list(self._path_totals().nodes)
 
     def svo_bytes(self) -> int:
-        """Bytes of that octree in this layout without sharing (FORMAT.md, size accounting)."""
+        """Bytes of that octree in this layout without sharing (docs/format.md, size accounting)."""
         return 4 * self._path_totals().words
 
 

@@ -325,7 +325,7 @@ def dag_counts(
     triangles: int | None,
     grid: dict[str, Any],
 ) -> dict[str, Any]:
-    """Counts and sizes of a DAG and of the octree it reduces (FORMAT.md's accounting)."""
+    """Counts and sizes of a DAG and of the octree it reduces (docs/format.md's accounting)."""
     svo = dag.svo_level_nodes()
     dag_nodes = dag.level_nodes()
     svo_total = sum(svo)

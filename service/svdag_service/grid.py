@@ -2,7 +2,7 @@
 
 *Mesh coordinates* are those of the uploaded mesh; *grid coordinates* put voxel
 ``(i, j, k)`` at the box ``[i, i+1] x [j, j+1] x [k, k+1]``, the grid at
-``[0, N]^3``, ``N = 2^depth`` (FORMAT.md's ``grid`` header object).
+``[0, N]^3``, ``N = 2^depth`` (the ``grid`` header object of docs/format.md).
 """
 
 from __future__ import annotations

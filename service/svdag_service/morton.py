@@ -2,7 +2,7 @@
 
 Bit ``3 b`` of a code is bit ``b`` of x, ``3 b + 1`` of y, ``3 b + 2`` of z, so the
 low three bits of a node's code are its child index ``dx | dy << 1 | dz << 2``
-(FORMAT.md) and ``code >> 3`` is its parent's code. Up to 21 bits per axis.
+(docs/format.md) and ``code >> 3`` is its parent's code. Up to 21 bits per axis.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Ray tracing through a ``.svdag`` on OpenCL (``opencl/trace.cl``).
 
-The kernels read the file's payload (FORMAT.md) with one change made at upload
+The kernels read the file's payload (docs/format.md) with one change made at upload
 (:func:`pack_words`): every child pointer carries its child's 8-bit mask in its
 top byte, so that a descent is one dependent load rather than two, and the nodes
 below the root lose their mask words. Payloads of ``2^24`` words or more do not
