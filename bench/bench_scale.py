@@ -30,7 +30,7 @@ from pathlib import Path
 
 import httpx
 
-from svdag_service.redis_state import RedisJobState
+from svdag_service.jobs.redis_state import RedisJobState
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "meshes"

@@ -37,7 +37,7 @@ import httpx
 import numpy as np
 
 from svdag.format import DagNodes, InteriorLevel, encode
-from svdag_service.store import DagStore
+from svdag_service.storage.store import DagStore
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = ROOT.parent / "shared" / "meshes"

@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from svdag_service import render, testrays, trace
-from svdag_service.build import BuildOptions, build_mesh
-from svdag_service.mesh import load_triangles
+from svdag_service.builder.mesh import load_triangles
+from svdag_service.builder.pipeline import BuildOptions, build_mesh
+from svdag_service.tracer import render, testrays
+from svdag_service.tracer import tracing as trace
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = {

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 
 # (module, the subcommands it registers)
 COMMAND_MODULES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("svdag_service.cli_build", ("build", "reduce")),
-    ("svdag_service.cli_serve", ("serve", "worker")),
+    ("svdag_service.cli.build", ("build", "reduce")),
+    ("svdag_service.cli.serve", ("serve", "worker")),
     ("svdag.cli_client", ("submit", "get")),
 )
 

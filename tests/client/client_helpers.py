@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag import DAG
-from svdag_service.reduce import dag_from_voxels
+from svdag_service.builder.reduce import dag_from_voxels
 
 
 def dag_of(

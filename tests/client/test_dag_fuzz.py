@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from svdag import DAG, FormatError
 from svdag import format as svdag_format
-from svdag_service.reduce import dag_from_voxels
+from svdag_service.builder.reduce import dag_from_voxels
 
 
 def _sample(depth: int, count: int, seed: int) -> bytes:

@@ -123,7 +123,7 @@ def test_empty_grid(depth: int) -> None:
 
 
 def test_large_grid_iterates_but_is_not_dense() -> None:
-    from svdag_service.reduce import dag_from_voxels
+    from svdag_service.builder.reduce import dag_from_voxels
 
     ijk = np.array([[0, 0, 0], [1023, 5, 700], [512, 512, 512]])
     dag = DAG.from_nodes(dag_from_voxels(ijk, 10))

@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from svdag_opencl.device import Device, get_context
 
-from svdag_service import morton
-from svdag_service.opencl import Device, get_context
-from svdag_service.voxelize import voxelize_grid
+from svdag_service.builder import morton
+from svdag_service.builder.voxelize import voxelize_grid
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 MESHES = SHARED / "meshes"

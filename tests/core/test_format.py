@@ -12,7 +12,7 @@ import pytest
 
 from svdag import FormatError
 from svdag import format as svdag_format
-from svdag_service.reduce import dag_from_voxels
+from svdag_service.builder.reduce import dag_from_voxels
 
 
 def sample(depth: int = 5) -> tuple[bytes, np.ndarray]:

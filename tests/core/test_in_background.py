@@ -7,7 +7,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from svdag_service.build import in_background
+from svdag_service.builder.pipeline import in_background
 
 
 def test_items_come_in_order() -> None:

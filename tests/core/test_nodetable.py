@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from svdag_opencl.device import Device
 
 from svdag import format as svdag_format
-from svdag_service import nodetable
-from svdag_service.nodetable import DeviceNodeTable
-from svdag_service.opencl import Device
-from svdag_service.reduce import DagReducer, NodeTable, leaves_from_voxels, reduce_leaves
+from svdag_service.builder import nodetable
+from svdag_service.builder.nodetable import DeviceNodeTable
+from svdag_service.builder.reduce import DagReducer, NodeTable, leaves_from_voxels, reduce_leaves
 
 
 @pytest.mark.parametrize("reserved", [True, False])

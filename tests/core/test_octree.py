@@ -11,7 +11,7 @@ import pytest
 
 from svdag import format as svdag_format
 from svdag.cli import main
-from svdag_service.octree import RECORD
+from svdag_service.builder.octree import RECORD
 
 from .conftest import OCTREES
 from .reference import minimal_dag_counts

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from svdag import format as svdag_format
-from svdag_service import reduce as red
-from svdag_service.reduce import DagReducer, NodeTable, dag_from_voxels, leaves_from_voxels
+from svdag_service.builder import reduce as red
+from svdag_service.builder.reduce import DagReducer, NodeTable, dag_from_voxels, leaves_from_voxels
 
 from .reference import minimal_dag_counts
 

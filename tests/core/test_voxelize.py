@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from svdag_opencl.device import Device
 
-from svdag_service.build import grid_for
-from svdag_service.mesh import load_triangles
-from svdag_service.opencl import Device
-from svdag_service.voxelize import to_grid
+from svdag_service.builder.mesh import load_triangles
+from svdag_service.builder.pipeline import grid_for
+from svdag_service.builder.voxelize import to_grid
 
 from .conftest import MESHES, voxel_set
 from .reference import voxelize_reference

@@ -55,9 +55,9 @@ def _package_dirs(root: Path) -> set[str]:
 def test_the_wheel_holds_every_package_and_kernel(wheel: Path) -> None:
     names = zipfile.ZipFile(wheel).namelist()
     packages = {name.rsplit("/", 1)[0].replace("/", ".") for name in names if "__init__" in name}
-    source = _package_dirs(ROOT / "client") | _package_dirs(ROOT / "service")
+    source = set().union(*(_package_dirs(ROOT / top) for top in ("client", "opencl", "service")))
     assert source <= packages, f"missing from the wheel: {sorted(source - packages)}"
-    kernels = {p.name for p in (ROOT / "opencl").glob("*.cl")}
+    kernels = {p.name for p in (ROOT / "opencl").rglob("*.cl")}
     assert kernels and kernels <= {Path(n).name for n in names if n.endswith(".cl")}
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from svdag_service.redis_state import RedisJobState
+from svdag_service.jobs.redis_state import RedisJobState
 from tests.live_service import Service, free_port
 
 _DATABASES = itertools.count(1)

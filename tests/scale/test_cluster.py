@@ -13,7 +13,7 @@ from typing import Any
 import httpx
 
 from svdag import format as svdag_format
-from svdag_service.redis_state import RedisJobState
+from svdag_service.jobs.redis_state import RedisJobState
 
 from ..service.conftest import mesh_bytes, variant
 from .conftest import RedisService

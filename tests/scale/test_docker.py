@@ -19,7 +19,7 @@ from typing import Any
 import yaml
 
 from svdag.cli import make_parser
-from svdag_service.cli_serve import run_serve, run_worker_command
+from svdag_service.cli.serve import run_serve, run_worker_command
 from svdag_service.settings import Settings
 
 from .conftest import RedisService

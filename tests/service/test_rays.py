@@ -14,12 +14,13 @@ import pytest
 
 from svdag import DAG
 from svdag import format as svdag_format
-from svdag_service import testrays, trace
-from svdag_service.grid import Grid
-from svdag_service.mesh import load_triangles
-from svdag_service.reduce import dag_from_voxels
-from svdag_service.store import DagStore
-from svdag_service.worker import Builder, rays_failure
+from svdag_service.builder.grid import Grid
+from svdag_service.builder.mesh import load_triangles
+from svdag_service.builder.reduce import dag_from_voxels
+from svdag_service.storage.store import DagStore
+from svdag_service.tracer import testrays
+from svdag_service.tracer import tracing as trace
+from svdag_service.worker.worker import Builder, rays_failure
 from tests.live_service import MESHES, Service
 from tests.trace.test_render import read_png
 from tests.trace.test_testrays import STATS_KEYS

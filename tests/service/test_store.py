@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from svdag import FormatError
-from svdag_service.build import BuildOptions, build_mesh
-from svdag_service.store import DagCache, DagStore
+from svdag_service.builder.pipeline import BuildOptions, build_mesh
+from svdag_service.storage.store import DagCache, DagStore
 from tests.live_service import MESHES, Service
 
 from .conftest import variant

@@ -9,11 +9,12 @@ import pytest
 
 from svdag import format as svdag_format
 from svdag.dag import DAG
-from svdag_service import testrays, trace
-from svdag_service.build import BuildOptions, build_mesh
-from svdag_service.grid import Grid
-from svdag_service.mesh import load_triangles
-from svdag_service.reduce import dag_from_voxels
+from svdag_service.builder.grid import Grid
+from svdag_service.builder.mesh import load_triangles
+from svdag_service.builder.pipeline import BuildOptions, build_mesh
+from svdag_service.builder.reduce import dag_from_voxels
+from svdag_service.tracer import testrays
+from svdag_service.tracer import tracing as trace
 from tests.trace.dda_reference import dda
 from tests.trace.test_trace import check
 

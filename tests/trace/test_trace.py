@@ -1,4 +1,4 @@
-"""The OpenCL DAG tracer (opencl/trace.cl) against a dense-grid DDA in numpy, at small depths."""
+"""The OpenCL DAG tracer (trace.cl) against a dense-grid DDA in numpy, at small depths."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import pytest
 from numpy.typing import NDArray
 
 from svdag.format import SvdagFile, decode, encode
-from svdag_service import trace
-from svdag_service.grid import Grid
-from svdag_service.reduce import dag_from_voxels
+from svdag_service.builder.grid import Grid
+from svdag_service.builder.reduce import dag_from_voxels
+from svdag_service.tracer import tracing as trace
 from tests.trace.dda_reference import box_gap, dda, dense_grid
 
 F64 = NDArray[np.float64]

@@ -20,8 +20,8 @@ from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.api.upload import Upload, receive_upload
-from svdag_service.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
-from svdag_service.queue import STATE_ERRORS, Job
+from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
+from svdag_service.jobs.state import STATE_ERRORS, Job
 
 router = APIRouter(tags=["builds"])
 

@@ -1,6 +1,6 @@
 """``GET /dag/{id}`` (the file), ``GET /dag/{id}/stats`` and ``GET /dags`` (the list).
 
-Hot DAGs are served from the process's :class:`~svdag_service.store.DagCache`: an
+Hot DAGs are served from the process's :class:`~svdag_service.storage.store.DagCache`: an
 open, memory-mapped file whose bytes go to the socket as memoryview slices, with no
 database read and no copy in Python. Only a DAG not in the store costs a job-state
 read, to say why (404 unknown, 409 not built yet, 422 failed).
@@ -18,8 +18,8 @@ from starlette.types import Receive, Scope, Send
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.models import DagItem, DagList, DagStatsOut, JobLinks, iso
 from svdag_service.api.problems import Problem, problem_responses
-from svdag_service.queue import BadCursor
-from svdag_service.store import OpenDag, valid_id
+from svdag_service.jobs.state import BadCursor
+from svdag_service.storage.store import OpenDag, valid_id
 
 router = APIRouter(tags=["dags"])
 

@@ -8,11 +8,11 @@ from typing import Annotated
 import anyio
 from fastapi import Depends, Request
 
-from svdag_service.api.tracer import Tracer
+from svdag_service.jobs.state import JobQueue, JobState
 from svdag_service.metrics import ApiMetrics
-from svdag_service.queue import JobQueue, JobState
 from svdag_service.settings import Settings
-from svdag_service.store import DagCache, DagStore
+from svdag_service.storage.store import DagCache, DagStore
+from svdag_service.tracer.tracer import Tracer
 
 
 @dataclass

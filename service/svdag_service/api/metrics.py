@@ -7,8 +7,8 @@ from fastapi.concurrency import run_in_threadpool
 
 from svdag_service.api.deps import ServicesDep
 from svdag_service.api.problems import Problem, problem_responses
+from svdag_service.jobs.state import STATE_ERRORS
 from svdag_service.metrics import CONTENT_TYPE
-from svdag_service.queue import STATE_ERRORS
 
 router = APIRouter(tags=["health"])
 

@@ -1,7 +1,7 @@
 """``POST /dag/{id}/rays`` (first hits of rays) and ``GET /dag/{id}/render.png`` (a picture).
 
 Both trace on the API process's OpenCL device, in worker threads of its
-:class:`~svdag_service.api.tracer.Tracer` (never on the event loop). An id that
+:class:`~svdag_service.tracer.tracer.Tracer` (never on the event loop). An id that
 is not stored answers like ``GET /dag/{id}``: 404 unknown, 409 not built yet, 422
 failed.
 
@@ -28,12 +28,12 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from numpy.typing import NDArray
 
-from svdag_service import view
 from svdag_service.api.dags import _matches, _not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
 from svdag_service.api.problems import Problem, problem_responses
-from svdag_service.api.tracer import Tracer, TracerUnavailable
-from svdag_service.store import OpenDag
+from svdag_service.storage.store import OpenDag
+from svdag_service.tracer import view
+from svdag_service.tracer.tracer import Tracer, TracerUnavailable
 
 router = APIRouter(tags=["rays"])
 

@@ -122,7 +122,7 @@ def run_serve(args: argparse.Namespace) -> int:
 
 
 def run_worker_command(args: argparse.Namespace) -> int:
-    from svdag_service.worker import run_worker
+    from svdag_service.worker.worker import run_worker
 
     return run_worker(_settings(args))
 

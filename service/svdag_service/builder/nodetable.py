@@ -1,6 +1,6 @@
-"""The node table of one DAG level on the OpenCL device (``opencl/nodetable.cl``).
+"""The node table of one DAG level on the OpenCL device (``opencl/svdag_opencl/nodetable.cl``).
 
-The same contract as :class:`svdag_service.reduce.NodeTable` (which stays the
+The same contract as :class:`svdag_service.builder.reduce.NodeTable` (which stays the
 plain-numpy reference): :meth:`DeviceNodeTable.insert` maps a batch of keys to
 dense ids, adding the new ones, and equal keys get equal ids. Each key's probe
 runs as one work-item (hash, compare whole keys, claim an empty slot with an
@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
-
-from svdag_service.opencl import Device
+from svdag_opencl.device import Device
 
 _LOCAL = 64
 

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from svdag_service import trace
-from svdag_service.grid import Grid
+from svdag_service.builder.grid import Grid
+from svdag_service.tracer import tracing as trace
 
 DEFAULT_COUNT = 1_000_000
 DEFAULT_SAMPLE = 10_000

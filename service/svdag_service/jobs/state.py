@@ -5,7 +5,7 @@ Two parts, each behind a small interface so that moving to Redis is configuratio
 - :class:`JobState` holds every job's record (status, progress, stage, error,
   timestamps) and the lease of a running job. :class:`SqliteJobState` keeps it in a
   SQLite file (WAL) under the data directory, shared by every API process and
-  worker on the machine; :class:`~svdag_service.redis_state.RedisJobState`
+  worker on the machine; :class:`~svdag_service.jobs.redis_state.RedisJobState`
   implements the same protocol in Redis, for many hosts, with the same conditional
   updates (Lua scripts in place of ``UPDATE ... WHERE``).
 - :class:`JobQueue` carries wake-up messages ("build job X") through Huey
@@ -620,7 +620,7 @@ def open_job_state(settings: Settings) -> JobState:
     """The job state named by the settings: Redis for a ``redis://`` queue URL, else SQLite."""
     url = settings.queue_url
     if url and url.startswith(REDIS_SCHEMES):
-        from svdag_service.redis_state import RedisJobState
+        from svdag_service.jobs.redis_state import RedisJobState
 
         return RedisJobState(url)
     return SqliteJobState(settings.jobs_db)

@@ -1,5 +1,5 @@
 // A hash table of DAG node keys: the distinct keys of one level, each with a
-// dense id, for the bottom-up reduction (see service/svdag_service/nodetable.py).
+// dense id, for the bottom-up reduction (see service/svdag_service/builder/nodetable.py).
 //
 // A key is WIDTH 32-bit words (2 for a leaf's 64-bit mask, 8 for an interior
 // node's child slots). The table is open addressing with linear probing:

@@ -1,6 +1,6 @@
 """The parameters of a rendered view: defaults and limits.
 
-Kept apart from :mod:`svdag_service.render` (which needs OpenCL) so that the API can
+Kept apart from :mod:`svdag_service.tracer.render` (which needs OpenCL) so that the API can
 check a request before it touches a device.
 """
 

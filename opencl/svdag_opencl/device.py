@@ -25,7 +25,7 @@ class OpenCLUnavailable(RuntimeError):
 
 def kernel_source(name: str) -> str:
     """The text of ``opencl/<name>.cl``."""
-    return (files("svdag_service.kernels") / f"{name}.cl").read_text(encoding="utf-8")
+    return (files("svdag_opencl") / f"{name}.cl").read_text(encoding="utf-8")
 
 
 @dataclass

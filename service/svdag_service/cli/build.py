@@ -13,7 +13,8 @@ from typing import Any
 
 from svdag import format as svdag_format
 from svdag.exceptions import FormatError
-from svdag_service.build import (
+from svdag_service.builder.mesh import MeshError
+from svdag_service.builder.pipeline import (
     DEFAULT_DEPTH,
     MIN_DEPTH,
     BuildOptions,
@@ -22,7 +23,6 @@ from svdag_service.build import (
     dag_counts,
     peak_rss_bytes,
 )
-from svdag_service.mesh import MeshError
 
 
 def register(sub: Any) -> None:
@@ -159,8 +159,8 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_reduce(args: argparse.Namespace) -> int:
-    from svdag_service.octree import read_octree
-    from svdag_service.reduce import dag_from_voxels
+    from svdag_service.builder.octree import read_octree
+    from svdag_service.builder.reduce import dag_from_voxels
 
     source: Path = args.octree
     output: Path = args.output or Path(source.stem + ".svdag")

@@ -1,7 +1,7 @@
 """The build pipeline: mesh → grid → voxelize (OpenCL) → reduce → ``.svdag`` bytes.
 
 Bricks are voxelized and reduced one at a time into shared per-level tables
-(:class:`~svdag_service.reduce.DagReducer`), so memory is bounded by the DAG plus
+(:class:`~svdag_service.builder.reduce.DagReducer`), so memory is bounded by the DAG plus
 one brick; the top of the tree is built from the brick roots at the end.
 """
 
@@ -22,9 +22,9 @@ from numpy.typing import NDArray
 
 from svdag import format as svdag_format
 from svdag_service import BUILDER_VERSION
-from svdag_service.grid import Grid
-from svdag_service.mesh import MeshError, load_triangles
-from svdag_service.reduce import DagReducer
+from svdag_service.builder.grid import Grid
+from svdag_service.builder.mesh import MeshError, load_triangles
+from svdag_service.builder.reduce import DagReducer
 
 MIN_DEPTH = 2
 MAX_DEPTH_DEFAULT = 17
@@ -186,7 +186,7 @@ def build_mesh(
     """Build the minimal DAG of a mesh file.
 
     Args:
-        source: a path or the file's bytes (see :func:`svdag_service.mesh.load_triangles`).
+        source: a path or the file's bytes (see :func:`svdag_service.builder.mesh.load_triangles`).
         options: depth, bounds, brick size.
         file_type: the mesh type when it cannot be told from ``source``.
         progress: called with (stage, fraction of the build done).
@@ -198,9 +198,9 @@ def build_mesh(
     """
     options.validate()
     import trimesh  # noqa: F401  (importing it is start-up, not loading)
+    from svdag_opencl.device import get_context
 
-    from svdag_service.opencl import get_context
-    from svdag_service.voxelize import warm_up
+    from svdag_service.builder.voxelize import warm_up
 
     warm_up(get_context())  # OpenCL set-up stays outside the timings
     start = time.perf_counter()
@@ -222,9 +222,10 @@ def build_triangles(
     progress: Progress | None = None,
 ) -> BuildResult:
     """Build the minimal DAG of triangles (n, 3, 3) float64 in mesh coordinates."""
-    from svdag_service.nodetable import DeviceNodeTable
-    from svdag_service.opencl import get_context
-    from svdag_service.voxelize import to_grid, voxelize_grid
+    from svdag_opencl.device import get_context
+
+    from svdag_service.builder.nodetable import DeviceNodeTable
+    from svdag_service.builder.voxelize import to_grid, voxelize_grid
 
     options.validate()
     begin = time.perf_counter()

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag.format import DagNodes, InteriorLevel
-from svdag_service import morton
+from svdag_service.builder import morton
 
 EMPTY = -1
 _PRIME = np.uint64(0x9E3779B97F4A7C15)

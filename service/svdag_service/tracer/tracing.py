@@ -1,4 +1,4 @@
-"""Ray tracing through a ``.svdag`` on OpenCL (``opencl/trace.cl``).
+"""Ray tracing through a ``.svdag`` on OpenCL (``opencl/svdag_opencl/trace.cl``).
 
 The kernels read the file's payload (docs/format.md) with one change made at upload
 (:func:`pack_words`): every child pointer carries its child's 8-bit mask in its
@@ -38,10 +38,10 @@ from typing import Any, NamedTuple
 import numpy as np
 import pyopencl as cl
 from numpy.typing import ArrayLike, NDArray
+from svdag_opencl.device import get_context
 
 from svdag.format import SvdagFile, decode
-from svdag_service.grid import Grid
-from svdag_service.opencl import get_context
+from svdag_service.builder.grid import Grid
 
 MAX_DEPTH = 24  # integer plane coordinates stay exact in float32 (2^24)
 CACHE_ENTRIES = 8
@@ -113,7 +113,7 @@ class DeviceDag:
 
     @property
     def build_options(self) -> tuple[str, ...]:
-        """OpenCL build options of ``opencl/trace.cl`` for this layout."""
+        """OpenCL build options of ``opencl/svdag_opencl/trace.cl`` for this layout."""
         return () if self.packed else UNPACKED_OPTIONS
 
 
@@ -142,7 +142,7 @@ _kernels = threading.local()  # this thread's kernel objects, by (name, options)
 
 
 def get_kernel(name: str, options: tuple[str, ...] = ()) -> Any:
-    """The kernel ``name`` of ``opencl/trace.cl`` built with ``options``: one object per
+    """The kernel ``name`` of ``trace.cl`` built with ``options``: one object per
     thread (a kernel's arguments are state, so threads must not share it), kept for
     the thread's next calls (creating one costs about half a millisecond)."""
     cache: dict[tuple[str, tuple[str, ...]], Any] | None = getattr(_kernels, "cache", None)

@@ -3,7 +3,7 @@
 One :class:`Tracer` per API process (in :class:`~svdag_service.api.deps.Services`,
 handed to routes by a dependency). It keeps the device handles of recently traced
 DAGs by their ETag, so a hot DAG is neither decoded nor CRC-checked again (the
-payload buffers themselves are :mod:`svdag_service.trace`'s cache), and a capacity
+payload buffers themselves are :mod:`svdag_service.tracer.tracing`'s cache), and a capacity
 limiter: tracing runs in worker threads, never on the event loop, at most
 ``threads`` requests at a time. OpenCL is opened on first use, in the process that
 traces (not before uvicorn starts its processes).
@@ -19,10 +19,10 @@ import anyio
 import numpy as np
 from numpy.typing import NDArray
 
-from svdag_service.store import OpenDag
+from svdag_service.storage.store import OpenDag
 
 if TYPE_CHECKING:
-    from svdag_service.trace import DeviceDag
+    from svdag_service.tracer.tracing import DeviceDag
 
 DEFAULT_ENTRIES = 8
 
@@ -52,8 +52,9 @@ class Tracer:
         Raises:
             TracerUnavailable: no OpenCL device.
         """
-        from svdag_service import trace
-        from svdag_service.opencl import OpenCLUnavailable
+        from svdag_opencl.device import OpenCLUnavailable
+
+        from svdag_service.tracer import tracing as trace
 
         key = dag.stored.etag
         with self._lock:
@@ -85,7 +86,7 @@ class Tracer:
         Returns:
             ``t`` (n,) float32 (``inf`` for a miss) and ``voxel`` (n, 3) int32 (``-1``).
         """
-        from svdag_service import trace
+        from svdag_service.tracer import tracing as trace
 
         return trace.trace_rays(self.device_dag(dag), origins, directions)
 
@@ -100,8 +101,8 @@ class Tracer:
         shadows: bool,
         ao: int,
     ) -> bytes:
-        """A PNG of the DAG (blocking; see :func:`svdag_service.render.render_png`)."""
-        from svdag_service import render
+        """A PNG of the DAG (blocking; see :func:`svdag_service.tracer.render.render_png`)."""
+        from svdag_service.tracer import render
 
         return render.render_png(
             self.device_dag(dag), width, height, azimuth, elevation, fov, shadows, ao

@@ -1,4 +1,4 @@
-"""Pictures of a DAG, rendered by the OpenCL tracer (``opencl/trace.cl``).
+"""Pictures of a DAG, rendered by the OpenCL tracer (``opencl/svdag_opencl/trace.cl``).
 
 A camera orbits the grid's centre, looking at it, far enough for the grid's
 bounding sphere to fit the vertical field of view. ``y`` is up: azimuth turns about
@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
+from svdag_opencl.device import get_context
 
-from svdag_service import trace
-from svdag_service.grid import Grid
-from svdag_service.opencl import get_context
-from svdag_service.view import (
+from svdag_service.builder.grid import Grid
+from svdag_service.tracer import tracing as trace
+from svdag_service.tracer.view import (
     DEFAULT_AZIMUTH,
     DEFAULT_ELEVATION,
     DEFAULT_FOV,

@@ -2,7 +2,7 @@
 
 The grid of ``2^depth`` voxels a side is cut into bricks of ``2^brick_depth``
 voxels. Triangles are binned to the bricks their closed bounding box and plane
-touch; each brick with triangles is voxelized by ``opencl/voxelize.cl`` into a
+touch; each brick with triangles is voxelized by ``opencl/svdag_opencl/voxelize.cl`` into a
 leaf-major bit grid, and only its occupied 4x4x4 leaves come back, as sorted
 Morton codes with their 64-bit masks. Bricks come out in Morton order, so the
 leaves of the whole grid come out sorted too.
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
+from svdag_opencl.device import Device
 
-from svdag_service import morton
-from svdag_service.opencl import Device
+from svdag_service.builder import morton
 
 TRI_DOUBLES = 46  # per-triangle constants; layout in voxelize.cl
 TRI_INTS = 8

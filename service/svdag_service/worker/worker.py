@@ -9,7 +9,7 @@ it dies (a signal, out of memory) the job fails with the signal's name; either w
 a fresh child is started and the next job goes on. If the worker process itself is
 killed, its child dies with it (``PR_SET_PDEATHSIG``), the lease runs out, and
 another worker's maintenance thread puts the job back in the queue
-(:meth:`~svdag_service.queue.JobState.reap`), up to ``max_attempts`` times.
+(:meth:`~svdag_service.jobs.state.JobState.reap`), up to ``max_attempts`` times.
 """
 
 from __future__ import annotations
@@ -32,12 +32,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, TypeAlias
 
 from svdag.exceptions import FormatError
-from svdag_service.queue import JobQueue, JobState, Lease, WorkerInfo, open_job_state
+from svdag_service.jobs.state import JobQueue, JobState, Lease, WorkerInfo, open_job_state
 from svdag_service.settings import Settings
-from svdag_service.store import DagStore
+from svdag_service.storage.store import DagStore
 
 if TYPE_CHECKING:
-    from svdag_service.build import BuildResult
+    from svdag_service.builder.pipeline import BuildResult
 
 log = logging.getLogger("svdag.worker")
 
@@ -92,7 +92,7 @@ def rays_failure(stats: Mapping[str, Any]) -> str | None:
 
     Args:
         stats: the build's statistics; ``stats["rays"]`` is
-            :func:`svdag_service.testrays.check_build`'s dict, if any.
+            :func:`svdag_service.tracer.testrays.check_build`'s dict, if any.
 
     Returns:
         The job's error message when ``violations > 0``: that many checked rays hit the
@@ -115,13 +115,13 @@ def rays_failure(stats: Mapping[str, Any]) -> str | None:
 def _trace_test_rays(
     result: BuildResult, count: int, sample: int, progress: _ProgressSender
 ) -> dict[str, Any]:
-    """The ``rays`` statistics of a build (see :func:`svdag_service.testrays.check_build`)."""
-    from svdag_service.testrays import check_build
+    """The build's ``rays`` statistics (see :func:`~svdag_service.tracer.testrays.check_build`)."""
+    from svdag_service.tracer.testrays import check_build
 
     if result.triangles is None:
         raise ValueError("the build returned no triangles to check the test rays against")
     progress.job("trace", _BUILD_SHARE)
-    from svdag_service import trace
+    from svdag_service.tracer import tracing as trace
 
     try:
         rays = check_build(
@@ -147,8 +147,8 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if os.getppid() != parent:
         return
-    from svdag_service.build import BuildOptions, build_mesh
-    from svdag_service.testrays import check_build
+    from svdag_service.builder.pipeline import BuildOptions, build_mesh
+    from svdag_service.tracer.testrays import check_build
 
     warm = build_mesh(_WARMUP_OBJ, BuildOptions(depth=2), file_type="obj")
     if warm.triangles is not None:  # the tracer's program and Embree loaded too
@@ -180,8 +180,8 @@ def _build_reply(
         The one reply to send: ``("done", data, stats)`` (``stats["rays"]`` when test
         rays were asked for) or ``("error", message)``.
     """
-    from svdag_service.build import BuildOptions, build_mesh
-    from svdag_service.mesh import MeshError
+    from svdag_service.builder.mesh import MeshError
+    from svdag_service.builder.pipeline import BuildOptions, build_mesh
 
     test_rays = int(request.get("test_rays") or 0)
     test_ray_sample = int(request.get("test_ray_sample") or 0)

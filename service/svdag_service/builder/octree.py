@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag.exceptions import FormatError
-from svdag_service import morton
+from svdag_service.builder import morton
 
 RECORD = np.dtype([("data", "<u8"), ("base", "<u8"), ("offsets", "i1", (8,))])
 

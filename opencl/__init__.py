@@ -1,1 +1,0 @@
-"""The OpenCL kernels (``*.cl``), shipped in the wheel as ``svdag_service.kernels``."""

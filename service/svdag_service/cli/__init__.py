@@ -1,0 +1,4 @@
+"""The service's commands of ``svdag``: ``build``, ``reduce``, ``serve``, ``worker``.
+
+May import anything of the service: it is the top of the import graph.
+"""

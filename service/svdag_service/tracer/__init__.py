@@ -1,0 +1,12 @@
+"""The tracer: DAGs on the OpenCL device, rays through them, renders and test rays.
+
+- :mod:`.tracing`: the device layout of a DAG's payload and the ray-tracing kernels.
+- :mod:`.render`: pictures (primary rays, shadows, ambient occlusion).
+- :mod:`.view`: a render's camera parameters, their defaults and limits (no OpenCL).
+- :mod:`.testrays`: the rays every new DAG is checked with against its mesh.
+- :mod:`.tracer`: the API process's :class:`~.tracer.Tracer` (device handles of
+  stored DAGs, tracing off the event loop).
+
+May import: :mod:`svdag_opencl`, :mod:`svdag_service.storage` (the open DAGs it traces),
+:mod:`svdag_service.settings` and :mod:`svdag`; never jobs, worker, api or cli.
+"""
