@@ -28,7 +28,9 @@ from typing import Any
 from prometheus_client import CollectorRegistry, Counter, generate_latest
 from prometheus_client.metrics_core import GaugeMetricFamily, HistogramMetricFamily, Metric
 
-from svdag_service.jobs.state import BUILD_BUCKETS, JobQueue, JobState
+from svdag_service.jobs.huey_queue import JobQueue
+from svdag_service.jobs.models import BUILD_BUCKETS
+from svdag_service.jobs.state import JobState
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 

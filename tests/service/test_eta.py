@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from svdag_service.api.models import eta_seconds
-from svdag_service.jobs.state import Job
+from svdag_service.jobs.models import Job
 
 
 def test_eta_extrapolates_the_time_so_far() -> None:

@@ -19,7 +19,8 @@ from svdag import __version__
 from svdag_service.api import builds, dags, health, jobs, metrics, rays
 from svdag_service.api.deps import Services
 from svdag_service.api.problems import install_problem_handlers, problem_openapi
-from svdag_service.jobs.state import JobQueue, open_job_state
+from svdag_service.jobs.factory import open_job_state
+from svdag_service.jobs.huey_queue import JobQueue
 from svdag_service.metrics import ApiMetrics
 from svdag_service.settings import Settings
 from svdag_service.storage.store import DagCache, DagStore

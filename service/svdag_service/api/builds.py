@@ -21,7 +21,8 @@ from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.api.upload import Upload, receive_upload
 from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
-from svdag_service.jobs.state import STATE_ERRORS, Job
+from svdag_service.jobs.models import Job
+from svdag_service.jobs.state import STATE_ERRORS
 
 router = APIRouter(tags=["builds"])
 

@@ -8,7 +8,8 @@ from typing import Annotated
 import anyio
 from fastapi import Depends, Request
 
-from svdag_service.jobs.state import JobQueue, JobState
+from svdag_service.jobs.huey_queue import JobQueue
+from svdag_service.jobs.state import JobState
 from svdag_service.metrics import ApiMetrics
 from svdag_service.settings import Settings
 from svdag_service.storage.store import DagCache, DagStore

@@ -8,7 +8,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from svdag_service.jobs.state import Job
+from svdag_service.jobs.models import Job
 
 
 def iso(t: float | None) -> datetime | None:

@@ -1,6 +1,6 @@
 """The shared job state in Redis: :class:`RedisJobState`, chosen by ``SVDAG_QUEUE_URL=redis://``.
 
-The same protocol as :class:`~svdag_service.jobs.state.SqliteJobState`, for API processes
+The same protocol as :class:`~svdag_service.jobs.sqlite_state.SqliteJobState`, for API processes
 and workers on many hosts. Every state change is one Lua script, so it is atomic
 against every other client: the script checks the job's status (and the lease
 token) and moves the job, as ``UPDATE ... WHERE`` does in SQLite.
@@ -8,7 +8,7 @@ token) and moves the job, as ``UPDATE ... WHERE`` does in SQLite.
 Keys, all under ``prefix`` (``svdag``) in the URL's database (a standalone Redis,
 not a Cluster: scripts touch keys they compute):
 
-- ``{p}:job:{id}``: a hash per job, the fields of :class:`~svdag_service.jobs.state.Job`
+- ``{p}:job:{id}``: a hash per job, the fields of :class:`~svdag_service.jobs.models.Job`
   plus ``enqueued_at``, ``lease_token``, ``lease_expires`` and ``completions`` (how
   many times a worker finished it: 1 for a job built once).
 - ``{p}:job:{id}:log``: the job's lease history, JSON events ``claim`` (token,
@@ -16,7 +16,7 @@ not a Cluster: scripts touch keys they compute):
 - ``{p}:status:{status}``: a sorted set per status, the index of the job hashes;
   scores are ``enqueued_at`` (queued), ``lease_expires`` (running) and
   ``finished_at`` (done, failed).
-- ``{p}:workers``: worker id to JSON :class:`~svdag_service.jobs.state.WorkerInfo`.
+- ``{p}:workers``: worker id to JSON :class:`~svdag_service.jobs.models.WorkerInfo`.
 - ``{p}:builds``: the build-duration histogram, non-cumulative bucket counts and
   sums per outcome, written by the workers (:meth:`RedisJobState.observe_build`).
 
@@ -31,7 +31,7 @@ import time
 import uuid
 from typing import Any
 
-from svdag_service.jobs.state import (
+from svdag_service.jobs.models import (
     BUILD_BUCKETS,
     BuildDurations,
     Job,
@@ -39,10 +39,8 @@ from svdag_service.jobs.state import (
     Lease,
     Reaped,
     WorkerInfo,
-    decode_cursor,
-    encode_cursor,
-    lost_worker_error,
 )
+from svdag_service.jobs.state import decode_cursor, encode_cursor, lost_worker_error
 
 STATUSES: tuple[JobStatus, ...] = ("queued", "running", "done", "failed")
 

@@ -32,7 +32,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, TypeAlias
 
 from svdag.exceptions import FormatError
-from svdag_service.jobs.state import JobQueue, JobState, Lease, WorkerInfo, open_job_state
+from svdag_service.jobs.factory import open_job_state
+from svdag_service.jobs.huey_queue import JobQueue
+from svdag_service.jobs.models import Lease, WorkerInfo
+from svdag_service.jobs.state import JobState
 from svdag_service.settings import Settings
 from svdag_service.storage.store import DagStore
 
