@@ -29,7 +29,7 @@ from prometheus_client import CollectorRegistry, Counter, generate_latest
 from prometheus_client.metrics_core import GaugeMetricFamily, HistogramMetricFamily, Metric
 
 from svdag_service.jobs.huey_queue import JobQueue
-from svdag_service.jobs.models import BUILD_BUCKETS
+from svdag_service.jobs.models import BUILD_BUCKETS, JobStatus
 from svdag_service.jobs.state import JobState
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
@@ -55,7 +55,7 @@ class SharedStateCollector:
     def collect(self) -> Iterator[Metric]:
         counts = self.state.status_counts()
         yield GaugeMetricFamily(
-            "svdag_queue_depth", "Jobs queued, waiting for a worker", value=counts["queued"]
+            "svdag_queue_depth", "Jobs queued, waiting for a worker", value=counts[JobStatus.QUEUED]
         )
         yield GaugeMetricFamily(
             "svdag_queue_messages", "Build messages waiting in the queue", value=self.queue.size()

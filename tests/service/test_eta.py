@@ -5,11 +5,13 @@ from __future__ import annotations
 import pytest
 
 from svdag_service.api.models import eta_seconds
-from svdag_service.jobs.models import Job
+from svdag_service.jobs.models import Job, JobStatus
 
 
 def test_eta_extrapolates_the_time_so_far() -> None:
-    job = Job(id="x", status="running", options={"depth": 10}, progress=0.25, started_at=100.0)
+    job = Job(
+        id="x", status=JobStatus.RUNNING, options={"depth": 10}, progress=0.25, started_at=100.0
+    )
     assert eta_seconds(job, now=110.0) == pytest.approx(30.0)
 
 

@@ -21,7 +21,7 @@ from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.api.upload import Upload, receive_upload
 from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
-from svdag_service.jobs.models import Job
+from svdag_service.jobs.models import Job, JobStatus
 from svdag_service.jobs.state import STATE_ERRORS
 
 router = APIRouter(tags=["builds"])
@@ -207,7 +207,7 @@ async def submit_build(request: Request, services: ServicesDep) -> Response:
         options_json = canonical_options(depth, bounds, file_type)
         job = Job(
             id=build_id(upload.sha256, options_json),
-            status="queued",
+            status=JobStatus.QUEUED,
             options=json.loads(options_json),
             filename=upload.filename,
             mesh_bytes=upload.size,

@@ -8,7 +8,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-from svdag_service.jobs.models import Job
+from svdag_service.jobs.models import Job, JobStatus
 
 
 def iso(t: float | None) -> datetime | None:
@@ -42,7 +42,7 @@ class JobOut(BaseModel):
     """A build job."""
 
     id: str = Field(description="build id: sha256 of builder version, options and mesh bytes")
-    status: Literal["queued", "running", "done", "failed"]
+    status: JobStatus
     progress: float = Field(ge=0, le=1, description="fraction of the build done")
     stage: str = Field(description="what the build is doing (queued, load, voxelize, ...)")
     eta_seconds: float | None = Field(

@@ -8,9 +8,29 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from enum import StrEnum
+from typing import Any
 
-JobStatus = Literal["queued", "running", "done", "failed"]
+
+class JobStatus(StrEnum):
+    """Where a job is; the values are what the job state stores and the API returns."""
+
+    QUEUED = "queued"
+    """Waiting for a worker to claim it."""
+    RUNNING = "running"
+    """A worker holds its lease and builds it."""
+    DONE = "done"
+    """Built: its DAG is (or was, until evicted) in the store."""
+    FAILED = "failed"
+    """Given up, with an error for a person; it may be submitted again."""
+    CANCELLED = "cancelled"
+    """Stopped by a client before it finished; it may be submitted again."""
+
+    @property
+    def active(self) -> bool:
+        """Whether the job is still to be built or being built (queued or running)."""
+        return self in (JobStatus.QUEUED, JobStatus.RUNNING)
+
 
 BUILD_BUCKETS: tuple[float, ...] = (0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, math.inf)
 """Upper bounds (seconds) of the build-duration histogram's buckets."""
@@ -34,7 +54,7 @@ class Job:
 
     Attributes:
         id: the build id (64 hex digits, the content address of mesh + options).
-        status: ``queued``, ``running``, ``done`` or ``failed``.
+        status: see :class:`JobStatus`.
         progress: 0..1 of the whole build.
         stage: what the build is doing now (``queued``, ``load``, ``voxelize``, ...).
         error: why the job failed, for a person; ``None`` unless failed.

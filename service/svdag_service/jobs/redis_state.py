@@ -42,7 +42,12 @@ from svdag_service.jobs.models import (
 )
 from svdag_service.jobs.state import decode_cursor, encode_cursor, lost_worker_error
 
-STATUSES: tuple[JobStatus, ...] = ("queued", "running", "done", "failed")
+STATUSES: tuple[JobStatus, ...] = (
+    JobStatus.QUEUED,
+    JobStatus.RUNNING,
+    JobStatus.DONE,
+    JobStatus.FAILED,
+)
 
 _LUA_HEAD = """
 local P = ARGV[1]
@@ -226,10 +231,9 @@ def _job_of(fields: dict[str, str]) -> Job:
         v = fields.get(name)
         return None if v is None else int(v)
 
-    status: Any = fields["status"]
     return Job(
         id=fields["id"],
-        status=status,
+        status=JobStatus(fields["status"]),
         options=json.loads(fields["options"]),
         filename=fields.get("filename"),
         mesh_bytes=int(fields.get("mesh_bytes", 0)),
@@ -300,7 +304,7 @@ class RedisJobState:
     def create(self, job: Job) -> tuple[Job, bool]:
         fields: dict[str, str] = {
             "id": job.id,
-            "status": job.status,
+            "status": str(job.status),
             "options": json.dumps(job.options, sort_keys=True),
             "mesh_bytes": str(job.mesh_bytes),
             "progress": "0",

@@ -66,6 +66,8 @@ CREATE TABLE IF NOT EXISTS build_durations (
 );
 """
 
+_COUNTED = (JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.DONE, JobStatus.FAILED)
+
 _JOB_COLUMNS = (
     "id, status, options, filename, mesh_bytes, progress, stage, error, created_at, "
     "started_at, finished_at, attempts, worker, dag_bytes, etag"
@@ -75,7 +77,7 @@ _JOB_COLUMNS = (
 def _job_of(row: sqlite3.Row) -> Job:
     return Job(
         id=row["id"],
-        status=row["status"],
+        status=JobStatus(row["status"]),
         options=json.loads(row["options"]),
         filename=row["filename"],
         mesh_bytes=row["mesh_bytes"],
@@ -137,7 +139,7 @@ class SqliteJobState:
                 " stage, created_at, enqueued_at) VALUES (?, ?, ?, ?, ?, 0, 'queued', ?, ?)",
                 (
                     job.id,
-                    job.status,
+                    str(job.status),
                     json.dumps(job.options, sort_keys=True),
                     job.filename,
                     job.mesh_bytes,
@@ -332,9 +334,9 @@ class SqliteJobState:
         self._conn().execute("SELECT 1 FROM jobs LIMIT 1").fetchall()
 
     def status_counts(self) -> dict[JobStatus, int]:
-        counts: dict[JobStatus, int] = {"queued": 0, "running": 0, "done": 0, "failed": 0}
+        counts = dict.fromkeys(_COUNTED, 0)
         for status, n in self._conn().execute("SELECT status, COUNT(*) FROM jobs GROUP BY status"):
-            counts[status] = int(n)
+            counts[JobStatus(status)] = int(n)
         return counts
 
     def observe_build(self, seconds: float, outcome: str) -> None:
