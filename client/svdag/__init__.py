@@ -6,6 +6,7 @@ reader and its queries (:mod:`svdag.dag`, format in :mod:`svdag.format`);
 (:mod:`svdag.client`); the exceptions (:mod:`svdag.exceptions`).
 """
 
+from svdag._version import __version__
 from svdag.client import AsyncClient, AsyncJob, Client, Job
 from svdag.dag import DAG, Grid
 from svdag.exceptions import (
@@ -17,8 +18,6 @@ from svdag.exceptions import (
     Timeout,
     TransportError,
 )
-
-__version__ = "0.1.0"
 
 __all__ = [
     "DAG",

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 COMMAND_MODULES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("svdag_service.cli.build", ("build", "reduce")),
     ("svdag_service.cli.serve", ("serve", "worker")),
+    ("svdag_service.cli.keys", ("keys",)),
     ("svdag.cli_client", ("submit", "get")),
 )
 
@@ -38,7 +39,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="svdag", description="Sparse voxel DAGs of triangle meshes."
     )
-    from svdag import __version__
+    from svdag._version import __version__
 
     parser.add_argument("--version", action="version", version=f"svdag {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

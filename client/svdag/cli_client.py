@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from svdag import format as fmt
+import svdag.format as fmt
 from svdag.client import DEFAULT_BASE_URL, Client
 from svdag.exceptions import SvdagError
 

@@ -37,6 +37,8 @@ import httpx
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+import svdag.format as fmt
+from svdag._version import __version__
 from svdag.dag import DAG
 from svdag.exceptions import (
     APIError,
@@ -637,8 +639,6 @@ def _check_file(path: Path, dag_id: str) -> None:
     """Magic, header and crc of a downloaded file, read through a memory map."""
     import mmap
 
-    from svdag import format as fmt
-
     try:
         with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
             view = memoryview(m)
@@ -678,8 +678,6 @@ def _show(bar: tqdm[Any], body: Mapping[str, Any]) -> None:
 
 
 def _headers(token: str | None) -> dict[str, str]:
-    from svdag import __version__
-
     headers = {"User-Agent": f"svdag/{__version__}"}
     if token:
         headers["Authorization"] = f"Bearer {token}"

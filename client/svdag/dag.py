@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from svdag import format as fmt
+import svdag.format as fmt
 from svdag.exceptions import FormatError
 
 __all__ = ["DAG", "Grid"]
