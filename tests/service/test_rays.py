@@ -20,7 +20,9 @@ from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.storage.store import DagStore
 from svdag_service.tracer import testrays
 from svdag_service.tracer import tracing as trace
-from svdag_service.worker.worker import Builder, rays_failure
+from svdag_service.worker.messages import BuildRequest
+from svdag_service.worker.process import Builder
+from svdag_service.worker.worker import rays_failure
 from tests.live_service import MESHES, Service
 from tests.trace.test_render import read_png
 from tests.trace.test_testrays import STATS_KEYS
@@ -125,15 +127,15 @@ def test_the_builder_answers_each_build_once(tmp_path: Any) -> None:
         stages.append(stage)
         return True
 
-    def request(path: Any, depth: int, rays: int) -> dict[str, Any]:
-        return {
-            "path": str(path),
-            "file_type": "obj",
-            "depth": depth,
-            "bounds": None,
-            "test_rays": rays,
-            "test_ray_sample": rays // 2,
-        }
+    def request(path: Any, depth: int, rays: int) -> BuildRequest:
+        return BuildRequest(
+            path=str(path),
+            file_type="obj",
+            depth=depth,
+            bounds=None,
+            test_rays=rays,
+            test_ray_sample=rays // 2,
+        )
 
     builder = Builder(startup_timeout=600)
     try:

@@ -2,92 +2,49 @@
 
 One worker process (``svdag worker``) runs a Huey consumer with one thread. For each
 message it claims the job (a lease in the job state), hands the build to its
-*builder*, a long-lived child process that has the OpenCL programs loaded, and
-renews the lease while the build runs. The child is what a time limit or a crash
-kills: on ``SVDAG_JOB_TIMEOUT`` it is killed and the job fails with a message; if
-it dies (a signal, out of memory) the job fails with the signal's name; either way
-a fresh child is started and the next job goes on. If the worker process itself is
-killed, its child dies with it (``PR_SET_PDEATHSIG``), the lease runs out, and
-another worker's maintenance thread puts the job back in the queue
+*builder*, a long-lived child process that has the OpenCL programs loaded
+(:mod:`~svdag_service.worker.process`, :mod:`~svdag_service.worker.child`), and renews
+the lease while the build runs. The child is what a time limit or a crash kills: on
+``SVDAG_JOB_TIMEOUT`` it is killed and the job fails with a message; if it dies (a
+signal, out of memory) the job fails with the signal's name; either way a fresh child
+is started and the next job goes on. If the worker process itself is killed, its child
+dies with it (``PR_SET_PDEATHSIG``), the lease runs out, and another worker's
+maintenance thread puts the job back in the queue
 (:meth:`~svdag_service.jobs.state.JobState.reap`), up to ``max_attempts`` times.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import logging
-import multiprocessing
-import multiprocessing.connection
 import os
-import signal
 import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from multiprocessing.process import BaseProcess
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, TypeAlias
+from collections.abc import Mapping
+from typing import Any, cast
 
 from svdag.exceptions import FormatError
 from svdag_service.jobs.factory import open_job_state
 from svdag_service.jobs.huey_queue import JobQueue
-from svdag_service.jobs.models import Lease, WorkerInfo
+from svdag_service.jobs.models import Job, Lease, WorkerInfo
 from svdag_service.jobs.state import JobState
 from svdag_service.settings import Settings
 from svdag_service.storage.store import DagStore
+from svdag_service.worker.constants import (
+    START_BACKOFF_MAX_SECONDS,
+    START_BACKOFF_SECONDS,
+    heartbeat_seconds,
+    maintenance_seconds,
+    stale_after,
+)
+from svdag_service.worker.messages import BuildRequest
+from svdag_service.worker.process import Builder, Outcome
 
-if TYPE_CHECKING:
-    from svdag_service.builder.pipeline import BuildResult
+__all__ = ["Builder", "Outcome", "Worker", "rays_failure", "run_worker"]
 
 log = logging.getLogger("svdag.worker")
-
-Tick: TypeAlias = Callable[[str, float], bool]
-"""``tick(stage, progress) -> bool``: renew the lease; ``False`` once it is lost."""
-
-_WARMUP_OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
-_PROGRESS_EVERY = 0.2  # seconds between progress messages from the builder
-_BUILD_SHARE = 0.9  # share of a job's progress the build takes when test rays follow it
-_TEST_RAY_SEED = 0
-
-
-def _die_with_parent() -> None:
-    """Ask Linux to SIGKILL this process when its parent dies (no-op elsewhere)."""
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
-
-
-def _device_name(device: Any) -> str:
-    if isinstance(device, dict):
-        return str(device.get("device") or device)
-    return str(device)
-
-
-class _ProgressSender:
-    """The builder's progress callback: forwards (stage, fraction), at most every 0.2 s.
-
-    ``scale`` multiplies the fractions (the build's share of a job that also traces).
-    """
-
-    def __init__(self, conn: multiprocessing.connection.Connection, scale: float = 1.0) -> None:
-        self.conn = conn
-        self.last = 0.0
-        self.stage = ""
-        self.scale = scale
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        now = time.monotonic()
-        if stage != self.stage or now - self.last >= _PROGRESS_EVERY:
-            self.last, self.stage = now, stage
-            self.conn.send(("progress", stage, float(fraction) * self.scale))
-
-    def job(self, stage: str, fraction: float) -> None:
-        """Send ``fraction`` of the whole job (not scaled) at once."""
-        self.last, self.stage = time.monotonic(), stage
-        self.conn.send(("progress", stage, float(fraction)))
 
 
 def rays_failure(stats: Mapping[str, Any]) -> str | None:
@@ -115,271 +72,6 @@ def rays_failure(stats: Mapping[str, Any]) -> str | None:
     )
 
 
-def _trace_test_rays(
-    result: BuildResult, count: int, sample: int, progress: _ProgressSender
-) -> dict[str, Any]:
-    """The build's ``rays`` statistics (see :func:`~svdag_service.tracer.testrays.check_build`)."""
-    from svdag_service.tracer.testrays import check_build
-
-    if result.triangles is None:
-        raise ValueError("the build returned no triangles to check the test rays against")
-    progress.job("trace", _BUILD_SHARE)
-    from svdag_service.tracer import tracing as trace
-
-    try:
-        rays = check_build(
-            result.data, result.triangles, count=count, sample=sample, seed=_TEST_RAY_SEED
-        )
-    finally:
-        trace.clear_cache()  # the next build is another DAG: free this one's device copy
-    progress.job("trace", 1.0)
-    return rays
-
-
-def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> None:
-    """The builder child: warm up OpenCL, then build what the worker sends, one at a time.
-
-    Messages from the worker: ``("build", request)`` with ``path``, ``file_type``,
-    ``depth``, ``bounds``, and ``test_rays`` / ``test_ray_sample`` (rays traced after
-    the build, and how many of them are checked against the mesh: ``stats["rays"]``).
-    Replies: ``("ready", device)`` once, then per build any number of
-    ``("progress", stage, fraction)`` (stages of the build, then ``trace``) and one
-    ``("done", data, stats)`` or ``("error", message)``.
-    """
-    _die_with_parent()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if os.getppid() != parent:
-        return
-    from svdag_service.builder.pipeline import BuildOptions, build_mesh
-    from svdag_service.tracer.testrays import check_build
-
-    warm = build_mesh(_WARMUP_OBJ, BuildOptions(depth=2), file_type="obj")
-    if warm.triangles is not None:  # the tracer's program and Embree loaded too
-        check_build(warm.data, warm.triangles, count=64, sample=8)
-    conn.send(("ready", _device_name(warm.stats.get("device", "unknown"))))
-    while True:
-        try:
-            message = conn.recv()
-        except EOFError:
-            return
-        if message[0] != "build":
-            continue
-        reply = _build_reply(message[1], conn)
-        if reply[0] == "done":
-            # The DAG goes as raw bytes after its stats: pickled, a gigabyte-sized
-            # file would be copied once more on each side.
-            conn.send(("done", reply[2]))
-            conn.send_bytes(reply[1])
-        else:
-            conn.send(reply)
-
-
-def _build_reply(
-    request: dict[str, Any], conn: multiprocessing.connection.Connection
-) -> tuple[Any, ...]:
-    """Build one request in the builder child, sending its progress on ``conn``.
-
-    Returns:
-        The one reply to send: ``("done", data, stats)`` (``stats["rays"]`` when test
-        rays were asked for) or ``("error", message)``.
-    """
-    from svdag_service.builder.mesh import MeshError
-    from svdag_service.builder.pipeline import BuildOptions, build_mesh
-
-    test_rays = int(request.get("test_rays") or 0)
-    test_ray_sample = int(request.get("test_ray_sample") or 0)
-    progress = _ProgressSender(conn, _BUILD_SHARE if test_rays > 0 else 1.0)
-    bounds = request.get("bounds")
-    try:
-        data = Path(request["path"]).read_bytes()
-        result = build_mesh(
-            data,
-            BuildOptions(depth=int(request["depth"]), bounds=tuple(bounds) if bounds else None),
-            file_type=request.get("file_type"),
-            progress=progress,
-        )
-    except MeshError as exc:
-        return ("error", f"the mesh cannot be built: {exc}")
-    except MemoryError:
-        return ("error", "the build ran out of memory; try a smaller depth")
-    except ValueError as exc:
-        return ("error", f"bad build options: {exc}")
-    except Exception as exc:
-        return ("error", f"the build failed: {type(exc).__name__}: {exc}")
-    if test_rays > 0:
-        try:
-            rays = _trace_test_rays(result, test_rays, test_ray_sample, progress)
-        except MemoryError:
-            return ("error", "the test rays ran out of memory; try fewer (SVDAG_TEST_RAYS)")
-        except Exception as exc:
-            return ("error", f"tracing the test rays failed: {type(exc).__name__}: {exc}")
-        result.stats["rays"] = rays
-    return ("done", result.data, result.stats)
-
-
-@dataclass
-class Outcome:
-    """How one build ended."""
-
-    kind: Literal["done", "error", "crashed", "timeout", "lost"]
-    message: str = ""
-    data: bytes = b""
-    stats: dict[str, Any] = field(default_factory=dict)
-
-
-class Builder:
-    """The worker's builder child process: started on demand, replaced when it dies."""
-
-    def __init__(self, startup_timeout: float) -> None:
-        self._ctx = multiprocessing.get_context("spawn")
-        self._proc: BaseProcess | None = None
-        self._conn: multiprocessing.connection.Connection | None = None
-        self.device: str | None = None
-        self.startup_timeout = startup_timeout
-
-    @property
-    def pid(self) -> int | None:
-        return self._proc.pid if self._proc is not None else None
-
-    def alive(self) -> bool:
-        return self._proc is not None and self._proc.is_alive()
-
-    def start(self, tick: Tick | None = None, tick_seconds: float = 1.0) -> bool:
-        """Start a fresh child and wait until its OpenCL programs are loaded.
-
-        Args:
-            tick: ``tick("start", 0.0) -> bool`` called every ``tick_seconds`` while the
-                child starts (a worker holding a lease renews it there); ``False``
-                abandons the start.
-
-        Returns:
-            ``True`` once the child is ready; ``False`` when ``tick`` abandoned it.
-
-        Raises:
-            RuntimeError: the child exited or did not get ready in ``startup_timeout``.
-        """
-        self.stop()
-        parent_conn, child_conn = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(
-            target=builder_main, args=(child_conn, os.getpid()), name="svdag-builder", daemon=True
-        )
-        proc.start()
-        child_conn.close()
-        self._proc, self._conn = proc, parent_conn
-        deadline = time.monotonic() + self.startup_timeout
-        while not parent_conn.poll(max(0.0, min(tick_seconds, deadline - time.monotonic()))):
-            if time.monotonic() >= deadline:
-                self.stop()
-                raise RuntimeError(
-                    f"the build process did not start in {self.startup_timeout:.0f} s "
-                    "(SVDAG_BUILDER_START_TIMEOUT)"
-                )
-            if tick is not None and not tick("start", 0.0):
-                self.stop()
-                return False
-        try:
-            message = parent_conn.recv()
-        except EOFError:
-            proc.join(5)
-            code = proc.exitcode
-            self.stop()
-            raise RuntimeError(
-                f"the build process exited while starting ({_exit_text(code)})"
-            ) from None
-        self.device = str(message[1])
-        log.info("builder pid %s ready on %s", proc.pid, self.device)
-        return True
-
-    def stop(self) -> None:
-        """Kill the child (if any)."""
-        if self._proc is not None:
-            if self._proc.is_alive():
-                self._proc.kill()
-            self._proc.join(5)
-        if self._conn is not None:
-            self._conn.close()
-        self._proc = self._conn = None
-
-    def run(
-        self,
-        request: dict[str, Any],
-        timeout: float,
-        tick: Tick,
-        tick_seconds: float,
-    ) -> Outcome:
-        """Build ``request`` in the child (started first if it is not running).
-
-        Args:
-            request: what :func:`builder_main` expects.
-            timeout: seconds the build may take, counted once the child is ready.
-            tick: ``tick(stage, progress) -> bool`` called every ``tick_seconds``, while
-                a child starts too; returning ``False`` abandons the build (the lease
-                was lost).
-        """
-        if not self.alive() and not self.start(tick, tick_seconds):
-            return Outcome("lost", "the job's lease was taken over by another worker")
-        assert self._conn is not None and self._proc is not None
-        conn = self._conn
-        conn.send(("build", request))
-        deadline = time.monotonic() + timeout
-        stage, progress = "load", 0.0
-        next_tick = time.monotonic()
-        while True:
-            now = time.monotonic()
-            if now >= next_tick:
-                if not tick(stage, progress):
-                    self.stop()
-                    return Outcome("lost", "the job's lease was taken over by another worker")
-                next_tick = now + tick_seconds
-            if now >= deadline:
-                self.stop()
-                return Outcome(
-                    "timeout",
-                    f"the build took longer than the time limit of {timeout:g} s "
-                    "(SVDAG_JOB_TIMEOUT) and was stopped; try a smaller depth",
-                )
-            try:
-                ready = conn.poll(max(0.0, min(next_tick, deadline) - now))
-                message = conn.recv() if ready else None
-            except (EOFError, OSError):
-                message = None
-                ready = True
-            if not ready:
-                continue
-            if message is None:
-                self._proc.join(5)
-                code = self._proc.exitcode
-                self.stop()
-                return Outcome(
-                    "crashed",
-                    f"the build process crashed ({_exit_text(code)}) while building "
-                    f"(stage {stage}, {progress:.0%} done); the mesh may need more memory "
-                    "than the worker has: try a smaller depth",
-                )
-            if message[0] == "progress":
-                stage, progress = str(message[1]), float(message[2])
-            elif message[0] == "done":
-                try:
-                    data = conn.recv_bytes()  # the DAG follows its stats
-                except (EOFError, OSError):
-                    self.stop()
-                    return Outcome("crashed", "the build process died while sending the DAG")
-                return Outcome("done", data=data, stats=message[1])
-            elif message[0] == "error":
-                return Outcome("error", str(message[1]))
-
-
-def _exit_text(code: int | None) -> str:
-    if code is None:
-        return "no exit status"
-    if code < 0:
-        try:
-            return f"killed by signal {signal.Signals(-code).name}"
-        except ValueError:
-            return f"killed by signal {-code}"
-    return f"exit status {code}"
-
-
 class Worker:
     """One worker process: the consumer loop, its builder and its maintenance thread."""
 
@@ -393,12 +85,14 @@ class Worker:
         self.builder = Builder(settings.builder_start_timeout)
         self.current: Lease | None = None
         self._stop = threading.Event()
-        self._stale_after = max(60.0, 4 * settings.lease_seconds)
-        self._start_backoff = 1.0
+        self._stale_after = stale_after(settings.lease_seconds)
+        self._start_backoff = START_BACKOFF_SECONDS
 
     @property
     def _tick_seconds(self) -> float:
-        return max(0.05, min(self.settings.lease_seconds / 4, 5.0))
+        return heartbeat_seconds(self.settings.lease_seconds)
+
+    # ------------------------------------------------------------------ one job
 
     def handle(self, job_id: str) -> None:
         """Build one job, if it is still queued (the queue's task).
@@ -410,9 +104,9 @@ class Worker:
         if not self._builder_ready():
             self.queue.enqueue(job_id)  # not claimed: another worker (or this one later)
             self._stop.wait(self._start_backoff)
-            self._start_backoff = min(2 * self._start_backoff, 60.0)
+            self._start_backoff = min(2 * self._start_backoff, START_BACKOFF_MAX_SECONDS)
             return
-        self._start_backoff = 1.0
+        self._start_backoff = START_BACKOFF_SECONDS
         lease = self.state.claim(job_id, self.id, self.settings.lease_seconds)
         if lease is None:
             log.info("job %s is not queued any more; message dropped", job_id)
@@ -423,8 +117,7 @@ class Worker:
             self._build(lease)
         except Exception as exc:
             log.exception("job %s: internal error", job_id)
-            self.state.fail(job_id, f"internal error in the worker: {exc}", lease)
-            self._drop_upload(job_id)
+            self._fail(job_id, f"internal error in the worker: {exc}", lease)
         except BaseException:
             self._give_back(lease)
             raise
@@ -451,26 +144,51 @@ class Worker:
     def _drop_upload(self, job_id: str) -> None:
         (self.settings.uploads_dir / job_id).unlink(missing_ok=True)
 
+    def _fail(self, job_id: str, message: str, lease: Lease) -> None:
+        """Fail the job with ``message`` and drop its upload."""
+        self.state.fail(job_id, message, lease)
+        self._drop_upload(job_id)
+
     def _build(self, lease: Lease) -> None:
+        """Build the claimed job, then store its DAG or fail it."""
         job = self.state.get(lease.job_id)
         if job is None:
             return
-        upload = self.settings.uploads_dir / job.id
-        if not upload.is_file():
+        request = self._request(job)
+        if request is None:
             self.state.fail(
                 job.id,
                 "the uploaded mesh is missing from the data directory; upload it again",
                 lease,
             )
             return
-        request = {
-            "path": str(upload),
-            "file_type": job.options.get("type"),
-            "depth": job.options["depth"],
-            "bounds": job.options.get("bounds"),
-            "test_rays": self.settings.test_rays,
-            "test_ray_sample": self.settings.test_ray_sample,
-        }
+        outcome = self._run_build(request, lease)
+        if outcome.kind == "lost":
+            log.warning("job %s: %s", job.id, outcome.message)
+        elif outcome.kind != "done":
+            log.warning("job %s failed: %s", job.id, outcome.message)
+            self._fail(job.id, outcome.message, lease)
+        else:
+            self._store(job, outcome, lease)
+
+    def _request(self, job: Job) -> BuildRequest | None:
+        """The builder's request for ``job``; ``None`` when its upload is missing."""
+        upload = self.settings.uploads_dir / job.id
+        if not upload.is_file():
+            return None
+        bounds = job.options.get("bounds")
+        return BuildRequest(
+            path=str(upload),
+            depth=int(job.options["depth"]),
+            file_type=job.options.get("type"),
+            bounds=cast("tuple[float, float, float, float]", tuple(bounds)) if bounds else None,
+            test_rays=self.settings.test_rays,
+            test_ray_sample=self.settings.test_ray_sample,
+        )
+
+    def _run_build(self, request: BuildRequest, lease: Lease) -> Outcome:
+        """Build ``request`` renewing ``lease``; a DAG that fails its test rays is an
+        ``error``. The build's duration and outcome go to the job state's metrics."""
 
         def tick(stage: str, progress: float) -> bool:
             return self.state.heartbeat(lease, stage, progress, self.settings.lease_seconds)
@@ -483,14 +201,10 @@ class Worker:
                 outcome = Outcome("error", failure, stats=outcome.stats)
         if outcome.kind != "lost":
             self.state.observe_build(time.monotonic() - started, outcome.kind)
-        if outcome.kind == "lost":
-            log.warning("job %s: %s", job.id, outcome.message)
-            return
-        if outcome.kind != "done":
-            log.warning("job %s failed: %s", job.id, outcome.message)
-            self.state.fail(job.id, outcome.message, lease)
-            self._drop_upload(job.id)
-            return
+        return outcome
+
+    def _store(self, job: Job, outcome: Outcome, lease: Lease) -> None:
+        """Store a built DAG, keep the store within its quota and complete the job."""
         self.state.heartbeat(lease, "store", 1.0, self.settings.lease_seconds)
         meta = {
             "id": job.id,
@@ -503,8 +217,7 @@ class Worker:
         try:
             stored = self.store.put(job.id, outcome.data, meta)
         except FormatError as exc:
-            self.state.fail(job.id, f"the builder produced an invalid .svdag file: {exc}", lease)
-            self._drop_upload(job.id)
+            self._fail(job.id, f"the builder produced an invalid .svdag file: {exc}", lease)
             return
         self.store.enforce_quota(
             protect={job.id} | self.state.running_ids(), on_evict=self.state.delete
@@ -516,6 +229,8 @@ class Worker:
             return
         self._drop_upload(job.id)
         log.info("job %s done: %d bytes", job.id, stored.size)
+
+    # ------------------------------------------------------------------ maintenance
 
     def maintain_once(self, now: float | None = None) -> None:
         """Report this worker alive and put jobs of lost workers back in the queue."""
@@ -552,7 +267,7 @@ class Worker:
         self.state.mark_enqueued(stale, now)
 
     def _maintenance(self) -> None:
-        interval = self._tick_seconds
+        interval = maintenance_seconds(self.settings.lease_seconds)
         last_stale = 0.0
         while not self._stop.wait(interval):
             try:
@@ -562,6 +277,8 @@ class Worker:
                     self.requeue_lost_messages()
             except Exception:
                 log.exception("maintenance failed; retrying")
+
+    # ------------------------------------------------------------------ the process
 
     def run(self) -> int:
         """Serve the queue until SIGTERM or SIGINT; returns the exit status."""
