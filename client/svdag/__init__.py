@@ -6,8 +6,10 @@ reader and its queries (:mod:`svdag.dag`, format in :mod:`svdag.format`);
 (:mod:`svdag.client`); the exceptions (:mod:`svdag.exceptions`).
 """
 
+from svdag._async_client import AsyncClient
+from svdag._client import Client
+from svdag._jobs import AsyncJob, Job
 from svdag._version import __version__
-from svdag.client import AsyncClient, AsyncJob, Client, Job
 from svdag.dag import DAG, Grid
 from svdag.exceptions import (
     APIError,

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-import svdag.client
+import svdag._flows
 from svdag import (
     DAG,
     APIError,
@@ -237,7 +237,7 @@ def test_list_pages(client: Client, monkeypatch: pytest.MonkeyPatch) -> None:
     assert [item["id"] for item in client.list(limit=1)] == [everything[0]["id"]]
     finished = [item["finished_at"] for item in everything]
     assert finished == sorted(finished, reverse=True)
-    monkeypatch.setattr(svdag.client, "PAGE_SIZE", 1)
+    monkeypatch.setattr(svdag._flows, "PAGE_SIZE", 1)
     assert [item["id"] for item in client.list()] == [item["id"] for item in everything]
 
 
