@@ -1,19 +1,25 @@
 """The OpenCL context, queue and compiled programs of this process.
 
-Kernels live in ``opencl/*.cl`` (installed as the package ``svdag_service.kernels``). A program
-is built once per process and context; pyopencl keeps the compiled binaries in
-its on-disk cache (and PoCL in its own), so a new process does not pay the
-compile again. The device is PoCL's CPU device unless ``SVDAG_OPENCL_PLATFORM``
-names (a part of) another platform's name.
+Kernels live in ``opencl/svdag_opencl/*.cl``, with the headers they share (``*.h``)
+beside them. A program's source is its ``.cl`` file with every local include
+(``#include "x.h"``) resolved here, on the host, into one text
+(:func:`kernel_source`): PoCL's and pyopencl's caches of compiled programs key on
+that text, so a changed header always means a new source. A program is built once
+per process and context; pyopencl keeps the compiled binaries in its on-disk cache
+(and PoCL in its own), so a new process does not pay the compile again. The device
+is PoCL's CPU device unless ``SVDAG_OPENCL_PLATFORM`` names (a part of) another
+platform's name.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import threading
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib.resources import files
+from importlib.resources.abc import Traversable
 from typing import Any
 
 import pyopencl as cl
@@ -23,9 +29,63 @@ class OpenCLUnavailable(RuntimeError):
     """No usable OpenCL device."""
 
 
-def kernel_source(name: str) -> str:
-    """The text of ``opencl/<name>.cl``."""
-    return (files("svdag_opencl") / f"{name}.cl").read_text(encoding="utf-8")
+class KernelSourceError(ValueError):
+    """A kernel file, or a header it includes, is missing or names a header badly."""
+
+
+# A local include on a line of its own: #include "name.h" (a trailing // comment allowed).
+_INCLUDE = re.compile(r'^[ \t]*#[ \t]*include[ \t]*"([^"]*)"[ \t]*(//.*)?$')
+_HEADER_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")  # a file of the folder itself
+
+
+def kernel_source(name: str, folder: Traversable | None = None) -> str:
+    """The source of the program ``name``: ``<name>.cl`` of ``folder`` (by default this
+    package's folder) with its local includes resolved (see :func:`resolve_includes`)."""
+    return resolve_includes(f"{name}.cl", files("svdag_opencl") if folder is None else folder)
+
+
+def resolve_includes(filename: str, folder: Traversable) -> str:
+    """The text of ``folder/filename`` with each ``#include "x.h"`` line replaced by the
+    text of ``folder/x.h`` (resolved in turn), each file once: a file already included
+    (or the one being read) gives an empty line. Other lines, ``#include <...>``
+    included, are kept. ``#line`` markers keep the compiler's messages pointing at the
+    right file and line. Includes are resolved wherever they are written, so they belong
+    at the top level of a file, outside any ``#if``.
+
+    Raises:
+        KernelSourceError: a file is missing, or an include names something other than a
+            file of ``folder`` (a path, an empty name).
+    """
+    return f'#line 1 "{filename}"\n' + _expand(filename, folder, {filename})
+
+
+def _expand(filename: str, folder: Traversable, seen: set[str]) -> str:
+    path = folder / filename
+    if not path.is_file():
+        raise KernelSourceError(f"no kernel file {filename!r} in {folder}")
+    out: list[str] = []
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    for number, line in enumerate(lines, start=1):
+        match = _INCLUDE.match(line.rstrip("\r\n"))
+        if match is None:
+            out.append(line)
+            continue
+        header = match.group(1)
+        where = f'{filename}:{number}: #include "{header}"'
+        if not _HEADER_NAME.fullmatch(header):
+            raise KernelSourceError(f"{where}: not the name of a file of {folder}")
+        if not (folder / header).is_file():
+            raise KernelSourceError(f"{where}: no such file in {folder}")
+        if header in seen:
+            out.append("\n")  # (the line stays, so the line numbers do)
+            continue
+        seen.add(header)
+        text = _expand(header, folder, seen)
+        out.append(f'#line 1 "{header}"\n{text}')
+        if not text.endswith("\n"):
+            out.append("\n")
+        out.append(f'#line {number + 1} "{filename}"\n')
+    return "".join(out)
 
 
 @dataclass
