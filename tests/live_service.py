@@ -21,6 +21,10 @@ if not MESHES.is_dir():
     MESHES = Path("/work/shared/meshes")
 
 BASE_ENV = {
+    # Rate limits are tested on services of their own; the shared ones serve many tests.
+    "SVDAG_RATE_BUILD": "0",
+    "SVDAG_RATE_RAYS": "0",
+    "SVDAG_RATE_RENDER": "0",
     "SVDAG_LEASE_SECONDS": "1.5",
     "SVDAG_QUEUE_POLL_SECONDS": "0.1",
     "SVDAG_STORE_TOUCH_SECONDS": "0",

@@ -110,6 +110,56 @@ class Settings(BaseSettings):
     trace_threads: int = Field(
         default=2, ge=1, description="rays and render requests an API process traces at once"
     )
+    keys_file: Path | None = Field(
+        default=None,
+        description="API key file (`svdag keys add`); default: keys.json in the data "
+        "directory. With no key in it the API is open, which `svdag serve` allows only on "
+        "a loopback host",
+    )
+    public_docs: bool = Field(
+        default=True,
+        description="/docs, /openapi.json and /metrics answer without a key; false: they "
+        "need a key with the read scope",
+    )
+    rate_build: int = Field(
+        default=60,
+        ge=0,
+        description="POST /build requests a minute per key (or client "
+        "address when the API is open); 0: no limit",
+    )
+    rate_rays: int = Field(
+        default=600,
+        ge=0,
+        description="POST /dag/{id}/rays requests a minute per key or address; 0: no limit",
+    )
+    rate_render: int = Field(
+        default=120,
+        ge=0,
+        description="GET /dag/{id}/render.png requests a minute per key or address; 0: no limit",
+    )
+    body_idle_seconds: float = Field(
+        default=30.0, gt=0, description="an upload that sends no byte for this long is dropped"
+    )
+    body_max_seconds: float = Field(
+        default=900.0, gt=0, description="an upload that takes longer than this is dropped"
+    )
+    header_timeout_seconds: float = Field(
+        default=10.0,
+        gt=0,
+        description="a connection that has not sent a request's "
+        "headers this long after it opened (or after its last answer) is closed",
+    )
+    max_connections: int = Field(
+        default=256,
+        ge=1,
+        description="connections and requests an API process serves at once (503 above)",
+    )
+    min_free_bytes: int = Field(
+        default=256 * MIB,
+        ge=0,
+        description="below this much free space in the data "
+        "directory POST /build answers 507 and /readyz is not ready",
+    )
     log_level: str = Field(default="info", description="uvicorn / worker log level")
 
     @model_validator(mode="after")
@@ -156,6 +206,11 @@ class Settings(BaseSettings):
     def tmp_dir(self) -> Path:
         """Scratch space on the data directory's file system (for atomic renames)."""
         return self.data / "tmp"
+
+    @property
+    def keys_path(self) -> Path:
+        """The API key file."""
+        return self.keys_file if self.keys_file is not None else self.data / "keys.json"
 
     def prepare(self) -> None:
         """Create the data directory and its subdirectories."""

@@ -39,7 +39,16 @@ def asgi_app(live: Service) -> Any:
     from svdag_service.api import create_app
     from svdag_service.settings import Settings
 
-    return create_app(Settings(data=live.data, queue_poll_seconds=0.1, max_depth=12))
+    return create_app(
+        Settings(
+            data=live.data,
+            queue_poll_seconds=0.1,
+            max_depth=12,
+            rate_build=0,
+            rate_rays=0,
+            rate_render=0,
+        )
+    )
 
 
 def mesh_path(name: str) -> Path:

@@ -16,7 +16,10 @@ import anyio
 from fastapi import FastAPI
 
 from svdag import __version__
-from svdag_service.api import builds, dags, health, jobs, metrics, rays
+from svdag_service.access.keys import KeyFile
+from svdag_service.access.ratelimit import RateLimiter
+from svdag_service.api import builds, dags, docs, health, jobs, metrics, rays
+from svdag_service.api.auth import docs_dependencies
 from svdag_service.api.deps import Services
 from svdag_service.api.problems import install_problem_handlers, problem_openapi
 from svdag_service.jobs.factory import open_job_state
@@ -55,6 +58,12 @@ def create_services(settings: Settings) -> Services:
         check_limiter=anyio.CapacityLimiter(2),
         metrics=api_metrics,
         tracer=Tracer(settings.trace_threads),
+        keys=KeyFile(settings.keys_path),
+        rates={
+            "build": RateLimiter(settings.rate_build),
+            "rays": RateLimiter(settings.rate_rays),
+            "render": RateLimiter(settings.rate_render),
+        },
     )
 
 
@@ -74,10 +83,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         summary="Triangle meshes to sparse voxel DAGs (Kämpe et al. 2013)",
         lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
     )
     app.state.services = services
     install_problem_handlers(app)
-    for module in (builds, jobs, dags, rays, health, metrics):
+    for module in (builds, jobs, dags, rays, health):
         app.include_router(module.router)
+    guard = docs_dependencies(settings.public_docs)
+    app.include_router(metrics.router, dependencies=guard)
+    app.include_router(docs.router, dependencies=guard)
     app.openapi = problem_openapi(app)  # type: ignore[method-assign]
     return app

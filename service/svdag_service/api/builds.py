@@ -10,12 +10,13 @@ import time
 from typing import Any
 
 import anyio
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from svdag import format as svdag_format
 from svdag_service import BUILDER_VERSION
+from svdag_service.api.auth import Builder, Caller, rate_limited
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses
@@ -89,6 +90,16 @@ def parse_depth(text: str | None, services: Services) -> int:
             422, f"depth {depth} is outside the accepted range {s.min_depth}..{s.max_depth}"
         )
     return depth
+
+
+def _check_key_depth(caller: Caller, depth: int) -> None:
+    """403 when the caller's key may not build ``depth`` (its ``--max-depth``)."""
+    key = caller.key
+    if key is not None and key.max_depth is not None and depth > key.max_depth:
+        raise Problem(
+            403,
+            f"the API key {key.name!r} may build depths up to {key.max_depth}, not {depth}",
+        )
 
 
 def parse_bounds(text: str | None, depth: int) -> list[float] | None:
@@ -168,17 +179,21 @@ def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
             413,
             415,
             422,
+            429,
             503,
             e400="Malformed multipart body",
             e413="Mesh larger than SVDAG_MAX_UPLOAD_BYTES",
             e415="Not multipart/form-data",
             e422="Bad depth or bounds, unsupported type, unparseable mesh or no triangles",
+            e429="Too many builds a minute (SVDAG_RATE_BUILD) or too many jobs of this key at "
+            "once; Retry-After says when",
             e503="The queue cannot be reached",
         ),
     },
     openapi_extra=_FORM_SCHEMA,
+    dependencies=[Depends(rate_limited("build"))],
 )
-async def submit_build(request: Request, services: ServicesDep) -> Response:
+async def submit_build(request: Request, services: ServicesDep, caller: Builder) -> Response:
     settings = services.settings
     upload = await receive_upload(request, settings.tmp_dir, settings.max_upload_bytes)
     try:
@@ -188,6 +203,7 @@ async def submit_build(request: Request, services: ServicesDep) -> Response:
                 422, f"unknown form fields {sorted(unknown)}; the form takes mesh, depth, bounds"
             )
         depth = parse_depth(upload.fields.get("depth"), services)
+        _check_key_depth(caller, depth)
         bounds = parse_bounds(upload.fields.get("bounds"), depth)
         if upload.path is None:
             raise Problem(422, "the form has no file field named 'mesh'")

@@ -15,6 +15,7 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from starlette.types import Receive, Scope, Send
 
+from svdag_service.api.auth import Reader
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.models import DagItem, DagList, DagStatsOut, JobLinks, iso
 from svdag_service.api.problems import Problem, problem_responses
@@ -173,7 +174,7 @@ _DAG_RESPONSES: dict[int | str, dict[str, Any]] = {
     response_class=Response,
     responses=_DAG_RESPONSES,
 )
-async def get_dag(dag_id: str, request: Request, services: ServicesDep) -> Response:
+async def get_dag(dag_id: str, request: Request, services: ServicesDep, caller: Reader) -> Response:
     cache = services.cache
     dag = cache.acquire(dag_id)
     if dag is None:
@@ -240,7 +241,7 @@ def _answer(
         404, 409, 422, e404="No such DAG", e409="Not built yet", e422="The build failed"
     ),
 )
-async def get_stats(dag_id: str, services: ServicesDep) -> DagStatsOut:
+async def get_stats(dag_id: str, services: ServicesDep, caller: Reader) -> DagStatsOut:
     stored = services.cache.peek(dag_id)
     if stored is None:
         raise await run_in_threadpool(_not_stored, services, dag_id)
@@ -265,6 +266,7 @@ async def get_stats(dag_id: str, services: ServicesDep) -> DagStatsOut:
 )
 def list_dags(
     services: ServicesDep,
+    caller: Reader,
     limit: Annotated[int, Query(ge=1, le=1000, description="DAGs per page")] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> DagList:

@@ -8,6 +8,8 @@ from typing import Annotated
 import anyio
 from fastapi import Depends, Request
 
+from svdag_service.access.keys import KeyFile
+from svdag_service.access.ratelimit import RateLimiter
 from svdag_service.jobs.huey_queue import JobQueue
 from svdag_service.jobs.state import JobState
 from svdag_service.metrics import ApiMetrics
@@ -18,8 +20,9 @@ from svdag_service.tracer.tracer import Tracer
 
 @dataclass
 class Services:
-    """What one API process holds: settings, job state, queue, store, its cache, metrics
-    and its tracer (OpenCL device handles, tracing threads)."""
+    """What one API process holds: settings, job state, queue, store, its cache, metrics,
+    its tracer (OpenCL device handles, tracing threads), the API keys and the request
+    rates per endpoint group (``build``, ``rays``, ``render``)."""
 
     settings: Settings
     state: JobState
@@ -29,6 +32,8 @@ class Services:
     check_limiter: anyio.CapacityLimiter
     metrics: ApiMetrics
     tracer: Tracer
+    keys: KeyFile
+    rates: dict[str, RateLimiter]
 
 
 def get_services(request: Request) -> Services:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
+from svdag_service.api.auth import Reader
 from svdag_service.api.deps import ServicesDep
 from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses
@@ -17,7 +18,7 @@ router = APIRouter(tags=["jobs"])
     summary="A build job's status",
     responses=problem_responses(404, e404="No job with this id"),
 )
-def get_job(job_id: str, services: ServicesDep) -> JobOut:
+def get_job(job_id: str, services: ServicesDep, caller: Reader) -> JobOut:
     job = services.state.get(job_id)
     if job is None:
         raise Problem(

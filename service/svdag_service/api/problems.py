@@ -135,6 +135,23 @@ def problem_responses(*codes: int, **descriptions: str) -> dict[int | str, dict[
     return out
 
 
+_ACCESS_RESPONSES = {
+    "401": "No API key, or an unknown one, while the service has keys",
+    "403": "The API key lacks the scope this needs",
+    "429": "Too many requests of this kind (SVDAG_RATE_*), or too many jobs at once; "
+    "Retry-After says when to try again",
+}
+
+
+def _add_access_responses(op: dict[str, Any]) -> None:
+    """401 and 403 on every operation that takes a key (429 where it is rate limited)."""
+    if not op.get("security"):
+        return
+    responses = op.setdefault("responses", {})
+    for code in ("401", "403"):
+        responses.setdefault(code, {"description": _ACCESS_RESPONSES[code]})
+
+
 def problem_openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
     """An ``app.openapi`` that serves every error response as ``application/problem+json``."""
 
@@ -147,6 +164,7 @@ def problem_openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
         ref = {"$ref": "#/components/schemas/ProblemDetails"}
         for path in doc.get("paths", {}).values():
             for op in path.values():
+                _add_access_responses(op)
                 for code, resp in op.get("responses", {}).items():
                     if code[:1] in ("4", "5"):
                         resp["content"] = {PROBLEM_TYPE: {"schema": ref}}

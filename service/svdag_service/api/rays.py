@@ -24,10 +24,11 @@ import json
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from numpy.typing import NDArray
 
+from svdag_service.api.auth import Reader, rate_limited
 from svdag_service.api.dags import _matches, _not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
 from svdag_service.api.problems import Problem, problem_responses
@@ -288,10 +289,12 @@ _RAYS_RESPONSES: dict[int | str, dict[str, Any]] = {
         413,
         415,
         422,
+        429,
         503,
         e404="No such DAG (or evicted)",
         e409="Not built yet; the body has the job's status",
         e413="More rays than the limit of one request",
+        e429="Too many ray requests a minute (SVDAG_RATE_RAYS); Retry-After says when",
         e415="The body is neither application/x-npy nor application/json",
         e422="Malformed rays (dtype, shape, NaN, not .npy or JSON), or the build failed",
         e503="This API process has no OpenCL device",
@@ -305,9 +308,10 @@ _RAYS_RESPONSES: dict[int | str, dict[str, Any]] = {
     response_class=Response,
     responses=_RAYS_RESPONSES,
     openapi_extra=_RAYS_BODY,
+    dependencies=[Depends(rate_limited("rays"))],
 )
 async def post_rays(
-    dag_id: str, request: Request, services: ServicesDep, tracer: TracerDep
+    dag_id: str, request: Request, services: ServicesDep, tracer: TracerDep, caller: Reader
 ) -> Response:
     settings = services.settings
     kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -364,19 +368,23 @@ def render_key(etag: str, params: dict[str, Any]) -> str:
             404,
             409,
             422,
+            429,
             503,
             e404="No such DAG (or evicted)",
             e409="Not built yet; the body has the job's status",
             e422="Bad parameters (size, angles, ao), or the build failed",
+            e429="Too many renders a minute (SVDAG_RATE_RENDER); Retry-After says when",
             e503="This API process has no OpenCL device",
         ),
     },
+    dependencies=[Depends(rate_limited("render"))],
 )
 async def get_render(
     dag_id: str,
     request: Request,
     services: ServicesDep,
     tracer: TracerDep,
+    caller: Reader,
     width: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_WIDTH,
     height: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_HEIGHT,
     azimuth: Annotated[

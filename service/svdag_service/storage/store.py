@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from svdag.format import decode
+from svdag_service.fileio import fsync_dir, write_atomic, write_synced
 
 DAG_FILE = "dag.svdag"
 STATS_FILE = "stats.json"
@@ -65,36 +66,6 @@ class StoredDag:
 def valid_render_key(key: str) -> bool:
     """Whether ``key`` can name a cached render (16 to 64 lowercase hex digits)."""
     return 16 <= len(key) <= 64 and all(c in "0123456789abcdef" for c in key)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_synced(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def write_atomic(path: Path, data: bytes, tmp_dir: Path) -> None:
-    """Write ``data`` to ``path`` through a fsynced temporary file and a rename."""
-    fd, tmp = tempfile.mkstemp(dir=tmp_dir, prefix="put-")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 class DagStore:
@@ -181,9 +152,9 @@ class DagStore:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=self.tmp_dir, prefix="entry-"))
         try:
-            _write_synced(tmp / DAG_FILE, data)
-            _write_synced(tmp / STATS_FILE, json.dumps(meta, sort_keys=True).encode())
-            _fsync_dir(tmp)
+            write_synced(tmp / DAG_FILE, data)
+            write_synced(tmp / STATS_FILE, json.dumps(meta, sort_keys=True).encode())
+            fsync_dir(tmp)
             try:
                 os.rename(tmp, final)
             except OSError as exc:
@@ -191,7 +162,7 @@ class DagStore:
                     raise
                 shutil.rmtree(tmp, ignore_errors=True)  # the same content is already stored
             else:
-                _fsync_dir(final.parent)
+                fsync_dir(final.parent)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
