@@ -14,6 +14,7 @@ from svdag.dag import DAG, Grid
 from svdag.exceptions import (
     APIError,
     BuildFailed,
+    BuildTimeout,
     FormatError,
     NotFound,
     SvdagError,
@@ -27,6 +28,7 @@ __all__ = [
     "AsyncClient",
     "AsyncJob",
     "BuildFailed",
+    "BuildTimeout",
     "Client",
     "FormatError",
     "Grid",

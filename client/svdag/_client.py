@@ -151,7 +151,7 @@ class Client:
 
         Raises:
             BuildFailed: the build failed (``detail`` is the job's message).
-            Timeout: the build did not end within ``timeout``.
+            BuildTimeout: the build did not end within ``timeout`` (it keeps running on the server).
             APIError: the server refused the upload (bad depth, bounds or mesh: 422).
         """
         if wait:

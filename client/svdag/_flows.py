@@ -42,7 +42,7 @@ from svdag._errors import (
 )
 from svdag._progress import build_bar, show
 from svdag.dag import DAG
-from svdag.exceptions import APIError, FormatError, Timeout
+from svdag.exceptions import APIError, BuildTimeout, FormatError
 
 POLL_FIRST = 0.1
 """Seconds before the first poll of a job; each pause is POLL_FACTOR longer, up to POLL_MAX."""
@@ -148,7 +148,10 @@ class Flows:
         progress: bool,
         observe: Callable[[dict[str, Any]], None] | None = None,
     ) -> Flow[dict[str, Any]]:
-        """Poll the job until it ends; the last job object. Raises on failure or timeout.
+        """Poll the job until it ends; the last job object.
+
+        Raises :class:`BuildFailed` when it failed, :class:`BuildTimeout` when it has not
+        ended ``timeout`` seconds after the start.
 
         ``observe`` is called with every job object read, the first one included.
         """
@@ -169,7 +172,7 @@ class Flows:
                     raise build_failed(body)
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
-                    raise Timeout(
+                    raise BuildTimeout(
                         f"job {job_id} is still {status} ({float(body.get('progress') or 0):.0%}"
                         f", {body.get('stage')}) after {timeout:g} s"
                     )

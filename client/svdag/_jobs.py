@@ -87,7 +87,7 @@ class Job(JobFields):
         """Poll (backing off) until the job ends; then download and return its DAG.
 
         Raises:
-            BuildFailed: the job failed. Timeout: not ended within ``timeout`` seconds.
+            BuildFailed: the job failed. BuildTimeout: not ended within ``timeout`` seconds.
         """
         flows = self._client._flows
         then = flows.dag(self.id, progress)
@@ -106,7 +106,7 @@ class Job(JobFields):
         whole in memory; see :meth:`Client.download`).
 
         Raises:
-            BuildFailed: the job failed. Timeout: not ended within ``timeout`` seconds.
+            BuildFailed: the job failed. BuildTimeout: not ended within ``timeout`` seconds.
         """
         flows = self._client._flows
         then = flows.download(self.id, Path(path), progress)

@@ -10,7 +10,8 @@ to exceptions), :mod:`svdag._bodies` (request and answer bodies),
 Errors (:mod:`svdag.exceptions`): :class:`~svdag.TransportError` (no connection,
 broken connection) and its :class:`~svdag.Timeout`; :class:`~svdag.APIError` for an
 error answer (its problem+json fields), :class:`~svdag.NotFound` for 404 and
-:class:`~svdag.BuildFailed` for a build that failed.
+:class:`~svdag.BuildFailed` for a build that failed; :class:`~svdag.BuildTimeout` for a
+build not ended within the ``timeout`` given to wait for it.
 """
 
 from __future__ import annotations

@@ -4,11 +4,16 @@
 
     SvdagError                  anything svdag raises on purpose
     ├── FormatError             a .svdag file (or .octree input) that breaks its format
+    │                           (also a ValueError)
     ├── TransportError          the server could not be reached or the connection broke
-    │   └── Timeout             no answer in time, or a build not finished in time
+    │   └── Timeout             a request got no answer within the HTTP timeout
+    ├── BuildTimeout            a build did not end within the time given to wait for it
     └── APIError                the server answered with an error (problem+json fields)
         ├── NotFound            404: no such job or DAG
         └── BuildFailed         the build job ended `failed` (its message is `detail`)
+
+A :class:`BuildTimeout` says nothing about the connection: the server answered every
+poll, the job is still queued or running (and may still finish; ``Job.wait`` again).
 """
 
 from __future__ import annotations
@@ -29,7 +34,14 @@ class TransportError(SvdagError):
 
 
 class Timeout(TransportError):
-    """No answer, or no finished build, within the allowed time."""
+    """A request got no answer within the HTTP timeout (``Client(timeout=...)``)."""
+
+
+class BuildTimeout(SvdagError):
+    """A build job did not end within the ``timeout`` of ``build`` or ``Job.wait``.
+
+    The job keeps running on the server; its id is in the message.
+    """
 
 
 class APIError(SvdagError):

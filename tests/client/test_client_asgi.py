@@ -17,7 +17,17 @@ from typing import Any, TypeVar
 import httpx
 import pytest
 
-from svdag import DAG, APIError, AsyncClient, AsyncJob, BuildFailed, NotFound, Timeout
+from svdag import (
+    DAG,
+    APIError,
+    AsyncClient,
+    AsyncJob,
+    BuildFailed,
+    BuildTimeout,
+    NotFound,
+    SvdagError,
+    TransportError,
+)
 from tests.client.conftest import mesh_path, unique_obj
 
 SUZANNE = mesh_path("suzanne.obj")
@@ -140,10 +150,13 @@ def test_not_built_yet_and_timeouts(idle_app: Any) -> None:
                 await job.result()
             assert conflict.value.status == 409 and conflict.value.body["job_status"] == "queued"
             assert not isinstance(conflict.value, BuildFailed | NotFound)
-            with pytest.raises(Timeout, match="still queued"):
+            with pytest.raises(BuildTimeout, match="still queued") as late:
                 await job.wait(timeout=1.0)
+            # A build not done in time is not a transport failure (Timeout is one).
+            assert not isinstance(late.value, TransportError)
+            assert isinstance(late.value, SvdagError) and job.id in str(late.value)
             assert job.status == "queued" and job.stage == "queued"
-            with pytest.raises(Timeout):
+            with pytest.raises(BuildTimeout):
                 await client.build(SUZANNE, depth=5, timeout=0.0)
 
     run(main())

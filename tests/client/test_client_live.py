@@ -19,6 +19,7 @@ from svdag import (
     APIError,
     AsyncClient,
     BuildFailed,
+    BuildTimeout,
     Client,
     FormatError,
     Job,
@@ -208,8 +209,9 @@ def test_build_failed(client: Client, tmp_path: Path) -> None:
 
 
 def test_wait_timeout(client: Client) -> None:
-    with pytest.raises(Timeout, match="still queued"):
+    with pytest.raises(BuildTimeout, match="still queued") as late:
         client.build(unique_obj("timeout"), depth=6, timeout=0.0)
+    assert not isinstance(late.value, TransportError)  # the server answered every poll
 
 
 def test_transport_errors() -> None:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import ast
 import inspect
 import subprocess
 import sys
+from pathlib import Path
 
 import svdag
 from svdag import exceptions
@@ -14,6 +16,7 @@ PUBLIC = {
     "AsyncClient",
     "AsyncJob",
     "BuildFailed",
+    "BuildTimeout",
     "Client",
     "DAG",
     "FormatError",
@@ -39,6 +42,7 @@ def test_exception_tree_is_the_one_drawn() -> None:
         "FormatError": svdag.SvdagError,
         "TransportError": svdag.SvdagError,
         "Timeout": svdag.TransportError,
+        "BuildTimeout": svdag.SvdagError,
         "APIError": svdag.SvdagError,
         "NotFound": svdag.APIError,
         "BuildFailed": svdag.APIError,
@@ -47,6 +51,7 @@ def test_exception_tree_is_the_one_drawn() -> None:
         cls = getattr(svdag, name)
         assert cls.__bases__[0] is parent, name
         assert name in (exceptions.__doc__ or ""), f"{name} is not in the drawn tree"
+    assert not issubclass(svdag.BuildTimeout, svdag.TransportError)
     err = svdag.NotFound(404, "Not Found", "no such job", body={"status": 404})
     assert (err.status, err.title, err.detail, err.type) == (
         404,
@@ -128,3 +133,15 @@ def test_import_needs_only_the_light_dependencies() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == ""
+
+
+def test_no_module_of_the_package_imports_the_package() -> None:
+    """Modules import svdag's modules (svdag.format, svdag._version), never the package
+    itself: that way importing any of them first cannot run into a cycle."""
+    package = Path(svdag.__file__).parent
+    for path in sorted(package.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom):
+                assert node.module != "svdag" or node.level, f"{path.name}: from svdag import"
+            elif isinstance(node, ast.Import):
+                assert all(a.name != "svdag" for a in node.names), f"{path.name}: import svdag"
