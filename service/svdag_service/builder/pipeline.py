@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,8 +26,10 @@ from svdag_service.builder.grid import Grid
 from svdag_service.builder.mesh import MeshError, load_triangles
 from svdag_service.builder.reduce import DagReducer
 
+if TYPE_CHECKING:
+    from svdag_opencl.device import Device
+
 MIN_DEPTH = 2
-MAX_DEPTH_DEFAULT = 17
 DEFAULT_DEPTH = 10
 
 
@@ -215,6 +217,23 @@ def build_mesh(
     return result
 
 
+@dataclass
+class _Bricks:
+    """The reduced bricks of a build, in Morton order, and the time they took.
+
+    Attributes:
+        codes: each brick's Morton code at the brick level.
+        roots: each brick's root node id at the brick level of the reducer's tables.
+        voxelize_seconds: time spent voxelizing (the producer thread's).
+        reduce_seconds: time spent reducing them into the tables.
+    """
+
+    codes: list[int] = field(default_factory=list)
+    roots: list[int] = field(default_factory=list)
+    voxelize_seconds: float = 0.0
+    reduce_seconds: float = 0.0
+
+
 def build_triangles(
     triangles: NDArray[np.float64],
     options: BuildOptions,
@@ -225,91 +244,31 @@ def build_triangles(
     from svdag_opencl.device import get_context
 
     from svdag_service.builder.nodetable import DeviceNodeTable
-    from svdag_service.builder.voxelize import to_grid, voxelize_grid
+    from svdag_service.builder.voxelize import to_grid
 
     options.validate()
     begin = time.perf_counter()
     device = get_context()
     grid = grid_for(triangles, options.depth, options.bounds)
-    depth = grid.depth
-    if options.brick_depth is None:
-        brick_depth = default_brick_depth(depth)
-    else:
-        brick_depth = min(options.brick_depth, depth)
-    brick_level = depth - brick_depth
+    brick_depth = _brick_depth(options, grid.depth)
     tri = to_grid(triangles, np.asarray(grid.origin), grid.voxel_size)
-
-    reducer = DagReducer(depth, table=lambda width: DeviceNodeTable(device, width))
-    brick_codes: list[int] = []
-    brick_ids: list[int] = []
-    done_share = _STAGE_END["load"]
-    span = _STAGE_END["voxelize"] - done_share
-    # Bricks are voxelized in a thread of their own, on a queue of their own, while
-    # the reduction of the one before goes on: the host's numpy work on one side and
-    # the kernels on the other then overlap.
-    vox_device = device.fork()
-    vox_seconds = [0.0]
-
-    def bricks() -> Iterator[tuple[float, int, NDArray[np.uint64], NDArray[np.uint64]]]:
-        fraction = [0.0]
-
-        def on_brick(f: float) -> None:
-            fraction[0] = f
-
-        stream = voxelize_grid(vox_device, tri, depth, brick_depth, progress=on_brick)
-        while True:
-            t0 = time.perf_counter()
-            item = next(stream, None)
-            vox_seconds[0] += time.perf_counter() - t0
-            if item is None:
-                return
-            yield (fraction[0], *item)
-
-    t_reduce = 0.0
-    for fraction, brick_code, codes, masks in in_background(bricks, BRICKS_AHEAD):
-        t0 = time.perf_counter()
-        _, ids = reducer.add_leaves(codes, masks, brick_level)
-        brick_codes.append(brick_code)
-        brick_ids.append(int(ids[0]))
-        t_reduce += time.perf_counter() - t0
-        if progress is not None:
-            progress("voxelize", done_share + span * fraction)
-    t_vox = vox_seconds[0]
+    reducer = DagReducer(grid.depth, table=lambda width: DeviceNodeTable(device, width))
+    bricks = _reduce_bricks(device, reducer, tri, grid.depth, brick_depth, progress)
 
     t0 = time.perf_counter()
-    if progress is not None:
-        progress("reduce", _STAGE_END["voxelize"])
-    if brick_codes:
-        _, root = reducer.ascend(
-            brick_level,
-            np.asarray(brick_codes, dtype=np.uint64),
-            np.asarray(brick_ids, dtype=np.int64),
-            0,
-        )
-        dag = reducer.finalize(int(root[0]))
-    else:
-        dag = reducer.finalize(None)
-    t_reduce += time.perf_counter() - t0
+    _report(progress, "reduce", _STAGE_END["voxelize"])
+    dag = _ascend(reducer, bricks, grid.depth - brick_depth)
+    t_reduce = bricks.reduce_seconds + time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    if progress is not None:
-        progress("write", _STAGE_END["reduce"])
-    voxels = dag.voxel_count()
-    counts = dag_counts(dag, voxels=voxels, triangles=triangles.shape[0], grid=grid.to_json())
-    data = svdag_format.encode(
-        dag,
-        voxels=voxels,
-        origin=grid.origin,
-        voxel_size=grid.voxel_size,
-        extra={"builder": BUILDER_VERSION, "stats": counts},
-    )
+    _report(progress, "write", _STAGE_END["reduce"])
+    counts, data = _encode(dag, grid, triangles.shape[0])
     t_write = time.perf_counter() - t0
-    if progress is not None:
-        progress("write", _STAGE_END["write"])
+    _report(progress, "write", _STAGE_END["write"])
     stats = dict(counts)
     stats["timings"] = {
         "load": 0.0,
-        "voxelize": t_vox,
+        "voxelize": bricks.voxelize_seconds,
         "reduce": t_reduce,
         "write": t_write,
         "total": time.perf_counter() - begin,
@@ -317,6 +276,104 @@ def build_triangles(
     stats["peak_rss_bytes"] = peak_rss_bytes()
     stats["device"] = device.description
     return BuildResult(data=data, stats=stats, triangles=triangles)
+
+
+def _report(progress: Progress | None, stage: str, fraction: float) -> None:
+    if progress is not None:
+        progress(stage, fraction)
+
+
+def _brick_depth(options: BuildOptions, depth: int) -> int:
+    """The build's brick depth: the option's, at most ``depth``, or the default."""
+    if options.brick_depth is None:
+        return default_brick_depth(depth)
+    return min(options.brick_depth, depth)
+
+
+def _reduce_bricks(
+    device: Device,
+    reducer: DagReducer,
+    tri: NDArray[np.float64],
+    depth: int,
+    brick_depth: int,
+    progress: Progress | None,
+) -> _Bricks:
+    """Voxelize the grid brick by brick and reduce each brick into ``reducer``'s tables.
+
+    Bricks are voxelized in a thread of their own, on a queue of their own, while the
+    reduction of the one before goes on: the host's numpy work on one side and the
+    kernels on the other then overlap.
+
+    Args:
+        tri: (n, 3, 3) float64, the triangles in grid coordinates.
+    """
+    vox_device = device.fork()
+    bricks = _Bricks()
+    brick_level = depth - brick_depth
+    done_share = _STAGE_END["load"]
+    span = _STAGE_END["voxelize"] - done_share
+
+    def voxelized() -> Iterator[tuple[float, int, NDArray[np.uint64], NDArray[np.uint64]]]:
+        return _voxelized_bricks(vox_device, tri, depth, brick_depth, bricks)
+
+    for fraction, brick_code, codes, masks in in_background(voxelized, BRICKS_AHEAD):
+        t0 = time.perf_counter()
+        _, ids = reducer.add_leaves(codes, masks, brick_level)
+        bricks.codes.append(brick_code)
+        bricks.roots.append(int(ids[0]))
+        bricks.reduce_seconds += time.perf_counter() - t0
+        _report(progress, "voxelize", done_share + span * fraction)
+    return bricks
+
+
+def _voxelized_bricks(
+    device: Device, tri: NDArray[np.float64], depth: int, brick_depth: int, bricks: _Bricks
+) -> Iterator[tuple[float, int, NDArray[np.uint64], NDArray[np.uint64]]]:
+    """Each brick as ``(fraction of the grid done, Morton code, leaf codes, leaf masks)``
+    (see :func:`~svdag_service.builder.voxelize.voxelize_grid`), adding the time the
+    voxelization took to ``bricks.voxelize_seconds``."""
+    from svdag_service.builder.voxelize import voxelize_grid
+
+    fraction = [0.0]
+
+    def on_brick(f: float) -> None:
+        fraction[0] = f
+
+    stream = voxelize_grid(device, tri, depth, brick_depth, progress=on_brick)
+    while True:
+        t0 = time.perf_counter()
+        item = next(stream, None)
+        bricks.voxelize_seconds += time.perf_counter() - t0
+        if item is None:
+            return
+        yield (fraction[0], *item)
+
+
+def _ascend(reducer: DagReducer, bricks: _Bricks, brick_level: int) -> svdag_format.DagNodes:
+    """The whole DAG: the levels above the bricks built from their roots."""
+    if not bricks.codes:
+        return reducer.finalize(None)
+    _, root = reducer.ascend(
+        brick_level,
+        np.asarray(bricks.codes, dtype=np.uint64),
+        np.asarray(bricks.roots, dtype=np.int64),
+        0,
+    )
+    return reducer.finalize(int(root[0]))
+
+
+def _encode(dag: svdag_format.DagNodes, grid: Grid, triangles: int) -> tuple[dict[str, Any], bytes]:
+    """The DAG's counts (:func:`dag_counts`) and its ``.svdag`` file."""
+    voxels = dag.voxel_count()
+    counts = dag_counts(dag, voxels=voxels, triangles=triangles, grid=grid.to_json())
+    data = svdag_format.encode(
+        dag,
+        voxels=voxels,
+        origin=grid.origin,
+        voxel_size=grid.voxel_size,
+        extra={"builder": BUILDER_VERSION, "stats": counts},
+    )
+    return counts, data
 
 
 def dag_counts(
