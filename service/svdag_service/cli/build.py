@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -23,9 +22,10 @@ from svdag_service.builder.pipeline import (
     dag_counts,
     peak_rss_bytes,
 )
+from svdag_service.fileio import write_atomic
 
 
-def register(sub: Any) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``build`` and ``reduce`` to the ``svdag`` command's subparsers."""
     build = sub.add_parser(
         "build",
@@ -79,19 +79,6 @@ def fail(message: str) -> int:
     return 2
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    path = path.resolve()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as out:
-            out.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _progress_bar() -> tuple[Progress | None, Any]:
     if not sys.stderr.isatty():
         return None, None
@@ -121,7 +108,29 @@ def _check_output(path: Path) -> str | None:
     return None
 
 
+def _check_outputs(*paths: Path | None) -> str | None:
+    """Why one of the output files (``None``: not asked for) cannot be written, if any."""
+    for path in paths:
+        if path is not None and (problem := _check_output(path)):
+            return problem
+    return None
+
+
+def _write(path: Path, data: bytes) -> None:
+    """Write an output file atomically (through a symbolic link to its target)."""
+    write_atomic(path.resolve(), data)
+
+
+def _finish(output: Path, stats_path: Path | None, stats: dict[str, Any]) -> int:
+    """Write the statistics (if asked for), print the summary; exit status 0."""
+    if stats_path is not None:
+        _write(stats_path, (json.dumps(stats, indent=2) + "\n").encode())
+    _summary(output, stats)
+    return 0
+
+
 def run_build(args: argparse.Namespace) -> int:
+    """``svdag build``: voxelize and reduce a mesh file; exit status 0, or 2 (bad input)."""
     mesh: Path = args.mesh
     output: Path = args.output or Path(mesh.stem + ".svdag")
     options = BuildOptions(
@@ -133,9 +142,8 @@ def run_build(args: argparse.Namespace) -> int:
         options.validate()
     except ValueError as exc:
         return fail(str(exc))
-    for path in (output, args.stats):
-        if path is not None and (problem := _check_output(path)):
-            return fail(problem)
+    if problem := _check_outputs(output, args.stats):
+        return fail(problem)
     progress, bar = _progress_bar()
     try:
         result = build_mesh(mesh, options, progress=progress, allow_external=True)
@@ -147,26 +155,23 @@ def run_build(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     t0 = time.perf_counter()
-    write_atomic(output, result.data)
+    _write(output, result.data)
     stats = result.stats
     elapsed = time.perf_counter() - t0
     stats["timings"]["write"] += elapsed
     stats["timings"]["total"] += elapsed
-    if args.stats is not None:
-        write_atomic(args.stats, (json.dumps(stats, indent=2) + "\n").encode())
-    _summary(output, stats)
-    return 0
+    return _finish(output, args.stats, stats)
 
 
 def run_reduce(args: argparse.Namespace) -> int:
+    """``svdag reduce``: the minimal DAG of an ooc_svo_builder octree; exit status 0 or 2."""
     from svdag_service.builder.octree import read_octree
     from svdag_service.builder.reduce import dag_from_voxels
 
     source: Path = args.octree
     output: Path = args.output or Path(source.stem + ".svdag")
-    for path in (output, args.stats):
-        if path is not None and (problem := _check_output(path)):
-            return fail(problem)
+    if problem := _check_outputs(output, args.stats):
+        return fail(problem)
     start = time.perf_counter()
     try:
         header, voxels = read_octree(source)
@@ -175,16 +180,8 @@ def run_reduce(args: argparse.Namespace) -> int:
     loaded = time.perf_counter()
     dag = dag_from_voxels(voxels, header.depth)
     reduced = time.perf_counter()
-    grid = {"origin": [0.0, 0.0, 0.0], "voxel_size": 1.0}
-    counts = dag_counts(dag, voxels=len(voxels), triangles=None, grid=grid)
-    data = svdag_format.encode(
-        dag,
-        voxels=len(voxels),
-        origin=(0.0, 0.0, 0.0),
-        voxel_size=1.0,
-        extra={"stats": counts},
-    )
-    write_atomic(output, data)
+    counts, data = _encode_octree_dag(dag, len(voxels))
+    _write(output, data)
     done = time.perf_counter()
     stats = dict(counts)
     stats["timings"] = {
@@ -194,10 +191,21 @@ def run_reduce(args: argparse.Namespace) -> int:
         "total": done - start,
     }
     stats["peak_rss_bytes"] = peak_rss_bytes()
-    if args.stats is not None:
-        write_atomic(args.stats, (json.dumps(stats, indent=2) + "\n").encode())
-    _summary(output, stats)
-    return 0
+    return _finish(output, args.stats, stats)
+
+
+def _encode_octree_dag(dag: svdag_format.DagNodes, voxels: int) -> tuple[dict[str, Any], bytes]:
+    """The counts and the ``.svdag`` file of an octree's DAG: a grid of unit voxels at 0."""
+    grid = {"origin": [0.0, 0.0, 0.0], "voxel_size": 1.0}
+    counts = dag_counts(dag, voxels=voxels, triangles=None, grid=grid)
+    data = svdag_format.encode(
+        dag,
+        voxels=voxels,
+        origin=(0.0, 0.0, 0.0),
+        voxel_size=1.0,
+        extra={"stats": counts},
+    )
+    return counts, data
 
 
 def _summary(output: Path, stats: dict[str, Any]) -> None:

@@ -12,12 +12,16 @@ import sys
 import tempfile
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from svdag_service.settings import Settings
 
 log = logging.getLogger("svdag.serve")
 
 
-def _settings(args: argparse.Namespace) -> Any:
+def _settings(args: argparse.Namespace) -> Settings:
+    """The settings of the environment with the command's options over them."""
     from svdag_service.settings import Settings
 
     settings = Settings().with_overrides(
@@ -70,55 +74,67 @@ class WorkerPool:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from svdag_service.api import create_app
-
+    """``svdag serve``: the API and ``settings.workers`` worker processes until a signal."""
     settings = _settings(args)
     settings.prepare()
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
     )
-    env = {**os.environ, **settings.to_env()}
-    pool = WorkerPool(settings.workers, env)
+    pool = WorkerPool(settings.workers, {**os.environ, **settings.to_env()})
+    _exit_on_signals()
+    pool.start()
+    try:
+        _run_api(settings)
+    finally:
+        pool.stop()
+    return 0
+
+
+def _exit_on_signals() -> None:
+    """SIGTERM and SIGINT raise ``SystemExit(0)``: uvicorn re-raises the signal it stopped
+    on under the handlers it found, these, and the worker pool is stopped on the way out."""
 
     def stop(signum: int, frame: Any) -> None:
         raise SystemExit(0)
 
-    # uvicorn re-raises the signal it stopped on, under the handlers it found: these.
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    pool.start()
+
+
+def _run_api(settings: Settings) -> None:
+    """Serve the API in this process, or in ``settings.api_processes`` uvicorn workers."""
+    import uvicorn
+
+    from svdag_service.api import create_app
+
+    if settings.api_processes <= 1:
+        uvicorn.run(
+            create_app(settings),
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            access_log=False,
+        )
+        return
+    os.environ.update(settings.to_env())  # the uvicorn workers' create_app reads them
     metrics_dir: str | None = None
+    if "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
+        # One /metrics scrape sums the processes behind this port (svdag_service.metrics).
+        metrics_dir = tempfile.mkdtemp(prefix="svdag-metrics-")
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = metrics_dir
     try:
-        if settings.api_processes > 1:
-            os.environ.update(settings.to_env())
-            if "PROMETHEUS_MULTIPROC_DIR" not in os.environ:
-                # One /metrics scrape sums the processes behind this port (svdag_service.metrics).
-                metrics_dir = tempfile.mkdtemp(prefix="svdag-metrics-")
-                os.environ["PROMETHEUS_MULTIPROC_DIR"] = metrics_dir
-            uvicorn.run(
-                "svdag_service.api:create_app",
-                factory=True,
-                host=settings.host,
-                port=settings.port,
-                workers=settings.api_processes,
-                log_level=settings.log_level,
-                access_log=False,
-            )
-        else:
-            uvicorn.run(
-                create_app(settings),
-                host=settings.host,
-                port=settings.port,
-                log_level=settings.log_level,
-                access_log=False,
-            )
+        uvicorn.run(
+            "svdag_service.api:create_app",
+            factory=True,
+            host=settings.host,
+            port=settings.port,
+            workers=settings.api_processes,
+            log_level=settings.log_level,
+            access_log=False,
+        )
     finally:
-        pool.stop()
         if metrics_dir is not None:
             shutil.rmtree(metrics_dir, ignore_errors=True)
-    return 0
 
 
 def run_worker_command(args: argparse.Namespace) -> int:
@@ -127,7 +143,7 @@ def run_worker_command(args: argparse.Namespace) -> int:
     return run_worker(_settings(args))
 
 
-def register(subparsers: Any) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``serve`` and ``worker`` to the ``svdag`` command."""
     serve = subparsers.add_parser(
         "serve",
