@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import time
 from typing import Any
@@ -18,6 +17,7 @@ from svdag import format as svdag_format
 from svdag_service import BUILDER_VERSION
 from svdag_service.api.auth import Builder, Caller, rate_limited
 from svdag_service.api.deps import Services, ServicesDep
+from svdag_service.api.fields import echo, parse_float, parse_int
 from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.api.upload import Upload, receive_upload
@@ -81,10 +81,9 @@ def parse_depth(text: str | None, services: Services) -> int:
     s = services.settings
     if text is None or text == "":
         return s.default_depth
-    try:
-        depth = int(text)
-    except ValueError:
-        raise Problem(422, f"depth must be an integer, not {text!r}") from None
+    depth = parse_int(text)
+    if depth is None:
+        raise Problem(422, f"depth must be a decimal integer, not {echo(text)}")
     if not s.min_depth <= depth <= s.max_depth:
         raise Problem(
             422, f"depth {depth} is outside the accepted range {s.min_depth}..{s.max_depth}"
@@ -106,23 +105,21 @@ def parse_bounds(text: str | None, depth: int) -> list[float] | None:
     if text is None or text == "":
         return None
     parts = text.split(",")
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        values = []
+    parsed = [parse_float(p.strip()) for p in parts]
+    values = [v for v in parsed if v is not None]
     if len(parts) != 4 or len(values) != 4:
         raise Problem(
-            422, f"bounds must be four numbers 'x,y,z,side' (the min corner and side), not {text!r}"
+            422,
+            "bounds must be four numbers 'x,y,z,side' (the min corner and side), finite and "
+            f"in decimal notation, not {echo(text)}",
         )
-    if not all(math.isfinite(v) for v in values):
-        raise Problem(422, f"bounds must be finite numbers, not {text!r}")
     if values[3] <= 0:
         raise Problem(422, f"the bounds' side must be positive, not {values[3]:g}")
     problem = svdag_format.grid_problem(
         (values[0], values[1], values[2]), values[3] / 2**depth, depth
     )
     if problem is not None:
-        raise Problem(422, f"bounds {text!r} at depth {depth}: {problem}")
+        raise Problem(422, f"bounds {echo(text)} at depth {depth}: {problem}")
     return values
 
 
@@ -197,10 +194,12 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
     settings = services.settings
     upload = await receive_upload(request, settings.tmp_dir, settings.max_upload_bytes)
     try:
-        unknown = set(upload.fields) - {"depth", "bounds"}
+        unknown = sorted(set(upload.fields) - {"depth", "bounds"})
         if unknown:
+            named = ", ".join(echo(name) for name in unknown[:3])
+            more = f" and {len(unknown) - 3} more" if len(unknown) > 3 else ""
             raise Problem(
-                422, f"unknown form fields {sorted(unknown)}; the form takes mesh, depth, bounds"
+                422, f"unknown form fields {named}{more}; the form takes mesh, depth, bounds"
             )
         depth = parse_depth(upload.fields.get("depth"), services)
         _check_key_depth(caller, depth)

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from svdag_service.api.auth import Reader, rate_limited
 from svdag_service.api.dags import _matches, _not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
+from svdag_service.api.fields import content_length
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.storage.store import OpenDag
 from svdag_service.tracer import view
@@ -52,13 +53,13 @@ RENDER_HEADER = "X-Render-Cache"
 
 async def _read_body(request: Request, limit: int, what: str) -> bytes:
     """The request body, at most ``limit`` bytes (413 above, before reading it if told)."""
-    length = request.headers.get("content-length")
+    length = content_length(request.headers.get("content-length"))
     too_big = Problem(
         413,
         f"the body is larger than {limit} bytes, the most {what} allowed; "
         "send fewer rays per request (SVDAG_MAX_RAYS_PER_REQUEST, SVDAG_MAX_JSON_RAYS)",
     )
-    if length is not None and length.isdigit() and int(length) > limit:
+    if length is not None and length > limit:
         raise too_big
     chunks: list[bytes] = []
     size = 0
@@ -140,9 +141,12 @@ def parse_json_rays(body: bytes, limit: int) -> tuple[NDArray[Any], NDArray[Any]
         Problem: 422 unless both are lists of n triples of finite numbers; 413 above ``limit``.
     """
     try:
-        doc = json.loads(body)
+        # Integers as floats: one of 400 digits is infinite (refused below), not an error.
+        doc = json.loads(body, parse_int=float)
     except (ValueError, UnicodeDecodeError) as exc:
         raise Problem(422, f"the body is not JSON: {exc}", title="Bad rays") from None
+    except RecursionError:
+        raise Problem(422, "the JSON body is nested too deeply", title="Bad rays") from None
     if not isinstance(doc, dict) or "origins" not in doc or "directions" not in doc:
         raise Problem(
             422,

@@ -16,9 +16,11 @@ from pathlib import Path
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
 
+from svdag_service.api.fields import content_length, echo
 from svdag_service.api.problems import Problem
 
 MAX_FIELD_BYTES = 4096
+MAX_PARTS = 16  # the form has three fields; a few more get their 422 by name
 _DRAIN_BYTES = 8 * 1024 * 1024  # read this much past a refused upload so the client sees the 413
 HEAD_BYTES = 65536
 
@@ -65,8 +67,12 @@ class _FormReader:
         self._fd: int | None = None
         self._hash = hashlib.sha256()
         self._head = bytearray()
+        self._parts = 0
 
     def on_part_begin(self) -> None:
+        self._parts += 1
+        if self._parts > MAX_PARTS and not self.error:
+            self.error = f"the form has more than {MAX_PARTS} fields; it takes mesh, depth, bounds"
         self._headers = {}
         self._name = None
         self._value = bytearray()
@@ -117,7 +123,9 @@ class _FormReader:
         else:
             self._value += chunk
             if len(self._value) > MAX_FIELD_BYTES:
-                self.error = f"form field {self._name!r} is longer than {MAX_FIELD_BYTES} bytes"
+                self.error = (
+                    f"form field {echo(self._name or '')} is longer than {MAX_FIELD_BYTES} bytes"
+                )
 
     def on_part_end(self) -> None:
         if self._name == self.file_field and self._fd is not None:
@@ -153,12 +161,11 @@ async def receive_upload(
             f"{file_field!r} (e.g. curl -F {file_field}=@model.obj)",
         )
     limit_text = f"{max_bytes} bytes ({max_bytes / 2**20:.0f} MiB)"
-    length = request.headers.get("content-length")
-    if length is not None and length.isdigit() and int(length) > max_bytes + 1024 * 1024:
+    length = content_length(request.headers.get("content-length"))
+    if length is not None and length > max_bytes + 1024 * 1024:
         raise Problem(
             413,
-            f"the upload is {int(length)} bytes; the limit is {limit_text} "
-            "(SVDAG_MAX_UPLOAD_BYTES)",
+            f"the upload is {length} bytes; the limit is {limit_text} (SVDAG_MAX_UPLOAD_BYTES)",
             headers={"Connection": "close"},
         )
     reader = _FormReader(file_field, tmp_dir, max_bytes)
