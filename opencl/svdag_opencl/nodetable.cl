@@ -9,6 +9,8 @@
 //   rows      the key of each id, WIDTH words each.
 // Keys are always compared whole: the hash only says where to look.
 
+#include "common.h"
+
 #ifndef WIDTH
 #define WIDTH 8
 #endif
@@ -17,31 +19,31 @@
 #define CLAIM(i) (-2 - (int)(i))
 #define CLAIMANT(s) ((uint)(-2 - (s)))
 
-// Compare-and-swap through the compiler builtin: PoCL calls OpenCL's
-// atomic_cmpxchg as a function. Returns the slot's value before the call.
+// Compare-and-swap through the compiler builtin (PoCL calls OpenCL's atomic_cmpxchg
+// as a function: common.h). Returns the slot's value before the call.
 inline int cas(__global int *slot, int expected, int desired) {
-  __atomic_compare_exchange_n(slot, &expected, desired, false, __ATOMIC_RELAXED,
-                              __ATOMIC_RELAXED);
-  return expected;
+    __atomic_compare_exchange_n(slot, &expected, desired, false, __ATOMIC_RELAXED,
+                                __ATOMIC_RELAXED);
+    return expected;
 }
 
 inline uint hash_key(__global const uint *key) {
-  // 64-bit multiply-xorshift mixing of the words, folded to 32 bits.
-  ulong h = 0x243F6A8885A308D3UL;
-  for (int w = 0; w < WIDTH; ++w) {
-    h ^= key[w];
-    h *= 0x9E3779B97F4A7C15UL;
-    h ^= h >> 29;
-  }
-  h *= 0xBF58476D1CE4E5B9UL;
-  h ^= h >> 32;
-  return (uint)h;
+    // 64-bit multiply-xorshift mixing of the words, folded to 32 bits.
+    ulong h = 0x243F6A8885A308D3UL;
+    for (int w = 0; w < WIDTH; ++w) {
+        h ^= key[w];
+        h *= 0x9E3779B97F4A7C15UL;
+        h ^= h >> 29;
+    }
+    h *= 0xBF58476D1CE4E5B9UL;
+    h ^= h >> 32;
+    return (uint)h;
 }
 
 inline bool same_key(__global const uint *a, __global const uint *b) {
-  bool same = true;
-  for (int w = 0; w < WIDTH; ++w) same &= a[w] == b[w];
-  return same;
+    bool same = true;
+    for (int w = 0; w < WIDTH; ++w) same &= a[w] == b[w];
+    return same;
 }
 
 // Find or claim the slot of each batch key. On return result[i] is the id of
@@ -55,29 +57,29 @@ __kernel void probe(__global int *slots,
                     uint m,
                     __global int *result,
                     __global uint *where) {
-  const uint i = get_global_id(0);
-  if (i >= m) return;
-  __global const uint *key = batch + (size_t)i * WIDTH;
-  uint s = hash_key(key) & mask;
-  for (;;) {
-    int held = slots[s];
-    if (held == EMPTY) {
-      held = cas(&slots[s], EMPTY, CLAIM(i));
-      if (held == EMPTY) {
-        result[i] = CLAIM(i);
-        where[i] = s;
-        return;
-      }
+    const uint i = get_global_id(0);
+    if (i >= m) return;
+    __global const uint *key = batch + (size_t)i * WIDTH;
+    uint s = hash_key(key) & mask;
+    for (;;) {
+        int held = slots[s];
+        if (held == EMPTY) {
+            held = cas(&slots[s], EMPTY, CLAIM(i));
+            if (held == EMPTY) {
+                result[i] = CLAIM(i);
+                where[i] = s;
+                return;
+            }
+        }
+        __global const uint *other =
+            held >= 0 ? rows + (size_t)held * WIDTH : batch + (size_t)CLAIMANT(held) * WIDTH;
+        if (same_key(key, other)) {
+            result[i] = held;
+            where[i] = s;
+            return;
+        }
+        s = (s + 1) & mask;
     }
-    __global const uint *other =
-        held >= 0 ? rows + (size_t)held * WIDTH : batch + (size_t)CLAIMANT(held) * WIDTH;
-    if (same_key(key, other)) {
-      result[i] = held;
-      where[i] = s;
-      return;
-    }
-    s = (s + 1) & mask;
-  }
 }
 
 // Make each batch key that won its claim a table entry: the next id (the
@@ -91,13 +93,13 @@ __kernel void publish(__global int *slots,
                       __global int *new_id,
                       __global uint *count,
                       uint m) {
-  const uint i = get_global_id(0);
-  if (i >= m) return;
-  if (result[i] != CLAIM(i)) return;
-  const uint id = __atomic_fetch_add(count, 1u, __ATOMIC_RELAXED);
-  new_id[i] = (int)id;
-  slots[where[i]] = (int)id;
-  for (int w = 0; w < WIDTH; ++w) rows[(size_t)id * WIDTH + w] = batch[(size_t)i * WIDTH + w];
+    const uint i = get_global_id(0);
+    if (i >= m) return;
+    if (result[i] != CLAIM(i)) return;
+    const uint id = counter_next(count);
+    new_id[i] = (int)id;
+    slots[where[i]] = (int)id;
+    for (int w = 0; w < WIDTH; ++w) rows[(size_t)id * WIDTH + w] = batch[(size_t)i * WIDTH + w];
 }
 
 // The id of every batch key: found in the table, or its claimant's new id.
@@ -105,16 +107,16 @@ __kernel void resolve(__global const int *result,
                       __global const int *new_id,
                       __global int *ids,
                       uint m) {
-  const uint i = get_global_id(0);
-  if (i >= m) return;
-  const int r = result[i];
-  ids[i] = r >= 0 ? r : new_id[CLAIMANT(r)];
+    const uint i = get_global_id(0);
+    if (i >= m) return;
+    const int r = result[i];
+    ids[i] = r >= 0 ? r : new_id[CLAIMANT(r)];
 }
 
 // Put ids 0 .. n - 1 (distinct keys) into an empty, larger table.
 __kernel void reinsert(__global int *slots, uint mask, __global const uint *rows, uint n) {
-  const uint id = get_global_id(0);
-  if (id >= n) return;
-  uint s = hash_key(rows + (size_t)id * WIDTH) & mask;
-  while (cas(&slots[s], EMPTY, (int)id) != EMPTY) s = (s + 1) & mask;
+    const uint id = get_global_id(0);
+    if (id >= n) return;
+    uint s = hash_key(rows + (size_t)id * WIDTH) & mask;
+    while (cas(&slots[s], EMPTY, (int)id) != EMPTY) s = (s + 1) & mask;
 }

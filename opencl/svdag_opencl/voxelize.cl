@@ -31,6 +31,8 @@
 #pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
 #pragma OPENCL EXTENSION cl_khr_int64_extended_atomics : enable
 
+#include "common.h"
+
 // Per-triangle constants, TRI_DOUBLES doubles, written by setup_triangles:
 //   0..3   plane: w_lo, w_hi, dw/du, dw/dv: the voxels w of column (u, v) that the
 //          plane touches are ceil(w_lo + du u + dv v) .. floor(w_hi + du u + dv v)
@@ -49,41 +51,37 @@
 #define TRI_INTS 8
 
 typedef struct {
-  double plane[4];
-  double edge[9][4];
-  double inner[3][2];
+    double plane[4];
+    double edge[9][4];
+    double inner[3][2];
 } Setup;
 
-// PoCL calls OpenCL builtins (min, ceil, atom_or, ...) as functions rather than
-// inlining them; the hot paths below use these operators and compiler builtins.
-inline int imin(int a, int b) { return a < b ? a : b; }
-inline int imax(int a, int b) { return a > b ? a : b; }
-inline double dmin(double a, double b) { return a < b ? a : b; }
+// ceil and floor to int without PoCL's library calls (common.h).
 inline int iceil(double x) {  // for |x| < 2^31
-  const int t = (int)x;
-  return t + (x > (double)t);
+    const int t = (int)x;
+    return t + (x > (double)t);
 }
 inline int ifloor(double x) {
-  const int t = (int)x;
-  return t - (x < (double)t);
+    const int t = (int)x;
+    return t - (x < (double)t);
 }
 inline int4 iceil4(double4 x) {
-  const int4 t = __builtin_convertvector(x, int4);
-  // A comparison of doubles gives 64-bit lanes, -1 where true.
-  return t - __builtin_convertvector(x > __builtin_convertvector(t, double4), int4);
+    const int4 t = __builtin_convertvector(x, int4);
+    // A comparison of doubles gives 64-bit lanes, -1 where true.
+    return t - __builtin_convertvector(x > __builtin_convertvector(t, double4), int4);
 }
 inline int4 ifloor4(double4 x) {
-  const int4 t = __builtin_convertvector(x, int4);
-  return t + __builtin_convertvector(x < __builtin_convertvector(t, double4), int4);
+    const int4 t = __builtin_convertvector(x, int4);
+    return t + __builtin_convertvector(x < __builtin_convertvector(t, double4), int4);
 }
 
 // --------------------------------------------------------------------- set-up
 
 inline double3 permute(double3 p, int w) {
-  // (u, v, w) components of p.
-  if (w == 0) return (double3)(p.y, p.z, p.x);
-  if (w == 1) return (double3)(p.z, p.x, p.y);
-  return p;
+    // (u, v, w) components of p.
+    if (w == 0) return (double3)(p.y, p.z, p.x);
+    if (w == 1) return (double3)(p.z, p.x, p.y);
+    return p;
 }
 
 // One work-item per triangle: tri is (n, 9) doubles, vertex-major.
@@ -91,77 +89,78 @@ __kernel void setup_triangles(__global const double *tri,
                               __global const int *tri_i,
                               __global double *tri_d,
                               uint n) {
-  const uint t = get_global_id(0);
-  if (t >= n) return;
-  __global const double *p = tri + (size_t)t * 9;
-  const int w_axis = tri_i[(size_t)t * TRI_INTS + 6];
-  const bool degenerate = tri_i[(size_t)t * TRI_INTS + 7] != 0;
-  // Vertices in (u, v, w) order: .x = u, .y = v, .z = w.
-  double3 vert[3];
-  for (int i = 0; i < 3; ++i)
-    vert[i] = permute((double3)(p[3 * i], p[3 * i + 1], p[3 * i + 2]), w_axis);
-  __global double *out = tri_d + (size_t)t * TRI_DOUBLES;
-
-  // Plane n . x = d, oriented so that n_w > 0. A box at (u, v, w) touches it when
-  // n_u u + n_v v + n_w w + min(n_u, 0) + min(n_v, 0) <= d and
-  // n_u u + n_v v + n_w (w + 1) + max(n_u, 0) + max(n_v, 0) >= d.
-  if (degenerate) {
-    out[0] = out[1] = out[2] = out[3] = 0.0;
-  } else {
-    double3 n = normalize(cross(vert[1] - vert[0], vert[2] - vert[0]));
-    if (n.z < 0) n = -n;
-    const double d = dot(n, vert[0]);
-    out[0] = (d - fmax(n.x, 0.0) - fmax(n.y, 0.0)) / n.z - 1.0;
-    out[1] = (d - fmin(n.x, 0.0) - fmin(n.y, 0.0)) / n.z;
-    out[2] = -n.x / n.z;
-    out[3] = -n.y / n.z;
-  }
-
-  // Edge axes of the three projections. In the plane of coordinates (a, b) the
-  // axis of edge e is its normal (-e_b, e_a) (unit length); the triangle spans
-  // [t_min, t_max] along it (the edge's ends project alike, the third vertex
-  // elsewhere), the unit square at (a, b) spans alpha a + beta b plus
-  // [min(alpha, 0) + min(beta, 0), max(alpha, 0) + max(beta, 0)].
-  for (int plane = 0; plane < 3; ++plane) {
-    for (int e = 0; e < 3; ++e) {
-      const double3 s = vert[e], q = vert[(e + 1) % 3], o = vert[(e + 2) % 3];
-      double2 sa, qa, oa;  // the three points in the plane's (a, b) coordinates
-      if (plane == 0) { sa = s.xy; qa = q.xy; oa = o.xy; }            // (u, v)
-      else if (plane == 1) { sa = s.yz; qa = q.yz; oa = o.yz; }       // (v, w)
-      else { sa = s.zx; qa = q.zx; oa = o.zx; }                       // (w, u)
-      const double2 edge = qa - sa;
-      double2 axis = (double2)(-edge.y, edge.x);
-      const double len = length(axis);
-      axis = len > 0 ? axis / len : (double2)(0.0, 0.0);
-      const double pe = dot(axis, sa), po = dot(axis, oa);
-      __global double *a = out + 4 + 4 * (3 * plane + e);
-      a[0] = axis.x;
-      a[1] = axis.y;
-      a[2] = fmin(pe, po) - fmax(axis.x, 0.0) - fmax(axis.y, 0.0);
-      a[3] = fmax(pe, po) - fmin(axis.x, 0.0) - fmin(axis.y, 0.0);
-      if (plane == 0) {
-        out[40 + 2 * e] = fmin(pe, po) - fmin(axis.x, 0.0) - fmin(axis.y, 0.0);
-        out[41 + 2 * e] = fmax(pe, po) - fmax(axis.x, 0.0) - fmax(axis.y, 0.0);
-      }
+    const uint t = get_global_id(0);
+    if (t >= n) return;
+    __global const double *p = tri + (size_t)t * 9;
+    const int w_axis = tri_i[(size_t)t * TRI_INTS + 6];
+    const bool degenerate = tri_i[(size_t)t * TRI_INTS + 7] != 0;
+    // Vertices in (u, v, w) order: .x = u, .y = v, .z = w.
+    double3 vert[3];
+    for (int i = 0; i < 3; ++i) {
+        vert[i] = permute((double3)(p[3 * i], p[3 * i + 1], p[3 * i + 2]), w_axis);
     }
-  }
+    __global double *out = tri_d + (size_t)t * TRI_DOUBLES;
+
+    // Plane n . x = d, oriented so that n_w > 0. A box at (u, v, w) touches it when
+    // n_u u + n_v v + n_w w + min(n_u, 0) + min(n_v, 0) <= d and
+    // n_u u + n_v v + n_w (w + 1) + max(n_u, 0) + max(n_v, 0) >= d.
+    if (degenerate) {
+        out[0] = out[1] = out[2] = out[3] = 0.0;
+    } else {
+        double3 n = normalize(cross(vert[1] - vert[0], vert[2] - vert[0]));
+        if (n.z < 0) n = -n;
+        const double d = dot(n, vert[0]);
+        out[0] = (d - fmax(n.x, 0.0) - fmax(n.y, 0.0)) / n.z - 1.0;
+        out[1] = (d - fmin(n.x, 0.0) - fmin(n.y, 0.0)) / n.z;
+        out[2] = -n.x / n.z;
+        out[3] = -n.y / n.z;
+    }
+
+    // Edge axes of the three projections. In the plane of coordinates (a, b) the
+    // axis of edge e is its normal (-e_b, e_a) (unit length); the triangle spans
+    // [t_min, t_max] along it (the edge's ends project alike, the third vertex
+    // elsewhere), the unit square at (a, b) spans alpha a + beta b plus
+    // [min(alpha, 0) + min(beta, 0), max(alpha, 0) + max(beta, 0)].
+    for (int plane = 0; plane < 3; ++plane) {
+        for (int e = 0; e < 3; ++e) {
+            const double3 s = vert[e], q = vert[(e + 1) % 3], o = vert[(e + 2) % 3];
+            double2 sa, qa, oa;  // the three points in the plane's (a, b) coordinates
+            if (plane == 0) { sa = s.xy; qa = q.xy; oa = o.xy; }            // (u, v)
+            else if (plane == 1) { sa = s.yz; qa = q.yz; oa = o.yz; }       // (v, w)
+            else { sa = s.zx; qa = q.zx; oa = o.zx; }                       // (w, u)
+            const double2 edge = qa - sa;
+            double2 axis = (double2)(-edge.y, edge.x);
+            const double len = length(axis);
+            axis = len > 0 ? axis / len : (double2)(0.0, 0.0);
+            const double pe = dot(axis, sa), po = dot(axis, oa);
+            __global double *a = out + 4 + 4 * (3 * plane + e);
+            a[0] = axis.x;
+            a[1] = axis.y;
+            a[2] = fmin(pe, po) - fmax(axis.x, 0.0) - fmax(axis.y, 0.0);
+            a[3] = fmax(pe, po) - fmin(axis.x, 0.0) - fmin(axis.y, 0.0);
+            if (plane == 0) {
+                out[40 + 2 * e] = fmin(pe, po) - fmin(axis.x, 0.0) - fmin(axis.y, 0.0);
+                out[41 + 2 * e] = fmax(pe, po) - fmax(axis.x, 0.0) - fmax(axis.y, 0.0);
+            }
+        }
+    }
 }
 
 // ------------------------------------------------------------------ voxelize
 
 // Spread the low 10 bits of x to every third bit.
 inline uint spread3(uint x) {
-  x &= 0x3ffu;
-  x = (x | (x << 16)) & 0x030000ffu;
-  x = (x | (x << 8)) & 0x0300f00fu;
-  x = (x | (x << 4)) & 0x030c30c3u;
-  x = (x | (x << 2)) & 0x09249249u;
-  return x;
+    x &= 0x3ffu;
+    x = (x | (x << 16)) & 0x030000ffu;
+    x = (x | (x << 8)) & 0x0300f00fu;
+    x = (x | (x << 4)) & 0x030c30c3u;
+    x = (x | (x << 2)) & 0x09249249u;
+    return x;
 }
 
 // Morton code of the leaf at leaf coordinates (x, y, z) inside the brick.
 inline uint leaf_code(int x, int y, int z) {
-  return spread3((uint)x) | (spread3((uint)y) << 1) | (spread3((uint)z) << 2);
+    return spread3((uint)x) | (spread3((uint)y) << 1) | (spread3((uint)z) << 2);
 }
 
 // Where a brick's bits go: its leaf grid; its occupancy, one bit per leaf, a
@@ -169,102 +168,111 @@ inline uint leaf_code(int x, int y, int z) {
 // leaves); the list of blocks touched so far; the brick's minimum corner in
 // leaves (coordinates here are global).
 typedef struct {
-  __global ulong *leaves;
-  __global ulong *occupancy;
-  __global uint *touched;
-  __global uint *touched_count;
-  uint capacity;
-  int3 origin;
+    __global ulong *leaves;
+    __global ulong *occupancy;
+    __global uint *touched;
+    __global uint *touched_count;
+    uint capacity;
+    int3 origin;
 } Target;
 
 // OR bits into the leaf at global leaf coordinates `leaf`. The first writer to
 // an empty leaf marks it in the occupancy; the first to mark a block lists it.
 inline void flush_leaf(const Target *out, int3 leaf, ulong bits) {
-  const int3 at = leaf - out->origin;
-  const uint code = leaf_code(at.x, at.y, at.z);
-  const ulong old = __atomic_fetch_or(&out->leaves[code], bits, __ATOMIC_RELAXED);
-  if (old != 0) return;
-  const ulong was = __atomic_fetch_or(&out->occupancy[code >> 6], (ulong)1 << (code & 63),
-                                      __ATOMIC_RELAXED);
-  if (was != 0) return;
-  const uint slot = __atomic_fetch_add(out->touched_count, 1u, __ATOMIC_RELAXED);
-  if (slot < out->capacity) out->touched[slot] = code >> 6;
+    const int3 at = leaf - out->origin;
+    const uint code = leaf_code(at.x, at.y, at.z);
+    const ulong old = __atomic_fetch_or(&out->leaves[code], bits, __ATOMIC_RELAXED);
+    if (old != 0) return;
+    const ulong was = __atomic_fetch_or(&out->occupancy[code >> 6], (ulong)1 << (code & 63),
+                                        __ATOMIC_RELAXED);
+    if (was != 0) return;
+    const uint slot = counter_next(out->touched_count);
+    if (slot < out->capacity) out->touched[slot] = code >> 6;
 }
 
 inline Setup load_setup(__global const double *d) {
-  Setup s;
-  for (int i = 0; i < 4; ++i) s.plane[i] = d[i];
-  for (int e = 0; e < 9; ++e)
-    for (int i = 0; i < 4; ++i) s.edge[e][i] = d[4 + 4 * e + i];
-  for (int e = 0; e < 3; ++e) {
-    s.inner[e][0] = d[40 + 2 * e];
-    s.inner[e][1] = d[41 + 2 * e];
-  }
-  return s;
+    Setup s;
+    for (int i = 0; i < 4; ++i) s.plane[i] = d[i];
+    for (int e = 0; e < 9; ++e) {
+        for (int i = 0; i < 4; ++i) s.edge[e][i] = d[4 + 4 * e + i];
+    }
+    for (int e = 0; e < 3; ++e) {
+        s.inner[e][0] = d[40 + 2 * e];
+        s.inner[e][1] = d[41 + 2 * e];
+    }
+    return s;
 }
 
 // The tests below combine comparisons with & rather than &&: evaluating all of
 // them costs less than the mispredicted branches of short-circuit evaluation.
 inline int axis_ok(const double *axis, double a, double b) {
-  const double p = axis[0] * a + axis[1] * b;
-  return (p >= axis[2]) & (p <= axis[3]);
+    const double p = axis[0] * a + axis[1] * b;
+    return (p >= axis[2]) & (p <= axis[3]);
 }
 
 inline int inside_ok(const double *axis, const double *inner, double a, double b) {
-  const double p = axis[0] * a + axis[1] * b;
-  return (p >= inner[0]) & (p <= inner[1]);
+    const double p = axis[0] * a + axis[1] * b;
+    return (p >= inner[0]) & (p <= inner[1]);
 }
 
-// A leaf being filled by one work-item: its global coordinates (in leaves) and the bits gathered so far, written with one atomic OR when the
-// work-item moves on to another leaf.
+// Column (u, v) overlaps the triangle's (u, v) projection (edge axes 0-2).
+inline int column_ok(const Setup *s, int u, int v) {
+    return axis_ok(s->edge[0], u, v) & axis_ok(s->edge[1], u, v) & axis_ok(s->edge[2], u, v);
+}
+
+// Voxel (u, v, w) overlaps the triangle's (v, w) and (w, u) projections (axes 3-8).
+inline int side_views_ok(const Setup *s, int u, int v, int w) {
+    return axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
+           axis_ok(s->edge[6], w, u) & axis_ok(s->edge[7], w, u) & axis_ok(s->edge[8], w, u);
+}
+
+// A leaf being filled by one work-item: its global coordinates (in leaves) and the
+// bits gathered so far, written with one atomic OR when the work-item moves on to
+// another leaf.
 typedef struct {
-  int3 xyz;
-  ulong bits;
+    int3 xyz;
+    ulong bits;
 } Pending;
 
 inline void pending_flush(Pending *p, const Target *out) {
-  if (p->bits) flush_leaf(out, p->xyz, p->bits);
-  p->bits = 0;
+    if (p->bits) flush_leaf(out, p->xyz, p->bits);
+    p->bits = 0;
 }
 
 inline void pending_set(Pending *p, int3 voxel, const Target *out) {
-  const int3 leaf = voxel >> 2;
-  if (leaf.x != p->xyz.x || leaf.y != p->xyz.y || leaf.z != p->xyz.z) {
-    pending_flush(p, out);
-    p->xyz = leaf;
-  }
-  const int3 q = voxel & 3;
-  p->bits |= (ulong)1 << (q.x + 4 * q.y + 16 * q.z);
+    const int3 leaf = voxel >> 2;
+    if (leaf.x != p->xyz.x || leaf.y != p->xyz.y || leaf.z != p->xyz.z) {
+        pending_flush(p, out);
+        p->xyz = leaf;
+    }
+    const int3 q = voxel & 3;
+    p->bits |= (ulong)1 << LEAF_BIT(q.x, q.y, q.z);
 }
 
 inline int3 to_xyz(int axis, int u, int v, int w) {
-  if (axis == 0) return (int3)(w, u, v);
-  if (axis == 1) return (int3)(v, w, u);
-  return (int3)(u, v, w);
+    if (axis == 0) return (int3)(w, u, v);
+    if (axis == 1) return (int3)(v, w, u);
+    return (int3)(u, v, w);
 }
 
 // Every voxel of column (u, v) that meets the triangle, tested one by one.
 inline void column_voxels(const Setup *s, __global const int *k, int u, int v, Pending *p,
                           const Target *out) {
-  if (!(axis_ok(s->edge[0], u, v) & axis_ok(s->edge[1], u, v) & axis_ok(s->edge[2], u, v)))
-    return;
-  const bool degenerate = k[7] != 0;
-  const bool inside = !degenerate && (inside_ok(s->edge[0], s->inner[0], u, v) &
-                                      inside_ok(s->edge[1], s->inner[1], u, v) &
-                                      inside_ok(s->edge[2], s->inner[2], u, v));
-  int w0 = k[2], w1 = k[5];
-  if (!degenerate) {
-    const double shift = s->plane[2] * u + s->plane[3] * v;
-    w0 = imax(w0, iceil(s->plane[0] + shift));
-    w1 = imin(w1, ifloor(s->plane[1] + shift));
-  }
-  for (int w = w0; w <= w1; ++w) {
-    if (!inside &&
-        !(axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
-          axis_ok(s->edge[6], w, u) & axis_ok(s->edge[7], w, u) & axis_ok(s->edge[8], w, u)))
-      continue;
-    pending_set(p, to_xyz(k[6], u, v, w), out);
-  }
+    if (!column_ok(s, u, v)) return;
+    const bool degenerate = k[7] != 0;
+    const bool inside = !degenerate && (inside_ok(s->edge[0], s->inner[0], u, v) &
+                                        inside_ok(s->edge[1], s->inner[1], u, v) &
+                                        inside_ok(s->edge[2], s->inner[2], u, v));
+    int w0 = k[2], w1 = k[5];
+    if (!degenerate) {
+        const double shift = s->plane[2] * u + s->plane[3] * v;
+        w0 = max_i(w0, iceil(s->plane[0] + shift));
+        w1 = min_i(w1, ifloor(s->plane[1] + shift));
+    }
+    for (int w = w0; w <= w1; ++w) {
+        if (!inside && !side_views_ok(s, u, v, w)) continue;
+        pending_set(p, to_xyz(k[6], u, v, w), out);
+    }
 }
 
 // Does the 4x4 square of tile (tu, tv) lie inside (> 0), outside (< 0) or
@@ -272,34 +280,34 @@ inline void column_voxels(const Setup *s, __global const int *k, int u, int v, P
 // spans [lo + max(alpha, 0) + max(beta, 0), hi + min(alpha, 0) + min(beta, 0)],
 // the square alpha a + beta b + 4 [min(alpha, 0) + min(beta, 0), max(...)].
 inline int tile_side(const Setup *s, int tu, int tv) {
-  int side = 1;
-  for (int e = 0; e < 3; ++e) {
-    const double *a = s->edge[e];
-    const double neg = (a[0] < 0 ? a[0] : 0.0) + (a[1] < 0 ? a[1] : 0.0);
-    const double pos = (a[0] > 0 ? a[0] : 0.0) + (a[1] > 0 ? a[1] : 0.0);
-    const double t_min = a[2] + pos, t_max = a[3] + neg;
-    const double p = a[0] * (4.0 * tu) + a[1] * (4.0 * tv);
-    const double p_min = p + 4.0 * neg, p_max = p + 4.0 * pos;
-    if (p_min > t_max || p_max < t_min) return -1;
-    if (p_min < t_min || p_max > t_max) side = 0;
-  }
-  return side;
+    int side = 1;
+    for (int e = 0; e < 3; ++e) {
+        const double *a = s->edge[e];
+        const double neg = (a[0] < 0 ? a[0] : 0.0) + (a[1] < 0 ? a[1] : 0.0);
+        const double pos = (a[0] > 0 ? a[0] : 0.0) + (a[1] > 0 ? a[1] : 0.0);
+        const double t_min = a[2] + pos, t_max = a[3] + neg;
+        const double p = a[0] * (4.0 * tu) + a[1] * (4.0 * tv);
+        const double p_min = p + 4.0 * neg, p_max = p + 4.0 * pos;
+        if (p_min > t_max || p_max < t_min) return -1;
+        if (p_min < t_min || p_max > t_max) side = 0;
+    }
+    return side;
 }
 
 // The 4-bit runs along w of four columns, spread to their bit positions in a
 // leaf column: stride 1 when w is x, 4 when w is y, 16 when w is z.
 inline ulong4 spread_runs(uint4 run, int axis) {
-  const ulong4 r = __builtin_convertvector(run, ulong4);
-  if (axis == 0) return r;
-  if (axis == 1) return (r & 1) | ((r & 2) << 3) | ((r & 4) << 6) | ((r & 8) << 9);
-  return (r & 1) | ((r & 2) << 15) | ((r & 4) << 30) | ((r & 8) << 45);
+    const ulong4 r = __builtin_convertvector(run, ulong4);
+    if (axis == 0) return r;
+    if (axis == 1) return (r & 1) | ((r & 2) << 3) | ((r & 4) << 6) | ((r & 8) << 9);
+    return (r & 1) | ((r & 2) << 15) | ((r & 4) << 30) | ((r & 8) << 45);
 }
 
 // Bit, at w = 0, of the leaf-local columns (a, b) = (0..3, b).
 inline ulong4 column_bits(int axis, int b) {
-  if (axis == 0) return (ulong4)(0, 4, 8, 12) + 16 * b;   // x = w, y = u, z = v
-  if (axis == 1) return (ulong4)(0, 16, 32, 48) + b;      // x = v, y = w, z = u
-  return (ulong4)(0, 1, 2, 3) + 4 * b;                    // x = u, y = v, z = w
+    if (axis == 0) return (ulong4)(0, 4, 8, 12) + 16 * b;   // x = w, y = u, z = v
+    if (axis == 1) return (ulong4)(0, 16, 32, 48) + b;      // x = v, y = w, z = u
+    return (ulong4)(0, 1, 2, 3) + 4 * b;                    // x = u, y = v, z = w
 }
 
 // All voxels of a tile inside the triangle's projection: in each of its 16
@@ -308,38 +316,39 @@ inline ulong4 column_bits(int axis, int b) {
 // columns at a time.
 inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
                         const Target *out) {
-  const int axis = k[6];
-  const double4 along_u = s->plane[2] * (double4)(4 * tu, 4 * tu + 1, 4 * tu + 2, 4 * tu + 3);
-  int4 lo[4], hi[4];
-  int4 low = (int4)(INT_MAX), high = (int4)(INT_MIN);
-  for (int b = 0; b < 4; ++b) {
-    const double4 shift = along_u + s->plane[3] * (double)(4 * tv + b);
-    const int4 c = iceil4(s->plane[0] + shift), f = ifloor4(s->plane[1] + shift);
-    lo[b] = c > k[2] ? c : (int4)(k[2]);
-    hi[b] = f < k[5] ? f : (int4)(k[5]);
-    const int4 some = lo[b] <= hi[b];
-    low = some && lo[b] < low ? lo[b] : low;
-    high = some && hi[b] > high ? hi[b] : high;
-  }
-  const int w_min = imin(imin(low.x, low.y), imin(low.z, low.w));
-  const int w_max = imax(imax(high.x, high.y), imax(high.z, high.w));
-  if (w_min > w_max) return;
-  for (int leaf_w = w_min >> 2; leaf_w <= w_max >> 2; ++leaf_w) {
-    const int base = 4 * leaf_w;
-    ulong4 bits = (ulong4)(0);
+    const int axis = k[6];
+    const double4 along_u = s->plane[2] * (double4)(4 * tu, 4 * tu + 1, 4 * tu + 2, 4 * tu + 3);
+    int4 lo[4], hi[4];
+    int4 low = (int4)(INT_MAX), high = (int4)(INT_MIN);
     for (int b = 0; b < 4; ++b) {
-      const int4 l = (lo[b] > base ? lo[b] : (int4)(base)) - base;
-      const int4 h = (hi[b] < base + 3 ? hi[b] : (int4)(base + 3)) - base;
-      const int4 some = l <= h;
-      // Where some is false, l or h may be out of 0..3: the run is masked off.
-      const uint4 lc = __builtin_convertvector(l & 3, uint4);
-      const uint4 hc = __builtin_convertvector(h & 3, uint4);
-      const uint4 run = ((uint4)(2) << hc) - ((uint4)(1) << lc) & __builtin_convertvector(some, uint4);
-      bits |= spread_runs(run, axis) << column_bits(axis, b);
+        const double4 shift = along_u + s->plane[3] * (double)(4 * tv + b);
+        const int4 c = iceil4(s->plane[0] + shift), f = ifloor4(s->plane[1] + shift);
+        lo[b] = c > k[2] ? c : (int4)(k[2]);
+        hi[b] = f < k[5] ? f : (int4)(k[5]);
+        const int4 some = lo[b] <= hi[b];
+        low = some && lo[b] < low ? lo[b] : low;
+        high = some && hi[b] > high ? hi[b] : high;
     }
-    const ulong all = bits.x | bits.y | bits.z | bits.w;
-    if (all) flush_leaf(out, to_xyz(axis, tu, tv, leaf_w), all);
-  }
+    const int w_min = min_i(min_i(low.x, low.y), min_i(low.z, low.w));
+    const int w_max = max_i(max_i(high.x, high.y), max_i(high.z, high.w));
+    if (w_min > w_max) return;
+    for (int leaf_w = w_min >> 2; leaf_w <= w_max >> 2; ++leaf_w) {
+        const int base = 4 * leaf_w;
+        ulong4 bits = (ulong4)(0);
+        for (int b = 0; b < 4; ++b) {
+            const int4 l = (lo[b] > base ? lo[b] : (int4)(base)) - base;
+            const int4 h = (hi[b] < base + 3 ? hi[b] : (int4)(base + 3)) - base;
+            const int4 some = l <= h;
+            // Where some is false, l or h may be out of 0..3: the run is masked off.
+            const uint4 lc = __builtin_convertvector(l & 3, uint4);
+            const uint4 hc = __builtin_convertvector(h & 3, uint4);
+            const uint4 run =
+                ((uint4)(2) << hc) - ((uint4)(1) << lc) & __builtin_convertvector(some, uint4);
+            bits |= spread_runs(run, axis) << column_bits(axis, b);
+        }
+        const ulong all = bits.x | bits.y | bits.z | bits.w;
+        if (all) flush_leaf(out, to_xyz(axis, tu, tv, leaf_w), all);
+    }
 }
 
 // The leaves along w that one tile can touch: the plane's w varies by at most 3
@@ -351,46 +360,43 @@ inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
 // and voxel by voxel, its bits gathered per leaf along w and written once each.
 inline void border_tile(const Setup *s, __global const int *k, int tu, int tv,
                         const Target *out) {
-  const int axis = k[6];
-  const int u_first = imax(4 * tu, k[0]), u_last = imin(4 * tu + 3, k[3]);
-  const int v_first = imax(4 * tv, k[1]), v_last = imin(4 * tv + 3, k[4]);
-  // Lowest w the plane reaches in the tile: the minimum of a linear function,
-  // at one of the corner columns.
-  double lowest = INFINITY;
-  for (int c = 0; c < 4; ++c) {
-    const int u = (c & 1) ? u_last : u_first, v = (c & 2) ? v_last : v_first;
-    lowest = dmin(lowest, s->plane[0] + s->plane[2] * u + s->plane[3] * v);
-  }
-  const int base = imax(k[2], iceil(lowest)) >> 2;
-  ulong acc[TILE_LEAVES] = {0, 0, 0, 0};
-  for (int v = v_first; v <= v_last; ++v) {
-    for (int u = u_first; u <= u_last; ++u) {
-      if (!(axis_ok(s->edge[0], u, v) & axis_ok(s->edge[1], u, v) & axis_ok(s->edge[2], u, v)))
-        continue;
-      const bool inside = inside_ok(s->edge[0], s->inner[0], u, v) &
-                          inside_ok(s->edge[1], s->inner[1], u, v) &
-                          inside_ok(s->edge[2], s->inner[2], u, v);
-      const double shift = s->plane[2] * u + s->plane[3] * v;
-      const int w0 = imax(k[2], iceil(s->plane[0] + shift));
-      const int w1 = imin(k[5], ifloor(s->plane[1] + shift));
-      for (int w = w0; w <= w1; ++w) {
-        if (!inside &&
-            !(axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
-              axis_ok(s->edge[6], w, u) & axis_ok(s->edge[7], w, u) & axis_ok(s->edge[8], w, u)))
-          continue;
-        const int3 q = to_xyz(axis, u & 3, v & 3, w & 3);
-        const ulong bit = (ulong)1 << (q.x + 4 * q.y + 16 * q.z);
-        const int slot = (w >> 2) - base;
-        if (slot >= 0 && slot < TILE_LEAVES) {
-          acc[slot] |= bit;
-        } else {  // not expected (see TILE_LEAVES); still correct
-          flush_leaf(out, to_xyz(axis, tu, tv, w >> 2), bit);
-        }
-      }
+    const int axis = k[6];
+    const int u_first = max_i(4 * tu, k[0]), u_last = min_i(4 * tu + 3, k[3]);
+    const int v_first = max_i(4 * tv, k[1]), v_last = min_i(4 * tv + 3, k[4]);
+    // Lowest w the plane reaches in the tile: the minimum of a linear function,
+    // at one of the corner columns.
+    double lowest = INFINITY;
+    for (int c = 0; c < 4; ++c) {
+        const int u = (c & 1) ? u_last : u_first, v = (c & 2) ? v_last : v_first;
+        lowest = min_d(lowest, s->plane[0] + s->plane[2] * u + s->plane[3] * v);
     }
-  }
-  for (int i = 0; i < TILE_LEAVES; ++i)
-    if (acc[i]) flush_leaf(out, to_xyz(axis, tu, tv, base + i), acc[i]);
+    const int base = max_i(k[2], iceil(lowest)) >> 2;
+    ulong acc[TILE_LEAVES] = {0, 0, 0, 0};
+    for (int v = v_first; v <= v_last; ++v) {
+        for (int u = u_first; u <= u_last; ++u) {
+            if (!column_ok(s, u, v)) continue;
+            const bool inside = inside_ok(s->edge[0], s->inner[0], u, v) &
+                                inside_ok(s->edge[1], s->inner[1], u, v) &
+                                inside_ok(s->edge[2], s->inner[2], u, v);
+            const double shift = s->plane[2] * u + s->plane[3] * v;
+            const int w0 = max_i(k[2], iceil(s->plane[0] + shift));
+            const int w1 = min_i(k[5], ifloor(s->plane[1] + shift));
+            for (int w = w0; w <= w1; ++w) {
+                if (!inside && !side_views_ok(s, u, v, w)) continue;
+                const int3 q = to_xyz(axis, u & 3, v & 3, w & 3);
+                const ulong bit = (ulong)1 << LEAF_BIT(q.x, q.y, q.z);
+                const int slot = (w >> 2) - base;
+                if (slot >= 0 && slot < TILE_LEAVES) {
+                    acc[slot] |= bit;
+                } else {  // not expected (see TILE_LEAVES); still correct
+                    flush_leaf(out, to_xyz(axis, tu, tv, w >> 2), bit);
+                }
+            }
+        }
+    }
+    for (int i = 0; i < TILE_LEAVES; ++i) {
+        if (acc[i]) flush_leaf(out, to_xyz(axis, tu, tv, base + i), acc[i]);
+    }
 }
 
 // One work-item per segment of a row of tiles: a tile is the 4x4 columns of one
@@ -411,46 +417,47 @@ __kernel void voxelize_tiles(__global const double *tri_d,
                              __global uint *touched,
                              __global uint *touched_count,
                              uint touched_capacity) {
-  const Target out = {leaves, occupancy, touched, touched_count, touched_capacity,
-                      brick.xyz >> 2};
-  const uint item = get_global_id(0);
-  if (item >= first[n_tri]) return;
-  // The triangle: the last t with first[t] <= item.
-  uint lo = 0, hi = n_tri;
-  while (hi - lo > 1) {
-    const uint mid = (lo + hi) / 2;
-    if (first[mid] <= item) lo = mid; else hi = mid;
-  }
-  const uint t = lo;
-  __global const int *k = tri_i + (size_t)t * TRI_INTS;
-  const int tu0 = k[0] >> 2, tu1 = k[3] >> 2;
-  const int per_row = (tu1 - tu0 + segment) / segment;
-  const int j = (int)(item - first[t]);
-  const int tv = (k[1] >> 2) + j / per_row;
-  const int tu_first = tu0 + (j % per_row) * segment;
-  const int tu_last = imin(tu_first + segment - 1, tu1);
-
-  const Setup s = load_setup(tri_d + (size_t)t * TRI_DOUBLES);
-  const bool degenerate = k[7] != 0;
-  const int v_first = imax(4 * tv, k[1]), v_last = imin(4 * tv + 3, k[4]);
-  Pending p = {(int3)(-1, -1, -1), 0};
-  for (int tu = tu_first; tu <= tu_last; ++tu) {
-    const int side = tile_side(&s, tu, tv);
-    if (side < 0) continue;
-    if (!degenerate) {
-      if (side > 0)
-        inside_tile(&s, k, tu, tv, &out);
-      else
-        border_tile(&s, k, tu, tv, &out);
-      continue;
+    const Target out = {leaves, occupancy, touched, touched_count, touched_capacity,
+                          brick.xyz >> 2};
+    const uint item = get_global_id(0);
+    if (item >= first[n_tri]) return;
+    // The triangle: the last t with first[t] <= item.
+    uint lo = 0, hi = n_tri;
+    while (hi - lo > 1) {
+        const uint mid = (lo + hi) / 2;
+        if (first[mid] <= item) lo = mid; else hi = mid;
     }
-    // A degenerate triangle: every w of its bounding box, column by column.
-    const int u_first = imax(4 * tu, k[0]), u_last = imin(4 * tu + 3, k[3]);
-    for (int v = v_first; v <= v_last; ++v)
-      for (int u = u_first; u <= u_last; ++u)
-        column_voxels(&s, k, u, v, &p, &out);
-  }
-  pending_flush(&p, &out);
+    const uint t = lo;
+    __global const int *k = tri_i + (size_t)t * TRI_INTS;
+    const int tu0 = k[0] >> 2, tu1 = k[3] >> 2;
+    const int per_row = (tu1 - tu0 + segment) / segment;
+    const int j = (int)(item - first[t]);
+    const int tv = (k[1] >> 2) + j / per_row;
+    const int tu_first = tu0 + (j % per_row) * segment;
+    const int tu_last = min_i(tu_first + segment - 1, tu1);
+
+    const Setup s = load_setup(tri_d + (size_t)t * TRI_DOUBLES);
+    const bool degenerate = k[7] != 0;
+    const int v_first = max_i(4 * tv, k[1]), v_last = min_i(4 * tv + 3, k[4]);
+    Pending p = {(int3)(-1, -1, -1), 0};
+    for (int tu = tu_first; tu <= tu_last; ++tu) {
+        const int side = tile_side(&s, tu, tv);
+        if (side < 0) continue;
+        if (!degenerate) {
+            if (side > 0) {
+                inside_tile(&s, k, tu, tv, &out);
+            } else {
+                border_tile(&s, k, tu, tv, &out);
+            }
+            continue;
+        }
+        // A degenerate triangle: every w of its bounding box, column by column.
+        const int u_first = max_i(4 * tu, k[0]), u_last = min_i(4 * tu + 3, k[3]);
+        for (int v = v_first; v <= v_last; ++v) {
+            for (int u = u_first; u <= u_last; ++u) column_voxels(&s, k, u, v, &p, &out);
+        }
+    }
+    pending_flush(&p, &out);
 }
 
 // ------------------------------------------------------------------ read back
@@ -460,9 +467,9 @@ __kernel void block_counts(__global const ulong *occupancy,
                            __global const uint *blocks,
                            __global uint *counts,
                            uint n) {
-  const uint i = get_global_id(0);
-  if (i >= n) return;
-  counts[i] = (uint)__builtin_popcountl(occupancy[blocks[i]]);
+    const uint i = get_global_id(0);
+    if (i >= n) return;
+    counts[i] = (uint)__builtin_popcountl(occupancy[blocks[i]]);
 }
 
 // The occupied leaves of each block, in increasing Morton code, at first[i] ..
@@ -475,19 +482,19 @@ __kernel void collect_blocks(__global ulong *leaves,
                              __global uint *codes,
                              __global ulong *masks,
                              uint n) {
-  const uint i = get_global_id(0);
-  if (i >= n) return;
-  const uint block = blocks[i];
-  ulong word = occupancy[block];
-  occupancy[block] = 0;
-  uint at = first[i];
-  while (word) {
-    const uint bit = (uint)__builtin_ctzl(word);
-    word &= word - 1;
-    const uint code = (block << 6) | bit;
-    codes[at] = code;
-    masks[at] = leaves[code];
-    leaves[code] = 0;
-    ++at;
-  }
+    const uint i = get_global_id(0);
+    if (i >= n) return;
+    const uint block = blocks[i];
+    ulong word = occupancy[block];
+    occupancy[block] = 0;
+    uint at = first[i];
+    while (word) {
+        const uint bit = (uint)__builtin_ctzl(word);
+        word &= word - 1;
+        const uint code = (block << 6) | bit;
+        codes[at] = code;
+        masks[at] = leaves[code];
+        leaves[code] = 0;
+        ++at;
+    }
 }
