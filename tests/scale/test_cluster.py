@@ -130,7 +130,13 @@ def test_two_apis_three_workers_forty_builds_one_worker_killed(
         assert victim_history[0]["worker"] == killed_worker_id
         assert victim_history[2]["worker"] != killed_worker_id
         assert state.get(victim_id).attempts == 2  # type: ignore[union-attr]
-        assert state.status_counts() == {"queued": 0, "running": 0, "done": 40, "failed": 0}
+        assert state.status_counts() == {
+            "queued": 0,
+            "running": 0,
+            "done": 40,
+            "failed": 0,
+            "cancelled": 0,
+        }
 
         # the two duplicated-and-done uploads answer 200 with no new work, on either API
         again = b.upload(uploads[0][1], uploads[0][2], depth=uploads[0][3])

@@ -40,14 +40,14 @@ from svdag_service.jobs.models import (
     Reaped,
     WorkerInfo,
 )
-from svdag_service.jobs.state import decode_cursor, encode_cursor, lost_worker_error
-
-STATUSES: tuple[JobStatus, ...] = (
-    JobStatus.QUEUED,
-    JobStatus.RUNNING,
-    JobStatus.DONE,
-    JobStatus.FAILED,
+from svdag_service.jobs.state import (
+    WORKER_FORGET_SECONDS,
+    decode_cursor,
+    encode_cursor,
+    lost_worker_error,
 )
+
+STATUSES: tuple[JobStatus, ...] = tuple(JobStatus)
 
 _LUA_HEAD = """
 local P = ARGV[1]
@@ -215,7 +215,6 @@ return 1
 
 _FLOATS = ("progress", "created_at", "started_at", "finished_at")
 _INTS = ("mesh_bytes", "attempts", "dag_bytes")
-_WORKER_PRUNE_SECONDS = 3600.0
 
 
 def _num(value: float) -> str:
@@ -304,7 +303,7 @@ class RedisJobState:
     def create(self, job: Job) -> tuple[Job, bool]:
         fields: dict[str, str] = {
             "id": job.id,
-            "status": str(job.status),
+            "status": str(JobStatus.QUEUED),
             "options": json.dumps(job.options, sort_keys=True),
             "mesh_bytes": str(job.mesh_bytes),
             "progress": "0",
@@ -419,7 +418,7 @@ class RedisJobState:
             info = WorkerInfo(**json.loads(text))
             if info.seen_at >= since:
                 out.append(info)
-            elif info.seen_at < since - _WORKER_PRUNE_SECONDS:
+            elif info.seen_at < since - WORKER_FORGET_SECONDS:
                 gone.append(worker_id)
         if gone:  # workers killed without saying goodbye
             self.r.hdel(key, *gone)

@@ -26,7 +26,12 @@ from svdag_service.jobs.models import (
     Reaped,
     WorkerInfo,
 )
-from svdag_service.jobs.state import decode_cursor, encode_cursor, lost_worker_error
+from svdag_service.jobs.state import (
+    WORKER_FORGET_SECONDS,
+    decode_cursor,
+    encode_cursor,
+    lost_worker_error,
+)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -65,8 +70,6 @@ CREATE TABLE IF NOT EXISTS build_durations (
     sum REAL NOT NULL
 );
 """
-
-_COUNTED = (JobStatus.QUEUED, JobStatus.RUNNING, JobStatus.DONE, JobStatus.FAILED)
 
 _JOB_COLUMNS = (
     "id, status, options, filename, mesh_bytes, progress, stage, error, created_at, "
@@ -136,10 +139,9 @@ class SqliteJobState:
         with self._tx() as db:
             cur = db.execute(
                 "INSERT OR IGNORE INTO jobs (id, status, options, filename, mesh_bytes, progress,"
-                " stage, created_at, enqueued_at) VALUES (?, ?, ?, ?, ?, 0, 'queued', ?, ?)",
+                " stage, created_at, enqueued_at) VALUES (?, 'queued', ?, ?, ?, 0, 'queued', ?, ?)",
                 (
                     job.id,
-                    str(job.status),
                     json.dumps(job.options, sort_keys=True),
                     job.filename,
                     job.mesh_bytes,
@@ -310,8 +312,8 @@ class SqliteJobState:
             db.execute(
                 "INSERT INTO workers (id, host, pid, device, job, seen_at)"
                 " VALUES (?, ?, ?, ?, ?, ?)"
-                " ON CONFLICT(id) DO UPDATE SET device = excluded.device, job = excluded.job,"
-                " seen_at = excluded.seen_at",
+                " ON CONFLICT(id) DO UPDATE SET host = excluded.host, pid = excluded.pid,"
+                " device = excluded.device, job = excluded.job, seen_at = excluded.seen_at",
                 (info.id, info.host, info.pid, info.device, info.job, info.seen_at),
             )
 
@@ -320,21 +322,19 @@ class SqliteJobState:
             db.execute("DELETE FROM workers WHERE id = ?", (worker_id,))
 
     def live_workers(self, since: float) -> list[WorkerInfo]:
-        rows = (
-            self._conn()
-            .execute(
+        with self._tx() as db:
+            db.execute("DELETE FROM workers WHERE seen_at < ?", (since - WORKER_FORGET_SECONDS,))
+            rows = db.execute(
                 "SELECT id, host, pid, device, job, seen_at FROM workers WHERE seen_at >= ?",
                 (since,),
-            )
-            .fetchall()
-        )
+            ).fetchall()
         return [WorkerInfo(**dict(r)) for r in rows]
 
     def ping(self) -> None:
         self._conn().execute("SELECT 1 FROM jobs LIMIT 1").fetchall()
 
     def status_counts(self) -> dict[JobStatus, int]:
-        counts = dict.fromkeys(_COUNTED, 0)
+        counts = dict.fromkeys(JobStatus, 0)
         for status, n in self._conn().execute("SELECT status, COUNT(*) FROM jobs GROUP BY status"):
             counts[JobStatus(status)] = int(n)
         return counts

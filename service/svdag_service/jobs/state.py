@@ -33,6 +33,10 @@ from svdag_service.jobs.models import BuildDurations, Job, JobStatus, Lease, Rea
 REDIS_SCHEMES = ("redis://", "rediss://", "unix://")
 """Queue URLs that name a Redis server (for the job state and the queue alike)."""
 
+WORKER_FORGET_SECONDS = 3600.0
+"""A worker not seen for this long before :meth:`JobState.live_workers`'s ``since`` is
+dropped from the state (killed without :meth:`JobState.worker_gone`)."""
+
 STATE_ERRORS: tuple[type[Exception], ...] = (OSError, sqlite3.Error, RedisError)
 """What the job state or the queue raise when their store cannot be used (a 503)."""
 
@@ -49,7 +53,8 @@ class JobState(Protocol):
     """The shared job records: every operation is atomic against every other process."""
 
     def create(self, job: Job) -> tuple[Job, bool]:
-        """Insert ``job`` unless its id exists; returns the stored job and whether it is new."""
+        """Insert ``job`` as ``queued`` (whatever its status, stage and progress) unless its
+        id exists; returns the stored job and whether it is new."""
         ...
 
     def get(self, job_id: str) -> Job | None: ...
@@ -94,18 +99,23 @@ class JobState(Protocol):
         """Done jobs, newest first; returns a page and the cursor of the next one."""
         ...
 
-    def worker_seen(self, info: WorkerInfo) -> None: ...
+    def worker_seen(self, info: WorkerInfo) -> None:
+        """Record (or replace) the worker's record."""
+        ...
 
     def worker_gone(self, worker_id: str) -> None: ...
 
-    def live_workers(self, since: float) -> list[WorkerInfo]: ...
+    def live_workers(self, since: float) -> list[WorkerInfo]:
+        """Workers seen at or after ``since``; forgets those silent for
+        :data:`WORKER_FORGET_SECONDS` before it."""
+        ...
 
     def ping(self) -> None:
         """Raise if the state cannot be read."""
         ...
 
     def status_counts(self) -> dict[JobStatus, int]:
-        """How many jobs have each status."""
+        """How many jobs have each status (every :class:`JobStatus`, in its order)."""
         ...
 
     def observe_build(self, seconds: float, outcome: str) -> None:
