@@ -9,6 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from svdag import format as svdag_format
+from svdag_service.worker.constants import heartbeat_seconds, maintenance_seconds
+from svdag_service.worker.messages import BuildRequest
+from svdag_service.worker.process import Builder
 from tests.live_service import Service
 
 from .conftest import builder_of, mesh_bytes, variant
@@ -133,3 +136,37 @@ def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Servi
     # uploading the failed mesh again builds it again (a crash may not repeat)
     again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=12)
     assert again.status_code == 202 and again.json()["id"] == job_id
+
+
+def test_heartbeat_interval_is_at_most_a_second() -> None:
+    assert heartbeat_seconds(30.0) == 1.0  # the default lease: one renewal a second
+    assert heartbeat_seconds(0.5) == 0.125  # a quarter of a short lease
+    assert heartbeat_seconds(0.01) == 0.05
+    assert maintenance_seconds(30.0) == 5.0  # the maintenance thread keeps its pace
+
+
+def test_refused_heartbeat_stops_the_build_within_a_second(tmp_path: Path) -> None:
+    """A job cancelled (or its lease lost) mid-build: the heartbeat refuses at the next
+    tick, a worker's tick at the default lease, and the build is killed there."""
+    mesh = tmp_path / "bunny.obj"
+    mesh.write_bytes(variant("stanford_bunny.obj", "refused"))
+    tick_seconds = heartbeat_seconds(30.0)
+    cancelled_at: list[float] = []
+
+    def tick(stage: str, progress: float) -> bool:
+        now = time.monotonic()
+        if not cancelled_at and stage == "voxelize":
+            cancelled_at.append(now + 0.01)  # cancelled just after this renewal
+        return not (cancelled_at and now >= cancelled_at[0])
+
+    builder = Builder(startup_timeout=600)
+    try:
+        assert builder.start()
+        # depth 13: several seconds of build, so that it is cancelled while it runs
+        outcome = builder.run(BuildRequest(str(mesh), depth=13), 600, tick, tick_seconds)
+        stopped = time.monotonic()
+        assert outcome.kind == "lost", outcome
+        assert stopped - cancelled_at[0] < tick_seconds + 0.5
+        assert not builder.alive()
+    finally:
+        builder.stop()
