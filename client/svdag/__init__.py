@@ -1,7 +1,8 @@
 """svdag: sparse voxel DAGs of triangle meshes.
 
 The light package (numpy, httpx, platformdirs, tqdm): :class:`DAG`, the ``.svdag``
-reader and its queries (:mod:`svdag.dag`, format in :mod:`svdag.format`);
+reader and its queries (:mod:`svdag.dag`, format in :mod:`svdag.format`), its
+:class:`Grid` (:mod:`svdag.grid`);
 :class:`Client` and :class:`AsyncClient`, the HTTP client of the service
 (:mod:`svdag.client`); the exceptions (:mod:`svdag.exceptions`).
 """
@@ -10,7 +11,7 @@ from svdag._async_client import AsyncClient
 from svdag._client import Client
 from svdag._jobs import AsyncJob, Job
 from svdag._version import __version__
-from svdag.dag import DAG, Grid
+from svdag.dag import DAG
 from svdag.exceptions import (
     APIError,
     BuildFailed,
@@ -21,6 +22,7 @@ from svdag.exceptions import (
     Timeout,
     TransportError,
 )
+from svdag.grid import Grid
 
 __all__ = [
     "DAG",

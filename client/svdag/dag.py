@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 import svdag.format as fmt
 from svdag.exceptions import FormatError
+from svdag.grid import Grid
 
 __all__ = ["DAG", "Grid"]
 
@@ -48,29 +49,6 @@ _OCTANT = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtyp
 _LEAF_LOCAL = np.array([[b & 3, (b >> 2) & 3, (b >> 4) & 3] for b in range(64)], dtype=np.int64)
 
 PathOrBytes = str | os.PathLike[str] | bytes | bytearray | memoryview
-
-
-class Grid(NamedTuple):
-    """Where the voxel grid lies in mesh coordinates.
-
-    Attributes:
-        origin: mesh coordinates of the grid's minimum corner (of voxel ``(0, 0, 0)``).
-        voxel_size: edge length of one voxel, in mesh units.
-    """
-
-    origin: tuple[float, float, float]
-    voxel_size: float
-
-    def to_voxel(self, points: ArrayLike) -> NDArray[np.float64]:
-        """(..., 3) mesh coordinates -> (..., 3) float voxel coordinates (voxel i is [i, i+1))."""
-        p = np.asarray(points, dtype=np.float64)
-        out: NDArray[np.float64] = (p - np.asarray(self.origin)) / self.voxel_size
-        return out
-
-    def voxel_center(self, ijk: ArrayLike) -> NDArray[np.float64]:
-        """(..., 3) integer voxel indices -> (..., 3) mesh coordinates of the voxel centers."""
-        v = np.asarray(ijk, dtype=np.float64)
-        return np.asarray(self.origin) + (v + 0.5) * self.voxel_size
 
 
 class _Level(NamedTuple):
@@ -107,9 +85,7 @@ class DAG:
         self._data = raw
         self._file = file
         self._nodes = nodes
-        grid = file.header["grid"]
-        ox, oy, oz = (float(c) for c in grid["origin"])
-        self._grid = Grid(origin=(ox, oy, oz), voxel_size=float(grid["voxel_size"]))
+        self._grid = Grid.from_header(file.header)
         self._levels = [
             _Level(lvl.masks, lvl.first_child(), lvl.children)  # uint32: half the memory
             for lvl in nodes.interior
@@ -232,7 +208,7 @@ class DAG:
                 "depth": self.depth,
                 "resolution": self.resolution,
                 "voxels": self.voxels,
-                "grid": {"origin": list(self._grid.origin), "voxel_size": self._grid.voxel_size},
+                "grid": self._grid.to_json(),
                 "levels": [
                     {"level": i, "svo_nodes": s, "dag_nodes": d}
                     for i, (s, d) in enumerate(zip(svo_nodes, dag_nodes, strict=True))

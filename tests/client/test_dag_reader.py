@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+import svdag
+import svdag.dag
 from svdag import DAG, FormatError, SvdagError
 from svdag import format as svdag_format
 from tests.client.client_helpers import dag_of, random_grid
@@ -180,6 +182,21 @@ def test_grid_mapping() -> None:
     assert np.allclose(center, np.asarray(ORIGIN) + SIZE * np.array([3.5, 2.5, 1.5]))
     assert dag.contains(center[None])[0]
     assert np.allclose(dag.grid.to_voxel(center), [3.5, 2.5, 1.5])
+
+
+def test_one_grid_for_client_and_service(dag: DAG) -> None:
+    """svdag.Grid is the grid of the service's builder and tracer too: depth, header, rays."""
+    g = dag.grid
+    assert isinstance(g, svdag.Grid) and svdag.dag.Grid is svdag.Grid
+    assert (g.origin, g.voxel_size, g.depth, g.size) == (ORIGIN, SIZE, 5, 32)
+    assert svdag.Grid.from_header(dag.header) == g
+    assert g.to_json() == dag.header["grid"] == dag.stats["grid"]
+    mesh_o = np.array([[0.0, 1.0, 2.0]])
+    mesh_d = np.array([[-0.0, 0.5, 1.0]])
+    g_o, g_d = g.to_grid(mesh_o, mesh_d)
+    assert g_o.dtype == g_d.dtype == np.float32
+    assert np.allclose(g_o, g.to_voxel(mesh_o)) and np.allclose(g.to_mesh(g_o), mesh_o)
+    assert np.array_equal(g_d, mesh_d / SIZE) and not np.signbit(g_d).any()
 
 
 def _nonminimal() -> bytes:

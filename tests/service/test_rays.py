@@ -14,7 +14,7 @@ import pytest
 
 from svdag import DAG
 from svdag import format as svdag_format
-from svdag_service.builder.grid import Grid
+from svdag.grid import Grid
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.storage.store import DagStore

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from svdag import format as svdag_format
-from svdag_service.builder.grid import Grid
+from svdag.grid import Grid
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.tracer import render
 from svdag_service.tracer import tracing as trace

@@ -9,7 +9,7 @@ import pytest
 
 from svdag import format as svdag_format
 from svdag.dag import DAG
-from svdag_service.builder.grid import Grid
+from svdag.grid import Grid
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
 from svdag_service.builder.reduce import dag_from_voxels

@@ -10,7 +10,7 @@ import pytest
 from numpy.typing import NDArray
 
 from svdag.format import SvdagFile, decode, encode
-from svdag_service.builder.grid import Grid
+from svdag.grid import Grid
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.tracer import tracing as trace
 from tests.trace.dda_reference import box_gap, dda, dense_grid

@@ -1,7 +1,7 @@
 """The builder: a mesh (or an ooc_svo_builder octree) in, the minimal sparse voxel DAG out.
 
 - :mod:`.mesh`: loading triangle meshes (OBJ, PLY, STL, OFF, GLB, glTF) with trimesh.
-- :mod:`.grid`: the cube of voxels a build fills.
+- the cube of voxels a build fills: :class:`svdag.grid.Grid` (the client's, one for both).
 - :mod:`.voxelize`: conservative triangle/box voxelization on OpenCL, brick by brick.
 - :mod:`.nodetable`, :mod:`.reduce`: bottom-up reduction into per-level hash tables.
 - :mod:`.morton`: Morton codes of bricks and voxels.

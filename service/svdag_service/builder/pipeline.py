@@ -21,8 +21,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag import format as svdag_format
+from svdag.grid import Grid
 from svdag_service import BUILDER_VERSION
-from svdag_service.builder.grid import Grid
 from svdag_service.builder.mesh import MeshError, load_triangles
 from svdag_service.builder.reduce import DagReducer
 

@@ -22,7 +22,7 @@ import pyopencl as cl
 from numpy.typing import NDArray
 from svdag_opencl.device import get_context
 
-from svdag_service.builder.grid import Grid
+from svdag.grid import Grid
 from svdag_service.tracer import tracing as trace
 from svdag_service.tracer.view import (
     DEFAULT_AZIMUTH,

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from svdag_service.builder.grid import Grid
+from svdag.grid import Grid
 from svdag_service.tracer import tracing as trace
 
 DEFAULT_COUNT = 1_000_000

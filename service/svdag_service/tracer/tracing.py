@@ -41,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 from svdag_opencl.device import get_context
 
 from svdag.format import SvdagFile, decode
-from svdag_service.builder.grid import Grid
+from svdag.grid import Grid
 
 MAX_DEPTH = 24  # integer plane coordinates stay exact in float32 (2^24)
 CACHE_ENTRIES = 8
