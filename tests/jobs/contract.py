@@ -632,6 +632,107 @@ class MetricsContract:
         assert math.isinf(BUILD_BUCKETS[-1])
 
 
+def cancelled(state: JobState, n: int = 1) -> Job:
+    """Create job ``n`` and cancel it while queued; returns the job as stored."""
+    state.create(new_job(n))
+    outcome = state.cancel(job_id(n))
+    assert outcome is not None and outcome.changed
+    return outcome.job
+
+
+class CancelContract:
+    def test_cancel_a_queued_job(self, state: JobState) -> None:
+        state.create(new_job(1, created_at=time.time() - 100))
+        before = time.time()
+        outcome = state.cancel(job_id(1))
+        assert outcome is not None
+        assert outcome.changed and outcome.previous is JobStatus.QUEUED
+        job = outcome.job
+        assert job == stored(state)
+        assert (job.status, job.stage, job.error) == (JobStatus.CANCELLED, "cancelled", None)
+        assert job.finished_at is not None and before <= job.finished_at <= time.time()
+        assert state.claim(job_id(1), "w1", LEASE) is None
+        assert state.stale_queued(time.time() + 1) == []
+
+    def test_cancel_a_running_job_voids_its_lease(self, state: JobState) -> None:
+        lease = running(state)
+        assert state.heartbeat(lease, "voxelize", 0.25, LEASE)
+        outcome = state.cancel(job_id(1))
+        assert outcome is not None
+        assert outcome.changed and outcome.previous is JobStatus.RUNNING
+        assert outcome.job.status is JobStatus.CANCELLED and outcome.job.attempts == 1
+        assert state.running_ids() == set()
+        assert not state.heartbeat(lease, "reduce", 0.5, LEASE)
+        assert not state.complete(lease, 10, "e")
+        assert not state.fail(job_id(1), "late", lease)
+        assert not state.release(lease)
+        assert stored(state) == outcome.job
+
+    def test_reap_never_resurrects_a_cancelled_job(self, state: JobState) -> None:
+        lease = running(state, 1)
+        running(state, 2)
+        state.cancel(job_id(1))
+        reaped = state.reap(lease.expires + LATER, max_attempts=1)
+        assert reaped.requeued == [] and reaped.failed == [job_id(2)]
+        reaped = state.reap(lease.expires + LATER, max_attempts=3)
+        assert reaped.requeued == [] and reaped.failed == []
+        assert stored(state, 1).status is JobStatus.CANCELLED
+        assert stored(state, 1).error is None
+
+    def test_cancel_leaves_finished_jobs(self, state: JobState) -> None:
+        jobs = {
+            JobStatus.DONE: done(state, 1),
+            JobStatus.FAILED: failed(state, 2),
+            JobStatus.CANCELLED: cancelled(state, 3),
+        }
+        for status, job in jobs.items():
+            outcome = state.cancel(job.id)
+            assert outcome is not None, status
+            assert not outcome.changed and outcome.previous is status
+            assert outcome.job == job == stored(state, int(job.id, 16))
+        assert state.list_done(10, None)[0] == [jobs[JobStatus.DONE]]
+
+    def test_cancel_of_an_unknown_job_is_none(self, state: JobState) -> None:
+        assert state.cancel(job_id(9)) is None
+        assert state.get(job_id(9)) is None
+        assert state.status_counts() == dict.fromkeys(JobStatus, 0)
+
+    def test_a_cancelled_job_is_submitted_again_as_a_failed_one(self, state: JobState) -> None:
+        for n, status in ((1, JobStatus.CANCELLED), (2, JobStatus.FAILED)):
+            first = cancelled(state, n) if status is JobStatus.CANCELLED else failed(state, n)
+            again, is_new = state.create(new_job(n))
+            assert not is_new and again == first
+            assert not state.resubmit(job_id(n), JobStatus.DONE)
+            assert state.resubmit(job_id(n), status)
+            job = stored(state, n)
+            assert (job.status, job.stage, job.attempts) == ("queued", "queued", 0)
+            assert job.finished_at is None and job.error is None
+            lease = state.claim(job_id(n), "w1", LEASE)
+            assert lease is not None and lease.attempt == 1
+
+    def test_fail_and_mark_enqueued_leave_a_cancelled_job(self, state: JobState) -> None:
+        job = cancelled(state)
+        assert not state.fail(job_id(1), "late")
+        state.mark_enqueued([job_id(1)], time.time())
+        assert stored(state) == job
+        assert state.stale_queued(time.time() + 1) == []
+
+    def test_delete_a_cancelled_job(self, state: JobState) -> None:
+        cancelled(state)
+        state.delete(job_id(1))
+        assert state.get(job_id(1)) is None
+        assert state.status_counts()[JobStatus.CANCELLED] == 0
+
+    def test_status_counts_cancelled(self, state: JobState) -> None:
+        cancelled(state, 1)
+        running(state, 2)
+        state.cancel(job_id(2))
+        state.create(new_job(3))
+        counts = state.status_counts()
+        assert counts[JobStatus.CANCELLED] == 2
+        assert counts[JobStatus.QUEUED] == 1 and counts[JobStatus.RUNNING] == 0
+
+
 class JobStateContract(
     CreateContract,
     ClaimContract,
@@ -646,5 +747,6 @@ class JobStateContract(
     ListDoneContract,
     WorkersContract,
     MetricsContract,
+    CancelContract,
 ):
     """Every test of the contract; a backend's class adds the ``state`` fixture."""

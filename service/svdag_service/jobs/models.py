@@ -61,7 +61,8 @@ class Job:
         options: the canonical build options (``depth``, ``bounds``, ``type``).
         filename: the uploaded file's name, as the client gave it.
         mesh_bytes: size of the upload.
-        created_at, started_at, finished_at: epoch seconds (``None`` until reached).
+        created_at, started_at, finished_at: epoch seconds (``None`` until reached);
+            ``finished_at`` is when it became done, failed or cancelled.
         attempts: how many times a worker started it.
         dag_bytes, etag: size and ETag of the stored DAG once done.
     """
@@ -100,6 +101,24 @@ class Reaped:
 
     requeued: list[str]
     failed: list[str]
+
+
+@dataclass(frozen=True)
+class Cancellation:
+    """What :meth:`~svdag_service.jobs.state.JobState.cancel` found and did.
+
+    Attributes:
+        job: the job as stored after the call (``cancelled`` when :attr:`changed`).
+        previous: its status before the call.
+    """
+
+    job: Job
+    previous: JobStatus
+
+    @property
+    def changed(self) -> bool:
+        """Whether this call cancelled the job (it was queued or running)."""
+        return self.previous.active
 
 
 @dataclass(frozen=True)

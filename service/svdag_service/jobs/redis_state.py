@@ -12,10 +12,11 @@ not a Cluster: scripts touch keys they compute):
   plus ``enqueued_at``, ``lease_token``, ``lease_expires`` and ``completions`` (how
   many times a worker finished it: 1 for a job built once).
 - ``{p}:job:{id}:log``: the job's lease history, JSON events ``claim`` (token,
-  worker) and ``done``/``failed``/``released``/``expired`` (token), at most 100.
+  worker) and ``done``/``failed``/``released``/``expired``/``cancelled`` (token), at
+  most 100.
 - ``{p}:status:{status}``: a sorted set per status, the index of the job hashes;
   scores are ``enqueued_at`` (queued), ``lease_expires`` (running) and
-  ``finished_at`` (done, failed).
+  ``finished_at`` (done, failed, cancelled).
 - ``{p}:workers``: worker id to JSON :class:`~svdag_service.jobs.models.WorkerInfo`.
 - ``{p}:builds``: the build-duration histogram, non-cumulative bucket counts and
   sums per outcome, written by the workers (:meth:`RedisJobState.observe_build`).
@@ -34,6 +35,7 @@ from typing import Any
 from svdag_service.jobs.models import (
     BUILD_BUCKETS,
     BuildDurations,
+    Cancellation,
     Job,
     JobStatus,
     Lease,
@@ -145,6 +147,21 @@ if s[1] == 'running' then log(id, {ev = 'failed', token = s[2] or '', at = now})
 return 1
 """
 
+# ARGV: prefix, id, now. Returns false (no such job) or {previous status, fields}.
+_CANCEL = """
+local id, now = ARGV[2], ARGV[3]
+local k = jkey(id)
+local s = redis.call('HMGET', k, 'status', 'lease_token')
+if not s[1] then return false end
+if s[1] == 'queued' or s[1] == 'running' then
+  redis.call('HSET', k, 'stage', 'cancelled', 'finished_at', now)
+  redis.call('HDEL', k, 'lease_token', 'lease_expires')
+  move(id, s[1], 'cancelled', now)
+  if s[1] == 'running' then log(id, {ev = 'cancelled', token = s[2] or '', at = now}) end
+end
+return {s[1], redis.call('HGETALL', k)}
+"""
+
 # ARGV: prefix, id, token, now
 _RELEASE = """
 local id, token, now = ARGV[2], ARGV[3], ARGV[4]
@@ -207,7 +224,7 @@ _DELETE = """
 local id = ARGV[2]
 local k = jkey(id)
 local s = redis.call('HGET', k, 'status')
-if s ~= 'done' and s ~= 'failed' then return 0 end
+if s ~= 'done' and s ~= 'failed' and s ~= 'cancelled' then return 0 end
 redis.call('DEL', k, k .. ':log')
 redis.call('ZREM', skey(s), id)
 return 1
@@ -284,6 +301,7 @@ class RedisJobState:
                 ("heartbeat", _HEARTBEAT),
                 ("complete", _COMPLETE),
                 ("fail", _FAIL),
+                ("cancel", _CANCEL),
                 ("release", _RELEASE),
                 ("reap", _REAP),
                 ("mark_enqueued", _MARK_ENQUEUED),
@@ -348,6 +366,13 @@ class RedisJobState:
     def fail(self, job_id: str, error: str, lease: Lease | None = None) -> bool:
         token = "" if lease is None else lease.token
         return bool(self._run("fail", job_id, error, _num(time.time()), token))
+
+    def cancel(self, job_id: str) -> Cancellation | None:
+        found = self._run("cancel", job_id, _num(time.time()))
+        if found is None:
+            return None
+        previous, fields = found
+        return Cancellation(_job_of(_pairs(fields)), JobStatus(previous))
 
     def release(self, lease: Lease) -> bool:
         return bool(self._run("release", lease.job_id, lease.token, _num(time.time())))

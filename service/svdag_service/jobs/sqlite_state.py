@@ -20,6 +20,7 @@ from pathlib import Path
 from svdag_service.jobs.models import (
     BUILD_BUCKETS,
     BuildDurations,
+    Cancellation,
     Job,
     JobStatus,
     Lease,
@@ -225,6 +226,21 @@ class SqliteJobState:
                 )
             return cur.rowcount == 1
 
+    def cancel(self, job_id: str) -> Cancellation | None:
+        with self._tx() as db:
+            row = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                return None
+            previous = JobStatus(row["status"])
+            if previous.active:
+                db.execute(
+                    "UPDATE jobs SET status = 'cancelled', stage = 'cancelled', finished_at = ?,"
+                    " lease_token = NULL, lease_expires = NULL WHERE id = ?",
+                    (time.time(), job_id),
+                )
+            row = db.execute(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return Cancellation(_job_of(row), previous)
+
     def release(self, lease: Lease) -> bool:
         with self._tx() as db:
             cur = db.execute(
@@ -284,7 +300,10 @@ class SqliteJobState:
 
     def delete(self, job_id: str) -> None:
         with self._tx() as db:
-            db.execute("DELETE FROM jobs WHERE id = ? AND status IN ('done', 'failed')", (job_id,))
+            db.execute(
+                "DELETE FROM jobs WHERE id = ? AND status IN ('done', 'failed', 'cancelled')",
+                (job_id,),
+            )
 
     def list_done(self, limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
         db = self._conn()

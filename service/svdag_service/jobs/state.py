@@ -28,7 +28,15 @@ from typing import Protocol
 
 from redis.exceptions import RedisError
 
-from svdag_service.jobs.models import BuildDurations, Job, JobStatus, Lease, Reaped, WorkerInfo
+from svdag_service.jobs.models import (
+    BuildDurations,
+    Cancellation,
+    Job,
+    JobStatus,
+    Lease,
+    Reaped,
+    WorkerInfo,
+)
 
 REDIS_SCHEMES = ("redis://", "rediss://", "unix://")
 """Queue URLs that name a Redis server (for the job state and the queue alike)."""
@@ -60,7 +68,9 @@ class JobState(Protocol):
     def get(self, job_id: str) -> Job | None: ...
 
     def resubmit(self, job_id: str, from_status: JobStatus) -> bool:
-        """Put a ``failed`` (or ``done`` but no longer stored) job back to ``queued``."""
+        """Put a job of status ``from_status`` back to ``queued`` as if new (attempts 0);
+        ``False`` if it has another status. For ``failed`` and ``cancelled`` jobs, and
+        ``done`` ones whose DAG is no longer stored."""
         ...
 
     def claim(self, job_id: str, worker: str, lease_seconds: float) -> Lease | None:
@@ -75,6 +85,16 @@ class JobState(Protocol):
 
     def fail(self, job_id: str, error: str, lease: Lease | None = None) -> bool:
         """Mark a job failed (only under ``lease`` when one is given)."""
+        ...
+
+    def cancel(self, job_id: str) -> Cancellation | None:
+        """Move a ``queued`` or ``running`` job to ``cancelled``, in one step.
+
+        A running job's lease becomes void: its worker's next :meth:`heartbeat` and
+        :meth:`complete` return ``False``, so it abandons the build, and :meth:`reap`
+        never requeues it. A ``done``, ``failed`` or ``cancelled`` job is left as it is
+        (``changed`` is ``False``). ``None``: no job has that id.
+        """
         ...
 
     def release(self, lease: Lease) -> bool:
@@ -93,7 +113,9 @@ class JobState(Protocol):
 
     def running_ids(self) -> set[str]: ...
 
-    def delete(self, job_id: str) -> None: ...
+    def delete(self, job_id: str) -> None:
+        """Forget a ``done``, ``failed`` or ``cancelled`` job (others are left)."""
+        ...
 
     def list_done(self, limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
         """Done jobs, newest first; returns a page and the cursor of the next one."""
