@@ -29,7 +29,6 @@ from svdag.exceptions import FormatError
 MAGIC = b"SVDAG\r\n\x1a"
 VERSION = 1
 LEAF_KIND = "4x4x4"
-LEAF_LEVELS_BELOW = 2  # a 4x4x4 leaf spans the last two octree levels
 
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 
@@ -227,7 +226,8 @@ def to_payload(dag: DagNodes) -> tuple[NDArray[np.uint32], list[LevelInfo]]:
         levels: one :class:`LevelInfo` per level, root first.
 
     Raises:
-        OverflowError: the payload has 2^32 words or more (version 1 cannot address them).
+        OverflowError: the payload has more than 2^32 words (version 1 cannot address
+            them).
     """
     level_words = dag.level_words()
     offsets = [0, *np.cumsum(level_words).tolist()]
@@ -468,88 +468,126 @@ def to_nodes(f: SvdagFile) -> DagNodes:
 
     Checks: masks use bits 0-7 only and are non-zero (but an empty root); every
     pointer is the start of a node of the next level; the pointed-to nodes tile
-    their level exactly (so every node is reachable); node counts match the header;
-    the voxel count matches the header.
+    their level exactly, from its first word to its last (so every node is reachable
+    and every word is a node's); node counts match the header; the voxel count
+    matches the header.
     """
-    depth = f.depth
-    words = f.words
     levels = f.levels
+    _need(levels[0].nodes == 1, f"level 0 holds {levels[0].nodes} nodes, not 1 (the root)")
     interior: list[InteriorLevel] = []
     # Word indices (absolute) of the nodes of the current level, in storage order.
     starts = np.zeros(1, dtype=np.int64)
-    _need(levels[0].nodes == 1, f"level 0 holds {levels[0].nodes} nodes, not 1 (the root)")
-    empty = False
-    for li in range(depth - 2):
-        info = levels[li]
-        end = info.offset + info.words
-        _need(
-            info.words > 0 and int(starts[-1]) < end,
-            f"level {li}: its {info.words} words cannot hold its nodes",
-        )
-        masks_w = words[starts]
-        _need(not np.any(masks_w >> 8), f"level {li}: a child mask uses bits 8-31")
-        masks = masks_w.astype(np.uint8)
-        sizes = 1 + popcount8(masks).astype(np.int64)
-        _need(
-            bool(np.all(starts[1:] == starts[:-1] + sizes[:-1])) and starts[-1] + sizes[-1] == end,
-            f"level {li}: nodes do not tile words {info.offset}..{end - 1}",
-        )
+    for li in range(f.depth - 2):
+        masks = _level_masks(f.words, starts, levels[li], li)
         if li == 0 and masks[0] == 0:
-            empty = True
-            _need(
-                all(lv.nodes == 0 and lv.words == 0 for lv in levels[1:]),
-                "empty root but deeper levels are not empty",
-            )
-            interior.append(InteriorLevel(masks=masks, children=np.zeros(0, np.uint32)))
-            for _ in range(depth - 3):
-                interior.append(
-                    InteriorLevel(masks=np.zeros(0, np.uint8), children=np.zeros(0, np.uint32))
-                )
-            break
+            empty = DagNodes(f.depth, _empty_levels(levels, masks), np.zeros(0, np.uint64))
+            return _voxels_checked(empty, f.header)
         _need(bool(np.all(masks != 0)), f"level {li}: a node below the root has no children")
-        # The nodes tile the level: its pointers are the words that are not masks, in
-        # storage order (node by node, each node's children in order).
-        is_ptr = np.ones(info.words, dtype=bool)
-        is_ptr[starts - info.offset] = False
-        nxt = levels[li + 1]
-        # Relative to the next level (uint32: a pointer below it wraps past its end).
-        rel = words[info.offset : end][is_ptr] - np.uint32(nxt.offset)
-        del is_ptr
-        _need(bool(np.all(rel < nxt.words)), f"level {li}: a child pointer leaves level {li + 1}")
-        # The pointed-to words, in order, are the next level's node starts.
-        pointed = np.zeros(nxt.words, dtype=bool)
-        pointed[rel] = True
-        child_starts = np.flatnonzero(pointed) + nxt.offset
-        _need(
-            len(child_starts) == nxt.nodes,
-            f"level {li + 1}: {len(child_starts)} nodes are pointed to, header says {nxt.nodes}",
-        )
-        node_of_word = np.cumsum(pointed, dtype=np.uint32)
-        del pointed
-        node_of_word -= np.uint32(1)
-        interior.append(InteriorLevel(masks=masks, children=node_of_word[rel]))
-        del node_of_word, rel
-        starts = child_starts
-    leaf_info = levels[-1]
+        children, starts = _child_pointers(f.words, starts, levels[li], levels[li + 1], li)
+        interior.append(InteriorLevel(masks=masks, children=children))
+    leaves = _leaves(f.words, starts, levels[-1], f.depth)
+    return _voxels_checked(DagNodes(depth=f.depth, interior=interior, leaves=leaves), f.header)
+
+
+def _level_masks(
+    words: NDArray[np.uint32], starts: NDArray[np.int64], info: LevelInfo, li: int
+) -> NDArray[np.uint8]:
+    """(n,) the child masks of an interior level's nodes, which start at the (n,) word
+    indices ``starts``; checks that the nodes tile the level's words exactly."""
+    end = info.offset + info.words
+    _need(
+        info.words > 0 and int(starts[-1]) < end,
+        f"level {li}: its {info.words} words cannot hold its nodes",
+    )
+    _need(
+        int(starts[0]) == info.offset,
+        f"level {li}: its first word {info.offset} is not a node (no pointer reaches it)",
+    )
+    masks_w = words[starts]
+    _need(not np.any(masks_w >> 8), f"level {li}: a child mask uses bits 8-31")
+    masks = masks_w.astype(np.uint8)
+    sizes = 1 + popcount8(masks).astype(np.int64)
+    _need(
+        bool(np.all(starts[1:] == starts[:-1] + sizes[:-1])) and starts[-1] + sizes[-1] == end,
+        f"level {li}: nodes do not tile words {info.offset}..{end - 1}",
+    )
+    return masks
+
+
+def _empty_levels(levels: list[LevelInfo], root_mask: NDArray[np.uint8]) -> list[InteriorLevel]:
+    """The interior levels of an empty grid: the empty root, then empty levels."""
+    _need(
+        all(lv.nodes == 0 and lv.words == 0 for lv in levels[1:]),
+        "empty root but deeper levels are not empty",
+    )
+    root = InteriorLevel(masks=root_mask, children=np.zeros(0, np.uint32))
+    below = [
+        InteriorLevel(masks=np.zeros(0, np.uint8), children=np.zeros(0, np.uint32))
+        for _ in range(len(levels) - 2)  # the interior levels but the root
+    ]
+    return [root, *below]
+
+
+def _child_pointers(
+    words: NDArray[np.uint32],
+    starts: NDArray[np.int64],
+    info: LevelInfo,
+    nxt: LevelInfo,
+    li: int,
+) -> tuple[NDArray[np.uint32], NDArray[np.int64]]:
+    """The child pointers of an interior level whose nodes tile it from ``starts``.
+
+    Returns:
+        children: (pointers,) uint32, each pointer as a node index in the next level.
+        child_starts: (m,) int64, word indices of the next level's nodes, in order:
+            the words its pointers reach, ``m`` the header's node count of that level.
+    """
+    # The nodes tile the level: its pointers are the words that are not masks, in
+    # storage order (node by node, each node's children in order).
+    is_ptr = np.ones(info.words, dtype=bool)
+    is_ptr[starts - info.offset] = False
+    # Relative to the next level (uint32: a pointer below it wraps past its end).
+    rel = words[info.offset : info.offset + info.words][is_ptr] - np.uint32(nxt.offset)
+    del is_ptr
+    _need(bool(np.all(rel < nxt.words)), f"level {li}: a child pointer leaves level {li + 1}")
+    # The pointed-to words, in order, are the next level's node starts.
+    pointed = np.zeros(nxt.words, dtype=bool)
+    pointed[rel] = True
+    child_starts = np.flatnonzero(pointed) + nxt.offset
+    _need(
+        len(child_starts) == nxt.nodes,
+        f"level {li + 1}: {len(child_starts)} nodes are pointed to, header says {nxt.nodes}",
+    )
+    node_of_word = np.cumsum(pointed, dtype=np.uint32)
+    del pointed
+    node_of_word -= np.uint32(1)
+    return node_of_word[rel], child_starts
+
+
+def _leaves(
+    words: NDArray[np.uint32], starts: NDArray[np.int64], info: LevelInfo, depth: int
+) -> NDArray[np.uint64]:
+    """(m,) uint64 leaf masks of the leaf level, whose leaves the last interior level's
+    pointers reach at the word indices ``starts`` (the root at word 0 for depth 2)."""
     if depth == 2:
-        _need(leaf_info.words == 2, "depth 2: the root leaf must be 2 words")
-        starts = np.zeros(1, dtype=np.int64)
-    if empty:
-        leaves = np.zeros(0, dtype=np.uint64)
-    else:
-        _need(leaf_info.words == 2 * leaf_info.nodes, "leaf level words != 2 x nodes")
-        expect = leaf_info.offset + 2 * np.arange(leaf_info.nodes, dtype=np.int64)
-        _need(
-            len(starts) == leaf_info.nodes and bool(np.all(starts == expect)),
-            "leaf pointers do not land on leaf starts",
-        )
-        lw = words[leaf_info.offset : leaf_info.offset + leaf_info.words].astype(np.uint64)
-        leaves = lw[0::2] | (lw[1::2] << np.uint64(32))
-        if depth > 2 or leaf_info.nodes != 1 or leaves[0] != 0:
-            _need(bool(np.all(leaves != 0)) or depth == 2, "a leaf below the root is empty")
-    dag = DagNodes(depth=depth, interior=interior, leaves=leaves)
+        _need(info.words == 2, "depth 2: the root leaf must be 2 words")
+    _need(info.words == 2 * info.nodes, "leaf level words != 2 x nodes")
+    expect = info.offset + 2 * np.arange(info.nodes, dtype=np.int64)
+    _need(
+        len(starts) == info.nodes and bool(np.all(starts == expect)),
+        "leaf pointers do not land on leaf starts",
+    )
+    lw = words[info.offset : info.offset + info.words].astype(np.uint64)
+    leaves = lw[0::2] | (lw[1::2] << np.uint64(32))
+    if depth > 2 or info.nodes != 1 or leaves[0] != 0:
+        _need(bool(np.all(leaves != 0)) or depth == 2, "a leaf below the root is empty")
+    return leaves
+
+
+def _voxels_checked(dag: DagNodes, header: Mapping[str, Any]) -> DagNodes:
+    """``dag``, once its voxel count is the header's."""
     voxels = dag.voxel_count()
-    claimed = f.header["voxels"]
+    claimed = header["voxels"]
     _need(voxels == claimed, f"the DAG holds {voxels} voxels, the header says {claimed}")
     return dag
 

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from svdag import FormatError
+from svdag import DAG, FormatError
 from svdag import format as svdag_format
 from svdag_service.builder.reduce import dag_from_voxels
 
@@ -125,6 +125,51 @@ def test_malformed_files_raise_format_error() -> None:
     for case in corrupt_cases(data):
         with pytest.raises(FormatError):
             svdag_format.to_nodes(svdag_format.decode(case))
+
+
+def raw_file(depth: int, levels: list[tuple[int, list[int]]], voxels: int) -> bytes:
+    """A .svdag file of hand-laid payload words: per level, root first, (nodes, words)."""
+    payload = np.array([w for _, words in levels for w in words], dtype="<u4").tobytes()
+    offsets = np.cumsum([0] + [len(words) for _, words in levels]).tolist()
+    header = {
+        "format": "svdag",
+        "version": 1,
+        "depth": depth,
+        "leaf": "4x4x4",
+        "levels": [
+            {"nodes": n, "offset": offsets[i], "words": len(words)}
+            for i, (n, words) in enumerate(levels)
+        ],
+        "payload_words": offsets[-1],
+        "payload_crc32": zlib.crc32(payload),
+        "voxels": voxels,
+        "grid": {"origin": [0.0, 0.0, 0.0], "voxel_size": 1.0},
+    }
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    return svdag_format.MAGIC + struct.pack("<Q", len(text)) + text + payload
+
+
+def test_a_level_starts_with_a_node() -> None:
+    """A word before a level's first node, that no pointer reaches, is not a node: the
+    reader must not take it for a child pointer of the level (here it even holds a valid
+    leaf address, so every pointer check passes)."""
+    # depth 4: root -> one level-1 node -> one leaf (voxel 0); words 0-1, 2-3, 4-5.
+    good = raw_file(4, [(1, [0b1, 2]), (1, [0b1, 4]), (1, [1, 0])], voxels=1)
+    assert DAG.load(good).voxels == 1
+    # The same with a stray word at the start of level 1, pointing at the leaf (word 5).
+    stray = raw_file(4, [(1, [0b1, 3]), (1, [5, 0b1, 5]), (1, [1, 0])], voxels=1)
+    with pytest.raises(FormatError, match="level 1"):
+        svdag_format.to_nodes(svdag_format.decode(stray))
+    with pytest.raises(FormatError):
+        DAG.load(stray)
+    # Two level-1 nodes (the check of minimality then compares them): still a FormatError.
+    leaves = [1, 0, 2, 0]
+    two = raw_file(4, [(1, [0b11, 3, 5]), (2, [0b1, 7, 0b1, 9]), (2, leaves)], voxels=2)
+    assert DAG.load(two).voxels == 2
+    stray_two = raw_file(4, [(1, [0b11, 4, 6]), (2, [8, 0b1, 8, 0b1, 10]), (2, leaves)], voxels=2)
+    with pytest.raises(FormatError, match="level 1"):
+        DAG.load(stray_two)
 
 
 def test_grid_must_be_resolvable_in_float64() -> None:
