@@ -1,9 +1,20 @@
-// What every program of svdag_opencl shares: small helpers.
+// What every program of svdag_opencl shares: the numbers the host passes with -D
+// (svdag_opencl/constants.py, one place for host and kernels), and small helpers.
 //
 // PoCL's CPU driver does not inline the OpenCL builtins (min, fmin, select,
 // popcount, atomic_add, ...) into kernels: each is a real call. The hot paths of
 // the kernels therefore use plain operators, clang's __builtin_* and __atomic_*
 // builtins, and the helpers below.
+
+#ifndef LEAF_DEPTH
+#error "build with the -D options of svdag_opencl.constants (svdag_opencl.device does)"
+#endif
+// A leaf is a 4x4x4 block of voxels stored as one 64-bit mask: the bit tricks of the
+// kernels (block masks, 4-bit runs, 2x2x2 blocks) are written for that size.
+#if LEAF_DEPTH != 2
+#error "the kernels are written for 4x4x4 leaves (LEAF_DEPTH 2)"
+#endif
+
 
 // The bit of voxel (x, y, z), 0 <= x, y, z < 4, in its leaf's 64-bit mask.
 #define LEAF_BIT(x, y, z) ((x) + 4 * (y) + 16 * (z))

@@ -20,16 +20,21 @@
 // -DTRACE_UNPACKED, which loads the child's mask (or computes the leaf's block
 // mask) instead.
 
-#define MAX_STACK_LEVELS 23  // levels on the stack: interior nodes and leaves, depth - 1 <= 23
+// Levels on a traversal's stack: interior nodes and leaves, depth - 1 of them.
+#define MAX_STACK_LEVELS (TRACE_MAX_DEPTH - 1)
 #define TINY_DIRECTION 1e-20f  // what a zero direction component becomes
 
-// A packed child pointer or stack entry: word index (bits 0-23) and mask (24-31).
-#define NODE_INDEX(e) ((e) & 0xffffff)
-#define NODE_MASK(e) (((e) >> 24) & 0xff)
+// A packed child pointer or stack entry: word index (bits 0-23, PACKED_INDEX_BITS)
+// and mask (24-31).
+#if PACKED_INDEX_BITS != 24
+#error "a packed pointer's mask is its top byte (PACKED_INDEX_BITS 24)"
+#endif
+#define NODE_INDEX(e) ((e) & ((1 << PACKED_INDEX_BITS) - 1))
+#define NODE_MASK(e) (((e) >> PACKED_INDEX_BITS) & 0xff)
 #ifdef TRACE_UNPACKED
 #define STACK_ENTRY(node, mask) (node)
 #else
-#define STACK_ENTRY(node, mask) ((node) | ((mask) << 24))
+#define STACK_ENTRY(node, mask) ((node) | ((mask) << PACKED_INDEX_BITS))
 #endif
 
 // 2x2x2 block at the corner of a 4x4x4 leaf: bits x + 4y + 16z for x, y, z in {0, 1}.
@@ -62,10 +67,12 @@ static inline uint block_voxels(uint w, uint c) {
 #else
 #define POINTERS_AT 0
 #endif
-static inline int root_node(const int depth) { return POINTERS_AT == 0 && depth > 2 ? 1 : 0; }
+static inline int root_node(const int depth) {
+    return POINTERS_AT == 0 && depth > LEAF_DEPTH ? 1 : 0;
+}
 
 // The root's mask: its child mask, or the block mask when the root is a leaf.
 static inline uint root_mask(global const uint *restrict words, const int depth) {
-    return depth == 2 ? leaf_blocks(words[0], words[1]) : words[0];
+    return depth == LEAF_DEPTH ? leaf_blocks(words[0], words[1]) : words[0];
 }
 

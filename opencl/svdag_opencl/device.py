@@ -24,6 +24,8 @@ from typing import Any
 
 import pyopencl as cl
 
+from svdag_opencl.constants import define_options
+
 
 class OpenCLUnavailable(RuntimeError):
     """No usable OpenCL device."""
@@ -132,12 +134,15 @@ class Device:
         )
 
     def program(self, name: str, options: tuple[str, ...] = ()) -> Any:
-        """The built program of ``opencl/<name>.cl`` with ``options`` (cached)."""
+        """The built program of ``opencl/svdag_opencl/<name>.cl`` with the constants'
+        ``-D`` options (:func:`svdag_opencl.constants.define_options`) and ``options``
+        (cached by ``(name, options)``)."""
         key = (name, options)
         with self._lock:
             prog = self._programs.get(key)
             if prog is None:
-                prog = cl.Program(self.context, kernel_source(name)).build(options=list(options))
+                source = kernel_source(name)
+                prog = cl.Program(self.context, source).build(options=[*define_options(), *options])
                 self._programs[key] = prog
             return prog
 

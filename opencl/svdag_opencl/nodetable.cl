@@ -3,9 +3,10 @@
 //
 // A key is WIDTH 32-bit words (2 for a leaf's 64-bit mask, 8 for an interior
 // node's child slots). The table is open addressing with linear probing:
-//   slots[s]  EMPTY, an id >= 0 (the key is rows[id]), or, while a batch is
-//             inserted, CLAIM(i): batch item i claimed the slot (its key is
-//             batch[i]); the host turns claims into ids after the batch.
+//   slots[s]  EMPTY_SLOT (-1, passed by the host with -D), an id >= 0 (the key is
+//             rows[id]), or, while a batch is inserted, CLAIM(i): batch item i
+//             claimed the slot (its key is batch[i]); the host turns claims into
+//             ids after the batch.
 //   rows      the key of each id, WIDTH words each.
 // Keys are always compared whole: the hash only says where to look.
 
@@ -15,7 +16,6 @@
 #define WIDTH 8
 #endif
 
-#define EMPTY (-1)
 #define CLAIM(i) (-2 - (int)(i))
 #define CLAIMANT(s) ((uint)(-2 - (s)))
 
@@ -63,9 +63,9 @@ __kernel void probe(__global int *slots,
     uint s = hash_key(key) & mask;
     for (;;) {
         int held = slots[s];
-        if (held == EMPTY) {
-            held = cas(&slots[s], EMPTY, CLAIM(i));
-            if (held == EMPTY) {
+        if (held == EMPTY_SLOT) {
+            held = cas(&slots[s], EMPTY_SLOT, CLAIM(i));
+            if (held == EMPTY_SLOT) {
                 result[i] = CLAIM(i);
                 where[i] = s;
                 return;
@@ -118,5 +118,5 @@ __kernel void reinsert(__global int *slots, uint mask, __global const uint *rows
     const uint id = get_global_id(0);
     if (id >= n) return;
     uint s = hash_key(rows + (size_t)id * WIDTH) & mask;
-    while (cas(&slots[s], EMPTY, (int)id) != EMPTY) s = (s + 1) & mask;
+    while (cas(&slots[s], EMPTY_SLOT, (int)id) != EMPTY_SLOT) s = (s + 1) & mask;
 }

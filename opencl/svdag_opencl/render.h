@@ -12,7 +12,8 @@
 // Pixel p of a slice is pixel first + p of the picture (rows top to bottom); its
 // secondary rays are k p .. k p + k - 1, k = shadows + ao_samples, the shadow ray
 // first.
-//   camera: 16 floats, grid coordinates: eye (3), forward (3), right (3) and up (3),
+//   camera: CAMERA_FLOATS floats, grid coordinates, at the offsets CAMERA_*
+//           (svdag_opencl/constants.py): eye (3), forward (3), right (3) and up (3),
 //           right and up scaled to the half-width and half-height of the image
 //           plane at distance 1; light (3), unit, towards the light; ao_radius.
 
@@ -36,9 +37,10 @@ static inline float3 pixel_direction(global const float *restrict camera, int wi
                                      int px, int py) {
     const float u = 2.0f * ((float)px + 0.5f) / (float)width - 1.0f;
     const float v = 1.0f - 2.0f * ((float)py + 0.5f) / (float)height;
-    return (float3)(camera[3] + u * camera[6] + v * camera[9],
-                    camera[4] + u * camera[7] + v * camera[10],
-                    camera[5] + u * camera[8] + v * camera[11]);
+    global const float *f = camera + CAMERA_FORWARD, *r = camera + CAMERA_RIGHT,
+                       *up = camera + CAMERA_UP;
+    return (float3)(f[0] + u * r[0] + v * up[0], f[1] + u * r[1] + v * up[1],
+                    f[2] + u * r[2] + v * up[2]);
 }
 
 // The light a hit face gets directly: Lambert for a face entered along `axis`
@@ -49,7 +51,7 @@ static inline float direct_light(global const float *restrict camera, float3 d, 
     }
     const float dir[3] = {d.x, d.y, d.z};
     const float sign = dir[axis] > 0.0f ? -1.0f : 1.0f;
-    return fmax(sign * camera[12 + axis], 0.0f);
+    return fmax(sign * camera[CAMERA_LIGHT + axis], 0.0f);
 }
 
 kernel void render_primary(const int width, const int height, const int first, const int count,
@@ -61,9 +63,9 @@ kernel void render_primary(const int width, const int height, const int first, c
     }
     const int pixel = first + i;
     const float3 d = pixel_direction(camera, width, height, pixel % width, pixel / width);
-    origins[3 * i] = camera[0];
-    origins[3 * i + 1] = camera[1];
-    origins[3 * i + 2] = camera[2];
+    origins[3 * i] = camera[CAMERA_EYE];
+    origins[3 * i + 1] = camera[CAMERA_EYE + 1];
+    origins[3 * i + 2] = camera[CAMERA_EYE + 2];
     directions[3 * i] = d.x;
     directions[3 * i + 1] = d.y;
     directions[3 * i + 2] = d.z;
@@ -98,7 +100,8 @@ kernel void render_secondary(const int depth, const int width, const int height,
     const float3 d = pixel_direction(camera, width, height, px, py);
     const float dir[3] = {d.x, d.y, d.z};
     const float ti = hit ? t[i] : 0.0f;
-    float p[3] = {camera[0] + ti * d.x, camera[1] + ti * d.y, camera[2] + ti * d.z};
+    global const float *eye = camera + CAMERA_EYE;
+    float p[3] = {eye[0] + ti * d.x, eye[1] + ti * d.y, eye[2] + ti * d.z};
     float nrm[3] = {0.0f, 0.0f, 0.0f};
     if (a >= 0) {
         // The hit point, put exactly on the face plane, then just off it (on the
@@ -111,7 +114,8 @@ kernel void render_secondary(const int depth, const int width, const int height,
     const float none[3] = {0.0f, 0.0f, 0.0f};  // a zero direction: no ray
     int r = (shadows + ao_samples) * i;
     if (shadows) {
-        const float light[3] = {camera[12], camera[13], camera[14]};
+        global const float *l = camera + CAMERA_LIGHT;
+        const float light[3] = {l[0], l[1], l[2]};
         const int lit = hit && direct_light(camera, d, a) > 0.0f;
         put_ray(origins, directions, t_maxs, r++, lit ? p : none, lit ? light : none,
                 INFINITY);
@@ -128,7 +132,7 @@ kernel void render_secondary(const int depth, const int width, const int height,
             w[t1] = rad * cos(phi);
             w[t2] = rad * sin(phi);
         }
-        put_ray(origins, directions, t_maxs, r, a >= 0 ? p : none, w, camera[15]);
+        put_ray(origins, directions, t_maxs, r, a >= 0 ? p : none, w, camera[CAMERA_AO_RADIUS]);
     }
 }
 

@@ -20,7 +20,10 @@
 #define SIMD_AVX512_BITS 0
 #endif
 
-#define W 16
+#if SIMD_LANES != 16
+#error "the lane operations are written for 16 lanes (SIMD_LANES 16)"
+#endif
+#define W SIMD_LANES
 typedef int16 intw;
 typedef float16 floatw;
 

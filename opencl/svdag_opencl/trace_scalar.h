@@ -151,7 +151,7 @@ static inline int trace_start(Trace *tr, global const uint *restrict words, cons
 // in tr->t) or TRACE_MISS.
 static inline int trace_step(Trace *tr, global const uint *restrict words, const int depth) {
     const int n = 1 << depth;
-    const int leaf_level = depth - 2;
+    const int leaf_level = depth - LEAF_DEPTH;
     const int level = tr->level;
     const int shift_edge = depth - 1 - level;
     const int edge = 1 << shift_edge;  // edge of a child, in voxels

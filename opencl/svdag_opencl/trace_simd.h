@@ -141,7 +141,8 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
     intw level = 0, px = 0, py = 0, pz = 0, node = root_node(depth), mask = root;
     intw entries[START_LEVELS];
     intw going = (intw)(enters) >> lane_id << 31 >> 31;  // -1 in the lanes of `enters`
-    const int levels = depth - 3 < START_LEVELS ? depth - 3 : START_LEVELS;
+    const int above_leaves = depth - LEAF_DEPTH - 1;  // levels of interior nodes below the root
+    const int levels = above_leaves < START_LEVELS ? above_leaves : START_LEVELS;
     for (int l = 0; l < START_LEVELS; ++l) {
         entries[l] = STACK_ENTRY(node, mask);
         if (l >= levels || !lane_bits(going)) {
@@ -293,7 +294,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
                               global float *restrict t_out, global int *restrict voxel_out,
                               global char *restrict axis_out) {
     const int n = 1 << depth;
-    const int leaf_level = depth - 2;
+    const int leaf_level = depth - LEAF_DEPTH;
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     const intw active = g->active;
     const intw lev = g->level;

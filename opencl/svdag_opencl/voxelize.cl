@@ -43,12 +43,11 @@
 //   40..45 inner bounds of axes 0-2: a column whose square lies inside the
 //          triangle's (u, v) projection (in_lo <= alpha u + beta v <= in_hi for
 //          all three) meets the triangle in every voxel its plane range holds.
-#define TRI_DOUBLES 46
 // Per-triangle ints, TRI_INTS of them, from the host: u_min, v_min, w_min, u_max,
 // v_max, w_max (voxel index ranges, clipped to the brick), w axis (0, 1, 2 = x, y,
 // z), degenerate (1 when the triangle is too thin for a reliable plane: it is
 // then voxelized as the segment it nearly is, by bounding box and edge axes).
-#define TRI_INTS 8
+// (TRI_DOUBLES and TRI_INTS come from the host with -D: svdag_opencl/constants.py.)
 
 typedef struct {
     double plane[4];
@@ -148,9 +147,12 @@ __kernel void setup_triangles(__global const double *tri,
 
 // ------------------------------------------------------------------ voxelize
 
-// Spread the low 10 bits of x to every third bit.
+// Spread the low LEAF_CODE_BITS = 10 bits of x to every third bit.
+#if LEAF_CODE_BITS != 10
+#error "spread3 is written for 10-bit leaf coordinates (LEAF_CODE_BITS 10)"
+#endif
 inline uint spread3(uint x) {
-    x &= 0x3ffu;
+    x &= (1u << LEAF_CODE_BITS) - 1u;
     x = (x | (x << 16)) & 0x030000ffu;
     x = (x | (x << 8)) & 0x0300f00fu;
     x = (x | (x << 4)) & 0x030c30c3u;

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
+from svdag_opencl.constants import EMPTY_SLOT
 from svdag_opencl.device import Device
 
 _LOCAL = 64
@@ -114,7 +115,7 @@ class DeviceNodeTable:
                 cl.enqueue_copy(queue, rows, self._rows, byte_count=4 * self.width * self.count)
         self._slots = None  # the old slots go before the new ones are filled
         slots = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 4 * 2 * capacity)
-        cl.enqueue_fill_buffer(queue, slots, np.full(1, -1, np.int32), 0, 4 * 2 * capacity)
+        cl.enqueue_fill_buffer(queue, slots, np.full(1, EMPTY_SLOT, np.int32), 0, 4 * 2 * capacity)
         if self.count:
             self._reinsert(
                 queue, *_launch(self.count), slots, np.uint32(2 * capacity - 1), rows,

@@ -20,13 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
+from svdag_opencl.constants import LEAF_CODE_BITS, LEAF_DEPTH, TRI_DOUBLES, TRI_INTS
 from svdag_opencl.device import Device
 
 from svdag_service.builder import morton
 
-TRI_DOUBLES = 46  # per-triangle constants; layout in voxelize.cl
-TRI_INTS = 8
-MAX_BRICK_DEPTH = 12  # leaf codes inside a brick are 3 x 10 bits
+# Per-triangle constants: TRI_DOUBLES doubles and TRI_INTS ints (layouts in voxelize.cl).
+# Leaf codes inside a brick are 3 x LEAF_CODE_BITS bits.
+MAX_BRICK_DEPTH = LEAF_DEPTH + LEAF_CODE_BITS
 # A triangle thinner than this (in voxels) has no reliable plane; it is voxelized
 # as the segment it nearly is (bounding box and edge axes only).
 DEGENERATE_WIDTH = 1e-7
@@ -175,8 +176,8 @@ class BrickVoxelizer:
     """
 
     def __init__(self, device: Device, brick_depth: int, segment: int = 16) -> None:
-        if not 2 <= brick_depth <= MAX_BRICK_DEPTH:
-            raise ValueError(f"brick depth {brick_depth} outside 2..{MAX_BRICK_DEPTH}")
+        if not LEAF_DEPTH <= brick_depth <= MAX_BRICK_DEPTH:
+            raise ValueError(f"brick depth {brick_depth} outside {LEAF_DEPTH}..{MAX_BRICK_DEPTH}")
         self.device = device
         self.brick_depth = brick_depth
         self.size = 1 << brick_depth
@@ -186,7 +187,7 @@ class BrickVoxelizer:
         self._voxelize = device.kernel("voxelize", "voxelize_tiles")
         self._counts = device.kernel("voxelize", "block_counts")
         self._collect = device.kernel("voxelize", "collect_blocks")
-        n_leaves = 1 << (3 * (brick_depth - 2))
+        n_leaves = 1 << (3 * (brick_depth - LEAF_DEPTH))
         n_blocks = max(n_leaves // 64, 1)
         zero = np.zeros(1, np.uint64)
         self.leaves = cl.Buffer(ctx, cl.mem_flags.READ_WRITE, 8 * n_leaves)
@@ -224,8 +225,9 @@ class BrickVoxelizer:
         n_tri = int(kept.shape[0])
         if n_tri == 0:
             return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
-        tiles_u = (ints[:, 3] >> 2).astype(np.int64) - (ints[:, 0] >> 2) + 1
-        tiles_v = (ints[:, 4] >> 2).astype(np.int64) - (ints[:, 1] >> 2) + 1
+        # Tiles: the (u, v) footprints of leaves, LEAF_DEPTH bits of a voxel coordinate.
+        tiles_u = (ints[:, 3] >> LEAF_DEPTH).astype(np.int64) - (ints[:, 0] >> LEAF_DEPTH) + 1
+        tiles_v = (ints[:, 4] >> LEAF_DEPTH).astype(np.int64) - (ints[:, 1] >> LEAF_DEPTH) + 1
         first = np.zeros(n_tri + 1, dtype=np.int64)
         np.cumsum(tiles_v * ((tiles_u + self.segment - 1) // self.segment), out=first[1:])
         n_items = int(first[-1])
@@ -345,7 +347,7 @@ def voxelize_grid(
     brick_depth = min(brick_depth, depth)
     bricks = bin_triangles(tri, depth, brick_depth)
     vox = BrickVoxelizer(device, brick_depth)
-    shift = np.uint64(3 * (brick_depth - 2))
+    shift = np.uint64(3 * (brick_depth - LEAF_DEPTH))
     for done, brick in enumerate(bricks, start=1):
         x, y, z = (c << brick_depth for c in brick.coords)
         codes, masks = vox.voxelize(tri[brick.triangles], (x, y, z))

@@ -20,6 +20,15 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
+from svdag_opencl.constants import (
+    CAMERA_AO_RADIUS,
+    CAMERA_EYE,
+    CAMERA_FLOATS,
+    CAMERA_FORWARD,
+    CAMERA_LIGHT,
+    CAMERA_RIGHT,
+    CAMERA_UP,
+)
 from svdag_opencl.device import get_context
 
 from svdag.grid import Grid
@@ -39,12 +48,13 @@ SLICE_RAYS = 1 << 20  # rays of one slice of a picture (camera and secondary ray
 def camera(
     grid: Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
 ) -> NDArray[np.float32]:
-    """The kernel's 16 camera floats, grid coordinates (see ``render`` in trace.cl).
+    """The render kernels' camera, grid coordinates (see render.h).
 
     Returns:
-        (16,) float32: eye (3), forward (3, unit), right (3) and up (3) scaled to the
-        half-width and half-height of the image plane at distance 1, light (3, unit,
-        towards the light), ambient-occlusion ray length (voxels).
+        (CAMERA_FLOATS,) float32, at the offsets ``CAMERA_*`` of
+        :mod:`svdag_opencl.constants`: eye (3), forward (3, unit), right (3) and up (3)
+        scaled to the half-width and half-height of the image plane at distance 1, light
+        (3, unit, towards the light), ambient-occlusion ray length (voxels).
     """
     n = float(grid.size)
     centre = np.full(3, n / 2)
@@ -63,15 +73,14 @@ def camera(
     tan = math.tan(half_fov)
     light = -0.35 * right + 0.75 * up - 0.55 * forward
     light /= np.linalg.norm(light)
-    values = [
-        *eye,
-        *forward,
-        *(right * tan * width / height),
-        *(up * tan),
-        *light,
-        max(8.0, n / 32),
-    ]
-    return np.array(values, dtype=np.float32)
+    cam = np.empty(CAMERA_FLOATS, dtype=np.float32)
+    cam[CAMERA_EYE : CAMERA_EYE + 3] = eye
+    cam[CAMERA_FORWARD : CAMERA_FORWARD + 3] = forward
+    cam[CAMERA_RIGHT : CAMERA_RIGHT + 3] = right * tan * width / height
+    cam[CAMERA_UP : CAMERA_UP + 3] = up * tan
+    cam[CAMERA_LIGHT : CAMERA_LIGHT + 3] = light
+    cam[CAMERA_AO_RADIUS] = max(8.0, n / 32)
+    return cam
 
 
 def camera_rays(
@@ -87,8 +96,11 @@ def camera_rays(
     u = (2.0 * (np.arange(width, dtype=np.float32) + 0.5) / width - 1.0).astype(np.float32)
     v = (1.0 - 2.0 * (np.arange(height, dtype=np.float32) + 0.5) / height).astype(np.float32)
     uu, vv = np.meshgrid(u, v)
-    d = cam[3:6] + uu[..., None] * cam[6:9] + vv[..., None] * cam[9:12]
-    origins = np.broadcast_to(cam[:3], d.shape).reshape(-1, 3)
+    forward, right, up, eye = (
+        cam[at : at + 3] for at in (CAMERA_FORWARD, CAMERA_RIGHT, CAMERA_UP, CAMERA_EYE)
+    )
+    d = forward + uu[..., None] * right + vv[..., None] * up
+    origins = np.broadcast_to(eye, d.shape).reshape(-1, 3)
     return np.ascontiguousarray(origins), d.reshape(-1, 3).astype(np.float32)
 
 

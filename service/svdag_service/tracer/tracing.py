@@ -38,12 +38,13 @@ from typing import Any, NamedTuple
 import numpy as np
 import pyopencl as cl
 from numpy.typing import ArrayLike, NDArray
+from svdag_opencl.constants import PACKED_INDEX_BITS, TRACE_MAX_DEPTH
 from svdag_opencl.device import get_context
 
 from svdag.format import SvdagFile, decode
 from svdag.grid import Grid
 
-MAX_DEPTH = 24  # integer plane coordinates stay exact in float32 (2^24)
+MAX_DEPTH = TRACE_MAX_DEPTH  # integer plane coordinates stay exact in float32 (2^24)
 CACHE_ENTRIES = 8
 CACHE_BYTES = 2 << 30
 CHUNK_RAYS = 1 << 22  # rays per kernel launch (bounds the device buffers)
@@ -56,7 +57,7 @@ MIN_RAYS_PER_ITEM = 256
 ITEMS_PER_UNIT = 8
 HUGE_PAGE = 1 << 21  # bytes: the alignment of the DAG's device words on CPU devices
 KERNELS = ("simd", "scalar")
-PACKED_WORDS = 1 << 24  # packed pointers hold word indices below this (bits 0-23)
+PACKED_WORDS = 1 << PACKED_INDEX_BITS  # packed pointers hold word indices below this
 UNPACKED_OPTIONS = ("-DTRACE_UNPACKED",)
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 # Child masks of the lower and the upper half of a node along each axis (child
@@ -286,7 +287,7 @@ def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
         else:
             child_masks = leaf_blocks(words[ptrs], words[ptrs + 1])
             targets = index[ptrs]
-        out[slots] = targets.astype(np.uint32) | (child_masks << np.uint32(24))
+        out[slots] = targets.astype(np.uint32) | (child_masks << np.uint32(PACKED_INDEX_BITS))
     return out[keep]
 
 
