@@ -57,7 +57,7 @@ def create_services(settings: Settings) -> Services:
         ),
         check_limiter=anyio.CapacityLimiter(2),
         metrics=api_metrics,
-        tracer=Tracer(settings.trace_threads),
+        tracer=Tracer(settings.trace_threads, platform=settings.opencl_platform),
         keys=KeyFile(settings.keys_path),
         rates={
             "build": RateLimiter(settings.rate_build),

@@ -192,7 +192,7 @@ def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
 )
 async def submit_build(request: Request, services: ServicesDep, caller: Builder) -> Response:
     settings = services.settings
-    upload = await receive_upload(request, settings.tmp_dir, settings.max_upload_bytes)
+    upload = await receive_upload(request, settings)
     try:
         unknown = sorted(set(upload.fields) - {"depth", "bounds"})
         if unknown:

@@ -19,6 +19,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 PROBLEM_TYPE = "application/problem+json"
 log = logging.getLogger("svdag.api")
@@ -108,6 +109,17 @@ async def _on_http(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(request, exc.status_code, detail, headers=dict(exc.headers or {}))
 
 
+async def _on_disconnect(request: Request, exc: Exception) -> JSONResponse:
+    """The client went away mid-request: one log line; the answer goes nowhere."""
+    log.info("client %s disconnected during %s %s", _client(request), request.method,
+             request.url.path)  # fmt: skip
+    return problem_response(request, 400, "the client disconnected before the request ended")
+
+
+def _client(request: Request) -> str:
+    return request.client.host if request.client else "unknown"
+
+
 async def _on_error(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path)
     return problem_response(
@@ -121,6 +133,7 @@ def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(Problem, _on_problem)
     app.add_exception_handler(RequestValidationError, _on_validation)
     app.add_exception_handler(StarletteHTTPException, _on_http)
+    app.add_exception_handler(ClientDisconnect, _on_disconnect)
     app.add_exception_handler(Exception, _on_error)
 
 

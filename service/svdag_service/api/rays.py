@@ -29,10 +29,12 @@ from fastapi.concurrency import run_in_threadpool
 from numpy.typing import NDArray
 
 from svdag_service.api.auth import Reader, rate_limited
+from svdag_service.api.bodies import timed_chunks
 from svdag_service.api.dags import _matches, _not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
 from svdag_service.api.fields import content_length
 from svdag_service.api.problems import Problem, problem_responses
+from svdag_service.settings import Settings
 from svdag_service.storage.store import OpenDag
 from svdag_service.tracer import view
 from svdag_service.tracer.tracer import Tracer, TracerUnavailable
@@ -51,8 +53,9 @@ RENDER_HEADER = "X-Render-Cache"
 # ----------------------------------------------------------------------------- bodies
 
 
-async def _read_body(request: Request, limit: int, what: str) -> bytes:
-    """The request body, at most ``limit`` bytes (413 above, before reading it if told)."""
+async def _read_body(request: Request, settings: Settings, limit: int, what: str) -> bytes:
+    """The request body, at most ``limit`` bytes (413 above, before reading it if told;
+    408 when it stalls or drags on)."""
     length = content_length(request.headers.get("content-length"))
     too_big = Problem(
         413,
@@ -63,7 +66,7 @@ async def _read_body(request: Request, limit: int, what: str) -> bytes:
         raise too_big
     chunks: list[bytes] = []
     size = 0
-    async for chunk in request.stream():
+    async for chunk in timed_chunks(request, settings.body_idle_seconds, settings.body_max_seconds):
         size += len(chunk)
         if size > limit:
             raise too_big
@@ -329,11 +332,15 @@ async def post_rays(
     try:
         if kind == NPY_TYPE:
             limit = settings.max_rays_per_request
-            body = await _read_body(request, NPY_HEADER_MAX + 24 * limit, "for these rays")
+            body = await _read_body(
+                request, settings, NPY_HEADER_MAX + 24 * limit, "for these rays"
+            )
             origins, directions = await run_in_threadpool(parse_npy_rays, body, limit)
         else:
             limit = settings.max_json_rays
-            body = await _read_body(request, 64 + JSON_BYTES_PER_RAY * limit, "for JSON rays")
+            body = await _read_body(
+                request, settings, 64 + JSON_BYTES_PER_RAY * limit, "for JSON rays"
+            )
             origins, directions = await run_in_threadpool(parse_json_rays, body, limit)
         try:
             t, voxel = await tracer.trace(dag, origins, directions)

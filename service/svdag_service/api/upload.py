@@ -16,8 +16,10 @@ from pathlib import Path
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
 
+from svdag_service.api.bodies import timed_chunks
 from svdag_service.api.fields import content_length, echo
 from svdag_service.api.problems import Problem
+from svdag_service.settings import Settings
 
 MAX_FIELD_BYTES = 4096
 MAX_PARTS = 16  # the form has three fields; a few more get their 422 by name
@@ -143,15 +145,15 @@ class _FormReader:
         return self.upload
 
 
-async def receive_upload(
-    request: Request, tmp_dir: Path, max_bytes: int, file_field: str = "mesh"
-) -> Upload:
-    """Read a multipart form, streaming the part named ``file_field`` to ``tmp_dir``.
+async def receive_upload(request: Request, settings: Settings, file_field: str = "mesh") -> Upload:
+    """Read a multipart form, streaming the part named ``file_field`` to the data
+    directory's ``tmp`` (removed again whatever goes wrong).
 
     Raises:
-        Problem: 415 not a multipart form; 413 the file is over ``max_bytes``; 400 a
-            broken form.
+        Problem: 415 not a multipart form; 413 the file is over ``max_upload_bytes``;
+            400 a broken form; 408 the body stalled or took too long.
     """
+    tmp_dir, max_bytes = settings.tmp_dir, settings.max_upload_bytes
     ctype, params = parse_options_header(request.headers.get("content-type"))
     boundary = params.get(b"boundary")
     if ctype != b"multipart/form-data" or not boundary:
@@ -181,7 +183,9 @@ async def receive_upload(
     parser = MultipartParser(boundary, callbacks)  # type: ignore[arg-type]
     drained = 0
     try:
-        async for chunk in request.stream():
+        async for chunk in timed_chunks(
+            request, settings.body_idle_seconds, settings.body_max_seconds
+        ):
             if reader.too_large:
                 drained += len(chunk)
                 if drained > _DRAIN_BYTES:
