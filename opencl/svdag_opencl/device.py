@@ -7,13 +7,12 @@ beside them. A program's source is its ``.cl`` file with every local include
 that text, so a changed header always means a new source. A program is built once
 per process and context; pyopencl keeps the compiled binaries in its on-disk cache
 (and PoCL in its own), so a new process does not pay the compile again. The device
-is PoCL's CPU device unless ``SVDAG_OPENCL_PLATFORM`` names (a part of) another
-platform's name.
+is PoCL's CPU device unless the process chose another platform with
+:func:`configure` (its settings' ``opencl_platform``, ``SVDAG_OPENCL_PLATFORM``).
 """
 
 from __future__ import annotations
 
-import os
 import re
 import threading
 from dataclasses import dataclass, field
@@ -157,13 +156,35 @@ class Device:
         return kern
 
 
-def _pick_device() -> Any:
-    wanted = os.environ.get("SVDAG_OPENCL_PLATFORM", "Portable Computing Language").lower()
+DEFAULT_PLATFORM = "Portable Computing Language"  # PoCL, its CPU device
+_platform = DEFAULT_PLATFORM
+_platform_lock = threading.Lock()
+
+
+def configure(platform: str) -> None:
+    """Choose the OpenCL platform that :func:`get_context` opens: (a part of) its name, any
+    case (the first platform with a device when none matches). Each process calls it at
+    its start with its settings' ``opencl_platform``; a process that does not traces and
+    builds on :data:`DEFAULT_PLATFORM`.
+
+    Raises:
+        RuntimeError: this process's context is already open on another platform's choice.
+    """
+    global _platform
+    with _platform_lock:
+        if platform != _platform and get_context.cache_info().currsize:
+            raise RuntimeError(
+                f"OpenCL is already open on {_platform!r}: configure {platform!r} before it"
+            )
+        _platform = platform
+
+
+def _pick_device(wanted: str) -> Any:
     try:
         platforms = cl.get_platforms()
     except cl.Error as exc:
         raise OpenCLUnavailable(f"no OpenCL platform: {exc}") from None
-    ordered = sorted(platforms, key=lambda p: wanted not in p.name.lower())
+    ordered = sorted(platforms, key=lambda p: wanted.lower() not in p.name.lower())
     for platform in ordered:
         try:
             devices = platform.get_devices()
@@ -176,7 +197,10 @@ def _pick_device() -> Any:
 
 @lru_cache(maxsize=1)
 def get_context() -> Device:
-    """This process's :class:`Device` (created on first use)."""
-    device = _pick_device()
+    """This process's :class:`Device` (created on first use, on the platform that
+    :func:`configure` chose)."""
+    with _platform_lock:
+        wanted = _platform
+    device = _pick_device(wanted)
     context = cl.Context([device])
     return Device(context=context, queue=cl.CommandQueue(context), device=device)

@@ -110,6 +110,12 @@ class Settings(BaseSettings):
     trace_threads: int = Field(
         default=2, ge=1, description="rays and render requests an API process traces at once"
     )
+    opencl_platform: str = Field(
+        default="Portable Computing Language",
+        min_length=1,
+        description="OpenCL platform the builds and the tracer run on: (a part of) its name, "
+        "any case; the first platform with a device when none matches",
+    )
     keys_file: Path | None = Field(
         default=None,
         description="API key file (`svdag keys add`); default: keys.json in the data "

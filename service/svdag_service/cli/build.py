@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from svdag_opencl.device import configure
+
 from svdag import format as svdag_format
 from svdag.exceptions import FormatError
 from svdag_service.builder.mesh import MeshError
@@ -23,6 +25,7 @@ from svdag_service.builder.pipeline import (
     peak_rss_bytes,
 )
 from svdag_service.fileio import write_atomic
+from svdag_service.settings import Settings
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -131,6 +134,7 @@ def _finish(output: Path, stats_path: Path | None, stats: dict[str, Any]) -> int
 
 def run_build(args: argparse.Namespace) -> int:
     """``svdag build``: voxelize and reduce a mesh file; exit status 0, or 2 (bad input)."""
+    configure(Settings().opencl_platform)
     mesh: Path = args.mesh
     output: Path = args.output or Path(mesh.stem + ".svdag")
     options = BuildOptions(

@@ -37,9 +37,18 @@ class Tracer:
     Args:
         threads: requests traced at once (each launch uses every core of the device).
         entries: device handles kept, least recently used dropped first.
+        platform: the OpenCL platform to trace on (the settings' ``opencl_platform``;
+            see :func:`svdag_opencl.device.configure`), ``None``: PoCL, or what this
+            process configured.
     """
 
-    def __init__(self, threads: int = 2, entries: int = DEFAULT_ENTRIES) -> None:
+    def __init__(
+        self, threads: int = 2, entries: int = DEFAULT_ENTRIES, platform: str | None = None
+    ) -> None:
+        if platform is not None:
+            from svdag_opencl.device import configure
+
+            configure(platform)  # (opens nothing: OpenCL opens on first use)
         self.limiter = anyio.CapacityLimiter(threads)
         self.entries = entries
         self._dags: OrderedDict[str, DeviceDag] = OrderedDict()
