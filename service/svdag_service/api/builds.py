@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import time
+from pathlib import Path
 from typing import Any
 
 import anyio
@@ -19,11 +20,13 @@ from svdag_service.api.auth import Builder, Caller, rate_limited
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.fields import echo, parse_float, parse_int
 from svdag_service.api.models import JobOut
-from svdag_service.api.problems import Problem, problem_responses
+from svdag_service.api.problems import Problem, problem_responses, storage_problem
 from svdag_service.api.upload import Upload, receive_upload
 from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
 from svdag_service.jobs.models import Job, JobStatus
 from svdag_service.jobs.state import STATE_ERRORS
+from svdag_service.settings import Settings
+from svdag_service.storage.disk import free_bytes
 
 router = APIRouter(tags=["builds"])
 
@@ -129,6 +132,35 @@ def _check_mesh(path: str, file_type: str) -> None:
     load_triangles(data, file_type)
 
 
+def _keep_upload(services: Services, upload: Upload, job_id: str) -> Path:
+    """Move the received mesh (fsynced) to where the worker reads it."""
+    assert upload.path is not None
+    dest = services.settings.uploads_dir / job_id
+    try:
+        with open(upload.path, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(upload.path, dest)
+    except OSError as exc:
+        raise storage_problem(exc, "for the upload") from None
+    upload.path = None
+    return dest
+
+
+def _check_free_space(settings: Settings) -> None:
+    """507 at once, before the body is read, when the data directory is nearly full."""
+    try:
+        free = free_bytes(settings.data)
+    except OSError as exc:
+        raise storage_problem(exc, "for uploads") from None
+    if free < settings.min_free_bytes:
+        raise Problem(
+            507,
+            f"the service is low on disk space ({free // 2**20} MiB free, below "
+            "SVDAG_MIN_FREE_BYTES) and takes no builds now; try again later",
+            headers={"Retry-After": "300", "Connection": "close"},
+        )
+
+
 def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
     """Record the job unless it exists; returns the job and the status code (200 or 202)."""
     state, store = services.state, services.store
@@ -140,20 +172,19 @@ def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
         if existing.status == "done" and store.has(job.id):
             upload.discard()
             return existing, 200
-    assert upload.path is not None
-    dest = services.settings.uploads_dir / job.id
-    with open(upload.path, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(upload.path, dest)
-    upload.path = None
-    if existing is not None:
-        if not state.resubmit(job.id, existing.status):
-            again = state.get(job.id)
-            return (again or existing), 202
-    else:
-        stored, created = state.create(job)
-        if not created:
-            return stored, 200 if stored.status == "done" else 202
+    dest = _keep_upload(services, upload, job.id)
+    try:
+        if existing is not None:
+            if not state.resubmit(job.id, existing.status):
+                again = state.get(job.id)
+                return (again or existing), 202
+        else:
+            stored, created = state.create(job)
+            if not created:
+                return stored, 200 if stored.status == "done" else 202
+    except BaseException:
+        dest.unlink(missing_ok=True)  # no job points at it
+        raise
     services.queue.enqueue(job.id)  # if this is lost, a worker re-sends it (stale_queued)
     fresh = state.get(job.id)
     return (fresh or job), 202
@@ -176,9 +207,14 @@ def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
             413,
             415,
             422,
+            408,
             429,
             503,
+            507,
             e400="Malformed multipart body",
+            e408="The body stalled (SVDAG_BODY_IDLE_SECONDS) or took too long "
+            "(SVDAG_BODY_MAX_SECONDS)",
+            e507="The data directory is full or below SVDAG_MIN_FREE_BYTES",
             e413="Mesh larger than SVDAG_MAX_UPLOAD_BYTES",
             e415="Not multipart/form-data",
             e422="Bad depth or bounds, unsupported type, unparseable mesh or no triangles",
@@ -192,6 +228,7 @@ def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
 )
 async def submit_build(request: Request, services: ServicesDep, caller: Builder) -> Response:
     settings = services.settings
+    _check_free_space(settings)
     upload = await receive_upload(request, settings)
     try:
         unknown = sorted(set(upload.fields) - {"depth", "bounds"})
@@ -231,7 +268,7 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
         try:
             stored, status = await run_in_threadpool(_submit, services, upload, job)
         except STATE_ERRORS as exc:
-            raise Problem(503, f"the job could not be recorded: {exc}") from None
+            raise Problem(503, f"the job could not be recorded ({type(exc).__name__})") from None
     finally:
         upload.discard()
     body = JobOut.of(stored).model_dump(mode="json")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 import uuid
 
@@ -13,6 +12,8 @@ from fastapi.responses import JSONResponse
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.models import Health, Readiness
 from svdag_service.api.problems import PROBLEM_TYPE, problem_responses
+from svdag_service.settings import Settings
+from svdag_service.storage.disk import free_bytes
 
 router = APIRouter(tags=["health"])
 
@@ -20,6 +21,23 @@ router = APIRouter(tags=["health"])
 @router.get("/healthz", response_model=Health, summary="Liveness: the API answers")
 async def healthz() -> Health:
     return Health(status="ok")
+
+
+def _store_check(settings: Settings) -> tuple[str, str | None]:
+    """The store's line of ``checks`` and, when it fails, why (no paths: the body is public)."""
+    probe = settings.tmp_dir / f"ready-{uuid.uuid4().hex}"
+    try:
+        try:
+            probe.write_bytes(b"ok")
+        finally:
+            probe.unlink(missing_ok=True)
+        free = free_bytes(settings.dags_dir)
+    except OSError as exc:
+        return f"failed: {exc.strerror}", f"the data directory is not writable ({exc.strerror})"
+    if free < settings.min_free_bytes:
+        why = f"{free // 2**20} MiB free, below SVDAG_MIN_FREE_BYTES"
+        return f"failed: {why}", f"the data directory is nearly full ({why})"
+    return f"ok ({free // 2**20} MiB free)", None
 
 
 def _checks(services: Services) -> tuple[dict[str, str], list[str]]:
@@ -31,15 +49,10 @@ def _checks(services: Services) -> tuple[dict[str, str], list[str]]:
     except Exception as exc:
         checks["queue"] = f"failed: {exc}"
         failed.append(f"the queue or job state cannot be read ({exc})")
-    probe = services.settings.tmp_dir / f"ready-{uuid.uuid4().hex}"
-    try:
-        probe.write_bytes(b"ok")
-        probe.unlink()
-        st = os.statvfs(services.settings.dags_dir)
-        checks["store"] = f"ok ({st.f_bavail * st.f_frsize // 2**20} MiB free)"
-    except OSError as exc:
-        checks["store"] = f"failed: {exc}"
-        failed.append(f"the store at {services.settings.data} is not writable ({exc})")
+    store_check, store_failure = _store_check(services.settings)
+    checks["store"] = store_check
+    if store_failure:
+        failed.append(store_failure)
     stale = max(3 * services.settings.lease_seconds, 10.0)
     state_ok = checks["queue"].startswith("ok")
     workers = services.state.live_workers(time.time() - stale) if state_ok else []

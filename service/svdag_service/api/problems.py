@@ -21,6 +21,8 @@ from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
+from svdag_service.storage.disk import is_full, is_read_only
+
 PROBLEM_TYPE = "application/problem+json"
 log = logging.getLogger("svdag.api")
 
@@ -109,6 +111,27 @@ async def _on_http(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(request, exc.status_code, detail, headers=dict(exc.headers or {}))
 
 
+def storage_problem(exc: OSError, doing: str) -> Problem:
+    """The answer to a failed write of the data directory (no path in it): 507 when the
+    disk is full, 503 when it may not be written or fails otherwise."""
+    if is_full(exc):
+        return Problem(
+            507,
+            f"the service has no disk space left {doing}; try again later",
+            headers={"Retry-After": "60"},
+        )
+    if is_read_only(exc):
+        return Problem(503, f"the service cannot write its data {doing}; tell its operator")
+    return Problem(503, f"the service could not write its data {doing} ({exc.strerror})")
+
+
+async def _on_os_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, OSError)
+    log.warning("%s %s: %s", request.method, request.url.path, exc)
+    problem = storage_problem(exc, "for this request")
+    return await _on_problem(request, problem)
+
+
 async def _on_disconnect(request: Request, exc: Exception) -> JSONResponse:
     """The client went away mid-request: one log line; the answer goes nowhere."""
     log.info("client %s disconnected during %s %s", _client(request), request.method,
@@ -134,6 +157,7 @@ def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _on_validation)
     app.add_exception_handler(StarletteHTTPException, _on_http)
     app.add_exception_handler(ClientDisconnect, _on_disconnect)
+    app.add_exception_handler(OSError, _on_os_error)
     app.add_exception_handler(Exception, _on_error)
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 from typing import Annotated, Any
 
 import numpy as np
@@ -40,6 +41,7 @@ from svdag_service.tracer import view
 from svdag_service.tracer.tracer import Tracer, TracerUnavailable
 
 router = APIRouter(tags=["rays"])
+log = logging.getLogger("svdag.api")
 
 NPY_TYPE = "application/x-npy"
 PNG_TYPE = "image/png"
@@ -486,7 +488,12 @@ async def _render_and_store(
     store = services.store
 
     def keep() -> None:
-        if store.put_render(dag.stored.id, key, png) and store.max_bytes > 0:
+        try:
+            kept = store.put_render(dag.stored.id, key, png)
+        except OSError as exc:  # a cache: the picture is answered all the same
+            log.warning("render of %s not cached: %s", dag.stored.id, exc.strerror)
+            return
+        if kept and store.max_bytes > 0:
             store.enforce_quota(protect={dag.stored.id}, on_evict=services.state.delete)
 
     await run_in_threadpool(keep)

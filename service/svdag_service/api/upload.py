@@ -18,7 +18,7 @@ from starlette.requests import Request
 
 from svdag_service.api.bodies import timed_chunks
 from svdag_service.api.fields import content_length, echo
-from svdag_service.api.problems import Problem
+from svdag_service.api.problems import Problem, storage_problem
 from svdag_service.settings import Settings
 
 MAX_FIELD_BYTES = 4096
@@ -193,6 +193,8 @@ async def receive_upload(request: Request, settings: Settings, file_field: str =
                 continue
             try:
                 parser.write(chunk)
+            except OSError as exc:
+                raise storage_problem(exc, "for the upload") from None
             except Exception as exc:
                 raise Problem(400, f"the multipart form is malformed: {exc}") from None
             if reader.error:
