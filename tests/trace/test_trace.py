@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 from svdag.format import SvdagFile, decode, encode
 from svdag.grid import Grid
 from svdag_service.builder.reduce import dag_from_voxels
+from svdag_service.tracer import layout
 from svdag_service.tracer import tracing as trace
 from tests.trace.dda_reference import box_gap, dda, dense_grid
 
@@ -332,8 +333,8 @@ def test_pack_words(depth: int) -> None:
     names its child's first pointer (a leaf's first word) and carries its mask."""
     rng = np.random.default_rng(30 + depth)
     words = decode(make_file(random_voxels(rng, depth, 0.05), depth)).words
-    packed = trace.pack_words(words, depth)
-    levels = list(trace.pointer_levels(words, depth))
+    packed = layout.pack_words(words, depth)
+    levels = list(layout.pointer_levels(words, depth))
     interior = sum(len(np.unique(p)) for lv, _, p in levels if lv + 1 < depth - 2)
     assert len(packed) == len(words) - interior
     assert packed[0] == words[0]  # the root's mask
@@ -345,14 +346,14 @@ def test_pack_words(depth: int) -> None:
         old_next, new_next = [], []
         for c in range(8):
             has = (masks >> c) & 1 == 1
-            rank = trace._POPCOUNT8[masks[has] & ((1 << c) - 1)]
+            rank = layout._POPCOUNT8[masks[has] & ((1 << c) - 1)]
             child = words[old[has] + 1 + rank].astype(np.int64)
             pointer = packed[new[has] + rank]
             at = (pointer & 0xFFFFFF).astype(np.int64)
             if lv + 1 < depth - 2:
                 np.testing.assert_array_equal(pointer >> 24, words[child] & 0xFF)
             else:
-                blocks = trace.leaf_blocks(words[child], words[child + 1])
+                blocks = layout.leaf_blocks(words[child], words[child + 1])
                 np.testing.assert_array_equal(pointer >> 24, blocks)
                 np.testing.assert_array_equal(packed[at], words[child])
                 np.testing.assert_array_equal(packed[at + 1], words[child + 1])
@@ -376,12 +377,12 @@ def test_occupied_box(depth: int) -> None:
     for count in (1, 2, 5, 40):
         corner = rng.integers(0, n, 3)
         ijk = corner + rng.integers(0, n, (count, 3)) % (n - corner)
-        box = trace.occupied_box(decode(make_file(ijk, depth)).words, depth)
+        box = layout.occupied_box(decode(make_file(ijk, depth)).words, depth)
         assert box == (tuple(ijk.min(axis=0).tolist()), tuple((ijk.max(axis=0) + 1).tolist()))
     full = np.array([[0, 0, 0], [n - 1, n - 1, n - 1]])
-    assert trace.occupied_box(decode(make_file(full, depth)).words, depth) == ((0,) * 3, (n,) * 3)
+    assert layout.occupied_box(decode(make_file(full, depth)).words, depth) == ((0,) * 3, (n,) * 3)
     empty = decode(make_file(np.zeros((0, 3), dtype=np.int64), depth)).words
-    assert trace.occupied_box(empty, depth) == ((0,) * 3, (0,) * 3)
+    assert layout.occupied_box(empty, depth) == ((0,) * 3, (0,) * 3)
 
 
 def tie_rays(rng: np.random.Generator, count: int, n: int) -> tuple[F64, F64]:

@@ -1,6 +1,7 @@
 """The tracer: DAGs on the OpenCL device, rays through them, renders and test rays.
 
-- :mod:`.tracing`: the device layout of a DAG's payload and the ray-tracing kernels.
+- :mod:`.layout`: the device layout of a DAG's payload, DAGs on the device (their cache).
+- :mod:`.tracing`: rays through a DAG, each tracing kernel wrapped in a typed function.
 - :mod:`.render`: pictures (primary rays, shadows, ambient occlusion).
 - :mod:`.view`: a render's camera parameters, their defaults and limits (no OpenCL).
 - :mod:`.testrays`: the rays every new DAG is checked with against its mesh.

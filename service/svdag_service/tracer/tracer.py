@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from svdag_service.storage.store import OpenDag
 
 if TYPE_CHECKING:
-    from svdag_service.tracer.tracing import DeviceDag
+    from svdag_service.tracer.layout import DeviceDag
 
 DEFAULT_ENTRIES = 8
 
