@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyopencl as cl
@@ -119,66 +119,121 @@ def render_rgb(
     Args: see :func:`validate`; ``shadows`` casts a shadow ray from each lit hit.
 
     The picture is traced a slice of pixels at a time, each slice in three passes
-    (``render_primary``, ``render_secondary``, ``render_shade`` of trace.cl) whose
+    (``render_primary``, ``render_secondary``, ``render_shade`` of render.h) whose
     rays go through ``trace_rays_simd``; a slice holds at most :data:`SLICE_RAYS`
     rays.
     """
     validate(width, height, azimuth, elevation, fov, ao)
     d_dag = trace.load_dag(dag)
-    dev = get_context()
-    primary, secondary, shade, simd = (
-        trace.get_kernel(name, d_dag.build_options)
-        for name in ("render_primary", "render_secondary", "render_shade", "trace_rays_simd")
-    )
     cam = camera(d_dag.grid, width, height, azimuth, elevation, fov)
     k = int(shadows) + ao  # secondary rays per pixel
     pixels = width * height
     per_slice = min(pixels, max(1, SLICE_RAYS // (1 + k)))
-    mf = cl.mem_flags
-
-    def rays(count: int) -> list[Any]:
-        """Buffers of ``count`` rays and their hits: o, d, t_max, t, voxel, axis."""
-        return [
-            cl.Buffer(dev.context, mf.READ_WRITE, size=s * count) for s in (12, 12, 4, 4, 12, 1)
-        ]
-
-    b_cam = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=cam)
-    first_rays = rays(per_slice)
-    cl.enqueue_fill_buffer(
-        dev.queue, first_rays[2], np.full(1, np.inf, np.float32), 0, 4 * per_slice
-    )
-    second_rays = rays(per_slice * k) if k else first_rays  # (unused without any)
-    b_rgb = cl.Buffer(dev.context, mf.WRITE_ONLY, size=3 * pixels)
-    w, h, sh, ao32 = np.int32(width), np.int32(height), np.int32(k - ao), np.int32(ao)
+    buffers = _render_buffers(cam, per_slice, k, pixels)
+    passes = _Passes(d_dag, width, height, int(shadows), ao)
     for first in range(0, pixels, per_slice):
-        count = min(per_slice, pixels - first)
-        f, c = np.int32(first), np.int32(count)
-        primary.set_args(w, h, f, c, b_cam, first_rays[0], first_rays[1])
-        cl.enqueue_nd_range_kernel(dev.queue, primary, (count,), None)
-        trace.enqueue_simd(simd, d_dag, count, first_rays[:3], first_rays[3:])
-        if k:
-            secondary.set_args(
-                np.int32(d_dag.depth),
-                w,
-                h,
-                f,
-                c,
-                b_cam,
-                sh,
-                ao32,
-                *first_rays[3:],
-                *second_rays[:3],
-            )
-            cl.enqueue_nd_range_kernel(dev.queue, secondary, (count,), None)
-            trace.enqueue_simd(simd, d_dag, count * k, second_rays[:3], second_rays[3:])
-        shade.set_args(
-            w, h, f, c, b_cam, sh, ao32, first_rays[3], first_rays[5], second_rays[3], b_rgb
-        )
-        cl.enqueue_nd_range_kernel(dev.queue, shade, (count,), None)
+        passes.render_slice(buffers, first, min(per_slice, pixels - first))
+    dev = get_context()
     out = np.empty((height, width, 3), dtype=np.uint8)
-    cl.enqueue_copy(dev.queue, out, b_rgb)
+    cl.enqueue_copy(dev.queue, out, buffers.rgb)
     dev.queue.finish()
     return out
+
+
+class _Buffers(NamedTuple):
+    """The device buffers of a render.
+
+    Attributes:
+        camera: the (CAMERA_FLOATS,) float32 of :func:`camera`.
+        primary: a slice's camera rays and their hits (:func:`_ray_buffers`).
+        secondary: its secondary rays and their hits (``primary`` when there are none).
+        rgb: the picture, (height, width, 3) uint8.
+    """
+
+    camera: Any
+    primary: list[Any]
+    secondary: list[Any]
+    rgb: Any
+
+
+def _ray_buffers(count: int) -> list[Any]:
+    """Device buffers of ``count`` rays and their hits: origins and directions ((count, 3)
+    float32), t_max ((count,) float32), t ((count,) float32), voxel ((count, 3) int32)
+    and axis ((count,) int8)."""
+    dev = get_context()
+    return [
+        cl.Buffer(dev.context, cl.mem_flags.READ_WRITE, size=s * count)
+        for s in (12, 12, 4, 4, 12, 1)
+    ]
+
+
+def _render_buffers(cam: NDArray[np.float32], per_slice: int, k: int, pixels: int) -> _Buffers:
+    """The buffers of a render of ``pixels`` pixels, ``per_slice`` a slice, with ``k``
+    secondary rays a pixel; the camera rays' t_max is infinite."""
+    dev = get_context()
+    mf = cl.mem_flags
+    b_cam = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=cam)
+    primary = _ray_buffers(per_slice)
+    cl.enqueue_fill_buffer(dev.queue, primary[2], np.full(1, np.inf, np.float32), 0, 4 * per_slice)
+    secondary = _ray_buffers(per_slice * k) if k else primary  # (unused without any)
+    return _Buffers(
+        b_cam, primary, secondary, cl.Buffer(dev.context, mf.WRITE_ONLY, size=3 * pixels)
+    )
+
+
+class _Passes:
+    """The kernels of a picture of ``d_dag``, ``width`` x ``height`` pixels, with
+    ``shadows`` (0 or 1) shadow rays and ``ao`` ambient-occlusion rays a pixel."""
+
+    def __init__(self, d_dag: trace.DeviceDag, width: int, height: int, shadows: int, ao: int):
+        self.d_dag = d_dag
+        self.primary, self.secondary, self.shade, self.simd = (
+            trace.get_kernel(name, d_dag.build_options)
+            for name in ("render_primary", "render_secondary", "render_shade", "trace_rays_simd")
+        )
+        self.width, self.height = np.int32(width), np.int32(height)
+        self.shadows, self.ao = np.int32(shadows), np.int32(ao)
+        self.k = shadows + ao
+
+    def render_slice(self, b: _Buffers, first: int, count: int) -> None:
+        """Enqueue the three passes over pixels ``first .. first + count - 1``."""
+        f, c = np.int32(first), np.int32(count)
+        self.enqueue_primary(b, f, c)
+        trace.enqueue_simd(self.simd, self.d_dag, count, b.primary[:3], b.primary[3:])
+        if self.k:
+            self.enqueue_secondary(b, f, c)
+            trace.enqueue_simd(
+                self.simd, self.d_dag, count * self.k, b.secondary[:3], b.secondary[3:]
+            )
+        self.enqueue_shade(b, f, c)
+
+    def enqueue_primary(self, b: _Buffers, first: np.int32, count: np.int32) -> None:
+        """``render_primary``: the camera rays of pixels ``first ..`` (``count`` of them)
+        into ``b.primary``'s origins and directions, grid coordinates."""
+        self.primary.set_args(
+            self.width, self.height, first, count, b.camera, b.primary[0], b.primary[1]
+        )
+        cl.enqueue_nd_range_kernel(get_context().queue, self.primary, (int(count),), None)
+
+    def enqueue_secondary(self, b: _Buffers, first: np.int32, count: np.int32) -> None:
+        """``render_secondary``: from the camera rays' hits (t, voxel, axis of
+        ``b.primary``) the ``k`` secondary rays of each pixel into ``b.secondary``'s
+        origins, directions and t_max (grid coordinates; a zero direction where there is
+        nothing to cast)."""
+        self.secondary.set_args(
+            np.int32(self.d_dag.depth), self.width, self.height, first, count, b.camera,
+            self.shadows, self.ao, *b.primary[3:], *b.secondary[:3],
+        )  # fmt: skip
+        cl.enqueue_nd_range_kernel(get_context().queue, self.secondary, (int(count),), None)
+
+    def enqueue_shade(self, b: _Buffers, first: np.int32, count: np.int32) -> None:
+        """``render_shade``: the colours of pixels ``first ..`` from the camera rays' t
+        and axis and the secondary rays' t, into ``b.rgb`` (3 bytes a pixel)."""
+        self.shade.set_args(
+            self.width, self.height, first, count, b.camera, self.shadows, self.ao,
+            b.primary[3], b.primary[5], b.secondary[3], b.rgb,
+        )  # fmt: skip
+        cl.enqueue_nd_range_kernel(get_context().queue, self.shade, (int(count),), None)
 
 
 def png_bytes(rgb: NDArray[np.uint8]) -> bytes:
