@@ -95,6 +95,11 @@ def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> No
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if os.getppid() != parent:
         return
+    from svdag_opencl.device import configure
+
+    from svdag_service.settings import Settings
+
+    configure(Settings().opencl_platform)  # (the worker's settings: its environment)
     conn.send(Ready(_warm_up()))
     while True:
         try:
