@@ -475,26 +475,30 @@ class DeleteContract:
         assert state.heartbeat(lease, "load", 0.1, LEASE)
 
 
+def finish_at(state: JobState, monkeypatch: pytest.MonkeyPatch, n: int, at: float) -> None:
+    """Create job ``n``, claim it and complete it (``dag_bytes`` ``n``) at ``at``."""
+    lease = running(state, n)
+    with frozen_clock(monkeypatch, at):
+        assert state.complete(lease, n, f"e{n}")
+
+
+def done_pages(state: JobState, limit: int, owner: str | None = None) -> list[list[str]]:
+    """The ids of every page of :meth:`JobState.list_done` (of ``owner``'s jobs if given)."""
+    pages: list[list[str]] = []
+    cursor: str | None = None
+    while True:
+        jobs, cursor = state.list_done(limit, cursor, owner)
+        pages.append([j.id for j in jobs])
+        assert all(j.status is JobStatus.DONE for j in jobs)
+        if cursor is None:
+            return pages
+        assert len(pages) < 50
+
+
 class ListDoneContract:
-    def _finish(self, state: JobState, monkeypatch: pytest.MonkeyPatch, n: int, at: float) -> None:
-        lease = running(state, n)
-        with frozen_clock(monkeypatch, at):
-            assert state.complete(lease, n, f"e{n}")
-
-    def _pages(self, state: JobState, limit: int) -> list[list[str]]:
-        pages: list[list[str]] = []
-        cursor: str | None = None
-        while True:
-            jobs, cursor = state.list_done(limit, cursor)
-            pages.append([j.id for j in jobs])
-            assert all(j.status is JobStatus.DONE for j in jobs)
-            if cursor is None:
-                return pages
-            assert len(pages) < 50
-
     def test_list_done_newest_first(self, state: JobState, monkeypatch: pytest.MonkeyPatch) -> None:
         for n, at in ((1, 1000.5), (2, 3000.25), (3, 2000.125)):
-            self._finish(state, monkeypatch, n, at)
+            finish_at(state, monkeypatch, n, at)
         state.create(new_job(4))
         failed(state, 5)
         running(state, 6)
@@ -505,22 +509,22 @@ class ListDoneContract:
 
     def test_list_done_pages(self, state: JobState, monkeypatch: pytest.MonkeyPatch) -> None:
         for n in range(1, 8):
-            self._finish(state, monkeypatch, n, 1000.0 + n)
+            finish_at(state, monkeypatch, n, 1000.0 + n)
         newest_first = [job_id(n) for n in range(7, 0, -1)]
-        assert self._pages(state, 3) == [newest_first[:3], newest_first[3:6], newest_first[6:]]
-        assert self._pages(state, 7) == [newest_first]
-        assert self._pages(state, 1) == [[i] for i in newest_first]
+        assert done_pages(state, 3) == [newest_first[:3], newest_first[3:6], newest_first[6:]]
+        assert done_pages(state, 7) == [newest_first]
+        assert done_pages(state, 1) == [[i] for i in newest_first]
 
     def test_list_done_ties_in_finished_at(
         self, state: JobState, monkeypatch: pytest.MonkeyPatch
     ) -> None:
         times = {1: 500.0, 2: 700.0, 3: 700.0, 4: 700.0, 5: 700.0, 6: 300.0, 7: 700.0}
         for n, at in times.items():
-            self._finish(state, monkeypatch, n, at)
+            finish_at(state, monkeypatch, n, at)
         expect = sorted(times, key=lambda n: (times[n], job_id(n)), reverse=True)
         order = [job_id(n) for n in expect]
         for limit in (1, 2, 3, 4, 6, 10):
-            pages = self._pages(state, limit)
+            pages = done_pages(state, limit)
             assert [i for page in pages for i in page] == order, limit
             assert all(len(page) == limit for page in pages[:-1]), limit
 
@@ -528,7 +532,7 @@ class ListDoneContract:
         self, state: JobState, monkeypatch: pytest.MonkeyPatch
     ) -> None:
         for n in range(1, 5):
-            self._finish(state, monkeypatch, n, 100.0)
+            finish_at(state, monkeypatch, n, 100.0)
         first, cursor = state.list_done(2, None)
         assert [j.id for j in first] == [job_id(4), job_id(3)] and cursor is not None
         state.delete(job_id(3))
@@ -733,6 +737,180 @@ class CancelContract:
         assert counts[JobStatus.QUEUED] == 1 and counts[JobStatus.RUNNING] == 0
 
 
+def owned(state: JobState, n: int, *owners: str) -> None:
+    """Record each of ``owners`` as an owner of job ``n``."""
+    for owner in owners:
+        state.add_owner(job_id(n), owner)
+
+
+class OwnersContract:
+    def test_add_and_remove_owners(self, state: JobState) -> None:
+        state.create(new_job(1))
+        assert state.owners(job_id(1)) == set()
+        owned(state, 1, "alice", "alice", "bob")
+        assert state.owners(job_id(1)) == {"alice", "bob"}
+        assert state.remove_owner(job_id(1), "alice") == {"bob"}
+        assert state.remove_owner(job_id(1), "alice") == {"bob"}
+        assert state.owners(job_id(1)) == {"bob"}
+        assert state.remove_owner(job_id(1), "bob") == set()
+        assert state.owners(job_id(1)) == set() and stored(state).status is JobStatus.QUEUED
+
+    def test_owners_are_per_job(self, state: JobState) -> None:
+        state.create(new_job(1))
+        state.create(new_job(2))
+        owned(state, 1, "alice")
+        owned(state, 2, "bob")
+        assert state.remove_owner(job_id(2), "alice") == {"bob"}
+        assert state.owners(job_id(1)) == {"alice"}
+        assert state.active_jobs("alice") == 1 and state.active_jobs("bob") == 1
+
+    def test_add_owner_of_an_unknown_job_records_nothing(self, state: JobState) -> None:
+        state.add_owner(job_id(9), "alice")
+        assert state.owners(job_id(9)) == set()
+        assert state.remove_owner(job_id(9), "alice") == set()
+        assert state.active_jobs("alice") == 0
+        state.create(new_job(9))
+        assert state.owners(job_id(9)) == set() and state.active_jobs("alice") == 0
+
+    def test_active_jobs_by_status(self, state: JobState) -> None:
+        state.create(new_job(1))
+        running(state, 2)
+        done(state, 3)
+        failed(state, 4)
+        cancelled(state, 5)
+        running(state, 6)
+        state.cancel(job_id(6))
+        state.create(new_job(7))
+        for n in range(1, 7):
+            owned(state, n, "alice")
+        owned(state, 7, "bob")
+        assert state.active_jobs("alice") == 2
+        assert state.active_jobs("bob") == 1 and state.active_jobs("carol") == 0
+
+    def test_active_jobs_follow_the_job(self, state: JobState) -> None:
+        state.create(new_job(1))
+        owned(state, 1, "alice")
+        assert state.active_jobs("alice") == 1
+        lease = state.claim(job_id(1), "w1", LEASE)
+        assert lease is not None and state.active_jobs("alice") == 1
+        assert state.reap(time.time() + LATER, 3).requeued == [job_id(1)]
+        assert state.active_jobs("alice") == 1
+        lease = state.claim(job_id(1), "w1", LEASE)
+        assert lease is not None and state.complete(lease, 10, "e1")
+        assert state.active_jobs("alice") == 0
+        assert state.resubmit(job_id(1), JobStatus.DONE)
+        assert state.active_jobs("alice") == 1
+        assert state.fail(job_id(1), "broken mesh")
+        assert state.active_jobs("alice") == 0
+        assert state.resubmit(job_id(1), JobStatus.FAILED)
+        assert state.active_jobs("alice") == 1
+        state.cancel(job_id(1))
+        assert state.active_jobs("alice") == 0 and state.owners(job_id(1)) == {"alice"}
+
+    def test_two_owners_of_one_job(self, state: JobState) -> None:
+        running(state, 1)
+        owned(state, 1, "alice", "bob")
+        assert state.active_jobs("alice") == 1 and state.active_jobs("bob") == 1
+        assert state.remove_owner(job_id(1), "alice") == {"bob"}
+        assert state.active_jobs("alice") == 0 and state.active_jobs("bob") == 1
+        done(state, 2)
+        owned(state, 2, "alice", "bob")
+        assert state.stored_bytes("alice") == 102 and state.stored_bytes("bob") == 102
+
+    def test_stored_bytes_of_done_jobs_only(self, state: JobState) -> None:
+        done(state, 1)
+        done(state, 2)
+        running(state, 3)
+        failed(state, 4)
+        cancelled(state, 5)
+        state.create(new_job(6))
+        done(state, 7)
+        for n in range(1, 7):
+            owned(state, n, "alice")
+        owned(state, 7, "bob")
+        assert state.stored_bytes("alice") == 101 + 102
+        assert state.stored_bytes("bob") == 107 and state.stored_bytes("carol") == 0
+
+    def test_stored_bytes_change_with_the_jobs(self, state: JobState) -> None:
+        for n in (1, 2, 3):
+            done(state, n)
+            owned(state, n, "alice")
+        assert state.stored_bytes("alice") == 101 + 102 + 103
+        state.delete(job_id(1))
+        assert state.stored_bytes("alice") == 102 + 103
+        assert state.resubmit(job_id(2), JobStatus.DONE)
+        assert state.stored_bytes("alice") == 103
+        assert state.remove_owner(job_id(3), "alice") == set()
+        assert state.stored_bytes("alice") == 0
+
+    def test_delete_forgets_the_owners(self, state: JobState) -> None:
+        done(state, 1)
+        failed(state, 2)
+        running(state, 3)
+        for n in (1, 2, 3):
+            owned(state, n, "alice", "bob")
+        for n in (1, 2, 3):
+            state.delete(job_id(n))
+        assert state.owners(job_id(1)) == set() and state.owners(job_id(2)) == set()
+        assert state.owners(job_id(3)) == {"alice", "bob"}
+        assert state.stored_bytes("alice") == 0 and state.active_jobs("bob") == 1
+        assert state.list_done(10, None, "alice") == ([], None)
+        state.create(new_job(1))
+        assert state.owners(job_id(1)) == set() and state.active_jobs("alice") == 1
+        owned(state, 1, "bob")
+        assert state.owners(job_id(1)) == {"bob"} and state.active_jobs("bob") == 2
+
+    def test_list_done_of_an_owner(self, state: JobState, monkeypatch: pytest.MonkeyPatch) -> None:
+        for n, at in ((1, 1000.5), (2, 3000.25), (3, 2000.125), (4, 4000.0)):
+            finish_at(state, monkeypatch, n, at)
+        state.create(new_job(5))
+        failed(state, 6)
+        for n in (1, 2, 3, 5, 6):
+            owned(state, n, "alice")
+        owned(state, 2, "bob")
+        owned(state, 4, "bob")
+        jobs, cursor = state.list_done(10, None, "alice")
+        assert [j.id for j in jobs] == [job_id(2), job_id(3), job_id(1)] and cursor is None
+        assert jobs[0] == stored(state, 2)
+        assert done_pages(state, 10, "bob") == [[job_id(4), job_id(2)]]
+        assert state.list_done(10, None, "carol") == ([], None)
+        assert len(state.list_done(10, None)[0]) == 4
+
+    def test_list_done_of_an_owner_pages_through_ties(
+        self, state: JobState, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
+        times = {n: 700.0 if n % 3 else 500.0 + n for n in range(1, 13)}
+        for n, at in times.items():
+            finish_at(state, monkeypatch, n, at)
+        mine = [n for n in times if n % 4 != 1]
+        for n in mine:
+            owned(state, n, "alice")
+        owned(state, 1, "bob")
+        expect = sorted(mine, key=lambda n: (times[n], job_id(n)), reverse=True)
+        order = [job_id(n) for n in expect]
+        for limit in (1, 2, 3, 4, 5, 9, 20):
+            pages = done_pages(state, limit, "alice")
+            assert [i for page in pages for i in page] == order, limit
+            assert all(len(page) == limit for page in pages[:-1]), limit
+
+    def test_list_done_of_an_owner_after_a_change(
+        self, state: JobState, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
+        for n in range(1, 7):
+            finish_at(state, monkeypatch, n, 100.0)
+            owned(state, n, "alice")
+        first, cursor = state.list_done(2, None, "alice")
+        assert [j.id for j in first] == [job_id(6), job_id(5)] and cursor is not None
+        state.delete(job_id(4))
+        assert state.remove_owner(job_id(3), "alice") == set()
+        rest, end = state.list_done(2, cursor, "alice")
+        assert [j.id for j in rest] == [job_id(2), job_id(1)] and end is None
+
+    def test_list_done_of_an_owner_bad_cursor(self, state: JobState) -> None:
+        with pytest.raises(BadCursor):
+            state.list_done(5, "not-a-cursor", "alice")
+
+
 class JobStateContract(
     CreateContract,
     ClaimContract,
@@ -748,5 +926,6 @@ class JobStateContract(
     WorkersContract,
     MetricsContract,
     CancelContract,
+    OwnersContract,
 ):
     """Every test of the contract; a backend's class adds the ``state`` fixture."""

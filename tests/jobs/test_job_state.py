@@ -6,13 +6,14 @@ SQLite on a temporary file; Redis on a flushed database of the session's
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 
 import pytest
 
 from svdag_service.jobs.redis_state import RedisJobState
 from svdag_service.jobs.sqlite_state import SqliteJobState
-from tests.jobs.contract import JobStateContract
+from tests.jobs.contract import JobStateContract, job_id, new_job
 
 
 class TestSqliteJobState(JobStateContract):
@@ -25,3 +26,16 @@ class TestRedisJobState(JobStateContract):
     @pytest.fixture
     def state(self, redis_url: str) -> RedisJobState:
         return RedisJobState(redis_url)
+
+
+def test_sqlite_database_without_owners_table(tmp_path: Path) -> None:
+    """A database written before jobs had owners opens with its jobs, and takes owners."""
+    path = tmp_path / "jobs.db"
+    old = SqliteJobState(path)
+    old.create(new_job(1))
+    with sqlite3.connect(path) as db:
+        db.execute("DROP TABLE owners")
+    state = SqliteJobState(path)
+    assert state.get(job_id(1)) is not None and state.owners(job_id(1)) == set()
+    state.add_owner(job_id(1), "alice")
+    assert state.owners(job_id(1)) == {"alice"} and state.active_jobs("alice") == 1

@@ -14,6 +14,9 @@ not a Cluster: scripts touch keys they compute):
 - ``{p}:job:{id}:log``: the job's lease history, JSON events ``claim`` (token,
   worker) and ``done``/``failed``/``released``/``expired``/``cancelled`` (token), at
   most 100.
+- ``{p}:job:{id}:owners``: a set per job, the names of the API keys that own it.
+- ``{p}:owner:{owner}:jobs``: a set per owner, the ids of the jobs it owns (the
+  reverse of the job's set, changed in the same scripts).
 - ``{p}:status:{status}``: a sorted set per status, the index of the job hashes;
   scores are ``enqueued_at`` (queued), ``lease_expires`` (running) and
   ``finished_at`` (done, failed, cancelled).
@@ -65,6 +68,7 @@ local function move(id, from, to, score)
   redis.call('ZADD', skey(to), score, id)
   redis.call('HSET', jkey(id), 'status', to)
 end
+local function okey(owner) return P .. ':owner:' .. owner .. ':jobs' end
 local function owns(id, token)
   local s = redis.call('HMGET', jkey(id), 'status', 'lease_token')
   return s[1] == 'running' and s[2] == token
@@ -225,9 +229,56 @@ local id = ARGV[2]
 local k = jkey(id)
 local s = redis.call('HGET', k, 'status')
 if s ~= 'done' and s ~= 'failed' and s ~= 'cancelled' then return 0 end
-redis.call('DEL', k, k .. ':log')
+for _, owner in ipairs(redis.call('SMEMBERS', k .. ':owners')) do
+  redis.call('SREM', okey(owner), id)
+end
+redis.call('DEL', k, k .. ':log', k .. ':owners')
 redis.call('ZREM', skey(s), id)
 return 1
+"""
+
+# ARGV: prefix, id, owner
+_ADD_OWNER = """
+local id, owner = ARGV[2], ARGV[3]
+if redis.call('EXISTS', jkey(id)) == 0 then return 0 end
+redis.call('SADD', jkey(id) .. ':owners', owner)
+redis.call('SADD', okey(owner), id)
+return 1
+"""
+
+# ARGV: prefix, id, owner. Returns the owners that remain.
+_REMOVE_OWNER = """
+local id, owner = ARGV[2], ARGV[3]
+redis.call('SREM', jkey(id) .. ':owners', owner)
+redis.call('SREM', okey(owner), id)
+return redis.call('SMEMBERS', jkey(id) .. ':owners')
+"""
+
+# ARGV: prefix, owner. Returns {active jobs, bytes of done jobs}.
+_USAGE = """
+local active, bytes = 0, 0
+for _, id in ipairs(redis.call('SMEMBERS', okey(ARGV[2]))) do
+  local s = redis.call('HMGET', jkey(id), 'status', 'dag_bytes')
+  if s[1] == 'queued' or s[1] == 'running' then
+    active = active + 1
+  elseif s[1] == 'done' then
+    bytes = bytes + tonumber(s[2] or '0')
+  end
+end
+return {active, bytes}
+"""
+
+# ARGV: prefix, owner. Returns {id, finished_at, ...} of the done jobs the owner owns.
+_OWNED_DONE = """
+local out = {}
+for _, id in ipairs(redis.call('SMEMBERS', okey(ARGV[2]))) do
+  local score = redis.call('ZSCORE', skey('done'), id)
+  if score then
+    table.insert(out, id)
+    table.insert(out, score)
+  end
+end
+return out
 """
 
 _FLOATS = ("progress", "created_at", "started_at", "finished_at")
@@ -306,6 +357,10 @@ class RedisJobState:
                 ("reap", _REAP),
                 ("mark_enqueued", _MARK_ENQUEUED),
                 ("delete", _DELETE),
+                ("add_owner", _ADD_OWNER),
+                ("remove_owner", _REMOVE_OWNER),
+                ("usage", _USAGE),
+                ("owned_done", _OWNED_DONE),
             )
         }
 
@@ -397,19 +452,14 @@ class RedisJobState:
     def delete(self, job_id: str) -> None:
         self._run("delete", job_id)
 
-    def list_done(self, limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
-        key = self._status_key("done")
-        if cursor is None:
-            page = self.r.zrevrangebyscore(key, "+inf", "-inf", start=0, num=limit + 1)
+    def list_done(
+        self, limit: int, cursor: str | None, owner: str | None = None
+    ) -> tuple[list[Job], str | None]:
+        after = None if cursor is None else decode_cursor(cursor)
+        if owner is None:
+            page = self._done_page(limit + 1, after)
         else:
-            at, last = decode_cursor(cursor)
-            # Members with the cursor's own score come first (ties sort by id, descending):
-            # fetch enough to skip those at or above the cursor's id.
-            ties = int(self.r.zcount(key, _num(at), _num(at)))
-            scored = self.r.zrevrangebyscore(
-                key, _num(at), "-inf", start=0, num=limit + 1 + ties, withscores=True
-            )
-            page = [i for i, s in scored if s < at or (s == at and i < last)][: limit + 1]
+            page = self._owned_done_page(owner, limit + 1, after)
         pipe = self.r.pipeline(transaction=False)
         for job_id in page:
             pipe.hgetall(self._key(job_id))
@@ -420,6 +470,52 @@ class RedisJobState:
             encode_cursor(jobs[-1].finished_at or 0.0, jobs[-1].id) if more and jobs else None
         )
         return jobs, next_cursor
+
+    def _done_page(self, count: int, after: tuple[float, str] | None) -> list[str]:
+        """Ids of up to ``count`` done jobs, newest first, after the cursor ``after``
+        (``finished_at``, id)."""
+        key = self._status_key("done")
+        if after is None:
+            page: list[str] = self.r.zrevrangebyscore(key, "+inf", "-inf", start=0, num=count)
+            return page
+        at, last = after
+        # Members with the cursor's own score come first (ties sort by id, descending):
+        # fetch enough to skip those at or above the cursor's id.
+        ties = int(self.r.zcount(key, _num(at), _num(at)))
+        scored = self.r.zrevrangebyscore(
+            key, _num(at), "-inf", start=0, num=count + ties, withscores=True
+        )
+        return [i for i, s in scored if s < at or (s == at and i < last)][:count]
+
+    def _owned_done_page(
+        self, owner: str, count: int, after: tuple[float, str] | None
+    ) -> list[str]:
+        """:meth:`_done_page` of the done jobs ``owner`` owns, in the same order."""
+        flat = self._run("owned_done", owner)
+        scored = sorted(
+            ((float(score), str(i)) for i, score in zip(flat[0::2], flat[1::2], strict=True)),
+            reverse=True,
+        )
+        if after is not None:
+            scored = [(s, i) for s, i in scored if (s, i) < after]
+        return [i for _, i in scored[:count]]
+
+    def add_owner(self, job_id: str, owner: str) -> None:
+        self._run("add_owner", job_id, owner)
+
+    def remove_owner(self, job_id: str, owner: str) -> set[str]:
+        return set(self._run("remove_owner", job_id, owner))
+
+    def owners(self, job_id: str) -> set[str]:
+        return set(self.r.smembers(f"{self._key(job_id)}:owners"))
+
+    def active_jobs(self, owner: str) -> int:
+        active, _ = self._run("usage", owner)
+        return int(active)
+
+    def stored_bytes(self, owner: str) -> int:
+        _, total = self._run("usage", owner)
+        return int(total)
 
     def worker_seen(self, info: WorkerInfo) -> None:
         body = {

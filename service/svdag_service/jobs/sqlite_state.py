@@ -1,7 +1,8 @@
 """The shared job state in one SQLite file: :class:`SqliteJobState` (the default).
 
-One table of jobs (with the lease of a running job in its row), one of workers and
-one of build-duration histograms. Every state change is one ``BEGIN IMMEDIATE``
+One table of jobs (with the lease of a running job in its row), one of their owners
+(``owners``: one row per job and API key name, many to many), one of workers and one of
+build-duration histograms. Every state change is one ``BEGIN IMMEDIATE``
 transaction whose ``UPDATE ... WHERE`` checks the job's status (and the lease token),
 so it is atomic against every other process on the machine.
 """
@@ -57,6 +58,12 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_by_status_finished ON jobs (status, finished_at, id);
 CREATE INDEX IF NOT EXISTS jobs_by_lease ON jobs (status, lease_expires);
+CREATE TABLE IF NOT EXISTS owners (
+    job_id TEXT NOT NULL,
+    owner TEXT NOT NULL,
+    PRIMARY KEY (job_id, owner)
+) WITHOUT ROWID;
+CREATE INDEX IF NOT EXISTS owners_by_owner ON owners (owner, job_id);
 CREATE TABLE IF NOT EXISTS workers (
     id TEXT PRIMARY KEY,
     host TEXT NOT NULL,
@@ -71,6 +78,9 @@ CREATE TABLE IF NOT EXISTS build_durations (
     sum REAL NOT NULL
 );
 """
+
+_OWNED_BY = "id IN (SELECT job_id FROM owners WHERE owner = ?)"
+"""The ``WHERE`` term of a job owned by the one parameter."""
 
 _JOB_COLUMNS = (
     "id, status, options, filename, mesh_bytes, progress, stage, error, created_at, "
@@ -300,31 +310,82 @@ class SqliteJobState:
 
     def delete(self, job_id: str) -> None:
         with self._tx() as db:
-            db.execute(
+            cur = db.execute(
                 "DELETE FROM jobs WHERE id = ? AND status IN ('done', 'failed', 'cancelled')",
                 (job_id,),
             )
+            if cur.rowcount == 1:
+                db.execute("DELETE FROM owners WHERE job_id = ?", (job_id,))
 
-    def list_done(self, limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
-        db = self._conn()
-        if cursor is None:
-            rows = db.execute(
-                f"SELECT {_JOB_COLUMNS} FROM jobs WHERE status = 'done'"
-                " ORDER BY finished_at DESC, id DESC LIMIT ?",
-                (limit + 1,),
-            ).fetchall()
-        else:
+    def list_done(
+        self, limit: int, cursor: str | None, owner: str | None = None
+    ) -> tuple[list[Job], str | None]:
+        where = ["status = 'done'"]
+        params: list[str | float | int] = []
+        if owner is not None:
+            where.append(_OWNED_BY)
+            params.append(owner)
+        if cursor is not None:
             at, last = decode_cursor(cursor)
-            rows = db.execute(
-                f"SELECT {_JOB_COLUMNS} FROM jobs WHERE status = 'done'"
-                " AND (finished_at < ? OR (finished_at = ? AND id < ?))"
+            where.append("(finished_at < ? OR (finished_at = ? AND id < ?))")
+            params += [at, at, last]
+        rows = (
+            self._conn()
+            .execute(
+                f"SELECT {_JOB_COLUMNS} FROM jobs WHERE {' AND '.join(where)}"
                 " ORDER BY finished_at DESC, id DESC LIMIT ?",
-                (at, at, last, limit + 1),
-            ).fetchall()
+                (*params, limit + 1),
+            )
+            .fetchall()
+        )
         jobs = [_job_of(r) for r in rows[:limit]]
         more = len(rows) > limit and jobs
         next_cursor = encode_cursor(jobs[-1].finished_at or 0.0, jobs[-1].id) if more else None
         return jobs, next_cursor
+
+    def add_owner(self, job_id: str, owner: str) -> None:
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR IGNORE INTO owners (job_id, owner) SELECT id, ? FROM jobs WHERE id = ?",
+                (owner, job_id),
+            )
+
+    def remove_owner(self, job_id: str, owner: str) -> set[str]:
+        with self._tx() as db:
+            db.execute("DELETE FROM owners WHERE job_id = ? AND owner = ?", (job_id, owner))
+            rows = db.execute("SELECT owner FROM owners WHERE job_id = ?", (job_id,)).fetchall()
+        return {r["owner"] for r in rows}
+
+    def owners(self, job_id: str) -> set[str]:
+        rows = (
+            self._conn().execute("SELECT owner FROM owners WHERE job_id = ?", (job_id,)).fetchall()
+        )
+        return {r["owner"] for r in rows}
+
+    def active_jobs(self, owner: str) -> int:
+        (count,) = (
+            self._conn()
+            .execute(
+                "SELECT COUNT(*) FROM owners JOIN jobs ON jobs.id = owners.job_id"
+                " WHERE owners.owner = ? AND jobs.status IN ('queued', 'running')",
+                (owner,),
+            )
+            .fetchone()
+        )
+        return int(count)
+
+    def stored_bytes(self, owner: str) -> int:
+        (total,) = (
+            self._conn()
+            .execute(
+                "SELECT COALESCE(SUM(jobs.dag_bytes), 0) FROM owners"
+                " JOIN jobs ON jobs.id = owners.job_id"
+                " WHERE owners.owner = ? AND jobs.status = 'done'",
+                (owner,),
+            )
+            .fetchone()
+        )
+        return int(total)
 
     def worker_seen(self, info: WorkerInfo) -> None:
         with self._tx() as db:

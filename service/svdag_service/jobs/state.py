@@ -114,11 +114,41 @@ class JobState(Protocol):
     def running_ids(self) -> set[str]: ...
 
     def delete(self, job_id: str) -> None:
-        """Forget a ``done``, ``failed`` or ``cancelled`` job (others are left)."""
+        """Forget a ``done``, ``failed`` or ``cancelled`` job and its owners (others are left)."""
         ...
 
-    def list_done(self, limit: int, cursor: str | None) -> tuple[list[Job], str | None]:
-        """Done jobs, newest first; returns a page and the cursor of the next one."""
+    def list_done(
+        self, limit: int, cursor: str | None, owner: str | None = None
+    ) -> tuple[list[Job], str | None]:
+        """Done jobs, newest first (ties in ``finished_at``: greater id first); returns a page
+        and the cursor of the next one. With ``owner``: only the jobs ``owner`` owns."""
+        ...
+
+    def add_owner(self, job_id: str, owner: str) -> None:
+        """Record ``owner`` (an API key's name) as one of the job's owners; idempotent.
+
+        A job may have several owners: builds are content-addressed, so two keys that
+        submit the same mesh and options share one job. Owners stay through
+        :meth:`resubmit`, :meth:`cancel` and :meth:`fail`; :meth:`delete` forgets them.
+        An unknown ``job_id`` is a no-op (nothing is recorded), so an ownership never
+        outlives its job, even one deleted between the caller's create and this call.
+        """
+        ...
+
+    def remove_owner(self, job_id: str, owner: str) -> set[str]:
+        """Drop ``owner``'s ownership of the job (if any); returns the owners that remain."""
+        ...
+
+    def owners(self, job_id: str) -> set[str]:
+        """The job's owners (empty for an unknown job)."""
+        ...
+
+    def active_jobs(self, owner: str) -> int:
+        """How many jobs ``owner`` owns are queued or running (:attr:`JobStatus.active`)."""
+        ...
+
+    def stored_bytes(self, owner: str) -> int:
+        """The sum of ``dag_bytes`` (bytes) of the ``done`` jobs ``owner`` owns."""
         ...
 
     def worker_seen(self, info: WorkerInfo) -> None:
