@@ -69,6 +69,19 @@ class Settings(BaseSettings):
         ge=0,
         description="uploads up to this size are parsed at once (422 at upload)",
     )
+    check_upload_memory_bytes: int = Field(
+        default=2048 * MIB,
+        ge=256 * MIB,
+        description="address space of the process that parses uploads at once (413 above)",
+    )
+    check_upload_seconds: float = Field(
+        default=30.0, gt=0, description="longest parse of an upload at once (413 above)"
+    )
+    max_mesh_triangles: int = Field(
+        default=50_000_000,
+        ge=1,
+        description="most triangles a mesh may declare, every instance counted (413 above)",
+    )
     min_depth: int = Field(default=2, ge=2, description="smallest accepted depth")
     max_depth: int = Field(default=17, ge=2, le=21, description="largest accepted depth")
     default_depth: int = Field(

@@ -132,6 +132,9 @@ def load_triangles(
         raise MeshError(f"unsupported mesh type {kind!r}; supported: {', '.join(SUPPORTED_TYPES)}")
     if not data.strip():
         raise MeshError("the mesh file is empty")
+    from svdag_service.builder.mesh_limits import check_declared_sizes, reader_failure
+
+    check_declared_sizes(data, kind)
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     try:
         loaded = trimesh.load(
@@ -139,6 +142,8 @@ def load_triangles(
         )
     except MeshError:
         raise
+    except (ImportError, MemoryError, RecursionError) as exc:  # not the input's fault
+        raise reader_failure(exc, kind) from None
     except Exception as exc:  # trimesh raises anything from its parsers
         raise MeshError(f"cannot parse the {kind.upper()} mesh: {exc}") from None
     triangles = _triangles_of(loaded)
