@@ -26,6 +26,7 @@ from svdag_service.jobs.factory import open_job_state
 from svdag_service.jobs.huey_queue import JobQueue
 from svdag_service.metrics import ApiMetrics
 from svdag_service.settings import Settings
+from svdag_service.storage.disk import stale_scratch_seconds, sweep
 from svdag_service.storage.store import DagCache, DagStore
 from svdag_service.tracer.tracer import Tracer
 
@@ -33,6 +34,7 @@ from svdag_service.tracer.tracer import Tracer
 def create_services(settings: Settings) -> Services:
     """Open the job state, queue and store named by ``settings``."""
     settings.prepare()
+    sweep(settings.tmp_dir, stale_scratch_seconds(settings.body_max_seconds))
     store = DagStore(settings.dags_dir, settings.tmp_dir, settings.store_max_bytes)
     state = open_job_state(settings)
     queue = JobQueue(settings)

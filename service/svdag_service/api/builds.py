@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
-from pathlib import Path
 from typing import Any
 
 import anyio
@@ -15,16 +12,23 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from svdag import format as svdag_format
-from svdag_service import BUILDER_VERSION
 from svdag_service.api.auth import Builder, Caller, rate_limited
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.fields import echo, parse_float, parse_int
 from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses, storage_problem
-from svdag_service.api.upload import Upload, receive_upload
-from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type, load_triangles
+from svdag_service.api.upload import receive_upload
+from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type
+from svdag_service.builder.mesh_check import CheckerUnavailable, CheckRequest, check_upload
+from svdag_service.builder.mesh_limits import MeshReaderMissing, MeshTooLarge
 from svdag_service.jobs.models import Job, JobStatus
 from svdag_service.jobs.state import STATE_ERRORS
+from svdag_service.operations.submission import (
+    build_id,
+    canonical_options,
+    check_key_limits,
+    submit,
+)
 from svdag_service.settings import Settings
 from svdag_service.storage.disk import free_bytes
 
@@ -63,21 +67,6 @@ _FORM_SCHEMA: dict[str, Any] = {
         },
     }
 }
-
-
-def canonical_options(depth: int, bounds: list[float] | None, file_type: str) -> str:
-    """The options as canonical JSON (sorted keys, floats as repr)."""
-    return json.dumps(
-        {"bounds": bounds, "depth": depth, "type": file_type},
-        sort_keys=True,
-        separators=(",", ":"),
-    )
-
-
-def build_id(mesh_sha256: str, options_json: str) -> str:
-    """The content address: sha256 of builder version, canonical options and mesh hash."""
-    text = f"{BUILDER_VERSION}\n{options_json}\n{mesh_sha256}"
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def parse_depth(text: str | None, services: Services) -> int:
@@ -126,24 +115,21 @@ def parse_bounds(text: str | None, depth: int) -> list[float] | None:
     return values
 
 
-def _check_mesh(path: str, file_type: str) -> None:
-    with open(path, "rb") as f:
-        data = f.read()
-    load_triangles(data, file_type)
-
-
-def _keep_upload(services: Services, upload: Upload, job_id: str) -> Path:
-    """Move the received mesh (fsynced) to where the worker reads it."""
-    assert upload.path is not None
-    dest = services.settings.uploads_dir / job_id
+def _check_mesh(
+    path: str, file_type: str, depth: int, bounds: list[float] | None, settings: Settings
+) -> None:
+    """Parse the upload where limits hold (a checker process): a Problem if it is unusable
+    (422), too large (413), or cannot be checked (503, 500)."""
     try:
-        with open(upload.path, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(upload.path, dest)
-    except OSError as exc:
-        raise storage_problem(exc, "for the upload") from None
-    upload.path = None
-    return dest
+        check_upload(CheckRequest(path, file_type, depth, bounds), settings)
+    except MeshTooLarge as exc:
+        raise Problem(413, str(exc), title="Mesh too large") from None
+    except MeshReaderMissing as exc:
+        raise Problem(500, str(exc), title="Mesh reader unavailable") from None
+    except MeshError as exc:
+        raise Problem(422, str(exc), title="Unusable mesh") from None
+    except CheckerUnavailable as exc:
+        raise Problem(503, str(exc), title="Mesh check unavailable") from None
 
 
 def _check_free_space(settings: Settings) -> None:
@@ -159,35 +145,6 @@ def _check_free_space(settings: Settings) -> None:
             "SVDAG_MIN_FREE_BYTES) and takes no builds now; try again later",
             headers={"Retry-After": "300", "Connection": "close"},
         )
-
-
-def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
-    """Record the job unless it exists; returns the job and the status code (200 or 202)."""
-    state, store = services.state, services.store
-    existing = state.get(job.id)
-    if existing is not None:
-        if existing.status in ("queued", "running"):
-            upload.discard()
-            return existing, 202
-        if existing.status == "done" and store.has(job.id):
-            upload.discard()
-            return existing, 200
-    dest = _keep_upload(services, upload, job.id)
-    try:
-        if existing is not None:
-            if not state.resubmit(job.id, existing.status):
-                again = state.get(job.id)
-                return (again or existing), 202
-        else:
-            stored, created = state.create(job)
-            if not created:
-                return stored, 200 if stored.status == "done" else 202
-    except BaseException:
-        dest.unlink(missing_ok=True)  # no job points at it
-        raise
-    services.queue.enqueue(job.id)  # if this is lost, a worker re-sends it (stale_queued)
-    fresh = state.get(job.id)
-    return (fresh or job), 202
 
 
 @router.post(
@@ -215,7 +172,8 @@ def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
             e408="The body stalled (SVDAG_BODY_IDLE_SECONDS) or took too long "
             "(SVDAG_BODY_MAX_SECONDS)",
             e507="The data directory is full or below SVDAG_MIN_FREE_BYTES",
-            e413="Mesh larger than SVDAG_MAX_UPLOAD_BYTES",
+            e413="Mesh larger than SVDAG_MAX_UPLOAD_BYTES, or declaring more triangles than "
+            "SVDAG_MAX_MESH_TRIANGLES, or needing too much memory or time to parse",
             e415="Not multipart/form-data",
             e422="Bad depth or bounds, unsupported type, unparseable mesh or no triangles",
             e429="Too many builds a minute (SVDAG_RATE_BUILD) or too many jobs of this key at "
@@ -229,6 +187,8 @@ def _submit(services: Services, upload: Upload, job: Job) -> tuple[Job, int]:
 async def submit_build(request: Request, services: ServicesDep, caller: Builder) -> Response:
     settings = services.settings
     _check_free_space(settings)
+    if caller.key is not None:
+        await run_in_threadpool(check_key_limits, services.state, caller.key)
     upload = await receive_upload(request, settings)
     try:
         unknown = sorted(set(upload.fields) - {"depth", "bounds"})
@@ -250,12 +210,15 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
         except MeshError as exc:
             raise Problem(422, str(exc)) from None
         if upload.size <= settings.check_upload_max_bytes:
-            try:
-                await anyio.to_thread.run_sync(
-                    _check_mesh, str(upload.path), file_type, limiter=services.check_limiter
-                )
-            except MeshError as exc:
-                raise Problem(422, str(exc), title="Unusable mesh") from None
+            await anyio.to_thread.run_sync(
+                _check_mesh,
+                str(upload.path),
+                file_type,
+                depth,
+                bounds,
+                settings,
+                limiter=services.check_limiter,
+            )
         options_json = canonical_options(depth, bounds, file_type)
         job = Job(
             id=build_id(upload.sha256, options_json),
@@ -265,11 +228,16 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
             mesh_bytes=upload.size,
             created_at=time.time(),
         )
+        assert upload.path is not None
+        path, upload.path = upload.path, None  # submit moves or removes it
         try:
-            stored, status = await run_in_threadpool(_submit, services, upload, job)
+            done = await run_in_threadpool(submit, services, path, job, caller.owner)
+        except OSError as exc:
+            raise storage_problem(exc, "for the upload") from None
         except STATE_ERRORS as exc:
             raise Problem(503, f"the job could not be recorded ({type(exc).__name__})") from None
     finally:
         upload.discard()
-    body = JobOut.of(stored).model_dump(mode="json")
-    return JSONResponse(body, status_code=status, headers={"Location": f"/jobs/{stored.id}"})
+    body = JobOut.of(done.job).model_dump(mode="json")
+    headers = {"Location": f"/jobs/{done.job.id}"}
+    return JSONResponse(body, status_code=200 if done.built else 202, headers=headers)

@@ -16,11 +16,14 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from starlette.types import Receive, Scope, Send
 
-from svdag_service.api.auth import Reader
+from svdag_service.api.auth import Builder, Reader
 from svdag_service.api.deps import Services, ServicesDep
+from svdag_service.api.fields import echo
 from svdag_service.api.models import DagItem, DagList, DagStatsOut, JobLinks, iso
 from svdag_service.api.problems import Problem, problem_responses
+from svdag_service.jobs.models import JobStatus
 from svdag_service.jobs.state import BadCursor
+from svdag_service.operations import removal
 from svdag_service.storage.store import OpenDag, valid_id
 
 router = APIRouter(tags=["dags"])
@@ -120,9 +123,9 @@ def _not_stored(services: Services, dag_id: str) -> Problem:
     if job is None:
         return Problem(
             404,
-            f"no DAG with id {dag_id!r}; ids are the 64-hex-digit ids POST /build returns",
+            f"no DAG with id {echo(dag_id, 80)}; ids are the 64-hex-digit ids POST /build returns",
         )
-    if job.status in ("queued", "running"):
+    if job.status.active:
         return Problem(
             409,
             f"the DAG is not built yet: job {dag_id} is {job.status} "
@@ -132,7 +135,13 @@ def _not_stored(services: Services, dag_id: str) -> Problem:
             progress=job.progress,
             stage=job.stage,
         )
-    if job.status == "failed":
+    if job.status == JobStatus.CANCELLED:
+        return Problem(
+            404,
+            f"job {dag_id} was cancelled before its DAG was built; upload the mesh again",
+            job_status="cancelled",
+        )
+    if job.status == JobStatus.FAILED:
         return Problem(
             422,
             f"the build failed: {job.error}",
@@ -223,7 +232,7 @@ def _answer(
             release()
             raise Problem(
                 416,
-                f"the range {wanted!r} is outside the file of {size} bytes",
+                f"the range {echo(wanted)} is outside the file of {size} bytes",
                 headers={"Content-Range": f"bytes */{size}"},
             )
         if span is not None:
@@ -263,7 +272,7 @@ async def get_stats(dag_id: str, services: ServicesDep, caller: Reader) -> DagSt
 @router.get(
     "/dags",
     response_model=DagList,
-    summary="The stored DAGs, newest first",
+    summary="The stored DAGs, newest first (the caller's own; an admin's: all)",
     responses=problem_responses(422, e422="Bad limit or cursor"),
 )
 def list_dags(
@@ -272,8 +281,9 @@ def list_dags(
     limit: Annotated[int, Query(ge=1, le=1000, description="DAGs per page")] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> DagList:
+    owner = None if caller.is_admin else caller.owner
     try:
-        jobs, next_cursor = services.state.list_done(limit, cursor)
+        jobs, next_cursor = services.state.list_done(limit, cursor, owner=owner)
     except BadCursor as exc:
         raise Problem(422, str(exc)) from None
     items = [
@@ -290,3 +300,26 @@ def list_dags(
         for j in jobs
     ]
     return DagList(items=items, next_cursor=next_cursor)
+
+
+@router.delete(
+    "/dag/{dag_id}",
+    status_code=204,
+    response_class=Response,
+    summary="Remove a stored DAG",
+    description="An admin removes the DAG, its statistics and renders. An owner gives up "
+    "their ownership: the DAG leaves the store with its last owner (other keys that built "
+    "the same mesh keep it). Either way it leaves the caller's `GET /dags`.",
+    responses=problem_responses(
+        403,
+        404,
+        409,
+        e403="The key does not own this DAG",
+        e404="No stored DAG with this id",
+        e409="The DAG is being downloaded or traced right now; retry",
+    ),
+)
+async def delete_dag(dag_id: str, services: ServicesDep, caller: Builder) -> Response:
+    await run_in_threadpool(removal.delete_dag, services, dag_id, caller.owner, caller.is_admin)
+    services.cache.forget(dag_id)
+    return Response(status_code=204)

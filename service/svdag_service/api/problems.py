@@ -21,6 +21,14 @@ from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
+from svdag_service.operations.errors import (
+    Conflict,
+    NotAllowed,
+    NotFound,
+    OperationError,
+    QuotaExceeded,
+    TooManyJobs,
+)
 from svdag_service.storage.disk import is_full, is_read_only
 
 PROBLEM_TYPE = "application/problem+json"
@@ -132,6 +140,21 @@ async def _on_os_error(request: Request, exc: Exception) -> JSONResponse:
     return await _on_problem(request, problem)
 
 
+_OPERATION_STATUS: dict[type[OperationError], tuple[int, str, dict[str, str]]] = {
+    NotFound: (404, "Not Found", {}),
+    NotAllowed: (403, "Forbidden", {}),
+    Conflict: (409, "Conflict", {}),
+    TooManyJobs: (429, "Too many jobs", {"Retry-After": "30"}),
+    QuotaExceeded: (403, "Quota exceeded", {}),
+}
+
+
+async def _on_operation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, OperationError)
+    status, title, headers = _OPERATION_STATUS.get(type(exc), (409, "Conflict", {}))
+    return problem_response(request, status, str(exc), title=title, headers=headers)
+
+
 async def _on_disconnect(request: Request, exc: Exception) -> JSONResponse:
     """The client went away mid-request: one log line; the answer goes nowhere."""
     log.info("client %s disconnected during %s %s", _client(request), request.method,
@@ -158,6 +181,7 @@ def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _on_http)
     app.add_exception_handler(ClientDisconnect, _on_disconnect)
     app.add_exception_handler(OSError, _on_os_error)
+    app.add_exception_handler(OperationError, _on_operation_error)
     app.add_exception_handler(Exception, _on_error)
 
 

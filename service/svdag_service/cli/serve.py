@@ -76,6 +76,10 @@ class WorkerPool:
 def run_serve(args: argparse.Namespace) -> int:
     """``svdag serve``: the API and ``settings.workers`` worker processes until a signal."""
     settings = _settings(args)
+    refusal = _refusal(settings, bool(getattr(args, "no_auth", False)))
+    if refusal is not None:
+        print(f"svdag serve: {refusal}", file=sys.stderr)
+        return 2
     settings.prepare()
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
@@ -88,6 +92,18 @@ def run_serve(args: argparse.Namespace) -> int:
     finally:
         pool.stop()
     return 0
+
+
+def _refusal(settings: Settings, no_auth: bool) -> str | None:
+    """Why the API must not start (an open API on a reachable address), or ``None``."""
+    from svdag_service.access.exposure import refusal
+    from svdag_service.access.keys import KeyFile, KeyFileError
+
+    try:
+        configured = KeyFile(settings.keys_path).configured()
+    except KeyFileError as exc:
+        return str(exc)
+    return refusal(settings.host, configured, no_auth)
 
 
 def _exit_on_signals() -> None:
@@ -106,15 +122,11 @@ def _run_api(settings: Settings) -> None:
     import uvicorn
 
     from svdag_service.api import create_app
+    from svdag_service.api.server import uvicorn_options
 
+    options = uvicorn_options(settings)
     if settings.api_processes <= 1:
-        uvicorn.run(
-            create_app(settings),
-            host=settings.host,
-            port=settings.port,
-            log_level=settings.log_level,
-            access_log=False,
-        )
+        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, **options)
         return
     os.environ.update(settings.to_env())  # the uvicorn workers' create_app reads them
     metrics_dir: str | None = None
@@ -129,8 +141,7 @@ def _run_api(settings: Settings) -> None:
             host=settings.host,
             port=settings.port,
             workers=settings.api_processes,
-            log_level=settings.log_level,
-            access_log=False,
+            **options,
         )
     finally:
         if metrics_dir is not None:
@@ -161,6 +172,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     serve.add_argument(
         "--api-processes", type=int, help="uvicorn processes (SVDAG_API_PROCESSES, default 1)"
+    )
+    serve.add_argument(
+        "--no-auth",
+        action="store_true",
+        help="start on a non-loopback host without API keys (anyone who reaches it may "
+        "build and read); keys in the key file are checked all the same",
     )
     serve.set_defaults(func=run_serve)
     worker = subparsers.add_parser(

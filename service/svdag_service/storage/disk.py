@@ -32,6 +32,12 @@ def is_read_only(exc: OSError) -> bool:
     return exc.errno in READ_ONLY
 
 
+def stale_scratch_seconds(body_max_seconds: float) -> float:
+    """How long a scratch entry must lie untouched before a sweep takes it: an hour, or
+    twice the longest an upload may take (it is written to all along)."""
+    return max(3600.0, 2 * body_max_seconds)
+
+
 def sweep(tmp_dir: Path, older_than_seconds: float) -> int:
     """Remove what lies in ``tmp_dir`` untouched for ``older_than_seconds`` (uploads and
     entries of processes that died); returns how many entries went. Younger ones may

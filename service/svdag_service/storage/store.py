@@ -402,6 +402,10 @@ class DagCache:
             else:
                 dag.close()
 
+    def forget(self, dag_id: str) -> None:
+        """Close the DAG's mapping unless it is in use (it was removed: free its space)."""
+        self._drop(dag_id)
+
     def close(self) -> None:
         for dag_id in list(self._open):
             self._drop(dag_id)

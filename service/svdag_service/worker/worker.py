@@ -28,9 +28,10 @@ from typing import Any, cast
 from svdag.exceptions import FormatError
 from svdag_service.jobs.factory import open_job_state
 from svdag_service.jobs.huey_queue import JobQueue
-from svdag_service.jobs.models import Job, Lease, WorkerInfo
+from svdag_service.jobs.models import Job, JobStatus, Lease, WorkerInfo
 from svdag_service.jobs.state import JobState
 from svdag_service.settings import Settings
+from svdag_service.storage.disk import is_full, stale_scratch_seconds, sweep
 from svdag_service.storage.store import DagStore
 from svdag_service.worker.constants import (
     START_BACKOFF_MAX_SECONDS,
@@ -77,6 +78,7 @@ class Worker:
 
     def __init__(self, settings: Settings) -> None:
         settings.prepare()
+        sweep(settings.tmp_dir, stale_scratch_seconds(settings.body_max_seconds))
         self.settings = settings
         self.id = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.state: JobState = open_job_state(settings)
@@ -164,12 +166,22 @@ class Worker:
             return
         outcome = self._run_build(request, lease)
         if outcome.kind == "lost":
-            log.warning("job %s: %s", job.id, outcome.message)
+            self._lost(job.id, outcome.message)
         elif outcome.kind != "done":
             log.warning("job %s failed: %s", job.id, outcome.message)
             self._fail(job.id, outcome.message, lease)
         else:
             self._store(job, outcome, lease)
+
+    def _lost(self, job_id: str, message: str) -> None:
+        """The job's lease was refused mid-build: cancelled (its upload goes), or taken
+        over by another worker (which keeps it)."""
+        now = self.state.get(job_id)
+        if now is not None and now.status == JobStatus.CANCELLED:
+            log.info("job %s was cancelled; its build was stopped", job_id)
+            self._drop_upload(job_id)
+        else:
+            log.warning("job %s: %s", job_id, message)
 
     def _request(self, job: Job) -> BuildRequest | None:
         """The builder's request for ``job``; ``None`` when its upload is missing."""
@@ -219,13 +231,15 @@ class Worker:
         except FormatError as exc:
             self._fail(job.id, f"the builder produced an invalid .svdag file: {exc}", lease)
             return
+        except OSError as exc:
+            log.error("job %s: the DAG could not be stored: %s", job.id, exc)
+            self._fail(job.id, _store_failure(exc, len(outcome.data)), lease)
+            return
         self.store.enforce_quota(
             protect={job.id} | self.state.running_ids(), on_evict=self.state.delete
         )
         if not self.state.complete(lease, stored.size, stored.etag):
-            log.warning(
-                "job %s: built, but its lease was taken over; left to the other worker", job.id
-            )
+            self._lost(job.id, "built, but its lease was taken over; left to the other worker")
             return
         self._drop_upload(job.id)
         log.info("job %s done: %d bytes", job.id, stored.size)
@@ -309,3 +323,13 @@ def run_worker(settings: Settings) -> int:
         format="%(asctime)s %(levelname)s %(name)s [%(process)d] %(message)s",
     )
     return Worker(settings).run()
+
+
+def _store_failure(exc: OSError, size: int) -> str:
+    """The job's error when its DAG could not be written (no server path in it)."""
+    if is_full(exc):
+        return (
+            f"the store has no disk space left for this DAG ({size} bytes); the build was "
+            "not kept: upload the mesh again later"
+        )
+    return f"the DAG could not be written to the store ({exc.strerror}); upload the mesh again"
