@@ -120,6 +120,9 @@ class Settings(BaseSettings):
         ge=1,
         description="most rays one render may trace: width * height * (1 + shadows + ao)",
     )
+    render_cache_per_dag: int = Field(
+        default=32, ge=1, description="cached renders kept per DAG (the oldest go first)"
+    )
     trace_threads: int = Field(
         default=2, ge=1, description="rays and render requests an API process traces at once"
     )

@@ -49,6 +49,7 @@ RAY_DTYPE = np.dtype([("t", "<f4"), ("voxel", "<i4", (3,))])
 NPY_HEADER_MAX = 4096  # bytes of an .npy file before its data, at most
 JSON_BYTES_PER_RAY = 400  # generous: six numbers of up to ~30 characters, and punctuation
 RENDER_VERSION = 1
+ANGLE_DECIMALS = 2
 RENDER_CACHE_CONTROL = "public, max-age=86400"
 RENDER_HEADER = "X-Render-Cache"
 
@@ -428,9 +429,10 @@ async def get_render(
         params = {
             "width": width,
             "height": height,
-            "azimuth": azimuth,
-            "elevation": elevation,
-            "fov": fov,
+            # Angles to 0.01 degree: the cache's keys (and pictures) are a finite set.
+            "azimuth": round(azimuth, ANGLE_DECIMALS),
+            "elevation": round(elevation, ANGLE_DECIMALS),
+            "fov": round(fov, ANGLE_DECIMALS),
             "shadows": shadows,
             "ao": ao,
         }
@@ -489,7 +491,9 @@ async def _render_and_store(
 
     def keep() -> None:
         try:
-            kept = store.put_render(dag.stored.id, key, png)
+            kept = store.put_render(
+                dag.stored.id, key, png, keep=services.settings.render_cache_per_dag
+            )
         except OSError as exc:  # a cache: the picture is answered all the same
             log.warning("render of %s not cached: %s", dag.stored.id, exc.strerror)
             return

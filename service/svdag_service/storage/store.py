@@ -103,11 +103,12 @@ class DagStore:
         except FileNotFoundError:
             return None
 
-    def put_render(self, dag_id: str, key: str, data: bytes) -> bool:
+    def put_render(self, dag_id: str, key: str, data: bytes, keep: int = 32) -> bool:
         """Cache a render of a stored DAG (atomically); ``False`` if the DAG is gone.
 
         The caller holds the DAG (a :meth:`DagCache.acquire`), so that it is not
         evicted meanwhile; the render then counts toward the quota with the DAG's file.
+        At most ``keep`` renders of one DAG stay: the oldest go first.
         """
         path = self.render_path(dag_id, key)
         if not path.parent.parent.is_dir():
@@ -117,7 +118,18 @@ class DagStore:
             write_atomic(path, data, self.tmp_dir)
         except FileNotFoundError:  # the entry was removed in between
             return False
+        self._prune_renders(path.parent, keep)
         return True
+
+    def _prune_renders(self, folder: Path, keep: int) -> None:
+        aged: list[tuple[float, str]] = []
+        with os.scandir(folder) as it:
+            for item in it:
+                with contextlib.suppress(FileNotFoundError):
+                    aged.append((item.stat().st_mtime, item.path))
+        for _, old in sorted(aged)[: max(0, len(aged) - keep)]:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(old)
 
     def renders(self, dag_id: str) -> list[str]:
         """The keys of a DAG's cached renders."""
