@@ -135,14 +135,13 @@ def test_node_graph_instancing_a_mesh_2_to_the_40_times() -> None:
     nodes: list[dict[str, Any]] = [{"children": [i + 1, i + 1]} for i in range(40)]
     nodes.append({"mesh": 0})
     data = json.dumps(gltf(nodes=nodes)).encode()
-    message = refuse(data, "gltf", MeshTooLarge, "node graph", "50000000 triangles")
-    assert "50000001" in message  # clamped: no 2^40-sized arithmetic
+    refuse(data, "gltf", MeshTooLarge, "node graph", "more than 50000000 triangles")
 
 
 def test_node_graph_shared_nodes_are_counted_once_per_path() -> None:
     nodes: list[dict[str, Any]] = [{"children": [1, 1, 1]}, {"mesh": 0}]
     check_declared_sizes(json.dumps(gltf(nodes=nodes)).encode(), "gltf", MeshLimits(3))
-    with pytest.raises(MeshTooLarge, match="4 triangles"):
+    with pytest.raises(MeshTooLarge, match="more than 3 triangles"):
         scenes = [{"nodes": [0, 1]}]
         check_declared_sizes(
             json.dumps(gltf(nodes=nodes, scenes=scenes)).encode(), "gltf", MeshLimits(3)

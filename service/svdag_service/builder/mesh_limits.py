@@ -244,9 +244,15 @@ def _check_document(doc: dict[str, Any], buffers: list[int | None], limits: Mesh
     counts = _check_accessors(doc, views, limits)
     triangles, vertices = _mesh_sizes(doc, counts)
     total_triangles, total_vertices = _instanced_sizes(doc, triangles, vertices, limits)
-    what = "the glTF's node graph instances its meshes into"
-    _cap(what, total_triangles, limits.triangles, "triangles")
-    _cap(what, total_vertices, limits.vertices, "vertices")
+    for total, cap, unit in (
+        (total_triangles, limits.triangles, "triangles"),
+        (total_vertices, limits.vertices, "vertices"),
+    ):
+        if total > cap:  # totals are clamped to cap + 1
+            raise MeshTooLarge(
+                f"the glTF's node graph instances its meshes into more than {cap} {unit} "
+                "(SVDAG_MAX_MESH_TRIANGLES sets the limit)"
+            )
 
 
 def _check_views(doc: dict[str, Any], buffers: list[int | None]) -> list[int]:
