@@ -14,6 +14,7 @@ from svdag._version import __version__
 from svdag.dag import DAG
 from svdag.exceptions import (
     APIError,
+    BuildCancelled,
     BuildFailed,
     BuildTimeout,
     FormatError,
@@ -29,6 +30,7 @@ __all__ = [
     "APIError",
     "AsyncClient",
     "AsyncJob",
+    "BuildCancelled",
     "BuildFailed",
     "BuildTimeout",
     "Client",

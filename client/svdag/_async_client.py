@@ -140,6 +140,14 @@ class AsyncClient:
         """The build job ``job_id`` as the server sees it now."""
         return AsyncJob(self, await self._run(self._flows.job(job_id)))
 
+    async def cancel(self, job_id: str) -> AsyncJob:
+        """Cancel a queued or running build job (see :meth:`Client.cancel`)."""
+        return AsyncJob(self, await self._run(self._flows.cancel(job_id)))
+
+    async def delete(self, dag_id: str) -> None:
+        """Remove a stored DAG and its cached copy (see :meth:`Client.delete`)."""
+        await self._run(self._flows.delete(dag_id))
+
     async def dag(self, dag_id: str, *, progress: bool = False) -> DAG:
         """Download the DAG ``dag_id`` (see :meth:`Client.dag`)."""
         return await self._run(self._flows.dag(dag_id, progress))

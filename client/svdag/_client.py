@@ -162,6 +162,28 @@ class Client:
         """The build job ``job_id`` as the server sees it now."""
         return Job(self, self._run(self._flows.job(job_id)))
 
+    def cancel(self, job_id: str) -> Job:
+        """Cancel the queued or running build job ``job_id`` (``DELETE /jobs/{id}``): a
+        running build stops within about a second; the job ends ``cancelled``.
+
+        Raises:
+            NotFound: no such job. APIError: 409 it has ended already; 403 the key does
+            not own it.
+        """
+        return Job(self, self._run(self._flows.cancel(job_id)))
+
+    def delete(self, dag_id: str) -> None:
+        """Remove the stored DAG ``dag_id`` (``DELETE /dag/{id}``) and its cached copy.
+
+        With API keys, an owner gives up their ownership (the DAG goes with its last
+        owner) and an admin removes it.
+
+        Raises:
+            NotFound: no such DAG. APIError: 409 it is being served right now (retry);
+            403 the key does not own it.
+        """
+        self._run(self._flows.delete(dag_id))
+
     def dag(self, dag_id: str, *, progress: bool = False) -> DAG:
         """Download the DAG ``dag_id`` (a 304 on the cached ETag reads the cached file).
 

@@ -42,7 +42,7 @@ from svdag._errors import (
 )
 from svdag._progress import build_bar, show
 from svdag.dag import DAG
-from svdag.exceptions import APIError, BuildTimeout, FormatError
+from svdag.exceptions import APIError, BuildCancelled, BuildTimeout, FormatError
 
 POLL_FIRST = 0.1
 """Seconds before the first poll of a job; each pause is POLL_FACTOR longer, up to POLL_MAX."""
@@ -141,6 +141,18 @@ class Flows:
         response = yield from request(Call("GET", self._id_path("/jobs", job_id)))
         return json_object(response)
 
+    def cancel(self, job_id: str) -> Flow[dict[str, Any]]:
+        """Cancel a queued or running job (``DELETE /jobs/{id}``); the job object."""
+        response = yield from request(Call("DELETE", self._id_path("/jobs", job_id)))
+        return json_object(response)
+
+    def delete(self, dag_id: str) -> Flow[None]:
+        """Remove a stored DAG (``DELETE /dag/{id}``); the cached copy goes too."""
+        response = yield from request(Call("DELETE", self._id_path("/dag", dag_id)))
+        raise_for_status(response)
+        if self.cache is not None:
+            self.cache.drop(self.cache.path(self.base_url, dag_id))
+
     def wait(
         self,
         body: dict[str, Any],
@@ -170,6 +182,8 @@ class Flows:
                     return body
                 if status == "failed":
                     raise build_failed(body)
+                if status == "cancelled":
+                    raise BuildCancelled(f"job {job_id} was cancelled before it ended")
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
                     raise BuildTimeout(

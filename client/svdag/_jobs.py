@@ -33,7 +33,7 @@ class JobFields:
 
     id: str
     status: str = "queued"
-    """``queued``, ``running``, ``done`` or ``failed``."""
+    """``queued``, ``running``, ``done``, ``failed`` or ``cancelled``."""
     progress: float = 0.0
     """Fraction of the build done, 0..1."""
     stage: str = ""
@@ -60,8 +60,8 @@ class JobFields:
 
     @property
     def done(self) -> bool:
-        """True once the job ended (``done`` or ``failed``)."""
-        return self.status in ("done", "failed")
+        """True once the job ended (``done``, ``failed`` or ``cancelled``)."""
+        return self.status in ("done", "failed", "cancelled")
 
     def __repr__(self) -> str:
         return (
@@ -83,11 +83,17 @@ class Job(JobFields):
         self._update(self._client._run(self._client._flows.job(self.id)))
         return self
 
+    def cancel(self) -> Job:
+        """Cancel the job on the server (see :meth:`Client.cancel`); returns the job."""
+        self._update(self._client._run(self._client._flows.cancel(self.id)))
+        return self
+
     def wait(self, timeout: float | None = None, progress: bool = False) -> DAG:
         """Poll (backing off) until the job ends; then download and return its DAG.
 
         Raises:
-            BuildFailed: the job failed. BuildTimeout: not ended within ``timeout`` seconds.
+            BuildFailed: the job failed. BuildCancelled: it was cancelled.
+            BuildTimeout: not ended within ``timeout`` seconds.
         """
         flows = self._client._flows
         then = flows.dag(self.id, progress)
@@ -136,6 +142,11 @@ class AsyncJob(JobFields):
     async def refresh(self) -> AsyncJob:
         """Read the job's state from the server again; returns the job."""
         self._update(await self._client._run(self._client._flows.job(self.id)))
+        return self
+
+    async def cancel(self) -> AsyncJob:
+        """Cancel the job on the server (see :meth:`Client.cancel`); returns the job."""
+        self._update(await self._client._run(self._client._flows.cancel(self.id)))
         return self
 
     async def wait(self, timeout: float | None = None, progress: bool = False) -> DAG:

@@ -8,6 +8,7 @@
     ├── TransportError          the server could not be reached or the connection broke
     │   └── Timeout             a request got no answer within the HTTP timeout
     ├── BuildTimeout            a build did not end within the time given to wait for it
+    ├── BuildCancelled          the build job was cancelled (DELETE /jobs/{id}) before it ended
     └── APIError                the server answered with an error (problem+json fields)
         ├── NotFound            404: no such job or DAG
         └── BuildFailed         the build job ended `failed` (its message is `detail`)
@@ -41,6 +42,13 @@ class BuildTimeout(SvdagError):
     """A build job did not end within the ``timeout`` of ``build`` or ``Job.wait``.
 
     The job keeps running on the server; its id is in the message.
+    """
+
+
+class BuildCancelled(SvdagError):
+    """The build job ended ``cancelled`` (by its owner or an admin) while it was waited for.
+
+    Uploading the mesh again builds it anew; the job id is in the message.
     """
 
 

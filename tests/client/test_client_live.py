@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import io
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from svdag import (
     DAG,
     APIError,
     AsyncClient,
+    BuildCancelled,
     BuildFailed,
     BuildTimeout,
     Client,
@@ -301,3 +303,43 @@ def test_cli_errors(
     with pytest.raises(SystemExit) as usage:
         svdag_main(["submit", str(SUZANNE), "--bounds", "1,2,3"])
     assert usage.value.code == 2
+
+
+def _long_build(tag: str) -> bytes:
+    """The bunny with a comment added: a build of its own that runs for seconds at depth 12."""
+    bunny = mesh_path("stanford_bunny.obj").read_bytes()
+    return bunny + f"\n# {tag} {time.time_ns()}\n".encode()
+
+
+def test_cancel_and_delete(client: Client) -> None:
+    job = client.build(_long_build("cancel"), depth=12, wait=False)
+    cancelled = client.cancel(job.id)
+    assert cancelled.status == "cancelled" and cancelled.done
+    with pytest.raises(BuildCancelled, match=job.id):
+        job.wait(timeout=120)
+    with pytest.raises(APIError) as twice:
+        client.cancel(job.id)
+    assert twice.value.status == 409
+    with pytest.raises(NotFound):
+        client.cancel(UNKNOWN)
+    built = client.build(unique_obj("delete"), depth=5, wait=False)
+    built.wait(timeout=300)
+    client.delete(built.id)
+    with pytest.raises(NotFound):
+        client.dag(built.id)
+    with pytest.raises(NotFound):
+        client.delete(built.id)
+
+
+def test_async_cancel_and_delete(live: Live, tmp_path: Path) -> None:
+    async def run() -> None:
+        async with AsyncClient(live.url, cache_dir=tmp_path / "cache") as aclient:
+            job = await aclient.build(_long_build("async-cancel"), depth=12, wait=False)
+            assert (await job.cancel()).status == "cancelled"
+            built = await aclient.build(unique_obj("async-delete"), depth=5, wait=False)
+            await built.wait(timeout=300)
+            await aclient.delete(built.id)
+            with pytest.raises(NotFound):
+                await aclient.stats(built.id)
+
+    asyncio.run(run())

@@ -15,6 +15,7 @@ PUBLIC = {
     "APIError",
     "AsyncClient",
     "AsyncJob",
+    "BuildCancelled",
     "BuildFailed",
     "BuildTimeout",
     "Client",
@@ -43,6 +44,7 @@ def test_exception_tree_is_the_one_drawn() -> None:
         "TransportError": svdag.SvdagError,
         "Timeout": svdag.TransportError,
         "BuildTimeout": svdag.SvdagError,
+        "BuildCancelled": svdag.SvdagError,
         "APIError": svdag.SvdagError,
         "NotFound": svdag.APIError,
         "BuildFailed": svdag.APIError,
@@ -69,7 +71,10 @@ def _public_methods(cls: type) -> set[str]:
 def test_sync_and_async_have_the_same_methods() -> None:
     sync, aio = _public_methods(svdag.Client), _public_methods(svdag.AsyncClient)
     assert sync - {"close"} == aio - {"aclose"}
-    assert {"build", "job", "dag", "download", "stats", "list", "raycast", "render"} <= sync
+    assert {
+        "build", "job", "dag", "download", "stats", "list", "raycast", "render", "cancel",
+        "delete",
+    } <= sync  # fmt: skip
     for name in aio - {"aclose"}:
         assert inspect.iscoroutinefunction(getattr(svdag.AsyncClient, name)), name
         s_params = list(inspect.signature(getattr(svdag.Client, name)).parameters)
@@ -80,12 +85,13 @@ def test_sync_and_async_have_the_same_methods() -> None:
         == _public_methods(svdag.AsyncJob)
         == {
             "refresh",
+            "cancel",
             "wait",
             "download",
             "result",
         }
     )
-    for name in ("refresh", "wait", "result"):
+    for name in ("refresh", "cancel", "wait", "result"):
         assert inspect.iscoroutinefunction(getattr(svdag.AsyncJob, name))
     assert hasattr(svdag.Client, "__enter__") and hasattr(svdag.AsyncClient, "__aenter__")
 
