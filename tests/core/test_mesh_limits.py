@@ -235,7 +235,7 @@ def _exports() -> list[tuple[str, bytes]]:
     teapot = trimesh.load(MESHES / "teapot.obj", force="mesh", process=False)
     out: list[tuple[str, bytes]] = [("obj", (MESHES / "teapot.obj").read_bytes())]
     out.append(("stl", (MESHES / "adis16480.stl").read_bytes()))
-    for kind, options in [
+    exports: list[tuple[str, dict[str, Any]]] = [
         ("glb", {}),
         ("gltf", {"embed_buffers": True}),
         ("ply", {"encoding": "binary"}),
@@ -243,7 +243,8 @@ def _exports() -> list[tuple[str, bytes]]:
         ("off", {}),
         ("stl", {}),
         ("stl_ascii", {}),
-    ]:
+    ]
+    for kind, options in exports:
         exported = teapot.export(file_type=kind, **options)
         if isinstance(exported, dict):  # gltf: {name: bytes}
             exported = exported["model.gltf"]

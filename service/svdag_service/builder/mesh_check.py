@@ -112,6 +112,7 @@ class CheckerPool:
         self.env = {**os.environ, **env, **dict.fromkeys(_THREAD_VARIABLES, "1")}
         self._slots: queue.LifoQueue[_Checker | None] = queue.LifoQueue()
         self._all: list[_Checker] = []
+        self._lock = threading.Lock()
         for _ in range(CHECKERS):
             self._slots.put(None)
 
@@ -135,17 +136,20 @@ class CheckerPool:
 
     def _start(self) -> _Checker:
         checker = _Checker(self.memory_bytes, self.env)
-        self._all = [c for c in self._all if c.alive()] + [checker]
+        with self._lock:
+            self._all = [c for c in self._all if c.alive()] + [checker]
         return checker
 
     def pids(self) -> list[int]:
         """Process ids of the live checkers (for the tests)."""
-        return [c.proc.pid for c in self._all if c.alive()]
+        with self._lock:
+            return [c.proc.pid for c in self._all if c.alive()]
 
     def close(self) -> None:
         """End every checker."""
-        for checker in self._all:
-            checker.kill()
+        with self._lock:
+            for checker in self._all:
+                checker.kill()
 
 
 class _CheckerLost(Exception):

@@ -111,8 +111,14 @@ def check_declared_sizes(data: bytes, kind: str, limits: MeshLimits | None = Non
         "obj": _check_obj,
     }
     check = checks.get(kind)
-    if check is not None:
+    if check is None:
+        return
+    try:
         check(data, limits)
+    except MeshTooLarge:
+        raise
+    except MeshError as exc:
+        raise MeshError(f"cannot parse the {kind.upper()} mesh: {exc}") from None
 
 
 # ----------------------------------------------------------------------------- helpers
