@@ -5,6 +5,10 @@ reader and its queries (:mod:`svdag.dag`, format in :mod:`svdag.format`), its
 :class:`Grid` (:mod:`svdag.grid`);
 :class:`Client` and :class:`AsyncClient`, the HTTP client of the service
 (:mod:`svdag.client`); the exceptions (:mod:`svdag.exceptions`).
+
+May import: third-party packages only; never :mod:`svdag_opencl` or :mod:`svdag_service`
+(``svdag build``/``serve`` load the service's commands by name where it is installed:
+:mod:`svdag.cli`). Its modules import one another, never this package itself.
 """
 
 from svdag._async_client import AsyncClient

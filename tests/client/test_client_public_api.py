@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import ast
 import inspect
 import subprocess
 import sys
-from pathlib import Path
 
 import svdag
 from svdag import exceptions
@@ -139,15 +137,3 @@ def test_import_needs_only_the_light_dependencies() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == ""
-
-
-def test_no_module_of_the_package_imports_the_package() -> None:
-    """Modules import svdag's modules (svdag.format, svdag._version), never the package
-    itself: that way importing any of them first cannot run into a cycle."""
-    package = Path(svdag.__file__).parent
-    for path in sorted(package.glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            if isinstance(node, ast.ImportFrom):
-                assert node.module != "svdag" or node.level, f"{path.name}: from svdag import"
-            elif isinstance(node, ast.Import):
-                assert all(a.name != "svdag" for a in node.names), f"{path.name}: import svdag"

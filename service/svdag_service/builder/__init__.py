@@ -8,6 +8,7 @@
 - :mod:`.octree`: ooc_svo_builder input.
 - :mod:`.pipeline`: the whole build, with its statistics and progress.
 
-May import: :mod:`svdag_opencl`, :mod:`svdag_service.settings` and :mod:`svdag`; never the
-jobs, storage, tracer, worker, api or cli packages.
+May import: :mod:`svdag_opencl`, :mod:`svdag_service.settings`, :mod:`svdag_service.fileio`
+and :mod:`svdag` (and ``svdag_service.BUILDER_VERSION``); never jobs, storage, access,
+tracer, operations, metrics, worker, api or cli.
 """

@@ -10,6 +10,6 @@
 
 Imports run one way: models <- state <- sqlite_state, redis_state, huey_queue <- factory.
 
-May import: :mod:`svdag_service.settings` and :mod:`svdag`; never builder, tracer,
-storage, worker, api or cli.
+May import: :mod:`svdag_service.settings`, :mod:`svdag_service.fileio` and :mod:`svdag`;
+never :mod:`svdag_opencl` nor any other package of the service.
 """

@@ -9,5 +9,6 @@
   stored DAGs, tracing off the event loop).
 
 May import: :mod:`svdag_opencl`, :mod:`svdag_service.storage` (the open DAGs it traces),
-:mod:`svdag_service.settings` and :mod:`svdag`; never jobs, worker, api or cli.
+:mod:`svdag_service.settings`, :mod:`svdag_service.fileio` and :mod:`svdag`; never jobs,
+access, builder, operations, metrics, worker, api or cli.
 """

@@ -8,5 +8,7 @@
 - :mod:`.messages`: the messages between the two.
 - :mod:`.constants`: intervals, back-off and the warm-up build (what no operator sets).
 
-May import: jobs, storage, builder, tracer, settings and :mod:`svdag`; never api or cli.
+May import: every package of the service below it (operations, metrics, builder, tracer,
+jobs, storage, access, settings, fileio), :mod:`svdag_opencl` and :mod:`svdag`; never api
+or cli.
 """
