@@ -52,16 +52,34 @@ def detect_type(data: bytes, filename: str | None = None) -> str:
     Raises:
         MeshError: the extension is not a supported one, or the bytes match no type.
     """
-    if filename:
-        suffix = Path(filename).suffix.lower().lstrip(".")
-        if suffix:
-            if suffix not in SUPPORTED_TYPES:
-                raise MeshError(
-                    f"unsupported mesh type {suffix!r} (from {filename!r}); "
-                    f"supported: {', '.join(SUPPORTED_TYPES)}"
-                )
-            return suffix
+    named = _type_of_name(filename) if filename else None
+    if named:
+        return named
     head = data[:512]
+    sniffed = _sniff_header(data, head) or _sniff_stl(data, head) or _sniff_obj(head)
+    if sniffed is None:
+        raise MeshError(
+            "cannot tell the mesh type from its bytes; name the file with one of "
+            + ", ".join("." + t for t in SUPPORTED_TYPES)
+        )
+    return sniffed
+
+
+def _type_of_name(filename: str) -> str | None:
+    """The type a file name's extension names; ``None`` without an extension."""
+    suffix = Path(filename).suffix.lower().lstrip(".")
+    if not suffix:
+        return None
+    if suffix not in SUPPORTED_TYPES:
+        raise MeshError(
+            f"unsupported mesh type {suffix!r} (from {filename!r}); "
+            f"supported: {', '.join(SUPPORTED_TYPES)}"
+        )
+    return suffix
+
+
+def _sniff_header(data: bytes, head: bytes) -> str | None:
+    """GLB, PLY, OFF or glTF by the first bytes (``head``: the first 512 of ``data``)."""
     if head[:4] == b"glTF":
         return "glb"
     text = head.lstrip()
@@ -71,22 +89,27 @@ def detect_type(data: bytes, filename: str | None = None) -> str:
         return "off"
     if text[:1] == b"{" and b'"asset"' in data[:65536]:
         return "gltf"
+    return None
+
+
+def _sniff_stl(data: bytes, head: bytes) -> str | None:
+    """STL: binary (the size its triangle count gives) or ASCII (``solid``)."""
     if len(data) >= 84:
         (count,) = np.frombuffer(data[80:84], dtype="<u4")
         if len(data) == 84 + 50 * int(count):
             return "stl"
-    if text[:5].lower() == b"solid":
-        return "stl"
+    return "stl" if head.lstrip()[:5].lower() == b"solid" else None
+
+
+def _sniff_obj(head: bytes) -> str | None:
+    """OBJ: an ASCII head with a ``v``, ``f``, ``o`` or ``g`` line."""
     try:
         sample = head.decode("ascii")
     except UnicodeDecodeError:
         sample = ""
     if any(line.split()[:1] in (["v"], ["f"], ["o"], ["g"]) for line in sample.splitlines()):
         return "obj"
-    raise MeshError(
-        "cannot tell the mesh type from its bytes; name the file with one of "
-        + ", ".join("." + t for t in SUPPORTED_TYPES)
-    )
+    return None
 
 
 def load_triangles(
@@ -114,30 +137,46 @@ def load_triangles(
     """
     import trimesh
 
+    data, path = _read_source(source)
     resolver: Any = _NoFiles()
-    name = None
-    if isinstance(source, bytes):
-        data = source
-    else:
-        path = Path(source)
-        name = path.name
-        try:
-            data = path.read_bytes()
-        except OSError as exc:
-            raise MeshError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
-        if allow_external:
-            resolver = trimesh.resolvers.FilePathResolver(str(path.parent))
-    kind = (file_type or detect_type(data, name)).lower()
+    if path is not None and allow_external:
+        resolver = trimesh.resolvers.FilePathResolver(str(path.parent))
+    kind = (file_type or detect_type(data, path.name if path else None)).lower()
     if kind not in SUPPORTED_TYPES:
         raise MeshError(f"unsupported mesh type {kind!r}; supported: {', '.join(SUPPORTED_TYPES)}")
     if not data.strip():
         raise MeshError("the mesh file is empty")
-    from svdag_service.builder.mesh_limits import check_declared_sizes, reader_failure
+    from svdag_service.builder.mesh_limits import check_declared_sizes
 
     check_declared_sizes(data, kind)
+    triangles = _triangles_of(_parse(data, kind, resolver))
+    if triangles.shape[0] == 0:
+        raise MeshError(f"the {kind.upper()} file holds no triangles")
+    if not np.all(np.isfinite(triangles)):
+        raise MeshError("the mesh has vertices with non-finite (NaN or infinite) coordinates")
+    return triangles
+
+
+def _read_source(source: str | Path | bytes) -> tuple[bytes, Path | None]:
+    """The bytes of a mesh given as bytes or a path, and the path (``None`` for bytes)."""
+    if isinstance(source, bytes):
+        return source, None
+    path = Path(source)
+    try:
+        return path.read_bytes(), path
+    except OSError as exc:
+        raise MeshError(f"cannot read {str(path)!r}: {exc.strerror or exc}") from None
+
+
+def _parse(data: bytes, kind: str, resolver: Any) -> Any:
+    """trimesh's mesh of ``data`` (of type ``kind``); its failures as :class:`MeshError`."""
+    import trimesh
+
+    from svdag_service.builder.mesh_limits import reader_failure
+
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     try:
-        loaded = trimesh.load(
+        return trimesh.load(
             io.BytesIO(data), file_type=kind, resolver=resolver, force="mesh", process=False
         )
     except MeshError:
@@ -146,12 +185,6 @@ def load_triangles(
         raise reader_failure(exc, kind) from None
     except Exception as exc:  # trimesh raises anything from its parsers
         raise MeshError(f"cannot parse the {kind.upper()} mesh: {exc}") from None
-    triangles = _triangles_of(loaded)
-    if triangles.shape[0] == 0:
-        raise MeshError(f"the {kind.upper()} file holds no triangles")
-    if not np.all(np.isfinite(triangles)):
-        raise MeshError("the mesh has vertices with non-finite (NaN or infinite) coordinates")
-    return triangles
 
 
 def _triangles_of(loaded: Any) -> NDArray[np.float64]:

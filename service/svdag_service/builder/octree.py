@@ -53,16 +53,7 @@ def read_header(path: Path) -> OctreeHeader:
         raise FormatError(f"{path.name}: not an ooc_svo_builder header (no '#octreeheader')")
     if lines[0].split()[1:] != ["1"]:
         raise FormatError(f"{path.name}: unsupported octree header version {lines[0]!r}")
-    fields: dict[str, int] = {}
-    for line in lines[1:]:
-        if line == "END":
-            break
-        parts = line.split()
-        if len(parts) != 2 or not parts[1].isdigit():
-            raise FormatError(f"{path.name}: malformed header line {line!r}")
-        fields[parts[0]] = int(parts[1])
-    else:
-        raise FormatError(f"{path.name}: header has no END line")
+    fields = _header_fields(path.name, lines[1:])
     for key in ("gridlength", "n_nodes", "n_data"):
         if key not in fields:
             raise FormatError(f"{path.name}: header lacks {key!r}")
@@ -72,6 +63,19 @@ def read_header(path: Path) -> OctreeHeader:
     if fields["n_nodes"] < 1:
         raise FormatError(f"{path.name}: n_nodes is {fields['n_nodes']}")
     return OctreeHeader(gridlength=grid, n_nodes=fields["n_nodes"], n_data=fields["n_data"])
+
+
+def _header_fields(name: str, lines: list[str]) -> dict[str, int]:
+    """The ``key value`` lines of the header file ``name`` up to ``END``, as numbers."""
+    fields: dict[str, int] = {}
+    for line in lines:
+        if line == "END":
+            return fields
+        parts = line.split()
+        if len(parts) != 2 or not parts[1].isdigit():
+            raise FormatError(f"{name}: malformed header line {line!r}")
+        fields[parts[0]] = int(parts[1])
+    raise FormatError(f"{name}: header has no END line")
 
 
 def read_octree(path: str | Path) -> tuple[OctreeHeader, NDArray[np.int64]]:

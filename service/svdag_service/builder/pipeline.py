@@ -50,27 +50,9 @@ def in_background(make: Callable[[], Iterator[Any]], ahead: int) -> Generator[An
     """
     items: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=max(ahead, 1))
     stop = threading.Event()
-
-    def put(entry: tuple[str, Any]) -> bool:
-        while not stop.is_set():
-            try:
-                items.put(entry, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def produce() -> None:
-        try:
-            for item in make():
-                if not put(("item", item)):
-                    return
-        except BaseException as exc:  # handed to the consumer, raised there
-            put(("error", exc))
-            return
-        put(("end", None))
-
-    thread = threading.Thread(target=produce, name="svdag-voxelize", daemon=True)
+    thread = threading.Thread(
+        target=_produce, args=(make, items, stop), name="svdag-voxelize", daemon=True
+    )
     thread.start()
     try:
         while True:
@@ -83,6 +65,34 @@ def in_background(make: Callable[[], Iterator[Any]], ahead: int) -> Generator[An
     finally:
         stop.set()
         thread.join()
+
+
+def _produce(
+    make: Callable[[], Iterator[Any]], items: queue.Queue[tuple[str, Any]], stop: threading.Event
+) -> None:
+    """:func:`in_background`'s producer thread: ``("item", x)`` for each item of ``make()``,
+    then ``("end", None)``, or ``("error", exc)``; it gives up once ``stop`` is set."""
+    try:
+        for item in make():
+            if not _put(items, stop, ("item", item)):
+                return
+    except BaseException as exc:  # handed to the consumer, raised there
+        _put(items, stop, ("error", exc))
+        return
+    _put(items, stop, ("end", None))
+
+
+def _put(
+    items: queue.Queue[tuple[str, Any]], stop: threading.Event, entry: tuple[str, Any]
+) -> bool:
+    """Put ``entry`` into ``items`` once there is room; ``False``: ``stop`` came first."""
+    while not stop.is_set():
+        try:
+            items.put(entry, timeout=0.1)
+            return True
+        except queue.Full:
+            continue
+    return False
 
 
 Progress = Callable[[str, float], None]
