@@ -274,7 +274,8 @@ def main() -> int:
             rel = stored.path.relative_to(data / "dags")
             a = httpx.get(f"{service.url}/dag/{stored.id}").content
             b = httpx.get(f"{nginx.url}/{rel}").content
-            assert a == b and len(a) == stored.size
+            assert a == b
+            assert len(a) == stored.size
             svc = wrk(f"{service.url}/dag/{stored.id}", args.connections, args.duration)
             ngx = wrk(f"{nginx.url}/{rel}", args.connections, args.duration)
             results[f"get_{label}"] = {

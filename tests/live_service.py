@@ -154,9 +154,10 @@ class Service:
         self.http.close()
 
     def logs(self) -> str:
-        parts = []
-        for path in sorted(self._logs.iterdir()):
-            parts.append(f"--- {path.name}\n{path.read_text(errors='replace')[-4000:]}")
+        parts = [
+            f"--- {path.name}\n{path.read_text(errors='replace')[-4000:]}"
+            for path in sorted(self._logs.iterdir())
+        ]
         return "\n".join(parts)
 
     # HTTP helpers

@@ -222,7 +222,8 @@ class Flows:
             try:
                 return DAG(entry[1])
             except FormatError:
-                assert self.cache is not None and entry_path is not None
+                assert self.cache is not None
+                assert entry_path is not None
                 self.cache.drop(entry_path)
                 response = yield from request(Call("GET", path, progress=label))
         raise_for_dag_status(response, path)

@@ -440,7 +440,8 @@ def _check_header(header: dict[str, Any]) -> tuple[int, list[LevelInfo], int]:
         isinstance(size, int | float) and _finite(size) and size > 0,
         "grid voxel_size must be a positive finite number",
     )
-    assert isinstance(origin, list) and isinstance(size, int | float)
+    assert isinstance(origin, list)
+    assert isinstance(size, int | float)
     problem = grid_problem((origin[0], origin[1], origin[2]), size, depth)
     _need(problem is None, str(problem))
     return depth, levels, words

@@ -70,17 +70,21 @@ def test_build_job_dag_stats_list(asgi: httpx.ASGITransport, tmp_path: Path) -> 
     async def main() -> None:
         async with AsyncClient(BASE, transport=asgi, cache_dir=tmp_path / "c") as client:
             dag = await client.build(SUZANNE, depth=5, timeout=120)
-            assert isinstance(dag, DAG) and dag.voxels > 0
+            assert isinstance(dag, DAG)
+            assert dag.voxels > 0
             job = await client.build(unique_obj("async"), depth=5, wait=False)
-            assert isinstance(job, AsyncJob) and job.status in ("queued", "running", "done")
+            assert isinstance(job, AsyncJob)
+            assert job.status in ("queued", "running", "done")
             built = await job.wait(timeout=120)
-            assert job.status == "done" and built.voxels == dag.voxels  # same triangles
+            assert job.status == "done"
+            assert built.voxels == dag.voxels  # same triangles
             assert (await job.refresh()) is job
             assert (await job.result()).to_bytes() == built.to_bytes()
             assert (await client.job(job.id)).status == "done"
             assert (await client.dag(job.id)).to_bytes() == built.to_bytes()
             stats = await client.stats(job.id)
-            assert stats["id"] == job.id and stats["stats"]["voxels"] == built.voxels
+            assert stats["id"] == job.id
+            assert stats["stats"]["voxels"] == built.voxels
             listed = await client.list(limit=100)
             assert job.id in [item["id"] for item in listed]
 
@@ -96,7 +100,8 @@ def test_concurrent_builds(asgi: httpx.ASGITransport, tmp_path: Path) -> None:
             )
 
     dags = run(main())
-    assert len({d.voxels for d in dags}) == 1 and dags[0].voxels > 0
+    assert len({d.voxels for d in dags}) == 1
+    assert dags[0].voxels > 0
 
 
 def test_cache_revalidates(asgi: httpx.ASGITransport, tmp_path: Path) -> None:
@@ -119,22 +124,23 @@ def test_errors(asgi: httpx.ASGITransport, tmp_path: Path) -> None:
         async with AsyncClient(BASE, transport=asgi, cache_dir=False) as client:
             with pytest.raises(NotFound) as missing:
                 await client.dag("f" * 64)
-            assert missing.value.status == 404 and missing.value.body["title"] == "Not Found"
+            assert missing.value.status == 404
+            assert missing.value.body["title"] == "Not Found"
             with pytest.raises(NotFound):
                 await client.job("no-such-job")
             with pytest.raises(APIError) as unsniffable:
                 await client.build(b"\x00\x01 not a mesh", depth=5)
-            assert unsniffable.value.status == 422 and "mesh type" in str(unsniffable.value)
+            assert unsniffable.value.status == 422
+            assert "mesh type" in str(unsniffable.value)
             bad = tmp_path / "broken.obj"
             bad.write_bytes(b"nothing here " + unique_obj("async-bad")[-30:])
-            try:
+            with pytest.raises(APIError) as broken:
                 await client.build(bad, depth=5, timeout=120)
-            except BuildFailed as failed:  # parsed by the worker
-                assert failed.detail
-            except APIError as refused:  # or already at upload (small files are parsed there)
-                assert refused.status == 422 and "triangles" in (refused.detail or "")
-            else:
-                raise AssertionError("a broken mesh was built")
+            if isinstance(broken.value, BuildFailed):  # parsed by the worker
+                assert broken.value.detail
+            else:  # or already at upload (small files are parsed there)
+                assert broken.value.status == 422
+                assert "triangles" in (broken.value.detail or "")
 
     run(main())
 
@@ -148,14 +154,17 @@ def test_not_built_yet_and_timeouts(idle_app: Any) -> None:
             assert job.status == "queued"
             with pytest.raises(APIError) as conflict:
                 await job.result()
-            assert conflict.value.status == 409 and conflict.value.body["job_status"] == "queued"
+            assert conflict.value.status == 409
+            assert conflict.value.body["job_status"] == "queued"
             assert not isinstance(conflict.value, BuildFailed | NotFound)
             with pytest.raises(BuildTimeout, match="still queued") as late:
                 await job.wait(timeout=1.0)
             # A build not done in time is not a transport failure (Timeout is one).
             assert not isinstance(late.value, TransportError)
-            assert isinstance(late.value, SvdagError) and job.id in str(late.value)
-            assert job.status == "queued" and job.stage == "queued"
+            assert isinstance(late.value, SvdagError)
+            assert job.id in str(late.value)
+            assert job.status == "queued"
+            assert job.stage == "queued"
             with pytest.raises(BuildTimeout):
                 await client.build(SUZANNE, depth=5, timeout=0.0)
 

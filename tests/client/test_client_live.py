@@ -66,7 +66,9 @@ def client(live: Live, tmp_path: Path) -> Iterator[Client]:
 
 def test_build_waits_and_returns_the_dag(client: Client) -> None:
     dag = client.build(SUZANNE, depth=6, timeout=120)
-    assert isinstance(dag, DAG) and dag.depth == 6 and dag.voxels > 0
+    assert isinstance(dag, DAG)
+    assert dag.depth == 6
+    assert dag.voxels > 0
     job = client.build(SUZANNE, depth=6, wait=False)
     assert job.status == "done"  # built already: 200 from POST /build
     info = client.stats(job.id)
@@ -81,20 +83,29 @@ def test_build_waits_and_returns_the_dag(client: Client) -> None:
     inside = dag.contains(vertices)
     far = vertices.mean(axis=0) + 10 * (vertices.max(axis=0) - vertices.min(axis=0))
     t, voxel = dag.raycast(np.broadcast_to(far, vertices.shape), vertices - far)
-    assert np.all(t[inside] <= 1 + 1e-9) and np.all(voxel[inside] >= 0)
+    assert np.all(t[inside] <= 1 + 1e-9)
+    assert np.all(voxel[inside] >= 0)
 
 
 def test_job_without_waiting(client: Client) -> None:
     job = client.build(unique_obj("job"), depth=5, wait=False)
-    assert isinstance(job, Job) and len(job.id) == 64
-    assert job.status in ("queued", "running", "done") and 0 <= job.progress <= 1
+    assert isinstance(job, Job)
+    assert len(job.id) == 64
+    assert job.status in ("queued", "running", "done")
+    assert 0 <= job.progress <= 1
     dag = job.wait(timeout=120)
-    assert job.status == "done" and job.done and job.progress == 1
-    assert job.finished_at is not None and job.created_at is not None
-    assert job.refresh() is job and job.status == "done"
+    assert job.status == "done"
+    assert job.done
+    assert job.progress == 1
+    assert job.finished_at is not None
+    assert job.created_at is not None
+    assert job.refresh() is job
+    assert job.status == "done"
     assert job.result().to_bytes() == dag.to_bytes()
     again = client.job(job.id)
-    assert again.id == job.id and again.status == "done" and again.data["links"]["dag"]
+    assert again.id == job.id
+    assert again.status == "done"
+    assert again.data["links"]["dag"]
 
 
 def test_the_same_upload_is_the_same_build(client: Client) -> None:
@@ -119,7 +130,8 @@ def test_trimesh_input(client: Client) -> None:
 
 def test_bounds(client: Client) -> None:
     dag = client.build(SUZANNE, depth=5, bounds=(-4.0, 0.0, 2.0, 4.0), timeout=120)
-    assert dag.grid.origin == (-4.0, 0.0, 2.0) and dag.grid.voxel_size == 4.0 / 32
+    assert dag.grid.origin == (-4.0, 0.0, 2.0)
+    assert dag.grid.voxel_size == 4.0 / 32
     with pytest.raises(ValueError, match="bounds"):
         client.build(SUZANNE, depth=5, bounds=(1.0, 2.0, 3.0))
 
@@ -133,8 +145,10 @@ def test_dag_download_is_cached_by_etag(live: Live, tmp_path: Path) -> None:
         first = c.dag(job.id)
         second = c.dag(job.id)
     (req1, status1), (req2, status2) = recording.seen
-    assert status1 == 200 and "if-none-match" not in req1.headers
-    assert status2 == 304 and req2.headers["if-none-match"].startswith('"')
+    assert status1 == 200
+    assert "if-none-match" not in req1.headers
+    assert status2 == 304
+    assert req2.headers["if-none-match"].startswith('"')
     assert first.to_bytes() == second.to_bytes()
     # A damaged cache entry is fetched again in full.
     (entry,) = (tmp_path / "cache2").iterdir()
@@ -181,15 +195,20 @@ def test_errors(client: Client) -> None:
     with pytest.raises(NotFound) as not_found:
         client.job(UNKNOWN)
     err = not_found.value
-    assert err.status == 404 and err.title and err.detail and UNKNOWN in err.detail
-    assert err.type == "about:blank" and err.body["status"] == 404
+    assert err.status == 404
+    assert err.title
+    assert err.detail
+    assert UNKNOWN in err.detail
+    assert err.type == "about:blank"
+    assert err.body["status"] == 404
     with pytest.raises(NotFound):
         client.dag(UNKNOWN)
     with pytest.raises(NotFound):
         client.stats(UNKNOWN)
     with pytest.raises(APIError) as bad_depth:
         client.build(SUZANNE, depth=99)
-    assert bad_depth.value.status == 422 and "depth" in (bad_depth.value.detail or "")
+    assert bad_depth.value.status == 422
+    assert "depth" in (bad_depth.value.detail or "")
     assert not isinstance(bad_depth.value, BuildFailed)
 
 
@@ -198,7 +217,8 @@ def test_build_failed(client: Client, tmp_path: Path) -> None:
     bad.write_bytes(b"this is not a mesh at all\n" + unique_obj("bad")[-30:])
     with pytest.raises(BuildFailed) as failed:
         client.build(bad, depth=5, timeout=120)
-    assert failed.value.detail and failed.value.body["status"] == "failed"
+    assert failed.value.detail
+    assert failed.value.body["status"] == "failed"
     job = client.build(bad, depth=5, wait=False)
     with pytest.raises(BuildFailed) as again:
         job.wait(timeout=120)
@@ -207,7 +227,8 @@ def test_build_failed(client: Client, tmp_path: Path) -> None:
         job.result()
     with pytest.raises(BuildFailed) as from_dag:
         client.dag(job.id)
-    assert from_dag.value.status == 422 and from_dag.value.detail == job.error
+    assert from_dag.value.status == 422
+    assert from_dag.value.detail == job.error
 
 
 def test_wait_timeout(client: Client) -> None:
@@ -248,7 +269,8 @@ def test_list_pages(client: Client, monkeypatch: pytest.MonkeyPatch) -> None:
 def test_progress_bar(client: Client, capsys: pytest.CaptureFixture[str]) -> None:
     client.build(unique_obj("progress"), depth=5, timeout=120, progress=True)
     err = capsys.readouterr().err
-    assert "100%" in err and "done" in err
+    assert "100%" in err
+    assert "done" in err
 
 
 def test_a_malformed_download_is_a_format_error() -> None:
@@ -269,9 +291,11 @@ def test_cli_submit_and_get(
     captured = capsys.readouterr()
     assert code == 0, captured.err
     dag = DAG.load(out)
-    assert dag.depth == 5 and dag.voxels > 0
+    assert dag.depth == 5
+    assert dag.voxels > 0
     job_id = captured.out.split("id ")[1].split()[0]
-    assert len(job_id) == 64 and str(dag.voxels) in captured.out
+    assert len(job_id) == 64
+    assert str(dag.voxels) in captured.out
     assert "100%" in captured.err  # the progress bar
 
     got = tmp_path / "got.svdag"
@@ -297,7 +321,8 @@ def test_cli_errors(
     bad = tmp_path / "bad.obj"
     bad.write_bytes(b"no vertices here\n" + unique_obj("cli")[-30:])
     code = svdag_main(["submit", str(bad), "--server", live.url, "-d", "5", "-q"])
-    assert code == 1 and "failed" in capsys.readouterr().err.lower()
+    assert code == 1
+    assert "failed" in capsys.readouterr().err.lower()
     assert svdag_main(["submit", str(tmp_path / "missing.obj"), "--server", live.url]) == 1
     assert "no mesh file" in capsys.readouterr().err
     with pytest.raises(SystemExit) as usage:
@@ -314,7 +339,8 @@ def _long_build(tag: str) -> bytes:
 def test_cancel_and_delete(client: Client) -> None:
     job = client.build(_long_build("cancel"), depth=12, wait=False)
     cancelled = client.cancel(job.id)
-    assert cancelled.status == "cancelled" and cancelled.done
+    assert cancelled.status == "cancelled"
+    assert cancelled.done
     with pytest.raises(BuildCancelled, match=job.id):
         job.wait(timeout=120)
     with pytest.raises(APIError) as twice:

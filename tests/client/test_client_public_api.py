@@ -91,7 +91,8 @@ def test_sync_and_async_have_the_same_methods() -> None:
     )
     for name in ("refresh", "cancel", "wait", "result"):
         assert inspect.iscoroutinefunction(getattr(svdag.AsyncJob, name))
-    assert hasattr(svdag.Client, "__enter__") and hasattr(svdag.AsyncClient, "__aenter__")
+    assert hasattr(svdag.Client, "__enter__")
+    assert hasattr(svdag.AsyncClient, "__aenter__")
 
 
 def test_signatures() -> None:
@@ -99,7 +100,8 @@ def test_signatures() -> None:
     assert init["base_url"].default == "http://127.0.0.1:8000"
     for name in ("timeout", "token", "transport"):
         assert init[name].kind is inspect.Parameter.KEYWORD_ONLY
-    assert init["token"].default is None and init["transport"].default is None
+    assert init["token"].default is None
+    assert init["transport"].default is None
     build = inspect.signature(svdag.Client.build).parameters
     assert list(build) == ["self", "mesh", "depth", "bounds", "wait", "timeout", "progress"]
     assert (build["depth"].default, build["bounds"].default) == (10, None)

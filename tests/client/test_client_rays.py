@@ -53,8 +53,10 @@ def test_raycast_agrees_with_the_local_dag(client: Client, built: tuple[str, DAG
     dag_id, dag = built
     o, d = aimed_rays(dag, 4000, seed=1)
     t, voxel = client.raycast(dag_id, o, d)
-    assert t.dtype == np.float32 and t.shape == (4000,)
-    assert voxel.dtype == np.int32 and voxel.shape == (4000, 3)
+    assert t.dtype == np.float32
+    assert t.shape == (4000,)
+    assert voxel.dtype == np.int32
+    assert voxel.shape == (4000, 3)
     hit = np.isfinite(t)
     assert 0.05 < hit.mean() < 0.95
     assert np.all(voxel[~hit] == -1)
@@ -74,10 +76,12 @@ def test_raycast_broadcasts_one_origin_and_misses(client: Client, built: tuple[s
     np.testing.assert_array_equal(t, t_each)
     np.testing.assert_array_equal(voxel, v_each)
     t, voxel = client.raycast(dag_id, o[:2], -d[:2] * 0)  # no direction: misses
-    assert np.all(np.isinf(t)) and np.all(voxel == -1)
+    assert np.all(np.isinf(t))
+    assert np.all(voxel == -1)
     t, voxel = client.raycast(dag_id, np.zeros((0, 3)), np.zeros((0, 3)))
-    assert t.shape == (0,) and voxel.shape == (0, 3)
-    with pytest.raises(ValueError):
+    assert t.shape == (0,)
+    assert voxel.shape == (0, 3)
+    with pytest.raises(ValueError, match=r"must be \(n, 3\) arrays"):
         client.raycast(dag_id, o[:, :2], d)
 
 
@@ -89,7 +93,8 @@ def test_raycast_errors(client: Client, built: tuple[str, DAG], tmp_path: Path) 
     o[1, 2] = np.nan
     with pytest.raises(APIError) as bad:
         client.raycast(dag_id, o, d)
-    assert bad.value.status == 422 and not isinstance(bad.value, BuildFailed)
+    assert bad.value.status == 422
+    assert not isinstance(bad.value, BuildFailed)
     assert "finite" in str(bad.value)
     broken = tmp_path / "broken.obj"
     broken.write_bytes(b"no faces here\n" + unique_obj("rays-bad")[-30:])
@@ -103,7 +108,8 @@ def test_raycast_errors(client: Client, built: tuple[str, DAG], tmp_path: Path) 
 
 
 def png_size(data: bytes) -> tuple[int, int]:
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert data[12:16] == b"IHDR"
     width, height = struct.unpack(">II", data[16:24])
     return width, height
 
@@ -115,7 +121,8 @@ def test_render(client: Client, built: tuple[str, DAG]) -> None:
     small = client.render(dag_id, width=80, height=60, azimuth=10, elevation=-20, fov=50)
     assert png_size(small) == (80, 60)
     flat = client.render(dag_id, width=80, height=60, azimuth=10, elevation=-20, fov=50, ao=2)
-    assert png_size(flat) == (80, 60) and flat != small
+    assert png_size(flat) == (80, 60)
+    assert flat != small
     again = client.render(dag_id, width=80, height=60, azimuth=10.0, elevation=-20.0, fov=50.0)
     assert again == small
     with pytest.raises(APIError) as too_big:
@@ -143,7 +150,8 @@ def test_async_twins(asgi_app: Any, client: Client, built: tuple[str, DAG]) -> N
     t_sync, v_sync = client.raycast(dag_id, o, d)
     np.testing.assert_array_equal(t, t_sync)
     np.testing.assert_array_equal(voxel, v_sync)
-    assert png_size(png) == (48, 32) and png_again == png
+    assert png_size(png) == (48, 32)
+    assert png_again == png
     assert client.render(dag_id, width=48, height=32) == png  # the same stored picture
 
 

@@ -47,8 +47,8 @@ def check(data: bytes) -> None:
     """Load; a file that loads must answer every query consistently."""
     try:
         dag = DAG.load(data)
-    except FormatError as exc:
-        assert str(exc)
+    except FormatError as exc:  # the input may load or not: a refusal must say why
+        assert str(exc)  # noqa: PT017
         return
     rng = np.random.default_rng(0)
     n = dag.resolution

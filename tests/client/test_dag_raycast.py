@@ -62,7 +62,8 @@ def test_raycast_agrees_with_dense_dda(depth: int, fill: float) -> None:
     n_ties = n_rays = n_hits = 0
     for name, (o_vox, d_vox) in _rays(rng, dense).items():
         t, voxel = dag.raycast(np.asarray(ORIGIN) + SIZE * o_vox, SIZE * d_vox)
-        assert t.shape == (len(o_vox),) and voxel.shape == (len(o_vox), 3)
+        assert t.shape == (len(o_vox),)
+        assert voxel.shape == (len(o_vox), 3)
         for i in range(len(o_vox)):
             t_ref, v_ref, tie = dda_reference(dense, o_vox[i], d_vox[i])
             n_rays += 1
@@ -76,10 +77,12 @@ def test_raycast_agrees_with_dense_dda(depth: int, fill: float) -> None:
                 n_hits += 1
                 assert t[i] == pytest.approx(t_ref, rel=1e-9, abs=1e-9), (name, i)
         if name == "from_set_voxel":
-            assert np.all(t == 0.0) and np.all(dense[tuple(voxel.T)])
+            assert np.all(t == 0.0)
+            assert np.all(dense[tuple(voxel.T)])
         if name == "zero_direction":
             inside = dense[tuple(np.floor(o_vox).astype(int).T)]
-            assert np.array_equal(t == 0.0, inside) and np.all(np.isinf(t[~inside]))
+            assert np.array_equal(t == 0.0, inside)
+            assert np.all(np.isinf(t[~inside]))
     assert n_ties < 0.02 * n_rays
     assert n_hits > 0.2 * n_rays
 
@@ -95,7 +98,8 @@ def test_raycast_t_max() -> None:
     near = t_all <= 3.0
     assert 0 < near.sum() < len(o)
     assert np.array_equal(t_cut[near], t_all[near])
-    assert np.all(np.isinf(t_cut[~near])) and np.all(v_cut[~near] == -1)
+    assert np.all(np.isinf(t_cut[~near]))
+    assert np.all(v_cut[~near] == -1)
     for i in range(len(o)):
         _, v_ref, tie = dda_reference(dense, o[i], d[i], t_max=3.0)
         if not tie:
@@ -112,7 +116,8 @@ def test_raycast_hit_point_is_on_the_hit_voxel() -> None:
     hit = np.isfinite(t)
     assert hit.sum() > 100
     p = dag.grid.to_voxel(far[hit] + t[hit, None] * d[hit])
-    assert np.all(p >= voxel[hit] - 1e-9) and np.all(p <= voxel[hit] + 1 + 1e-9)
+    assert np.all(p >= voxel[hit] - 1e-9)
+    assert np.all(p <= voxel[hit] + 1 + 1e-9)
 
 
 def test_raycast_broadcasts_and_misses() -> None:
@@ -129,7 +134,8 @@ def test_raycast_broadcasts_and_misses() -> None:
     with pytest.raises(ValueError, match="shape"):
         dag.raycast(np.zeros((3, 2)), np.zeros((3, 2)))
     t, voxel = dag.raycast(np.zeros((0, 3)), np.zeros((0, 3)))
-    assert t.shape == (0,) and voxel.shape == (0, 3)
+    assert t.shape == (0,)
+    assert voxel.shape == (0, 3)
 
 
 def test_raycast_empty_grid() -> None:
@@ -137,7 +143,8 @@ def test_raycast_empty_grid() -> None:
         n = 1 << depth
         dag = dag_of(np.zeros((n, n, n), dtype=bool))
         t, voxel = dag.raycast(np.full((5, 3), 0.5), np.eye(3)[[0, 1, 2, 0, 1]])
-        assert np.all(np.isinf(t)) and np.all(voxel == -1)
+        assert np.all(np.isinf(t))
+        assert np.all(voxel == -1)
 
 
 def test_exact_ties_still_hit_a_set_voxel_on_the_ray() -> None:
@@ -153,7 +160,8 @@ def test_exact_ties_still_hit_a_set_voxel_on_the_ray() -> None:
     assert hit.sum() > 20
     assert np.all(dense[tuple(voxel[hit].T)])
     p = o[hit] + t[hit, None] * d[hit]
-    assert np.all(p >= voxel[hit] - 1e-9) and np.all(p <= voxel[hit] + 1 + 1e-9)
+    assert np.all(p >= voxel[hit] - 1e-9)
+    assert np.all(p <= voxel[hit] + 1 + 1e-9)
     for i in np.flatnonzero(~hit):
         # A miss: no set voxel has the ray through its interior.
         s = np.linspace(0, 60, 6001)[1:-1] + 1e-3

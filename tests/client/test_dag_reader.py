@@ -65,9 +65,11 @@ def test_properties(dag: DAG, grid: NDArray[np.bool_]) -> None:
     data = dag.to_bytes()
     (hlen,) = struct.unpack("<Q", data[8:16])
     header = json.loads(data[16 : 16 + hlen])
-    assert dag.depth == 5 and dag.resolution == 32
+    assert dag.depth == 5
+    assert dag.resolution == 32
     assert dag.voxels == int(grid.sum()) == header["voxels"]
-    assert dag.grid.origin == ORIGIN and dag.grid.voxel_size == SIZE
+    assert dag.grid.origin == ORIGIN
+    assert dag.grid.voxel_size == SIZE
     assert [(lv.nodes, lv.offset, lv.words) for lv in dag.levels] == [
         (lv["nodes"], lv["offset"], lv["words"]) for lv in header["levels"]
     ]
@@ -81,7 +83,8 @@ def test_stats_against_the_dense_grid(dag: DAG, grid: NDArray[np.bool_]) -> None
     stats = dag.stats
     assert [lv["svo_nodes"] for lv in stats["levels"]] == svo
     assert [lv["dag_nodes"] for lv in stats["levels"]] == minimal
-    assert stats["svo_nodes"] == sum(svo) and stats["dag_nodes"] == sum(minimal)
+    assert stats["svo_nodes"] == sum(svo)
+    assert stats["dag_nodes"] == sum(minimal)
     assert stats["dag_bytes"] == dag.nbytes
     assert stats["voxels"] == grid.sum()
     assert stats["reduction"] == pytest.approx(sum(svo) / sum(minimal))
@@ -110,7 +113,8 @@ def test_to_dense_and_iter_voxels(depth: int) -> None:
     chunks = list(dag.iter_voxels(chunk_size=64))
     assert all(0 < len(c) <= 64 for c in chunks)
     voxels = np.concatenate(chunks)
-    assert voxels.dtype == np.int64 and len(voxels) == grid.sum()
+    assert voxels.dtype == np.int64
+    assert len(voxels) == grid.sum()
     assert np.array_equal(np.unique(voxels, axis=0), np.argwhere(grid))
 
 
@@ -118,7 +122,8 @@ def test_to_dense_and_iter_voxels(depth: int) -> None:
 def test_empty_grid(depth: int) -> None:
     n = 1 << depth
     dag = dag_of(np.zeros((n, n, n), dtype=bool))
-    assert dag.voxels == 0 and dag.stats["dag_nodes"] == 1
+    assert dag.voxels == 0
+    assert dag.stats["dag_nodes"] == 1
     assert not dag.to_dense().any()
     assert list(dag.iter_voxels()) == []
     assert not dag.contains(np.random.default_rng(0).random((50, 3)) * n).any()
@@ -187,7 +192,8 @@ def test_grid_mapping() -> None:
 def test_one_grid_for_client_and_service(dag: DAG) -> None:
     """svdag.Grid is the grid of the service's builder and tracer too: depth, header, rays."""
     g = dag.grid
-    assert isinstance(g, svdag.Grid) and svdag.dag.Grid is svdag.Grid
+    assert isinstance(g, svdag.Grid)
+    assert svdag.dag.Grid is svdag.Grid
     assert (g.origin, g.voxel_size, g.depth, g.size) == (ORIGIN, SIZE, 5, 32)
     assert svdag.Grid.from_header(dag.header) == g
     assert g.to_json() == dag.header["grid"] == dag.stats["grid"]
@@ -195,8 +201,10 @@ def test_one_grid_for_client_and_service(dag: DAG) -> None:
     mesh_d = np.array([[-0.0, 0.5, 1.0]])
     g_o, g_d = g.to_grid(mesh_o, mesh_d)
     assert g_o.dtype == g_d.dtype == np.float32
-    assert np.allclose(g_o, g.to_voxel(mesh_o)) and np.allclose(g.to_mesh(g_o), mesh_o)
-    assert np.array_equal(g_d, mesh_d / SIZE) and not np.signbit(g_d).any()
+    assert np.allclose(g_o, g.to_voxel(mesh_o))
+    assert np.allclose(g.to_mesh(g_o), mesh_o)
+    assert np.array_equal(g_d, mesh_d / SIZE)
+    assert not np.signbit(g_d).any()
 
 
 def _nonminimal() -> bytes:
@@ -229,7 +237,8 @@ def test_malformed_files_raise_format_error(dag: DAG, mutate: object, message: s
     assert callable(mutate)
     with pytest.raises(FormatError, match=message) as info:
         DAG.load(mutate(dag.to_bytes()))
-    assert isinstance(info.value, SvdagError) and isinstance(info.value, ValueError)
+    assert isinstance(info.value, SvdagError)
+    assert isinstance(info.value, ValueError)
 
 
 def test_missing_file_is_an_os_error(tmp_path: Path) -> None:

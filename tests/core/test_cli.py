@@ -33,14 +33,16 @@ def build(tmp_path: Path, mesh: Path, *args: str) -> tuple[bytes, dict[str, Any]
 
 def voxels_of(data: bytes) -> np.ndarray:
     dag = svdag_format.to_nodes(svdag_format.decode(data))
-    out = []
+    out: list[np.ndarray] = []
 
     def walk(level: int, node: int, corner: np.ndarray) -> None:
         if level == len(dag.interior):
             mask = int(dag.leaves[node])
-            for bit in range(64):
-                if mask >> bit & 1:
-                    out.append(corner + np.array([bit & 3, bit >> 2 & 3, bit >> 4]))
+            out.extend(
+                corner + np.array([bit & 3, bit >> 2 & 3, bit >> 4])
+                for bit in range(64)
+                if mask >> bit & 1
+            )
             return
         lvl = dag.interior[level]
         first = lvl.first_child()
@@ -71,7 +73,8 @@ def test_bunny_build_is_a_valid_minimal_dag_with_stats(tmp_path: Path) -> None:
     assert stats["dag_nodes"] == sum(lv["dag_nodes"] for lv in stats["levels"])
     assert stats["reduction"] == pytest.approx(stats["svo_nodes"] / stats["dag_nodes"])
     assert stats["bits_per_voxel"] == pytest.approx(8 * stats["dag_bytes"] / stats["voxels"])
-    assert stats["triangles"] == 69451 and stats["resolution"] == 64
+    assert stats["triangles"] == 69451
+    assert stats["resolution"] == 64
     assert f.header["stats"]["voxels"] == stats["voxels"]
     assert "timings" not in f.header["stats"]
     assert stats["device"]["platform"]
@@ -137,7 +140,8 @@ def test_formats_and_scenes(tmp_path: Path) -> None:
     path = tmp_path / "box.gltf"
     path.write_bytes(gltf["model.gltf"])
     data, _ = build(tmp_path, path, "-d", "5")
-    assert reference is not None and np.array_equal(voxels_of(data), reference)
+    assert reference is not None
+    assert np.array_equal(voxels_of(data), reference)
     # A scene of two boxes placed by transforms: flattened with the transforms applied.
     scene = trimesh.Scene()
     scene.add_geometry(box, transform=trimesh.transformations.translation_matrix([10, 0, 0]))
@@ -182,7 +186,8 @@ def test_tiny_mesh_far_from_origin_is_refused(
     mesh.write_bytes(b"v 1e16 0 0\nv 1e16 1 0\nv 1e16 0 1\nf 1 2 3\n")
     assert main(["build", str(mesh), "-d", "8", "-o", str(tmp_path / "o.svdag")]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "too small" in err, err
+    assert err.count("\n") == 1, err
+    assert "too small" in err, err
     assert not (tmp_path / "o.svdag").exists()
 
 
@@ -213,8 +218,10 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(
     stats = tmp_path / "s.json"
     assert main(["build", str(mesh), "-o", str(out), "--stats", str(stats)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and message in err, err
-    assert not out.exists() and not stats.exists()
+    assert err.count("\n") == 1, err
+    assert message in err, err
+    assert not out.exists()
+    assert not stats.exists()
 
 
 @pytest.mark.parametrize(
@@ -258,4 +265,5 @@ def test_console_script(tmp_path: Path) -> None:
         text=True,
         check=False,
     )
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1
+    assert bad.returncode == 2
+    assert bad.stderr.count("\n") == 1

@@ -31,8 +31,11 @@ def test_layout_follows_format_md() -> None:
     (hlen,) = struct.unpack("<Q", data[8:16])
     assert hlen % 8 == 0
     header = json.loads(data[16 : 16 + hlen])
-    assert header["format"] == "svdag" and header["version"] == 1 and header["leaf"] == "4x4x4"
-    assert header["depth"] == 5 and len(header["levels"]) == 4
+    assert header["format"] == "svdag"
+    assert header["version"] == 1
+    assert header["leaf"] == "4x4x4"
+    assert header["depth"] == 5
+    assert len(header["levels"]) == 4
     payload = data[16 + hlen :]
     assert len(payload) == 4 * header["payload_words"]
     assert zlib.crc32(payload) == header["payload_crc32"]
@@ -51,17 +54,20 @@ def test_payload_walk_finds_every_voxel() -> None:
     (hlen,) = struct.unpack("<Q", data[8:16])
     words = np.frombuffer(data[16 + hlen :], dtype="<u4")
     depth = 5
-    found = []
+    found: list[tuple[int, int, int]] = []
 
     def walk(p: int, level: int, x: int, y: int, z: int) -> None:
         if level == depth - 2:
             mask = int(words[p]) | int(words[p + 1]) << 32
-            for bit in range(64):
-                if mask >> bit & 1:
-                    found.append((4 * x + (bit & 3), 4 * y + (bit >> 2 & 3), 4 * z + (bit >> 4)))
+            found.extend(
+                (4 * x + (bit & 3), 4 * y + (bit >> 2 & 3), 4 * z + (bit >> 4))
+                for bit in range(64)
+                if mask >> bit & 1
+            )
             return
         m = int(words[p])
-        assert m >> 8 == 0 and m != 0
+        assert m >> 8 == 0
+        assert m != 0
         slot = p + 1
         for c in range(8):
             if m >> c & 1:
@@ -177,7 +183,8 @@ def test_grid_must_be_resolvable_in_float64() -> None:
     assert svdag_format.grid_problem((1e5, 1e5, -1e5), 1 / 2**17, 17) is None
     assert svdag_format.grid_problem((0.0, 0.0, 0.0), 1e-300, 17) is None
     problem = svdag_format.grid_problem((2.0**52, 0.0, 0.0), 1.0, 2)
-    assert problem is not None and "voxel_size" in problem
+    assert problem is not None
+    assert "voxel_size" in problem
     dag = dag_from_voxels(np.zeros((1, 3), np.int64), 2)
     with pytest.raises(ValueError, match="too small"):
         svdag_format.encode(dag, voxels=1, origin=(1e17, 0.0, 0.0), voxel_size=1.0)

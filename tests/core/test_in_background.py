@@ -19,10 +19,10 @@ def test_producer_errors_reach_the_consumer() -> None:
         yield 1
         raise ValueError("brick 2 is bad")
 
-    got = []
+    got: list[int] = []
+    items = in_background(failing, ahead=2)
     with pytest.raises(ValueError, match="brick 2 is bad"):
-        for item in in_background(failing, ahead=2):
-            got.append(item)
+        got.extend(items)  # keeps what came before the error
     assert got == [1]
 
 

@@ -141,8 +141,8 @@ def test_node_graph_instancing_a_mesh_2_to_the_40_times() -> None:
 def test_node_graph_shared_nodes_are_counted_once_per_path() -> None:
     nodes: list[dict[str, Any]] = [{"children": [1, 1, 1]}, {"mesh": 0}]
     check_declared_sizes(json.dumps(gltf(nodes=nodes)).encode(), "gltf", MeshLimits(3))
+    scenes = [{"nodes": [0, 1]}]
     with pytest.raises(MeshTooLarge, match="more than 3 triangles"):
-        scenes = [{"nodes": [0, 1]}]
         check_declared_sizes(
             json.dumps(gltf(nodes=nodes, scenes=scenes)).encode(), "gltf", MeshLimits(3)
         )
@@ -303,4 +303,5 @@ def test_reader_failures_are_not_the_users_fault(
     message = str(info.value)
     for word in words:
         assert word in message
-    assert "charset_normalizer" not in message and "recursion" not in message
+    assert "charset_normalizer" not in message
+    assert "recursion" not in message

@@ -57,7 +57,7 @@ def test_node_table_is_exact_under_collisions(monkeypatch: pytest.MonkeyPatch) -
         for key, i in zip(keys, ids, strict=True):
             assert seen.setdefault(key.tobytes(), int(i)) == int(i)
     assert table.count == len(seen)
-    assert len({k for k in seen}) == len(set(seen.values()))
+    assert len(set(seen)) == len(set(seen.values()))
 
 
 def test_node_table_grows_and_keeps_ids() -> None:

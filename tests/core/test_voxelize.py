@@ -68,7 +68,8 @@ def test_axis_aligned_triangle_on_a_face_sets_both_layers(device: Device) -> Non
     got = voxel_set(device, tri, 4)
     zs = {v[2] for v in got}
     assert zs == {3, 4}
-    assert (2, 2, 3) in got and (2, 2, 4) in got
+    assert (2, 2, 3) in got
+    assert (2, 2, 4) in got
 
 
 def test_geometry_on_the_outer_faces_sets_the_outer_layer(device: Device) -> None:

@@ -58,7 +58,8 @@ def test_the_wheel_holds_every_package_and_kernel(wheel: Path) -> None:
     source = set().union(*(_package_dirs(ROOT / top) for top in ("client", "opencl", "service")))
     assert source <= packages, f"missing from the wheel: {sorted(source - packages)}"
     kernels = {p.name for p in (ROOT / "opencl").rglob("*.cl")}
-    assert kernels and kernels <= {Path(n).name for n in names if n.endswith(".cl")}
+    assert kernels
+    assert kernels <= {Path(n).name for n in names if n.endswith(".cl")}
 
 
 @pytest.fixture(scope="module")

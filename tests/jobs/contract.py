@@ -106,9 +106,13 @@ class CreateContract:
         created, _ = state.create(new_job(1, filename=None, mesh_bytes=0))
         assert created.status is JobStatus.QUEUED
         assert (created.stage, created.progress, created.attempts) == ("queued", 0.0, 0)
-        assert created.filename is None and created.error is None and created.worker is None
-        assert created.started_at is None and created.finished_at is None
-        assert created.dag_bytes is None and created.etag is None
+        assert created.filename is None
+        assert created.error is None
+        assert created.worker is None
+        assert created.started_at is None
+        assert created.finished_at is None
+        assert created.dag_bytes is None
+        assert created.etag is None
 
     def test_create_queues_whatever_the_given_status(self, state: JobState) -> None:
         created, _ = state.create(new_job(1, status=JobStatus.DONE, stage="done", progress=1.0))
@@ -122,8 +126,10 @@ class CreateContract:
         assert lease is not None
         again, is_new = state.create(new_job(1, filename="b.obj", mesh_bytes=5))
         assert not is_new
-        assert again.status is JobStatus.RUNNING and again.filename == "a.obj"
-        assert again.mesh_bytes == first.mesh_bytes and again.attempts == 1
+        assert again.status is JobStatus.RUNNING
+        assert again.filename == "a.obj"
+        assert again.mesh_bytes == first.mesh_bytes
+        assert again.attempts == 1
 
     def test_get_of_an_unknown_job_is_none(self, state: JobState) -> None:
         assert state.get(job_id(9)) is None
@@ -135,12 +141,15 @@ class ClaimContract:
         before = time.time()
         lease = state.claim(job_id(1), "w1", LEASE)
         assert lease is not None
-        assert lease.job_id == job_id(1) and lease.attempt == 1 and lease.token
+        assert lease.job_id == job_id(1)
+        assert lease.attempt == 1
+        assert lease.token
         assert before + LEASE <= lease.expires <= time.time() + LEASE
         job = stored(state)
         assert job.status is JobStatus.RUNNING
         assert (job.stage, job.progress, job.attempts, job.worker) == ("starting", 0.0, 1, "w1")
-        assert job.started_at is not None and before <= job.started_at <= time.time()
+        assert job.started_at is not None
+        assert before <= job.started_at <= time.time()
 
     def test_claim_takes_queued_jobs_only(self, state: JobState) -> None:
         running(state, 1)
@@ -161,8 +170,11 @@ class ClaimContract:
         first = running(state, 1)
         assert state.reap(first.expires + 1, max_attempts=3).requeued == [job_id(1)]
         second = state.claim(job_id(1), "w2", LEASE)
-        assert second is not None and second.attempt == 2 and second.token != first.token
-        assert stored(state).attempts == 2 and stored(state).worker == "w2"
+        assert second is not None
+        assert second.attempt == 2
+        assert second.token != first.token
+        assert stored(state).attempts == 2
+        assert stored(state).worker == "w2"
 
 
 class HeartbeatContract:
@@ -176,7 +188,8 @@ class HeartbeatContract:
         lease = running(state)
         assert state.heartbeat(lease, "reduce", 0.5, 4 * LEASE)
         reaped = state.reap(lease.expires + 1, max_attempts=3)
-        assert reaped.requeued == [] and reaped.failed == []
+        assert reaped.requeued == []
+        assert reaped.failed == []
         assert stored(state).status is JobStatus.RUNNING
         assert state.reap(time.time() + 5 * LEASE, max_attempts=3).requeued == [job_id(1)]
 
@@ -211,8 +224,10 @@ class CompleteContract:
         job = stored(state)
         assert job.status is JobStatus.DONE
         assert (job.stage, job.progress, job.dag_bytes, job.etag) == ("done", 1.0, 4096, '"abc"')
-        assert job.finished_at is not None and before <= job.finished_at <= time.time()
-        assert job.error is None and job.attempts == 1
+        assert job.finished_at is not None
+        assert before <= job.finished_at <= time.time()
+        assert job.error is None
+        assert job.attempts == 1
         assert state.running_ids() == set()
 
     def test_complete_needs_the_lease(self, state: JobState) -> None:
@@ -236,7 +251,8 @@ class FailContract:
         job = stored(state)
         assert job.status is JobStatus.FAILED
         assert (job.stage, job.error) == ("failed", "the mesh has no triangles")
-        assert job.finished_at is not None and before <= job.finished_at <= time.time()
+        assert job.finished_at is not None
+        assert before <= job.finished_at <= time.time()
         assert state.stale_queued(time.time() + 1) == []
 
     def test_fail_a_running_job_without_its_lease(self, state: JobState) -> None:
@@ -283,7 +299,8 @@ class ReleaseContract:
         assert (job.stage, job.progress, job.attempts, job.started_at) == ("queued", 0, 0, None)
         assert not state.heartbeat(lease, "voxelize", 0.5, LEASE)
         again = state.claim(job_id(1), "w2", LEASE)
-        assert again is not None and again.attempt == 1
+        assert again is not None
+        assert again.attempt == 1
 
     def test_release_needs_the_lease(self, state: JobState) -> None:
         lease = running(state)
@@ -291,7 +308,8 @@ class ReleaseContract:
         assert not state.release(lease)
         state.claim(job_id(1), "w2", LEASE)
         assert not state.release(lease)
-        assert stored(state).status is JobStatus.RUNNING and stored(state).worker == "w2"
+        assert stored(state).status is JobStatus.RUNNING
+        assert stored(state).worker == "w2"
 
     def test_release_restarts_the_wait_for_a_message(self, state: JobState) -> None:
         state.create(new_job(1, created_at=time.time() - 100))
@@ -311,17 +329,21 @@ class ReapContract:
         state.heartbeat(lease, "reduce", 0.5, LEASE)
         now = time.time() + 2 * LEASE
         reaped = state.reap(now, max_attempts=3)
-        assert reaped.requeued == [job_id(1)] and reaped.failed == []
+        assert reaped.requeued == [job_id(1)]
+        assert reaped.failed == []
         job = stored(state, 1)
         assert (job.status, job.stage, job.progress, job.attempts) == ("queued", "queued", 0, 1)
-        assert job.error is None and job.finished_at is None
+        assert job.error is None
+        assert job.finished_at is None
         assert state.running_ids() == {job_id(2)}
-        assert state.stale_queued(now) == [] and state.stale_queued(now + 1) == [job_id(1)]
+        assert state.stale_queued(now) == []
+        assert state.stale_queued(now + 1) == [job_id(1)]
 
     def test_reap_leaves_unexpired_leases(self, state: JobState) -> None:
         lease = running(state)
         reaped = state.reap(lease.expires - 1, max_attempts=3)
-        assert reaped.requeued == [] and reaped.failed == []
+        assert reaped.requeued == []
+        assert reaped.failed == []
         assert state.heartbeat(lease, "load", 0.1, LEASE)
 
     def test_reap_gives_up_after_max_attempts(self, state: JobState) -> None:
@@ -331,14 +353,18 @@ class ReapContract:
             reaped = state.reap(now, max_attempts=3)
             assert reaped.requeued == [job_id(1)], attempt
             lease = state.claim(job_id(1), "w1", LEASE)
-            assert lease is not None and lease.attempt == attempt + 1
+            assert lease is not None
+            assert lease.attempt == attempt + 1
         assert lease is not None
         now = time.time() + LATER
         reaped = state.reap(now, max_attempts=3)
-        assert reaped.requeued == [] and reaped.failed == [job_id(1)]
+        assert reaped.requeued == []
+        assert reaped.failed == [job_id(1)]
         job = stored(state)
-        assert job.status is JobStatus.FAILED and job.stage == "failed"
-        assert job.error == lost_worker_error(3) and job.finished_at == now
+        assert job.status is JobStatus.FAILED
+        assert job.stage == "failed"
+        assert job.error == lost_worker_error(3)
+        assert job.finished_at == now
         assert state.claim(job_id(1), "w1", LEASE) is None
         assert not state.heartbeat(lease, "reduce", 0.5, LEASE)
 
@@ -347,7 +373,8 @@ class ReapContract:
         lease = running(state, 2)
         state.release(lease)
         reaped = state.reap(time.time() + LATER, max_attempts=1)
-        assert reaped.failed == [job_id(1)] and reaped.requeued == []
+        assert reaped.failed == [job_id(1)]
+        assert reaped.requeued == []
         assert stored(state, 1).error == lost_worker_error(1)
         assert stored(state, 2).status is JobStatus.QUEUED
 
@@ -356,9 +383,11 @@ class ReapContract:
         finished = done(state, 2)
         given_up = failed(state, 3)
         reaped = state.reap(time.time() + LATER, max_attempts=1)
-        assert reaped.requeued == [] and reaped.failed == []
+        assert reaped.requeued == []
+        assert reaped.failed == []
         assert stored(state, 1).status is JobStatus.QUEUED
-        assert stored(state, 2) == finished and stored(state, 3) == given_up
+        assert stored(state, 2) == finished
+        assert stored(state, 3) == given_up
 
     def test_reap_reports_many_jobs(self, state: JobState) -> None:
         for n in range(1, 6):
@@ -377,18 +406,22 @@ class ResubmitContract:
         job = stored(state)
         assert job.status is JobStatus.QUEUED
         assert (job.stage, job.progress, job.attempts, job.error) == ("queued", 0, 0, None)
-        assert job.started_at is None and job.finished_at is None
+        assert job.started_at is None
+        assert job.finished_at is None
         assert before <= job.created_at <= time.time()
         assert state.stale_queued(job.created_at) == []
         assert state.stale_queued(time.time() + 1) == [job_id(1)]
         again = state.claim(job_id(1), "w2", LEASE)
-        assert again is not None and again.attempt == 1
+        assert again is not None
+        assert again.attempt == 1
 
     def test_resubmit_a_done_job(self, state: JobState) -> None:
         done(state)
         assert state.resubmit(job_id(1), JobStatus.DONE)
         job = stored(state)
-        assert job.status is JobStatus.QUEUED and job.dag_bytes is None and job.etag is None
+        assert job.status is JobStatus.QUEUED
+        assert job.dag_bytes is None
+        assert job.etag is None
         assert state.list_done(10, None) == ([], None)
         assert state.status_counts()[JobStatus.DONE] == 0
 
@@ -457,12 +490,14 @@ class DeleteContract:
         failed(state, 2)
         state.delete(job_id(1))
         state.delete(job_id(2))
-        assert state.get(job_id(1)) is None and state.get(job_id(2)) is None
+        assert state.get(job_id(1)) is None
+        assert state.get(job_id(2)) is None
         assert state.status_counts()[JobStatus.DONE] == 0
         assert state.status_counts()[JobStatus.FAILED] == 0
         assert state.list_done(10, None) == ([], None)
         created, is_new = state.create(new_job(1))
-        assert is_new and created.status is JobStatus.QUEUED
+        assert is_new
+        assert created.status is JobStatus.QUEUED
 
     def test_delete_leaves_unfinished_jobs(self, state: JobState) -> None:
         state.create(new_job(1))
@@ -503,7 +538,8 @@ class ListDoneContract:
         failed(state, 5)
         running(state, 6)
         jobs, cursor = state.list_done(10, None)
-        assert [j.id for j in jobs] == [job_id(2), job_id(3), job_id(1)] and cursor is None
+        assert [j.id for j in jobs] == [job_id(2), job_id(3), job_id(1)]
+        assert cursor is None
         assert [j.finished_at for j in jobs] == [3000.25, 2000.125, 1000.5]
         assert jobs[0] == stored(state, 2)
 
@@ -534,10 +570,12 @@ class ListDoneContract:
         for n in range(1, 5):
             finish_at(state, monkeypatch, n, 100.0)
         first, cursor = state.list_done(2, None)
-        assert [j.id for j in first] == [job_id(4), job_id(3)] and cursor is not None
+        assert [j.id for j in first] == [job_id(4), job_id(3)]
+        assert cursor is not None
         state.delete(job_id(3))
         rest, end = state.list_done(2, cursor)
-        assert [j.id for j in rest] == [job_id(2), job_id(1)] and end is None
+        assert [j.id for j in rest] == [job_id(2), job_id(1)]
+        assert end is None
 
     def test_list_done_empty_and_bad_cursor(self, state: JobState) -> None:
         assert state.list_done(5, None) == ([], None)
@@ -631,7 +669,8 @@ class MetricsContract:
         assert durations["done"].count == 5
         assert durations["done"].sum == pytest.approx(10_007.65, rel=1e-12)
         timeout = durations["timeout"]
-        assert timeout.count == 1 and timeout.sum == pytest.approx(2.0)
+        assert timeout.count == 1
+        assert timeout.sum == pytest.approx(2.0)
         assert timeout.counts[BUILD_BUCKETS.index(2.5)] == 1
         assert math.isinf(BUILD_BUCKETS[-1])
 
@@ -640,7 +679,8 @@ def cancelled(state: JobState, n: int = 1) -> Job:
     """Create job ``n`` and cancel it while queued; returns the job as stored."""
     state.create(new_job(n))
     outcome = state.cancel(job_id(n))
-    assert outcome is not None and outcome.changed
+    assert outcome is not None
+    assert outcome.changed
     return outcome.job
 
 
@@ -650,11 +690,13 @@ class CancelContract:
         before = time.time()
         outcome = state.cancel(job_id(1))
         assert outcome is not None
-        assert outcome.changed and outcome.previous is JobStatus.QUEUED
+        assert outcome.changed
+        assert outcome.previous is JobStatus.QUEUED
         job = outcome.job
         assert job == stored(state)
         assert (job.status, job.stage, job.error) == (JobStatus.CANCELLED, "cancelled", None)
-        assert job.finished_at is not None and before <= job.finished_at <= time.time()
+        assert job.finished_at is not None
+        assert before <= job.finished_at <= time.time()
         assert state.claim(job_id(1), "w1", LEASE) is None
         assert state.stale_queued(time.time() + 1) == []
 
@@ -663,8 +705,10 @@ class CancelContract:
         assert state.heartbeat(lease, "voxelize", 0.25, LEASE)
         outcome = state.cancel(job_id(1))
         assert outcome is not None
-        assert outcome.changed and outcome.previous is JobStatus.RUNNING
-        assert outcome.job.status is JobStatus.CANCELLED and outcome.job.attempts == 1
+        assert outcome.changed
+        assert outcome.previous is JobStatus.RUNNING
+        assert outcome.job.status is JobStatus.CANCELLED
+        assert outcome.job.attempts == 1
         assert state.running_ids() == set()
         assert not state.heartbeat(lease, "reduce", 0.5, LEASE)
         assert not state.complete(lease, 10, "e")
@@ -677,9 +721,11 @@ class CancelContract:
         running(state, 2)
         state.cancel(job_id(1))
         reaped = state.reap(lease.expires + LATER, max_attempts=1)
-        assert reaped.requeued == [] and reaped.failed == [job_id(2)]
+        assert reaped.requeued == []
+        assert reaped.failed == [job_id(2)]
         reaped = state.reap(lease.expires + LATER, max_attempts=3)
-        assert reaped.requeued == [] and reaped.failed == []
+        assert reaped.requeued == []
+        assert reaped.failed == []
         assert stored(state, 1).status is JobStatus.CANCELLED
         assert stored(state, 1).error is None
 
@@ -692,7 +738,8 @@ class CancelContract:
         for status, job in jobs.items():
             outcome = state.cancel(job.id)
             assert outcome is not None, status
-            assert not outcome.changed and outcome.previous is status
+            assert not outcome.changed
+            assert outcome.previous is status
             assert outcome.job == job == stored(state, int(job.id, 16))
         assert state.list_done(10, None)[0] == [jobs[JobStatus.DONE]]
 
@@ -705,14 +752,17 @@ class CancelContract:
         for n, status in ((1, JobStatus.CANCELLED), (2, JobStatus.FAILED)):
             first = cancelled(state, n) if status is JobStatus.CANCELLED else failed(state, n)
             again, is_new = state.create(new_job(n))
-            assert not is_new and again == first
+            assert not is_new
+            assert again == first
             assert not state.resubmit(job_id(n), JobStatus.DONE)
             assert state.resubmit(job_id(n), status)
             job = stored(state, n)
             assert (job.status, job.stage, job.attempts) == ("queued", "queued", 0)
-            assert job.finished_at is None and job.error is None
+            assert job.finished_at is None
+            assert job.error is None
             lease = state.claim(job_id(n), "w1", LEASE)
-            assert lease is not None and lease.attempt == 1
+            assert lease is not None
+            assert lease.attempt == 1
 
     def test_fail_and_mark_enqueued_leave_a_cancelled_job(self, state: JobState) -> None:
         job = cancelled(state)
@@ -734,7 +784,8 @@ class CancelContract:
         state.create(new_job(3))
         counts = state.status_counts()
         assert counts[JobStatus.CANCELLED] == 2
-        assert counts[JobStatus.QUEUED] == 1 and counts[JobStatus.RUNNING] == 0
+        assert counts[JobStatus.QUEUED] == 1
+        assert counts[JobStatus.RUNNING] == 0
 
 
 def owned(state: JobState, n: int, *owners: str) -> None:
@@ -753,7 +804,8 @@ class OwnersContract:
         assert state.remove_owner(job_id(1), "alice") == {"bob"}
         assert state.owners(job_id(1)) == {"bob"}
         assert state.remove_owner(job_id(1), "bob") == set()
-        assert state.owners(job_id(1)) == set() and stored(state).status is JobStatus.QUEUED
+        assert state.owners(job_id(1)) == set()
+        assert stored(state).status is JobStatus.QUEUED
 
     def test_owners_are_per_job(self, state: JobState) -> None:
         state.create(new_job(1))
@@ -762,7 +814,8 @@ class OwnersContract:
         owned(state, 2, "bob")
         assert state.remove_owner(job_id(2), "alice") == {"bob"}
         assert state.owners(job_id(1)) == {"alice"}
-        assert state.active_jobs("alice") == 1 and state.active_jobs("bob") == 1
+        assert state.active_jobs("alice") == 1
+        assert state.active_jobs("bob") == 1
 
     def test_add_owner_of_an_unknown_job_records_nothing(self, state: JobState) -> None:
         state.add_owner(job_id(9), "alice")
@@ -770,7 +823,8 @@ class OwnersContract:
         assert state.remove_owner(job_id(9), "alice") == set()
         assert state.active_jobs("alice") == 0
         state.create(new_job(9))
-        assert state.owners(job_id(9)) == set() and state.active_jobs("alice") == 0
+        assert state.owners(job_id(9)) == set()
+        assert state.active_jobs("alice") == 0
 
     def test_active_jobs_by_status(self, state: JobState) -> None:
         state.create(new_job(1))
@@ -785,18 +839,21 @@ class OwnersContract:
             owned(state, n, "alice")
         owned(state, 7, "bob")
         assert state.active_jobs("alice") == 2
-        assert state.active_jobs("bob") == 1 and state.active_jobs("carol") == 0
+        assert state.active_jobs("bob") == 1
+        assert state.active_jobs("carol") == 0
 
     def test_active_jobs_follow_the_job(self, state: JobState) -> None:
         state.create(new_job(1))
         owned(state, 1, "alice")
         assert state.active_jobs("alice") == 1
         lease = state.claim(job_id(1), "w1", LEASE)
-        assert lease is not None and state.active_jobs("alice") == 1
+        assert lease is not None
+        assert state.active_jobs("alice") == 1
         assert state.reap(time.time() + LATER, 3).requeued == [job_id(1)]
         assert state.active_jobs("alice") == 1
         lease = state.claim(job_id(1), "w1", LEASE)
-        assert lease is not None and state.complete(lease, 10, "e1")
+        assert lease is not None
+        assert state.complete(lease, 10, "e1")
         assert state.active_jobs("alice") == 0
         assert state.resubmit(job_id(1), JobStatus.DONE)
         assert state.active_jobs("alice") == 1
@@ -805,17 +862,21 @@ class OwnersContract:
         assert state.resubmit(job_id(1), JobStatus.FAILED)
         assert state.active_jobs("alice") == 1
         state.cancel(job_id(1))
-        assert state.active_jobs("alice") == 0 and state.owners(job_id(1)) == {"alice"}
+        assert state.active_jobs("alice") == 0
+        assert state.owners(job_id(1)) == {"alice"}
 
     def test_two_owners_of_one_job(self, state: JobState) -> None:
         running(state, 1)
         owned(state, 1, "alice", "bob")
-        assert state.active_jobs("alice") == 1 and state.active_jobs("bob") == 1
+        assert state.active_jobs("alice") == 1
+        assert state.active_jobs("bob") == 1
         assert state.remove_owner(job_id(1), "alice") == {"bob"}
-        assert state.active_jobs("alice") == 0 and state.active_jobs("bob") == 1
+        assert state.active_jobs("alice") == 0
+        assert state.active_jobs("bob") == 1
         done(state, 2)
         owned(state, 2, "alice", "bob")
-        assert state.stored_bytes("alice") == 102 and state.stored_bytes("bob") == 102
+        assert state.stored_bytes("alice") == 102
+        assert state.stored_bytes("bob") == 102
 
     def test_stored_bytes_of_done_jobs_only(self, state: JobState) -> None:
         done(state, 1)
@@ -829,7 +890,8 @@ class OwnersContract:
             owned(state, n, "alice")
         owned(state, 7, "bob")
         assert state.stored_bytes("alice") == 101 + 102
-        assert state.stored_bytes("bob") == 107 and state.stored_bytes("carol") == 0
+        assert state.stored_bytes("bob") == 107
+        assert state.stored_bytes("carol") == 0
 
     def test_stored_bytes_change_with_the_jobs(self, state: JobState) -> None:
         for n in (1, 2, 3):
@@ -851,14 +913,18 @@ class OwnersContract:
             owned(state, n, "alice", "bob")
         for n in (1, 2, 3):
             state.delete(job_id(n))
-        assert state.owners(job_id(1)) == set() and state.owners(job_id(2)) == set()
+        assert state.owners(job_id(1)) == set()
+        assert state.owners(job_id(2)) == set()
         assert state.owners(job_id(3)) == {"alice", "bob"}
-        assert state.stored_bytes("alice") == 0 and state.active_jobs("bob") == 1
+        assert state.stored_bytes("alice") == 0
+        assert state.active_jobs("bob") == 1
         assert state.list_done(10, None, "alice") == ([], None)
         state.create(new_job(1))
-        assert state.owners(job_id(1)) == set() and state.active_jobs("alice") == 1
+        assert state.owners(job_id(1)) == set()
+        assert state.active_jobs("alice") == 1
         owned(state, 1, "bob")
-        assert state.owners(job_id(1)) == {"bob"} and state.active_jobs("bob") == 2
+        assert state.owners(job_id(1)) == {"bob"}
+        assert state.active_jobs("bob") == 2
 
     def test_list_done_of_an_owner(self, state: JobState, monkeypatch: pytest.MonkeyPatch) -> None:
         for n, at in ((1, 1000.5), (2, 3000.25), (3, 2000.125), (4, 4000.0)):
@@ -870,7 +936,8 @@ class OwnersContract:
         owned(state, 2, "bob")
         owned(state, 4, "bob")
         jobs, cursor = state.list_done(10, None, "alice")
-        assert [j.id for j in jobs] == [job_id(2), job_id(3), job_id(1)] and cursor is None
+        assert [j.id for j in jobs] == [job_id(2), job_id(3), job_id(1)]
+        assert cursor is None
         assert jobs[0] == stored(state, 2)
         assert done_pages(state, 10, "bob") == [[job_id(4), job_id(2)]]
         assert state.list_done(10, None, "carol") == ([], None)
@@ -900,11 +967,13 @@ class OwnersContract:
             finish_at(state, monkeypatch, n, 100.0)
             owned(state, n, "alice")
         first, cursor = state.list_done(2, None, "alice")
-        assert [j.id for j in first] == [job_id(6), job_id(5)] and cursor is not None
+        assert [j.id for j in first] == [job_id(6), job_id(5)]
+        assert cursor is not None
         state.delete(job_id(4))
         assert state.remove_owner(job_id(3), "alice") == set()
         rest, end = state.list_done(2, cursor, "alice")
-        assert [j.id for j in rest] == [job_id(2), job_id(1)] and end is None
+        assert [j.id for j in rest] == [job_id(2), job_id(1)]
+        assert end is None
 
     def test_list_done_of_an_owner_bad_cursor(self, state: JobState) -> None:
         with pytest.raises(BadCursor):

@@ -36,6 +36,8 @@ def test_sqlite_database_without_owners_table(tmp_path: Path) -> None:
     with sqlite3.connect(path) as db:
         db.execute("DROP TABLE owners")
     state = SqliteJobState(path)
-    assert state.get(job_id(1)) is not None and state.owners(job_id(1)) == set()
+    assert state.get(job_id(1)) is not None
+    assert state.owners(job_id(1)) == set()
     state.add_owner(job_id(1), "alice")
-    assert state.owners(job_id(1)) == {"alice"} and state.active_jobs("alice") == 1
+    assert state.owners(job_id(1)) == {"alice"}
+    assert state.active_jobs("alice") == 1

@@ -94,7 +94,8 @@ def test_two_apis_three_workers_forty_builds_one_worker_killed(
             futures = [pool.submit(submit, item) for item in uploads + duplicates]
             _wait_running_stage(a, victim_id)
             job_record = state.get(victim_id)
-            assert job_record is not None and job_record.worker is not None
+            assert job_record is not None
+            assert job_record.worker is not None
             killed_worker_id = job_record.worker
             killed_pid = int(killed_worker_id.split(":")[1])
             killed = next(p for p in workers if p.pid == killed_pid)
@@ -140,7 +141,8 @@ def test_two_apis_three_workers_forty_builds_one_worker_killed(
 
         # the two duplicated-and-done uploads answer 200 with no new work, on either API
         again = b.upload(uploads[0][1], uploads[0][2], depth=uploads[0][3])
-        assert again.status_code == 200 and again.json()["attempts"] == 1
+        assert again.status_code == 200
+        assert again.json()["attempts"] == 1
 
         # every DAG is served whole by both APIs from the shared store
         sizes: dict[str, int] = {}

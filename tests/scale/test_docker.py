@@ -101,14 +101,16 @@ def test_dockerfile_slim_base_non_root_healthcheck_and_commands() -> None:
     (base,) = _instruction(text, "FROM")
     assert re.fullmatch(r"python:3\.1[1-9]-slim(-\w+)?", base), base
     users = _instruction(text, "USER")
-    assert users and users[-1] not in ("root", "0")
+    assert users
+    assert users[-1] not in ("root", "0")
     env: dict[str, str] = {}
     for line in _instruction(text, "ENV"):
         env.update(dict(re.findall(r"(\w+)=(\S+)", line)))
     _settings_of({k: v for k, v in env.items() if k.startswith("SVDAG_")})
     (cmd,) = _instruction(text, "CMD")
     argv = json.loads(cmd)
-    assert argv[0] == "svdag" and make_parser().parse_args(argv[1:]).func is run_serve
+    assert argv[0] == "svdag"
+    assert make_parser().parse_args(argv[1:]).func is run_serve
     for src in _instruction(text, "COPY"):
         for path in src.split()[:-1]:
             assert (ROOT / path).exists(), f"COPY {path}: not in the repository"
@@ -120,7 +122,8 @@ def test_dockerfile_slim_base_non_root_healthcheck_and_commands() -> None:
 def _healthcheck_argv() -> list[str]:
     (line,) = _instruction(_dockerfile(), "HEALTHCHECK")
     argv: list[str] = json.loads(line.split(" CMD ", 1)[1])
-    assert argv[0] == "python" and "/readyz" in argv[-1]
+    assert argv[0] == "python"
+    assert "/readyz" in argv[-1]
     return [sys.executable, *argv[1:]]
 
 

@@ -28,7 +28,8 @@ def read_png(data: bytes) -> np.ndarray:
         chunks[kind] += body
         pos += 12 + length
     width, height, bits, color, _, _, _ = struct.unpack(">IIBBBBB", chunks[b"IHDR"])
-    assert (bits, color) == (8, 2) and b"IEND" in chunks
+    assert (bits, color) == (8, 2)
+    assert b"IEND" in chunks
     raw = np.frombuffer(zlib.decompress(chunks[b"IDAT"]), dtype=np.uint8)
     rows = raw.reshape(height, 1 + 3 * width)
     assert np.all(rows[:, 0] == 0)
@@ -80,8 +81,10 @@ def test_shadows_and_ao_only_darken() -> None:
     plain = render.render_rgb(data, *args, shadows=False, ao=0).astype(int)
     shadowed = render.render_rgb(data, *args, shadows=True, ao=0).astype(int)
     occluded = render.render_rgb(data, *args, shadows=False, ao=16).astype(int)
-    assert np.all(shadowed <= plain) and (shadowed < plain).any(axis=2).sum() > 20
-    assert np.all(occluded <= plain) and (occluded < plain).any(axis=2).sum() > 100
+    assert np.all(shadowed <= plain)
+    assert (shadowed < plain).any(axis=2).sum() > 20
+    assert np.all(occluded <= plain)
+    assert (occluded < plain).any(axis=2).sum() > 100
     # Deterministic.
     again = render.render_rgb(data, *args, shadows=False, ao=16).astype(int)
     np.testing.assert_array_equal(again, occluded)
@@ -137,5 +140,5 @@ def test_views_from_above_and_below() -> None:
 def test_bad_values(
     width: int, height: int, azimuth: float, elevation: float, fov: float, ao: int
 ) -> None:
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"^bad "):
         render.render_png(scene(3), width, height, azimuth, elevation, fov, True, ao)

@@ -72,7 +72,8 @@ def test_make_rays_aim_at_the_grid() -> None:
     # All start outside the grid, and every one meets its box (a full grid: all hit).
     full = rebuilt_full(grid)
     hits = trace.trace(full, origins, directions)
-    assert np.all(np.isfinite(hits.t)) and np.all(hits.t > 0)
+    assert np.all(np.isfinite(hits.t))
+    assert np.all(hits.t > 0)
     again = testrays.make_rays(grid, 5000, seed=1)
     np.testing.assert_array_equal(again[0], origins)
 
@@ -95,7 +96,8 @@ def test_check_build_passes_on_a_real_build(bunny: np.ndarray, bunny_6: bytes) -
     assert stats["violations"] == 0
     assert stats["checked"] >= 2900  # the bunny fills its grid: few first hits outside it
     assert 0.2 < stats["hit_fraction"] < 0.9
-    assert stats["seconds"] > 0 and stats["mrays_per_s"] > 0
+    assert stats["seconds"] > 0
+    assert stats["mrays_per_s"] > 0
     # Conservative voxels come a little before the surface: between 0 and ~2 voxels.
     assert 0.0 < stats["median_gap_voxels"] < 2.0
 
@@ -130,7 +132,8 @@ def test_mesh_first_hits_against_a_plane() -> None:
     directions = np.array([[0, 0, -1.0], [0, 0, 1.0], [0, 0, -1.0], [0, 0, -1.0]])
     t = testrays.mesh_first_hits(square, origins, directions)
     np.testing.assert_allclose(t[:2], [4.0, 3.0], atol=1e-5)
-    assert np.isinf(t[2]) and np.isinf(t[3])
+    assert np.isinf(t[2])
+    assert np.isinf(t[3])
 
 
 def test_count_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -139,7 +142,7 @@ def test_count_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SVDAG_TEST_RAYS", "2500")
     assert testrays.count_from_env() == 2500
     monkeypatch.setenv("SVDAG_TEST_RAYS", "-1")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="SVDAG_TEST_RAYS must be >= 0"):
         testrays.count_from_env()
 
 

@@ -219,7 +219,8 @@ def test_empty_grid() -> None:
         data = make_file(np.zeros((0, 3), dtype=np.int64), depth)
         origins, directions = rays_from_inside(rng, 1000, 1 << depth)
         hits = trace.trace_grid(data, origins, directions)
-        assert np.all(np.isinf(hits.t)) and np.all(hits.voxel == -1)
+        assert np.all(np.isinf(hits.t))
+        assert np.all(hits.voxel == -1)
 
 
 def test_t_max() -> None:
@@ -235,7 +236,8 @@ def test_t_max() -> None:
     hits = trace.trace_grid(data, origins, directions, t_max)
     check(grid, origins, directions, hits, t_max)
     kept = full.t <= t_max.astype(np.float32)
-    assert 0.1 < kept.mean() < 0.9 and np.isfinite(full.t[~kept]).any()
+    assert 0.1 < kept.mean() < 0.9
+    assert np.isfinite(full.t[~kept]).any()
     np.testing.assert_array_equal(hits.t[kept], full.t[kept])
     assert np.all(np.isinf(hits.t[~kept]))
     # A scalar t_max is broadcast (the kernels read one value for all).
@@ -323,8 +325,11 @@ def test_the_last_child_along_the_ray() -> None:
     origins, directions = [[0.5, 0.5, 0.5]] * 2, [[1.0, 0.75, 0.5]] * 2
     for kernel in trace.KERNELS:
         hits = trace.trace_grid(data, origins, directions, [np.inf, 14.9], kernel=kernel)
-        assert hits.t[0] == 15.0 and hits.voxel[0].tolist() == [15, 11, 8] and hits.axis[0] == 2
-        assert np.isinf(hits.t[1]) and hits.voxel[1].tolist() == [-1, -1, -1]  # ends before
+        assert hits.t[0] == 15.0
+        assert hits.voxel[0].tolist() == [15, 11, 8]
+        assert hits.axis[0] == 2
+        assert np.isinf(hits.t[1])  # ends before
+        assert hits.voxel[1].tolist() == [-1, -1, -1]
 
 
 @pytest.mark.parametrize("depth", [2, 3, 4, 6])
@@ -450,10 +455,13 @@ def test_scalar_and_simd_kernels_agree(depth: int) -> None:
     )
     # The payload as it is (-DTRACE_UNPACKED, what payloads of 2^24 words and more get).
     unpacked = trace.load_dag(data, packed=False)
-    assert not unpacked.packed and trace.load_dag(data).packed
+    assert not unpacked.packed
+    assert trace.load_dag(data).packed
     others = [scalar, portable]
-    for kernel in trace.KERNELS:
-        others.append(trace.trace_grid(unpacked, origins, directions, t_max, kernel=kernel))
+    others.extend(
+        trace.trace_grid(unpacked, origins, directions, t_max, kernel=kernel)
+        for kernel in trace.KERNELS
+    )
     others.append(
         trace.trace_grid(
             unpacked, origins, directions, t_max, kernel="simd", options=("-DTRACE_NO_GATHER",)
@@ -464,7 +472,7 @@ def test_scalar_and_simd_kernels_agree(depth: int) -> None:
         np.testing.assert_array_equal(simd.voxel, other.voxel)
         np.testing.assert_array_equal(simd.axis, other.axis)
     check(dense_grid(ijk, depth), origins, directions, scalar, t_max)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="kernel must be one of"):
         trace.trace_grid(data, origins, directions, kernel="gpu")
 
 
@@ -472,8 +480,10 @@ def test_zero_direction_is_a_miss() -> None:
     depth = 3
     data = make_file(np.argwhere(np.ones((8, 8, 8), dtype=bool)), depth)
     hits = trace.trace_grid(data, [[4.5, 4.5, 4.5], [4.5, 4.5, 4.5]], [[0, 0, 0], [0, 0, 1]])
-    assert np.isinf(hits.t[0]) and hits.voxel[0].tolist() == [-1, -1, -1]
-    assert hits.t[1] == 0 and hits.voxel[1].tolist() == [4, 4, 4]
+    assert np.isinf(hits.t[0])
+    assert hits.voxel[0].tolist() == [-1, -1, -1]
+    assert hits.t[1] == 0
+    assert hits.voxel[1].tolist() == [4, 4, 4]
 
 
 @pytest.mark.parametrize("packed", [True, False])
