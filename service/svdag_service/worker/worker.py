@@ -173,13 +173,15 @@ class Worker:
         else:
             self._store(job, outcome, lease)
 
-    def _lost(self, job_id: str, message: str) -> None:
-        """The job's lease was refused mid-build: cancelled (its upload goes), or taken
-        over by another worker (which keeps it)."""
+    def _lost(self, job_id: str, message: str, stored: bool = False) -> None:
+        """The job's lease was refused mid-build: cancelled (its upload goes, and the DAG
+        when ``stored`` already), or taken over by another worker (which keeps them)."""
         now = self.state.get(job_id)
         if now is not None and now.status == JobStatus.CANCELLED:
             log.info("job %s was cancelled; its build was stopped", job_id)
             self._drop_upload(job_id)
+            if stored and not self.store.remove(job_id):
+                log.warning("job %s: the cancelled job's DAG is being served; left", job_id)
         else:
             log.warning("job %s: %s", job_id, message)
 
@@ -217,7 +219,9 @@ class Worker:
 
     def _store(self, job: Job, outcome: Outcome, lease: Lease) -> None:
         """Store a built DAG, keep the store within its quota and complete the job."""
-        self.state.heartbeat(lease, "store", 1.0, self.settings.lease_seconds)
+        if not self.state.heartbeat(lease, "store", 1.0, self.settings.lease_seconds):
+            self._lost(job.id, "built, but its lease was lost; the DAG was not stored")
+            return
         meta = {
             "id": job.id,
             "options": job.options,
@@ -239,7 +243,9 @@ class Worker:
             protect={job.id} | self.state.running_ids(), on_evict=self.state.delete
         )
         if not self.state.complete(lease, stored.size, stored.etag):
-            self._lost(job.id, "built, but its lease was taken over; left to the other worker")
+            self._lost(
+                job.id, "built, but its lease was taken over; left to the other worker", True
+            )
             return
         self._drop_upload(job.id)
         log.info("job %s done: %d bytes", job.id, stored.size)
