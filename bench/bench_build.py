@@ -16,8 +16,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-MESHES = ROOT.parent / "shared" / "meshes"
+from paths import MESHES
+
 SVDAG = Path(sys.executable).parent / "svdag"
 
 TRIMESH_SNIPPET = """

@@ -32,8 +32,7 @@ import httpx
 
 from svdag_service.jobs.redis_state import RedisJobState
 
-ROOT = Path(__file__).resolve().parents[1]
-MESHES = ROOT.parent / "shared" / "meshes"
+from paths import MESHES
 
 # (mesh, depth): small to medium builds of every shared mesh type.
 MIX = [

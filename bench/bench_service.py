@@ -39,8 +39,7 @@ import numpy as np
 from svdag.format import DagNodes, InteriorLevel, encode
 from svdag_service.storage.store import DagStore
 
-ROOT = Path(__file__).resolve().parents[1]
-MESHES = ROOT.parent / "shared" / "meshes"
+from paths import MESHES
 
 
 def free_port() -> int:

@@ -17,7 +17,6 @@ import argparse
 import time
 from collections.abc import Callable
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,10 +26,12 @@ from svdag_service.builder.pipeline import BuildOptions, build_mesh
 from svdag_service.tracer import render, testrays
 from svdag_service.tracer import tracing as trace
 
-ROOT = Path(__file__).resolve().parents[1]
+from paths import MESHES as SHARED_MESHES
+from paths import ROOT
+
 MESHES = {
-    "bunny": ROOT.parent / "shared" / "meshes" / "stanford_bunny.obj",
-    "sponza": ROOT.parent / "shared" / "meshes" / "sponza_decimated.obj",
+    "bunny": SHARED_MESHES / "stanford_bunny.obj",
+    "sponza": SHARED_MESHES / "sponza_decimated.obj",
 }
 CACHE = ROOT / "build" / "bench-trace"
 

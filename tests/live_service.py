@@ -16,9 +16,7 @@ from typing import Any
 
 import httpx
 
-MESHES = Path(__file__).resolve().parents[2].parent / "shared" / "meshes"
-if not MESHES.is_dir():
-    MESHES = Path("/work/shared/meshes")
+from tests.paths import MESHES as MESHES  # re-exported: the service tests import it from here
 
 BASE_ENV = {
     # Rate limits are tested on services of their own; the shared ones serve many tests.

@@ -16,7 +16,8 @@ from typing import Any
 
 import pytest
 
-from tests.live_service import MESHES, Service
+from tests.live_service import Service
+from tests.paths import MESHES
 
 # No parse at upload: a bad mesh is accepted and fails in the worker (BuildFailed).
 CLIENT_ENV = {"SVDAG_CHECK_UPLOAD_MAX_BYTES": "0"}

@@ -1,7 +1,5 @@
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -9,10 +7,6 @@ from svdag_opencl.device import Device, get_context
 
 from svdag_service.builder import morton
 from svdag_service.builder.voxelize import voxelize_grid
-
-SHARED = Path(__file__).resolve().parents[2].parent / "shared"
-MESHES = SHARED / "meshes"
-OCTREES = SHARED / "octree"
 
 
 @pytest.fixture(scope="session")

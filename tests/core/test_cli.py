@@ -14,8 +14,8 @@ import trimesh
 
 from svdag import format as svdag_format
 from svdag.cli import main
+from tests.paths import MESHES, OCTREES
 
-from .conftest import MESHES, OCTREES
 from .reference import minimal_dag_counts
 
 STATS_KEYS = {

@@ -19,8 +19,7 @@ from svdag_service.builder.mesh_limits import (
     MeshTooLarge,
     check_declared_sizes,
 )
-
-from .conftest import MESHES
+from tests.paths import MESHES
 
 LIMITS = MeshLimits(triangles=50_000_000)
 POSITIONS = struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0)

@@ -12,8 +12,8 @@ import pytest
 from svdag import format as svdag_format
 from svdag.cli import main
 from svdag_service.builder.octree import RECORD
+from tests.paths import OCTREES
 
-from .conftest import OCTREES
 from .reference import minimal_dag_counts
 
 

@@ -9,8 +9,9 @@ from svdag_opencl.device import Device
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.pipeline import grid_for
 from svdag_service.builder.voxelize import to_grid
+from tests.paths import MESHES
 
-from .conftest import MESHES, voxel_set
+from .conftest import voxel_set
 from .reference import voxelize_reference
 
 

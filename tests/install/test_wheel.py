@@ -19,9 +19,8 @@ from pathlib import Path
 import pytest
 
 from svdag import format as svdag_format
-from tests.live_service import MESHES, Service
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.live_service import Service
+from tests.paths import MESHES, REPO
 
 
 @pytest.fixture(scope="module")
@@ -30,11 +29,11 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # left there by an earlier build would end up in the wheel.
     source = tmp_path_factory.mktemp("source")
     for name in ("pyproject.toml", "README.md", "LICENSE"):
-        if (ROOT / name).exists():
-            shutil.copy2(ROOT / name, source / name)
+        if (REPO / name).exists():
+            shutil.copy2(REPO / name, source / name)
     for folder in ("client", "service", "opencl"):
         shutil.copytree(
-            ROOT / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__")
+            REPO / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__")
         )
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run(
@@ -55,9 +54,9 @@ def _package_dirs(root: Path) -> set[str]:
 def test_the_wheel_holds_every_package_and_kernel(wheel: Path) -> None:
     names = zipfile.ZipFile(wheel).namelist()
     packages = {name.rsplit("/", 1)[0].replace("/", ".") for name in names if "__init__" in name}
-    source = set().union(*(_package_dirs(ROOT / top) for top in ("client", "opencl", "service")))
+    source = set().union(*(_package_dirs(REPO / top) for top in ("client", "opencl", "service")))
     assert source <= packages, f"missing from the wheel: {sorted(source - packages)}"
-    kernels = {p.name for p in (ROOT / "opencl").rglob("*.cl")}
+    kernels = {p.name for p in (REPO / "opencl").rglob("*.cl")}
     assert kernels
     assert kernels <= {Path(n).name for n in names if n.endswith(".cl")}
 

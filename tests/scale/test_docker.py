@@ -21,11 +21,11 @@ import yaml
 from svdag.cli import make_parser
 from svdag_service.cli.serve import run_serve, run_worker_command
 from svdag_service.settings import Settings
+from tests.paths import REPO
 
 from .conftest import RedisService
 
-ROOT = Path(__file__).resolve().parents[2]
-DOCKER = ROOT / "docker"
+DOCKER = REPO / "docker"
 
 
 def _compose() -> dict[str, Any]:
@@ -113,9 +113,9 @@ def test_dockerfile_slim_base_non_root_healthcheck_and_commands() -> None:
     assert make_parser().parse_args(argv[1:]).func is run_serve
     for src in _instruction(text, "COPY"):
         for path in src.split()[:-1]:
-            assert (ROOT / path).exists(), f"COPY {path}: not in the repository"
+            assert (REPO / path).exists(), f"COPY {path}: not in the repository"
     assert '".[server]"' in text  # PoCL from the pyopencl[pocl] wheels of the server extra
-    pyproject = (ROOT / "pyproject.toml").read_text()
+    pyproject = (REPO / "pyproject.toml").read_text()
     assert "pyopencl[pocl]" in pyproject
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -15,10 +13,10 @@ from svdag_service.builder.pipeline import BuildOptions, build_mesh
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.tracer import testrays
 from svdag_service.tracer import tracing as trace
+from tests.paths import MESHES
 from tests.trace.dda_reference import dda
 from tests.trace.test_trace import check
 
-MESHES = Path(__file__).resolve().parents[2].parent / "shared" / "meshes"
 BUNNY = MESHES / "stanford_bunny.obj"
 STATS_KEYS = {
     "count",
