@@ -11,17 +11,19 @@ import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 import anyio
 from fastapi import FastAPI
 
 from svdag import __version__
-from svdag_service.access.keys import KeyFile
+from svdag_service.access.keys import KeyFile, KeyFileError
 from svdag_service.access.ratelimit import RateLimiter
 from svdag_service.api import builds, dags, docs, health, jobs, metrics, rays
 from svdag_service.api.auth import docs_dependencies
 from svdag_service.api.deps import Services
-from svdag_service.api.problems import install_problem_handlers, problem_openapi
+from svdag_service.api.openapi import document
+from svdag_service.api.problems import install_problem_handlers
 from svdag_service.jobs.factory import open_job_state
 from svdag_service.jobs.huey_queue import JobQueue
 from svdag_service.metrics import ApiMetrics
@@ -96,5 +98,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     guard = docs_dependencies(settings.public_docs)
     app.include_router(metrics.router, dependencies=guard)
     app.include_router(docs.router, dependencies=guard)
-    app.openapi = problem_openapi(app)  # type: ignore[method-assign]
+    app.state.openapi_documents = {}
+
+    def openapi() -> dict[str, Any]:
+        try:
+            keys_required = services.keys.configured()
+        except KeyFileError:
+            keys_required = True
+        return document(app, settings, keys_required)
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app

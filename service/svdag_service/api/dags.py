@@ -18,7 +18,7 @@ from starlette.types import Receive, Scope, Send
 
 from svdag_service.api.auth import Builder, Reader
 from svdag_service.api.deps import Services, ServicesDep
-from svdag_service.api.fields import echo
+from svdag_service.api.fields import echo, loose_query
 from svdag_service.api.models import DagItem, DagList, DagStatsOut, JobLinks, iso
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.jobs.models import JobStatus
@@ -276,14 +276,21 @@ async def get_stats(dag_id: str, services: ServicesDep, caller: Reader) -> DagSt
     responses=problem_responses(422, e422="Bad limit or cursor"),
 )
 def list_dags(
+    request: Request,
     services: ServicesDep,
     caller: Reader,
     limit: Annotated[int, Query(ge=1, le=1000, description="DAGs per page")] = 50,
-    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=200, description="next_cursor of the previous page; empty: the first"),
+    ] = None,
 ) -> DagList:
+    loose = loose_query(request.query_params, ("limit",))
+    if loose is not None:
+        raise Problem(422, loose)
     owner = None if caller.is_admin else caller.owner
     try:
-        jobs, next_cursor = services.state.list_done(limit, cursor, owner=owner)
+        jobs, next_cursor = services.state.list_done(limit, cursor or None, owner=owner)
     except BadCursor as exc:
         raise Problem(422, str(exc)) from None
     items = [

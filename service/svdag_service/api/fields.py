@@ -8,6 +8,7 @@ digits. Everything here takes plain ASCII decimal numbers of bounded length only
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable, Mapping
 
 ECHO_CHARS = 40
 _INT = re.compile(r"[0-9]{1,19}")
@@ -37,3 +38,20 @@ def parse_float(text: str) -> float | None:
 def content_length(header: str | None) -> int | None:
     """A ``Content-Length`` value, or ``None`` when absent or malformed."""
     return None if header is None else parse_int(header.strip())
+
+
+def loose_query(
+    query: Mapping[str, str], integers: Iterable[str] = (), numbers: Iterable[str] = ()
+) -> str | None:
+    """Why the query is refused, or ``None``: FastAPI's parsing takes ``1_0``, ``+5``,
+    `` 10`` and ``10.0`` for integers (``1_0`` for numbers too); here each of ``integers``
+    must be plain ASCII decimal digits and each of ``numbers`` a decimal number."""
+    for names, parse, kind in (
+        (integers, parse_int, "an integer"),
+        (numbers, parse_float, "a number"),
+    ):
+        for name in names:
+            text = query.get(name)
+            if text is not None and parse(text) is None:
+                return f"{name} must be {kind} in plain decimal digits, not {echo(text)}"
+    return None

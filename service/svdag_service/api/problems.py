@@ -2,24 +2,23 @@
 
 Routes raise :class:`Problem`; FastAPI's own errors (validation, unknown routes) and
 unexpected exceptions are turned into the same shape. :func:`problem_responses`
-declares error codes on a route; :func:`problem_openapi` rewrites every 4xx/5xx
-response of the document to the problem media type and schema.
+declares error codes on a route; the OpenAPI document serves every 4xx/5xx as
+the problem media type (:mod:`svdag_service.api.openapi`).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from http import HTTPStatus
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+from starlette.routing import Match
 
 from svdag_service.operations.errors import (
     Conflict,
@@ -32,6 +31,7 @@ from svdag_service.operations.errors import (
 from svdag_service.storage.disk import is_full, is_read_only
 
 PROBLEM_TYPE = "application/problem+json"
+PATH_CHARS = 100
 log = logging.getLogger("svdag.api")
 
 
@@ -83,9 +83,16 @@ def problem_response(
         "detail": detail,
     }
     if request is not None:
-        body["instance"] = request.url.path
+        body["instance"] = _path(request)
     body.update(extra)
     return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_TYPE)
+
+
+def _path(request: Request) -> str:
+    """The request's path for an answer, cut to :data:`PATH_CHARS` (an id of 10 kB is not
+    sent back whole)."""
+    path = request.url.path
+    return path if len(path) <= PATH_CHARS else path[:PATH_CHARS] + "…"
 
 
 async def _on_problem(request: Request, exc: Exception) -> JSONResponse:
@@ -113,10 +120,23 @@ async def _on_http(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     detail = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).description
     if exc.status_code == 404:
-        detail = f"no route {request.method} {request.url.path}; see /docs for the API"
-    elif exc.status_code == 405:
-        detail = f"{request.method} is not allowed on {request.url.path}; see /docs"
-    return problem_response(request, exc.status_code, detail, headers=dict(exc.headers or {}))
+        detail = f"no route {request.method[:16]} {_path(request)}; see /docs for the API"
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405:
+        allowed = _allowed_methods(request)
+        headers["Allow"] = ", ".join(allowed)
+        detail = f"{request.method[:16]} is not allowed on this path; it takes {', '.join(allowed)}"
+    return problem_response(request, exc.status_code, detail, headers=headers)
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """Every method some route takes on the request's path (the ``Allow`` of a 405)."""
+    methods: set[str] = set()
+    for route in request.app.routes:
+        match, _ = route.matches(request.scope)
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
 
 
 def storage_problem(exc: OSError, doing: str) -> Problem:
@@ -194,52 +214,3 @@ def problem_responses(*codes: int, **descriptions: str) -> dict[int | str, dict[
             "description": descriptions.get(f"e{code}", HTTPStatus(code).phrase),
         }
     return out
-
-
-_ACCESS_RESPONSES = {
-    "401": "No API key, or an unknown one, while the service has keys",
-    "403": "The API key lacks the scope this needs",
-    "429": "Too many requests of this kind (SVDAG_RATE_*), or too many jobs at once; "
-    "Retry-After says when to try again",
-}
-
-
-def _add_access_responses(op: dict[str, Any]) -> None:
-    """401 and 403 on every operation that takes a key (429 where it is rate limited)."""
-    if not op.get("security"):
-        return
-    responses = op.setdefault("responses", {})
-    for code in ("401", "403"):
-        responses.setdefault(code, {"description": _ACCESS_RESPONSES[code]})
-
-
-def problem_openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
-    """An ``app.openapi`` that serves every error response as ``application/problem+json``."""
-
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema:
-            return app.openapi_schema
-        doc = get_openapi(title=app.title, version=app.version, routes=app.routes)
-        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-        schemas["ProblemDetails"] = ProblemDetails.model_json_schema()
-        ref = {"$ref": "#/components/schemas/ProblemDetails"}
-        for path in doc.get("paths", {}).values():
-            for op in path.values():
-                _add_access_responses(op)
-                for code, resp in op.get("responses", {}).items():
-                    if code[:1] in ("4", "5"):
-                        resp["content"] = {PROBLEM_TYPE: {"schema": ref}}
-                responses = op.setdefault("responses", {})
-                responses.setdefault(
-                    "500",
-                    {
-                        "description": "Internal Server Error",
-                        "content": {PROBLEM_TYPE: {"schema": ref}},
-                    },
-                )
-        for name in ("HTTPValidationError", "ValidationError"):
-            schemas.pop(name, None)
-        app.openapi_schema = doc
-        return doc
-
-    return openapi

@@ -29,11 +29,13 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from numpy.typing import NDArray
 
+from svdag import format as svdag_format
+from svdag.grid import Grid
 from svdag_service.api.auth import Reader, rate_limited
 from svdag_service.api.bodies import timed_chunks
 from svdag_service.api.dags import _matches, _not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
-from svdag_service.api.fields import content_length
+from svdag_service.api.fields import content_length, loose_query
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.settings import Settings
 from svdag_service.storage.store import OpenDag
@@ -50,6 +52,7 @@ NPY_HEADER_MAX = 4096  # bytes of an .npy file before its data, at most
 JSON_BYTES_PER_RAY = 400  # generous: six numbers of up to ~30 characters, and punctuation
 RENDER_VERSION = 1
 ANGLE_DECIMALS = 2
+FOV_STEP = 10.0**-ANGLE_DECIMALS  # a quantized field of view stays inside (0, 180)
 RENDER_CACHE_CONTROL = "public, max-age=86400"
 RENDER_HEADER = "X-Render-Cache"
 
@@ -201,6 +204,32 @@ def _finite(origins: NDArray[Any], directions: NDArray[Any]) -> tuple[NDArray[An
     return origins, directions
 
 
+def in_float32_range(
+    header: bytes | memoryview, origins: NDArray[Any], directions: NDArray[Any]
+) -> None:
+    """422 naming the first ray whose grid coordinates (voxels, float32 in the tracer, see
+    :meth:`svdag.grid.Grid.to_grid`) overflow float32: the tracer would answer a miss.
+
+    Args:
+        header: the start of the ``.svdag`` file (its header gives the grid).
+        origins, directions: (n, 3) mesh coordinates, finite.
+    """
+    grid = Grid.from_header(svdag_format.read_header(header)[0])
+    with np.errstate(over="ignore"):
+        g_o, g_d = grid.to_grid(origins, directions)
+    for name, a in (("origins", g_o), ("directions", g_d)):
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise Problem(
+                422,
+                f"{name} too large: ray {first} is {a[first].tolist()} in voxels of this DAG's "
+                "grid, beyond float32 (3.4e38), the tracer's precision",
+                title="Bad rays",
+                ray=first,
+            )
+
+
 def npy_answer(t: NDArray[np.float32], voxel: NDArray[np.int32]) -> bytes:
     """An ``.npy`` file of (n,) records ``t <f4``, ``voxel <i4 (3,)``."""
     out = np.empty(t.shape[0], dtype=RAY_DTYPE)
@@ -345,6 +374,7 @@ async def post_rays(
                 request, settings, 64 + JSON_BYTES_PER_RAY * limit, "for JSON rays"
             )
             origins, directions = await run_in_threadpool(parse_json_rays, body, limit)
+        await run_in_threadpool(in_float32_range, dag.view, origins, directions)
         try:
             t, voxel = await tracer.trace(dag, origins, directions)
         except TracerUnavailable as exc:
@@ -414,6 +444,11 @@ async def get_render(
     ao: Annotated[int, Query(ge=0, le=256, description="ambient-occlusion rays per pixel")] = 0,
 ) -> Response:
     settings = services.settings
+    loose = loose_query(
+        request.query_params, ("width", "height", "ao"), ("azimuth", "elevation", "fov")
+    )
+    if loose is not None:
+        raise Problem(422, loose, title="Bad render parameters")
     _check_render(settings.render_max_size, settings.render_max_ao, width, height, ao)
     rays = width * height * (1 + int(shadows) + ao)
     if rays > settings.render_max_rays:
@@ -432,7 +467,7 @@ async def get_render(
             # Angles to 0.01 degree: the cache's keys (and pictures) are a finite set.
             "azimuth": round(azimuth, ANGLE_DECIMALS),
             "elevation": round(elevation, ANGLE_DECIMALS),
-            "fov": round(fov, ANGLE_DECIMALS),
+            "fov": min(max(round(fov, ANGLE_DECIMALS), FOV_STEP), 180.0 - FOV_STEP),
             "shadows": shadows,
             "ao": ao,
         }

@@ -5,7 +5,9 @@
 - a connection must send a request's headers within ``SVDAG_HEADER_TIMEOUT_SECONDS``
   of opening (or of its previous answer), else it is closed: a client that trickles
   its headers, or connects and sends nothing, cannot hold a descriptor forever;
-- idle keep-alive connections close after 5 s; headers are at most 64 KiB.
+- idle keep-alive connections close after 5 s; headers are at most 64 KiB (431 above);
+- a request that is not HTTP/1.1 (a malformed request line, ``Content-Length``, ...) is
+  answered 400 in ``application/problem+json``, as every other error.
 
 Upload bodies have limits of their own (:mod:`svdag_service.api.upload`).
 """
@@ -14,9 +16,12 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import json
 import logging
+from http import HTTPStatus
 from typing import Any
 
+import httptools
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from svdag_service.settings import Settings
@@ -35,10 +40,66 @@ class HeaderTimeoutProtocol(HttpToolsProtocol):
         super().__init__(*args, **kwargs)
         self.header_timeout = header_timeout
         self._header_timer: asyncio.TimerHandle | None = None
+        self._header_bytes = 0  # received while the timer waits for a request's headers
+        self._head_bytes = 0  # of the request line and headers parsed so far
+        self._head_too_large = False
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self._arm()
+
+    def data_received(self, data: bytes) -> None:
+        waiting = self._header_timer is not None
+        if waiting:
+            self._header_bytes += len(data)
+        super().data_received(data)
+        # httptools has no limit of its own: headers still incomplete past it are refused.
+        if waiting and self._header_timer is not None and self._header_bytes > MAX_HEADER_BYTES:
+            self._disarm()
+            self._send_problem(431, f"the request's headers exceed {MAX_HEADER_BYTES} bytes")
+
+    def on_message_begin(self) -> None:
+        self._head_bytes = 0
+        super().on_message_begin()
+
+    def on_url(self, url: bytes) -> None:
+        self._count_head(len(url))
+        super().on_url(url)
+
+    def on_header(self, name: bytes, value: bytes) -> None:
+        self._count_head(len(name) + len(value) + 4)
+        super().on_header(name, value)
+
+    def _count_head(self, size: int) -> None:
+        """Stop the parser (``send_400_response`` answers 431) past MAX_HEADER_BYTES."""
+        self._head_bytes += size
+        if self._head_bytes > MAX_HEADER_BYTES:
+            self._head_too_large = True
+            raise httptools.HttpParserError("headers too large")
+
+    def send_400_response(self, msg: str) -> None:
+        if self._head_too_large:
+            self._send_problem(431, f"the request's headers exceed {MAX_HEADER_BYTES} bytes")
+            return
+        self._send_problem(
+            400, "the request is not valid HTTP/1.1 (its request line or a header such as "
+            "Content-Length is malformed)",
+        )  # fmt: skip
+
+    def _send_problem(self, status: int, detail: str) -> None:
+        """Answer ``status`` as problem+json outside any request cycle, and close."""
+        if self.transport.is_closing():
+            return
+        phrase = HTTPStatus(status).phrase
+        body = json.dumps(
+            {"type": "about:blank", "title": phrase, "status": status, "detail": detail}
+        ).encode()
+        head = (
+            f"HTTP/1.1 {status} {phrase}\r\ncontent-type: application/problem+json\r\n"
+            f"content-length: {len(body)}\r\nconnection: close\r\n\r\n"
+        )
+        self.transport.write(head.encode("ascii") + body)
+        self.transport.close()
 
     def on_headers_complete(self) -> None:
         self._disarm()
@@ -55,6 +116,7 @@ class HeaderTimeoutProtocol(HttpToolsProtocol):
 
     def _arm(self) -> None:
         self._disarm()
+        self._header_bytes = 0
         self._header_timer = self.loop.call_later(self.header_timeout, self._expire)
 
     def _disarm(self) -> None:

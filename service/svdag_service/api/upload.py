@@ -12,6 +12,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
@@ -70,6 +71,14 @@ class _FormReader:
         self._hash = hashlib.sha256()
         self._head = bytearray()
         self._parts = 0
+
+    def callbacks(self) -> dict[str, Any]:
+        """The parser's callbacks: this reader's ``on_*`` methods."""
+        names = (
+            "on_part_begin", "on_part_data", "on_part_end", "on_header_field",
+            "on_header_value", "on_header_end", "on_headers_finished",
+        )  # fmt: skip
+        return {name: getattr(self, name) for name in names}
 
     def on_part_begin(self) -> None:
         self._parts += 1
@@ -153,7 +162,29 @@ async def receive_upload(request: Request, settings: Settings, file_field: str =
         Problem: 415 not a multipart form; 413 the file is over ``max_upload_bytes``;
             400 a broken form; 408 the body stalled or took too long.
     """
-    tmp_dir, max_bytes = settings.tmp_dir, settings.max_upload_bytes
+    boundary = _boundary(request, file_field)
+    _check_declared_length(request, settings.max_upload_bytes)
+    reader = _FormReader(file_field, settings.tmp_dir, settings.max_upload_bytes)
+    parser = MultipartParser(boundary, reader.callbacks())  # type: ignore[arg-type]
+    try:
+        await _feed(request, settings, reader, parser)
+        upload = reader.finish()
+    except BaseException:
+        reader.finish().discard()
+        raise
+    if reader.too_large:
+        upload.discard()
+        raise _too_large(settings.max_upload_bytes)
+    try:
+        parser.finalize()
+    except Exception as exc:
+        upload.discard()
+        raise Problem(400, f"the multipart form is incomplete: {exc}") from None
+    return upload
+
+
+def _boundary(request: Request, file_field: str) -> bytes:
+    """The multipart boundary, or 415 for any other kind of body."""
     ctype, params = parse_options_header(request.headers.get("content-type"))
     boundary = params.get(b"boundary")
     if ctype != b"multipart/form-data" or not boundary:
@@ -162,57 +193,49 @@ async def receive_upload(request: Request, settings: Settings, file_field: str =
             "send the mesh as multipart/form-data with a file field named "
             f"{file_field!r} (e.g. curl -F {file_field}=@model.obj)",
         )
-    limit_text = f"{max_bytes} bytes ({max_bytes / 2**20:.0f} MiB)"
+    return bytes(boundary)
+
+
+def _limit_text(max_bytes: int) -> str:
+    return f"{max_bytes} bytes ({max_bytes / 2**20:.0f} MiB)"
+
+
+def _too_large(max_bytes: int) -> Problem:
+    return Problem(
+        413,
+        f"the mesh is larger than the limit of {_limit_text(max_bytes)} (SVDAG_MAX_UPLOAD_BYTES)",
+        headers={"Connection": "close"},
+    )
+
+
+def _check_declared_length(request: Request, max_bytes: int) -> None:
+    """413 before reading a body whose Content-Length is over the limit (and the form)."""
     length = content_length(request.headers.get("content-length"))
     if length is not None and length > max_bytes + 1024 * 1024:
         raise Problem(
             413,
-            f"the upload is {length} bytes; the limit is {limit_text} (SVDAG_MAX_UPLOAD_BYTES)",
+            f"the upload is {length} bytes; the limit is {_limit_text(max_bytes)} "
+            "(SVDAG_MAX_UPLOAD_BYTES)",
             headers={"Connection": "close"},
         )
-    reader = _FormReader(file_field, tmp_dir, max_bytes)
-    callbacks = {
-        "on_part_begin": reader.on_part_begin,
-        "on_part_data": reader.on_part_data,
-        "on_part_end": reader.on_part_end,
-        "on_header_field": reader.on_header_field,
-        "on_header_value": reader.on_header_value,
-        "on_header_end": reader.on_header_end,
-        "on_headers_finished": reader.on_headers_finished,
-    }
-    parser = MultipartParser(boundary, callbacks)  # type: ignore[arg-type]
+
+
+async def _feed(
+    request: Request, settings: Settings, reader: _FormReader, parser: MultipartParser
+) -> None:
+    """Stream the body into ``parser``; past the size limit, drain a little and stop."""
     drained = 0
-    try:
-        async for chunk in timed_chunks(
-            request, settings.body_idle_seconds, settings.body_max_seconds
-        ):
-            if reader.too_large:
-                drained += len(chunk)
-                if drained > _DRAIN_BYTES:
-                    break
-                continue
-            try:
-                parser.write(chunk)
-            except OSError as exc:
-                raise storage_problem(exc, "for the upload") from None
-            except Exception as exc:
-                raise Problem(400, f"the multipart form is malformed: {exc}") from None
-            if reader.error:
-                raise Problem(422, reader.error)
-        upload = reader.finish()
-    except BaseException:
-        reader.finish().discard()
-        raise
-    if reader.too_large:
-        upload.discard()
-        raise Problem(
-            413,
-            f"the mesh is larger than the limit of {limit_text} (SVDAG_MAX_UPLOAD_BYTES)",
-            headers={"Connection": "close"},
-        )
-    try:
-        parser.finalize()
-    except Exception as exc:
-        upload.discard()
-        raise Problem(400, f"the multipart form is incomplete: {exc}") from None
-    return upload
+    async for chunk in timed_chunks(request, settings.body_idle_seconds, settings.body_max_seconds):
+        if reader.too_large:
+            drained += len(chunk)
+            if drained > _DRAIN_BYTES:
+                return
+            continue
+        try:
+            parser.write(chunk)
+        except OSError as exc:
+            raise storage_problem(exc, "for the upload") from None
+        except Exception as exc:
+            raise Problem(400, f"the multipart form is malformed: {exc}") from None
+        if reader.error:
+            raise Problem(422, reader.error)
