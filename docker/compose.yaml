@@ -1,5 +1,8 @@
 # svdag on one Redis queue: an API, two workers and Redis; the DAG store is a volume
 # they all mount (on several hosts, a shared file system such as NFS in its place).
+# The API listens on every address, so it needs API keys: make the key file first
+# (it holds hashes only; the key is printed once) and it travels as a secret:
+#   SVDAG_KEYS_FILE=docker/keys.json svdag keys add ops --scopes admin
 #   docker compose -f docker/compose.yaml up --build
 name: svdag
 
@@ -32,6 +35,9 @@ services:
     environment:
       <<: *svdag-env
       SVDAG_PORT: "8000"
+      SVDAG_KEYS_FILE: /run/secrets/svdag_keys
+    secrets:
+      - svdag_keys
     ports:
       - "8000:8000"
     volumes:
@@ -66,3 +72,7 @@ services:
 volumes:
   store: {}
   redis: {}
+
+secrets:
+  svdag_keys:
+    file: ./keys.json
