@@ -175,6 +175,21 @@ def test_cancel_a_running_build(open_service: Service) -> None:
     assert "cancelled" in r.json()["detail"], r.text
 
 
+def test_a_build_cancelled_and_uploaded_again_at_once_is_built(open_service: Service) -> None:
+    svc = open_service
+    svc.start_worker()
+    mesh = variant("stanford_bunny.obj", "cancel-then-again")
+    job_id = _upload(svc, mesh, depth=12).json()["id"]
+    _wait_running(svc, job_id)
+    assert svc.http.delete(f"/jobs/{job_id}").status_code == 200
+    r = _upload(svc, mesh, depth=12)  # before the worker's next heartbeat, most likely
+    assert r.status_code == 202, r.text
+    assert r.json()["id"] == job_id
+    done = _wait(svc, job_id)
+    assert done["status"] == "done", done
+    assert svc.http.get(f"/dag/{job_id}").status_code == 200
+
+
 @pytest.mark.parametrize("when", ["before its store", "while it is stored"])
 def test_a_build_cancelled_as_it_ends_leaves_no_dag(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, when: str
