@@ -54,10 +54,6 @@ class Caller:
     def allows(self, scope: Scope) -> bool:
         return self.key is None or self.key.allows(scope)
 
-    def may_see(self, owners: set[str]) -> bool:
-        """Whether the caller may see a job or DAG owned by ``owners`` (empty: nobody's)."""
-        return self.is_admin or not owners or self.owner in owners
-
 
 def authenticate(
     request: Request,
