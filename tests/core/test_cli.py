@@ -96,6 +96,16 @@ def test_rebuilds_are_byte_identical_whatever_the_bricks(tmp_path: Path) -> None
     assert first == again == bricked
 
 
+@pytest.mark.slow
+def test_depth_13_rebuilds_are_byte_identical_whatever_the_bricks(tmp_path: Path) -> None:
+    """The test above at 8192^3 voxels: bricks of 2048^3 (the default) and 1024^3."""
+    mesh = MESHES / "fandisk.obj"
+    first, stats = build(tmp_path, mesh, "-d", "13")
+    bricked, _ = build(tmp_path, mesh, "-d", "13", "--brick-depth", "10")
+    assert first == bricked
+    assert stats["voxels"] > 8**7
+
+
 @pytest.mark.parametrize("depth", [2, 3])
 def test_smallest_depths(tmp_path: Path, depth: int) -> None:
     data, stats = build(tmp_path, MESHES / "suzanne.obj", "-d", str(depth))

@@ -100,6 +100,30 @@ def test_check_build_passes_on_a_real_build(bunny: np.ndarray, bunny_6: bytes) -
     assert 0.0 < stats["median_gap_voxels"] < 2.0
 
 
+SHARED_MESHES = [
+    "adis16480.stl",
+    "fandisk.obj",
+    "sponza_decimated.obj",
+    "stanford_bunny.obj",
+    "suzanne.obj",
+    "teapot.obj",
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SHARED_MESHES)
+def test_every_shared_mesh_at_depth_13_passes_its_test_rays(name: str) -> None:
+    """:func:`test_check_build_passes_on_a_real_build` at 8192^3 voxels, each shared mesh."""
+    result = build_mesh(MESHES / name, BuildOptions(depth=13))
+    assert result.triangles is not None
+    stats = testrays.check_build(
+        result.data, result.triangles, count=200_000, sample=20_000, seed=13
+    )
+    assert stats["violations"] == 0
+    assert stats["checked"] >= 10_000
+    assert 0.0 < stats["hit_fraction"] < 1.0
+
+
 def test_check_build_catches_missing_voxels(bunny: np.ndarray, bunny_6: bytes) -> None:
     voxels = np.concatenate(list(DAG(bunny_6).iter_voxels()))
     rng = np.random.default_rng(0)
