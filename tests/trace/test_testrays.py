@@ -158,16 +158,6 @@ def test_mesh_first_hits_against_a_plane() -> None:
     assert np.isinf(t[3])
 
 
-def test_count_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv("SVDAG_TEST_RAYS", raising=False)
-    assert testrays.count_from_env() == 1_000_000
-    monkeypatch.setenv("SVDAG_TEST_RAYS", "2500")
-    assert testrays.count_from_env() == 2500
-    monkeypatch.setenv("SVDAG_TEST_RAYS", "-1")
-    with pytest.raises(ValueError, match="SVDAG_TEST_RAYS must be >= 0"):
-        testrays.count_from_env()
-
-
 def test_reference_agrees_with_itself_on_a_full_grid() -> None:
     """Sanity of the reference: a full grid is hit where each ray enters the box."""
     n = 8

@@ -13,7 +13,6 @@ trimesh's own ray/triangle test otherwise.
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
@@ -25,22 +24,10 @@ from svdag_service.tracer import tracing as trace
 
 DEFAULT_COUNT = 1_000_000
 DEFAULT_SAMPLE = 10_000
-ENV_COUNT = "SVDAG_TEST_RAYS"
 # Slack of the check, in voxels: float32 grid coordinates in the tracer (about
 # 2^-23 N) and Embree's float32 hit points, plus a fixed 0.01 voxel.
 TOLERANCE_VOXELS = 0.01
 RELATIVE_TOLERANCE = 1e-6
-
-
-def count_from_env(default: int = DEFAULT_COUNT) -> int:
-    """Rays per build: ``$SVDAG_TEST_RAYS`` (a non-negative integer), else ``default``."""
-    raw = os.environ.get(ENV_COUNT, "").strip()
-    if not raw:
-        return default
-    value = int(raw)
-    if value < 0:
-        raise ValueError(f"{ENV_COUNT} must be >= 0, not {value}")
-    return value
 
 
 def make_rays(grid: Grid, count: int, seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
