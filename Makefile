@@ -1,10 +1,12 @@
-# svdag: `make serve` runs the service, `make test` runs the tests. Both set up .venv first.
+# svdag: `make serve` runs the service, `make check` runs every check (lint, types, tests).
+# Each target sets up .venv first.
 PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup serve test test-slow test-all lint typecheck format bench bench-trace bench-highres bench-service bench-scale clean
+.PHONY: setup serve check test test-slow test-all lint typecheck format bench bench-trace \
+	bench-highres bench-service bench-scale clean
 
 setup: $(STAMP)
 
@@ -19,18 +21,30 @@ $(STAMP): pyproject.toml
 serve: $(STAMP)
 	$(BIN)/svdag serve
 
-test: $(STAMP)
-	$(BIN)/python -m pytest -q
+check: lint typecheck test
 
+# pytest exits 5 when it selected no test at all: that fails too, and says so.
+define pytest
+	$(BIN)/python -m pytest -q $(1) || { status=$$?; \
+	  if [ $$status -eq 5 ]; then echo "make: pytest $(or $(1),-m 'not slow') selected no tests" >&2; fi; \
+	  exit $$status; }
+endef
+
+# The default suite: everything but the cases marked slow.
+test: $(STAMP)
+	$(call pytest,)
+
+# The slow cases alone (depth-13 builds of every shared mesh).
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(call pytest,-m slow)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -m ''
+	$(call pytest,-m '')
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/lint-imports
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
@@ -50,11 +64,11 @@ bench-highres: $(STAMP)
 bench-service: $(STAMP)
 	$(BIN)/python bench/bench_service.py
 
-clean:
-	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache
-
 bench-trace: $(STAMP)
 	$(BIN)/python bench/bench_trace.py
 
 bench-scale: $(STAMP)
 	$(BIN)/python bench/bench_scale.py
+
+clean:
+	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache
