@@ -71,4 +71,4 @@ bench-scale: $(STAMP)
 	$(BIN)/python bench/bench_scale.py
 
 clean:
-	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache .import_linter_cache
