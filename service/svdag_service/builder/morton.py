@@ -10,8 +10,6 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-MAX_BITS = 21
-
 _SPREAD = (
     (np.uint64(32), np.uint64(0x001F00000000FFFF)),
     (np.uint64(16), np.uint64(0x001F0000FF0000FF)),

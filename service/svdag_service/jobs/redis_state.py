@@ -281,9 +281,6 @@ end
 return out
 """
 
-_FLOATS = ("progress", "created_at", "started_at", "finished_at")
-_INTS = ("mesh_bytes", "attempts", "dag_bytes")
-
 
 def _num(value: float) -> str:
     return repr(float(value))

@@ -319,8 +319,6 @@ class DagCache:
         self.max_entries = max_entries
         self.touch_seconds = touch_seconds
         self._open: OrderedDict[str, OpenDag] = OrderedDict()
-        self.hits = 0
-        self.misses = 0
 
     def _current(self, dag_id: str) -> OpenDag | None:
         dag = self._open.get(dag_id)
@@ -375,16 +373,13 @@ class DagCache:
         """The open DAG, pinned against eviction until :meth:`release`; ``None`` if not stored."""
         dag = self._current(dag_id)
         if dag is None:
-            self.misses += 1
             if self._on_lookup is not None:
                 self._on_lookup(False)
             dag = self._load(dag_id)
             if dag is None:
                 return None
-        else:
-            self.hits += 1
-            if self._on_lookup is not None:
-                self._on_lookup(True)
+        elif self._on_lookup is not None:
+            self._on_lookup(True)
         if dag.users == 0:
             try:
                 fcntl.flock(dag.fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
