@@ -145,7 +145,8 @@ def test_healthcheck_command_follows_readyz(tmp_path: Path, redis_url: str) -> N
 def test_the_exposed_api_gets_its_keys_as_a_secret() -> None:
     doc = _compose()
     api = doc["services"]["api"]
-    assert "--host" in api["command"] and "0.0.0.0" in api["command"]  # needs keys
+    assert "--host" in api["command"]
+    assert "0.0.0.0" in api["command"]  # needs keys
     keys = api["environment"]["SVDAG_KEYS_FILE"]
     assert keys == "/run/secrets/svdag_keys"
     assert api["secrets"] == ["svdag_keys"]
