@@ -254,13 +254,6 @@ def _random_rays(
         pytest.param(1, 1e6, 1.0, id="origins 1e6 mesh units away"),
     ],
 )
-@pytest.mark.xfail(
-    strict=True,
-    reason="tracer bug (reported, not fixed here): directions under TINY_DIRECTION (1e-20 "
-    "voxels per unit t) are replaced per component, so tiny rays go elsewhere; origins more "
-    "than ~2^24 voxels away lose their place when rounded to float32; both answer hits on "
-    "voxels float64 tracing does not hit",
-)
 def test_tiny_or_far_rays_hit_no_wrong_voxel(
     hostile: Hostile, seed: int, distance: float, scale: float
 ) -> None:

@@ -379,6 +379,8 @@ async def post_rays(
             t, voxel = await tracer.trace(dag, origins, directions)
         except TracerUnavailable as exc:
             raise _unavailable(exc) from None
+        except ValueError as exc:  # a ray float32 cannot answer (see tracing.trace)
+            raise Problem(422, str(exc), title="Bad rays") from None
     finally:
         services.cache.release(dag)
     if kind == NPY_TYPE:

@@ -29,6 +29,7 @@ import pyopencl as cl
 from numpy.typing import ArrayLike, NDArray
 from svdag_opencl.device import get_context
 
+from svdag.grid import Grid
 from svdag_service.tracer.layout import (
     DagSource,
     DeviceDag,
@@ -284,6 +285,12 @@ def trace(
 ) -> Hits:
     """Trace rays given in mesh coordinates.
 
+    Rays float32 cannot carry as given (an origin more than ``FAR_VOXELS`` from the grid,
+    a direction of under ``2^-30`` or over ``2^30`` voxels per unit of ``t``) are first
+    moved, in float64, to where they enter the grid, with their direction scaled to a
+    largest component of 1; ``t`` is converted back. So a far or a tiny ray hits the
+    voxel a float64 tracer would, not one that float32 rounding made up.
+
     Args:
         dag: the DAG (see :func:`load_dag`).
         origins: (n, 3) ray origins, mesh coordinates.
@@ -294,10 +301,77 @@ def trace(
     Returns:
         The :class:`Hits`; ``t`` is in the same units as ``t_max`` (the hit point is
         ``origin + t * direction``).
+
+    Raises:
+        ValueError: a ray whose first hit lies beyond float32's range of ``t`` (its
+            direction so small that the hit is more than 3.4e38 of them away).
     """
     d_dag = load_dag(dag)
     g_o, g_d = d_dag.grid.to_grid(origins, directions)
-    return trace_grid(d_dag, g_o, g_d, t_max)
+    o64, d64 = _grid_rays64(d_dag.grid, origins, directions)
+    odd = _needs_reframe(o64, d64)
+    if not odd.any():
+        return trace_grid(d_dag, g_o, g_d, t_max)
+    limit = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (g_o.shape[0],)).copy()
+    start, scale, g_o[odd], g_d[odd], limit[odd] = _reframe(
+        o64[odd], d64[odd], limit[odd], float(2**d_dag.depth)
+    )
+    hits = trace_grid(d_dag, g_o, g_d, limit)
+    t = hits.t.astype(np.float64)
+    t[odd] = (start + t[odd]) / scale
+    beyond = np.isfinite(t) & (t > np.finfo(np.float32).max)
+    if beyond.any():
+        raise ValueError(
+            f"ray {int(np.argmax(beyond))} hits at t = {t[beyond][0]:.3g}, beyond float32's "
+            "range (3.4e38): scale its direction up"
+        )
+    return Hits(t.astype(np.float32), hits.voxel, hits.axis)
+
+
+FAR_VOXELS = 2.0**22  # float32 places an origin this far to within a quarter voxel
+_SCALE_RANGE = (2.0**-30, 2.0**30)
+
+
+def _grid_rays64(
+    grid: Grid, origins: ArrayLike, directions: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The rays in grid coordinates (voxels), float64: (n, 3) origins and directions."""
+    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    return (o - np.asarray(grid.origin)) / grid.voxel_size, d / grid.voxel_size
+
+
+def _needs_reframe(o: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """(n,) whether a ray is too far or its direction too small or large for float32."""
+    size = np.abs(d).max(axis=1)
+    low, high = _SCALE_RANGE
+    far = np.abs(o).max(axis=1) > FAR_VOXELS
+    odd: NDArray[np.bool_] = (far | (size < low) | (size > high)) & (size > 0)
+    return odd
+
+
+def _reframe(
+    o: NDArray[np.float64], d: NDArray[np.float64], t_max: NDArray[np.float64], side: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], Any, Any, NDArray[np.float64]]:
+    """Rays moved to where they enter the grid ``[0, side]^3``, directions scaled to a
+    largest component of 1: ``(start, scale, origins, directions, t_max)``, where a hit
+    at ``t'`` of the new ray is at ``(start + t') / scale`` of the old one. A ray that
+    misses the grid keeps its origin and gets a ``t_max`` below 0 (a miss).
+
+    """
+    scale = np.abs(d).max(axis=1)
+    unit = d / scale[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        near = np.where(unit != 0, (np.where(unit > 0, 0.0, side) - o) / unit, -np.inf)
+        far = np.where(unit != 0, (np.where(unit > 0, side, 0.0) - o) / unit, np.inf)
+        beside = (unit == 0) & ((o < 0) | (o > side))  # parallel to a slab it is not in
+    enter = np.maximum(near.max(axis=1), 0.0)
+    leave = np.where(beside.any(axis=1), -np.inf, far.min(axis=1))
+    hits = enter <= leave
+    moved = np.where(hits[:, None], o + enter[:, None] * unit, o)
+    start = np.where(hits, enter, 0.0)
+    limit = np.where(hits, t_max * scale - start, -1.0)
+    return start, scale, moved.astype(np.float32), (unit + 0.0).astype(np.float32), limit
 
 
 def trace_rays(
