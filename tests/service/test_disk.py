@@ -143,13 +143,6 @@ def test_read_only_data_directory_is_503(small_disk: SmallDisk) -> None:
 
 
 @needs_namespace
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug in jobs/sqlite_state.py (reported, not fixed here): a thread's SQLite "
-    "connection opened while the data directory is read-only (here by /readyz) stays "
-    "read-only, so POST /build answers 503 'the job could not be recorded "
-    "(OperationalError)' until the API restarts",
-)
 def test_builds_again_once_writable(small_disk: SmallDisk) -> None:
     _read_only(small_disk)
     assert small_disk.http.get("/readyz").status_code == 503

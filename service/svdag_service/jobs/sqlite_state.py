@@ -10,6 +10,7 @@ so it is atomic against every other process on the machine.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import time
@@ -128,6 +129,7 @@ class SqliteJobState:
             conn = sqlite3.connect(
                 self.path, timeout=self._busy_timeout, isolation_level=None, check_same_thread=True
             )
+            self._local.read_only = not self._writable()
             conn.row_factory = sqlite3.Row
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=FULL")
@@ -136,15 +138,35 @@ class SqliteJobState:
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
-        """A write transaction (``BEGIN IMMEDIATE``): committed on success, else rolled back."""
+        """A write transaction (``BEGIN IMMEDIATE``): committed on success, else rolled back.
+
+        A connection that found the database read-only stays so (SQLite decides when it
+        opens the file): it is dropped, and the thread's next call opens a fresh one.
+        """
+        if getattr(self._local, "read_only", False) and self._writable():
+            self._drop_connection()  # opened while the data directory was read-only
         db = self._conn()
-        db.execute("BEGIN IMMEDIATE")
         try:
-            yield db
-        except BaseException:
-            db.execute("ROLLBACK")
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield db
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
+        except sqlite3.OperationalError as exc:
+            if getattr(exc, "sqlite_errorcode", 0) & 0xFF == sqlite3.SQLITE_READONLY:
+                self._drop_connection()
             raise
-        db.execute("COMMIT")
+
+    def _writable(self) -> bool:
+        return os.access(self.path, os.W_OK) and os.access(self.path.parent, os.W_OK)
+
+    def _drop_connection(self) -> None:
+        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
+        self._local.conn = None
+        if conn is not None:
+            conn.close()
 
     def create(self, job: Job) -> tuple[Job, bool]:
         with self._tx() as db:
