@@ -16,9 +16,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from svdag._bodies import MeshInput, render_params
+from svdag._calls import Call, Flow, Sleep
 from svdag._config import DEFAULT_BASE_URL, DEFAULT_TIMEOUT, TimeoutTypes, default_headers
 from svdag._errors import transport_error
-from svdag._flows import Call, Flow, Flows, Sleep
+from svdag._flows import Flows
 from svdag._jobs import Job
 from svdag._progress import download_bar
 from svdag._streams import Sink, streamed

@@ -16,7 +16,7 @@ import httpx
 from svdag.exceptions import APIError, BuildFailed, NotFound, Timeout, TransportError
 
 if TYPE_CHECKING:
-    from svdag._flows import Call
+    from svdag._calls import Call
 
 
 def transport_error(exc: httpx.HTTPError, request: Call) -> TransportError:

@@ -14,13 +14,11 @@ from __future__ import annotations
 import builtins
 import os
 import time
-from collections.abc import Callable, Generator, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any, Literal, TypeVar
+from typing import Any, Literal
 from urllib.parse import quote
 
-import httpx
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -33,6 +31,7 @@ from svdag._bodies import (
     rays_npy,
 )
 from svdag._cache import DagCache, default_cache_dir
+from svdag._calls import Call, Flow, Sleep, T, request
 from svdag._errors import (
     build_failed,
     build_failed_answer,
@@ -52,58 +51,6 @@ PAGE_SIZE = 200
 """DAGs asked for per page of ``GET /dags``."""
 NPY_TYPE = "application/x-npy"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-T = TypeVar("T")
-Flow = Generator["Call | Sleep", "httpx.Response | None", T]
-
-
-@dataclass(frozen=True)
-class Call:
-    """One request a flow wants sent; the path is relative to the client's base URL."""
-
-    method: str
-    path: str
-    params: Mapping[str, str | int] | None = None
-    headers: Mapping[str, str] | None = None
-    files: Mapping[str, tuple[str, bytes | IO[bytes], str]] | None = None
-    data: Mapping[str, str] | None = None
-    content: bytes | None = None
-    """A raw request body (give its ``Content-Type`` in ``headers``)."""
-    progress: str | None = None
-    """Show a progress bar with this label while the body downloads."""
-    sink: Path | None = None
-    """Write a 200 answer's body to this file as it arrives, not to memory."""
-
-    @property
-    def streamed(self) -> bool:
-        """Whether the answer's body is read in chunks (for a progress bar or a sink)."""
-        return self.progress is not None or self.sink is not None
-
-    def build_request(self, http: httpx.Client | httpx.AsyncClient) -> httpx.Request:
-        """The :class:`httpx.Request` of this call on ``http``."""
-        return http.build_request(
-            self.method,
-            self.path,
-            params=self.params,
-            headers=self.headers,
-            files=self.files,
-            data=self.data,
-            content=self.content,
-        )
-
-
-@dataclass(frozen=True)
-class Sleep:
-    """A pause a flow wants, in seconds."""
-
-    seconds: float
-
-
-def request(call: Call) -> Flow[httpx.Response]:
-    """The flow of one request: its answer."""
-    response = yield call
-    assert response is not None
-    return response
 
 
 class Flows:

@@ -8,14 +8,30 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol, TypeVar
 
+from svdag._calls import Flow
 from svdag._errors import build_failed
+from svdag._flows import Flows
 from svdag.dag import DAG
 
-if TYPE_CHECKING:
-    from svdag._async_client import AsyncClient
-    from svdag._client import Client
+T = TypeVar("T")
+
+
+class Runner(Protocol):
+    """What a :class:`Job` needs of its :class:`~svdag.Client`: its flows, and running one."""
+
+    _flows: Flows
+
+    def _run(self, flow: Flow[T]) -> T: ...
+
+
+class AsyncRunner(Protocol):
+    """What an :class:`AsyncJob` needs of its :class:`~svdag.AsyncClient`."""
+
+    _flows: Flows
+
+    async def _run(self, flow: Flow[T]) -> T: ...
 
 
 def _time(value: Any) -> datetime | None:
@@ -73,7 +89,7 @@ class JobFields:
 class Job(JobFields):
     """A build job of a :class:`Client`: ``id``, ``status``, ``progress``, ``stage``, ``error``."""
 
-    def __init__(self, client: Client, body: Mapping[str, Any]) -> None:
+    def __init__(self, client: Runner, body: Mapping[str, Any]) -> None:
         super().__init__(id=str(body["id"]))
         self._client = client
         self._update(body)
@@ -134,7 +150,7 @@ class Job(JobFields):
 class AsyncJob(JobFields):
     """A build job of an :class:`AsyncClient`; its methods are awaitable."""
 
-    def __init__(self, client: AsyncClient, body: Mapping[str, Any]) -> None:
+    def __init__(self, client: AsyncRunner, body: Mapping[str, Any]) -> None:
         super().__init__(id=str(body["id"]))
         self._client = client
         self._update(body)

@@ -313,25 +313,11 @@ class DAG:
         shape = o_mesh.shape[:-1]
         o = self._grid.to_voxel(o_mesh.reshape(-1, 3))
         d = d_mesh.reshape(-1, 3) / self._grid.voxel_size
-        count = o.shape[0]
-        t_out = np.full(count, np.inf)
-        v_out = np.full((count, 3), -1, dtype=np.int64)
-        n = float(self.resolution)
-
+        t_out = np.full(o.shape[0], np.inf)
+        v_out = np.full((o.shape[0], 3), -1, dtype=np.int64)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            inside = (o >= 0) & (o < n)
-            t_lo = np.where(d > 0, -o / d, np.where(d < 0, (n - o) / d, -np.inf))
-            t_hi = np.where(d > 0, (n - o) / d, np.where(d < 0, -o / d, np.inf))
-            t_lo = np.where((d == 0) & ~inside, np.inf, t_lo)
-            t_enter = np.maximum(t_lo.max(axis=1), 0.0)
-            t_exit = t_hi.min(axis=1)
-            ok = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1)
-            ok &= (t_enter < t_exit) & (t_enter <= t_max)
-            idx = np.flatnonzero(ok)
-            o, d, t = o[idx], d[idx], t_enter[idx]
-            p = np.where(d == 0, o, o + t[:, None] * d)
-            v = np.clip(np.floor(p), 0, n - 1).astype(np.int64)
-
+            idx, t, v = self._entries(o, d, t_max)
+            o, d = o[idx], d[idx]
             while idx.size:
                 ls = self._locate(v)
                 hit = ls < 0
@@ -339,24 +325,52 @@ class DAG:
                 v_out[idx[hit]] = v[hit]
                 miss = ~hit
                 idx, o, d, t, v, ls = idx[miss], o[miss], d[miss], t[miss], v[miss], ls[miss]
-                # Leave the empty cube (side 2^ls, min corner lo) through its exit face.
-                side = (1 << ls)[:, None]
-                lo = (v >> ls[:, None]) << ls[:, None]
-                t_face = np.where(d > 0, (lo + side - o) / d, np.where(d < 0, (lo - o) / d, np.inf))
-                axis = np.argmin(t_face, axis=1)
-                t_next = t_face[np.arange(idx.size), axis]
-                p = np.where(d == 0, o, o + t_next[:, None] * d)
-                w = np.clip(np.floor(p), lo, lo + side - 1).astype(np.int64)
-                # Never step back along an axis (rounding near a face could).
-                w = np.where(d > 0, np.maximum(w, v), np.where(d < 0, np.minimum(w, v), v))
-                rows = np.arange(idx.size)
-                step_lo = d[rows, axis] < 0
-                w[rows, axis] = np.where(step_lo, lo[rows, axis] - 1, lo[rows, axis] + side[:, 0])
-                t = np.maximum(t, t_next)
-                going = np.isfinite(t) & (t <= t_max) & np.all((w >= 0) & (w < n), axis=1)
+                t, w = self._leave_cube(o, d, t, v, ls)
+                going = np.isfinite(t) & (t <= t_max) & np.all((w >= 0) & (w < self.resolution), 1)
                 idx, o, d, t, v = idx[going], o[going], d[going], t[going], w[going]
-
         return t_out.reshape(shape), v_out.reshape(*shape, 3)
+
+    def _entries(
+        self, o: NDArray[np.float64], d: NDArray[np.float64], t_max: float
+    ) -> tuple[NDArray[np.intp], NDArray[np.float64], NDArray[np.int64]]:
+        """Where rays (grid coordinates, (n, 3) each) enter the grid: the indices of those
+        that do within ``t_max``, their entry ``t`` and the voxel they enter."""
+        n = float(self.resolution)
+        inside = (o >= 0) & (o < n)
+        t_lo = np.where(d > 0, -o / d, np.where(d < 0, (n - o) / d, -np.inf))
+        t_hi = np.where(d > 0, (n - o) / d, np.where(d < 0, -o / d, np.inf))
+        t_lo = np.where((d == 0) & ~inside, np.inf, t_lo)
+        t_enter = np.maximum(t_lo.max(axis=1), 0.0)
+        ok = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1)
+        ok &= (t_enter < t_hi.min(axis=1)) & (t_enter <= t_max)
+        idx = np.flatnonzero(ok)
+        t = t_enter[idx]
+        p = np.where(d[idx] == 0, o[idx], o[idx] + t[:, None] * d[idx])
+        return idx, t, np.clip(np.floor(p), 0, n - 1).astype(np.int64)
+
+    @staticmethod
+    def _leave_cube(
+        o: NDArray[np.float64],
+        d: NDArray[np.float64],
+        t: NDArray[np.float64],
+        v: NDArray[np.int64],
+        ls: NDArray[np.int64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """Move rays past the empty cube of side ``2^ls`` holding voxel ``v``, through its
+        exit face: the new ``t`` and the voxel beyond (which may be outside the grid)."""
+        side = (1 << ls)[:, None]
+        lo = (v >> ls[:, None]) << ls[:, None]
+        t_face = np.where(d > 0, (lo + side - o) / d, np.where(d < 0, (lo - o) / d, np.inf))
+        axis = np.argmin(t_face, axis=1)
+        rows = np.arange(o.shape[0])
+        t_next = t_face[rows, axis]
+        p = np.where(d == 0, o, o + t_next[:, None] * d)
+        w = np.clip(np.floor(p), lo, lo + side - 1).astype(np.int64)
+        # Never step back along an axis (rounding near a face could).
+        w = np.where(d > 0, np.maximum(w, v), np.where(d < 0, np.minimum(w, v), v))
+        step_lo = d[rows, axis] < 0
+        w[rows, axis] = np.where(step_lo, lo[rows, axis] - 1, lo[rows, axis] + side[:, 0])
+        return np.maximum(t, t_next), w
 
     # ------------------------------------------------------------------ enumeration
 

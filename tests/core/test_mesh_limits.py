@@ -13,12 +13,8 @@ import pytest
 import trimesh
 
 from svdag_service.builder.mesh import MeshError, load_triangles
-from svdag_service.builder.mesh_limits import (
-    MeshLimits,
-    MeshReaderMissing,
-    MeshTooLarge,
-    check_declared_sizes,
-)
+from svdag_service.builder.mesh_errors import MeshReaderMissing, MeshTooLarge
+from svdag_service.builder.mesh_limits import MeshLimits, check_declared_sizes
 from tests.paths import MESHES
 
 LIMITS = MeshLimits(triangles=50_000_000)

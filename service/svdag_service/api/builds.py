@@ -20,7 +20,7 @@ from svdag_service.api.problems import Problem, problem_responses, storage_probl
 from svdag_service.api.upload import receive_upload
 from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type
 from svdag_service.builder.mesh_check import CheckerUnavailable, CheckRequest, check_upload
-from svdag_service.builder.mesh_limits import MeshReaderMissing, MeshTooLarge
+from svdag_service.builder.mesh_errors import MeshReaderMissing, MeshTooLarge
 from svdag_service.jobs.models import Job, JobStatus
 from svdag_service.jobs.state import STATE_ERRORS
 from svdag_service.operations.submission import (

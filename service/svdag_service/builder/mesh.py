@@ -17,11 +17,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from svdag_service.builder.mesh_errors import MeshError, MeshTooLarge
+from svdag_service.builder.mesh_limits import check_declared_sizes, reader_failure
+
+__all__ = ["SUPPORTED_TYPES", "MeshError", "MeshTooLarge", "detect_type", "load_triangles"]
+
 SUPPORTED_TYPES = ("obj", "ply", "stl", "off", "glb", "gltf")
-
-
-class MeshError(ValueError):
-    """The input is not a mesh svdag can voxelize; the message says why."""
 
 
 class _NoFiles:
@@ -146,7 +147,6 @@ def load_triangles(
         raise MeshError(f"unsupported mesh type {kind!r}; supported: {', '.join(SUPPORTED_TYPES)}")
     if not data.strip():
         raise MeshError("the mesh file is empty")
-    from svdag_service.builder.mesh_limits import check_declared_sizes
 
     check_declared_sizes(data, kind)
     triangles = _triangles_of(_parse(data, kind, resolver))
@@ -171,8 +171,6 @@ def _read_source(source: str | Path | bytes) -> tuple[bytes, Path | None]:
 def _parse(data: bytes, kind: str, resolver: Any) -> Any:
     """trimesh's mesh of ``data`` (of type ``kind``); its failures as :class:`MeshError`."""
     import trimesh
-
-    from svdag_service.builder.mesh_limits import reader_failure
 
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     try:

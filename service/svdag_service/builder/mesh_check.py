@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import IO, Any
 
 from svdag_service.builder.mesh import MeshError
-from svdag_service.builder.mesh_limits import MeshOutOfMemory, MeshReaderMissing, MeshTooLarge
+from svdag_service.builder.mesh_errors import MeshOutOfMemory, MeshReaderMissing, MeshTooLarge
 from svdag_service.settings import Settings
 
 log = logging.getLogger(__name__)

@@ -19,7 +19,12 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from svdag_service.builder.mesh import MeshError
+from svdag_service.builder.mesh_errors import (
+    MeshError,
+    MeshOutOfMemory,
+    MeshReaderMissing,
+    MeshTooLarge,
+)
 from svdag_service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -44,18 +49,6 @@ _PLY_TYPES = {
 }  # fmt: skip
 _DIGITS = re.compile(r"[0-9]+")
 _OBJ_FACE = re.compile(rb"^[ \t]*f[ \t]([^\r\n]*)", re.MULTILINE)
-
-
-class MeshTooLarge(MeshError):
-    """The mesh declares (or needs) more than the service accepts: HTTP 413."""
-
-
-class MeshOutOfMemory(MeshTooLarge):
-    """Reading the mesh ran out of memory."""
-
-
-class MeshReaderMissing(MeshError):
-    """The server lacks a component the mesh reader needs (not the mesh's fault)."""
 
 
 @dataclass(frozen=True)
