@@ -445,7 +445,38 @@ async def get_render(
     shadows: Annotated[bool, Query(description="hard shadows of a directional light")] = True,
     ao: Annotated[int, Query(ge=0, le=256, description="ambient-occlusion rays per pixel")] = 0,
 ) -> Response:
-    settings = services.settings
+    params = _render_params(
+        request, services.settings, width, height, azimuth, elevation, fov, shadows, ao
+    )
+    dag = await _acquire(services, dag_id)
+    try:
+        key = render_key(dag.stored.etag, params)
+        headers = {"ETag": f'"{key}"', "Cache-Control": RENDER_CACHE_CONTROL}
+        inm = request.headers.get("if-none-match")
+        if inm is not None and _matches(inm, headers["ETag"]):
+            return Response(status_code=304, headers=headers)
+        png = await run_in_threadpool(services.store.get_render, dag_id, key)
+        headers[RENDER_HEADER] = "miss" if png is None else "hit"
+        if png is None:
+            png = await _render_and_store(services, tracer, dag, key, params)
+    finally:
+        services.cache.release(dag)
+    return Response(png, media_type=PNG_TYPE, headers=headers)
+
+
+def _render_params(
+    request: Request,
+    settings: Settings,
+    width: int,
+    height: int,
+    azimuth: float,
+    elevation: float,
+    fov: float,
+    shadows: bool,
+    ao: int,
+) -> dict[str, Any]:
+    """The checked render parameters, angles quantized to 0.01 degree (the cache's keys,
+    and its pictures, are then a finite set); 422 for any outside the limits."""
     loose = loose_query(
         request.query_params, ("width", "height", "ao"), ("azimuth", "elevation", "fov")
     )
@@ -461,33 +492,15 @@ async def get_render(
             title="Bad render parameters",
         )
     _check_angles(azimuth, elevation, fov, width, height, ao)
-    dag = await _acquire(services, dag_id)
-    try:
-        params = {
-            "width": width,
-            "height": height,
-            # Angles to 0.01 degree: the cache's keys (and pictures) are a finite set.
-            "azimuth": round(azimuth, ANGLE_DECIMALS),
-            "elevation": round(elevation, ANGLE_DECIMALS),
-            "fov": min(max(round(fov, ANGLE_DECIMALS), FOV_STEP), 180.0 - FOV_STEP),
-            "shadows": shadows,
-            "ao": ao,
-        }
-        key = render_key(dag.stored.etag, params)
-        etag = f'"{key}"'
-        headers = {"ETag": etag, "Cache-Control": RENDER_CACHE_CONTROL}
-        inm = request.headers.get("if-none-match")
-        if inm is not None and _matches(inm, etag):
-            return Response(status_code=304, headers=headers)
-        png = await run_in_threadpool(services.store.get_render, dag_id, key)
-        if png is not None:
-            headers[RENDER_HEADER] = "hit"
-        else:
-            headers[RENDER_HEADER] = "miss"
-            png = await _render_and_store(services, tracer, dag, key, params)
-    finally:
-        services.cache.release(dag)
-    return Response(png, media_type=PNG_TYPE, headers=headers)
+    return {
+        "width": width,
+        "height": height,
+        "azimuth": round(azimuth, ANGLE_DECIMALS),
+        "elevation": round(elevation, ANGLE_DECIMALS),
+        "fov": min(max(round(fov, ANGLE_DECIMALS), FOV_STEP), 180.0 - FOV_STEP),
+        "shadows": shadows,
+        "ao": ao,
+    }
 
 
 def _check_render(max_size: int, max_ao: int, width: int, height: int, ao: int) -> None:
