@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyopencl as cl
@@ -225,24 +226,45 @@ class BrickVoxelizer:
         n_tri = int(kept.shape[0])
         if n_tri == 0:
             return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
+        first = self._work_items(ints)
+        buffers = self._triangle_buffers(tri[kept], ints, first)
+        return self._collect_leaves(self._fill(buffers, n_tri, int(first[-1]), corner))
+
+    def _work_items(self, ints: NDArray[np.int32]) -> NDArray[np.int64]:
+        """(n + 1,) the first work-item of each triangle (and their total, last): one per
+        row of leaf tiles of its (u, v) footprint and segment of ``self.segment`` tiles."""
         # Tiles: the (u, v) footprints of leaves, LEAF_DEPTH bits of a voxel coordinate.
         tiles_u = (ints[:, 3] >> LEAF_DEPTH).astype(np.int64) - (ints[:, 0] >> LEAF_DEPTH) + 1
         tiles_v = (ints[:, 4] >> LEAF_DEPTH).astype(np.int64) - (ints[:, 1] >> LEAF_DEPTH) + 1
-        first = np.zeros(n_tri + 1, dtype=np.int64)
+        first = np.zeros(ints.shape[0] + 1, dtype=np.int64)
         np.cumsum(tiles_v * ((tiles_u + self.segment - 1) // self.segment), out=first[1:])
-        n_items = int(first[-1])
-        if n_items >= 1 << 32:
+        if int(first[-1]) >= 1 << 32:
             raise ValueError("too much work for one brick; use a smaller brick depth")
+        return first
 
-        queue = self.device.queue
-        ctx = self.device.context
-        mf = cl.mem_flags
-        vert = np.ascontiguousarray(tri[kept].reshape(n_tri, 9))
+    def _triangle_buffers(
+        self, tri: NDArray[np.float64], ints: NDArray[np.int32], first: NDArray[np.int64]
+    ) -> tuple[Any, Any, Any]:
+        """The device's per-triangle data set up by the ``setup`` kernel: ``(doubles,
+        ints, first work-items)`` buffers of the ``n`` triangles ``tri`` ((n, 3, 3))."""
+        ctx, mf = self.device.context, cl.mem_flags
+        n_tri = tri.shape[0]
+        vert = np.ascontiguousarray(tri.reshape(n_tri, 9))
         v_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=vert)
         i_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=ints)
         f_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=first.astype(np.uint32))
         d_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * TRI_DOUBLES * n_tri)
+        queue = self.device.queue
         self._setup(queue, (_round_up(n_tri, 64),), (64,), v_buf, i_buf, d_buf, np.uint32(n_tri))
+        return d_buf, i_buf, f_buf
+
+    def _fill(
+        self, buffers: tuple[Any, Any, Any], n_tri: int, n_items: int, corner: tuple[int, int, int]
+    ) -> int:
+        """Run the voxelize kernel into the brick's leaves; returns how many blocks it
+        touched (listed in ``self._touched``)."""
+        queue, ctx, mf = self.device.queue, self.device.context, cl.mem_flags
+        d_buf, i_buf, f_buf = buffers
         while True:
             cl.enqueue_fill_buffer(queue, self.count, np.zeros(1, np.uint32), 0, 4)
             self._voxelize(
@@ -265,7 +287,7 @@ class BrickVoxelizer:
             cl.enqueue_copy(queue, count, self.count)
             n = int(count[0])
             if n <= self._capacity:
-                break
+                return n
             # The list overflowed: the bits are all in the grid, but not every
             # touched block is listed. Clear the grid, grow the list, run again.
             zero = np.zeros(1, np.uint64)
@@ -273,7 +295,6 @@ class BrickVoxelizer:
             cl.enqueue_fill_buffer(queue, self.occupancy, zero, 0, self.occupancy.size)
             self._capacity = max(n, 2 * self._capacity)
             self._touched = cl.Buffer(ctx, mf.READ_WRITE, 4 * self._capacity)
-        return self._collect_leaves(n)
 
     def _collect_leaves(self, n_blocks: int) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
         """The occupied leaves of the ``n_blocks`` touched blocks, in Morton order; clears them."""
