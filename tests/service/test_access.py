@@ -30,7 +30,8 @@ def add_key(data: Path, name: str, *options: str) -> str:
     done = keys_cli(data, "add", name, *options)
     assert done.returncode == 0, done.stderr
     key = done.stdout.strip()
-    assert key.startswith("svdag_") and "\n" not in key  # the key alone on stdout
+    assert key.startswith("svdag_")
+    assert "\n" not in key
     return key
 
 
@@ -108,7 +109,8 @@ def test_scopes(keyed: tuple[Service, dict[str, str]]) -> None:
 def test_a_key_builds_up_to_its_max_depth(keyed: tuple[Service, dict[str, str]]) -> None:
     svc, keys = keyed
     r = _upload(svc, keys["builder"], 7)
-    assert r.status_code == 403 and "up to 6" in r.json()["detail"], r.text
+    assert r.status_code == 403, r.text
+    assert "up to 6" in r.json()["detail"]
     assert _upload(svc, keys["builder"], 6).status_code == 202
 
 
@@ -152,7 +154,8 @@ def test_bad_key_commands_exit_2(tmp_path: Path) -> None:
     ):
         done = keys_cli(data, *args)
         assert done.returncode == 2, args
-        assert done.stdout == "" and done.stderr.startswith("svdag keys: ")
+        assert done.stdout == ""
+        assert done.stderr.startswith("svdag keys: ")
 
 
 def test_an_open_service_limits_rates_per_address(tmp_path: Path) -> None:
@@ -161,7 +164,8 @@ def test_an_open_service_limits_rates_per_address(tmp_path: Path) -> None:
         svc.start_api()
         assert _upload(svc, None, 5, "first").status_code == 202
         r = _upload(svc, None, 5, "second")
-        assert r.status_code == 429 and "client address" in r.json()["detail"]
+        assert r.status_code == 429
+        assert "client address" in r.json()["detail"]
         assert svc.http.get("/openapi.json").status_code == 200  # public docs by default
     finally:
         svc.close()

@@ -24,7 +24,8 @@ def assert_problem(r: httpx.Response, status: int, *words: str) -> dict[str, obj
     assert r.status_code == status, (r.status_code, r.text)
     assert r.headers["content-type"] == PROBLEM
     body: dict[str, object] = r.json()
-    assert body["status"] == status and body["title"]
+    assert body["status"] == status
+    assert body["title"]
     detail = str(body["detail"])
     for word in words:
         assert word in detail, (word, detail)

@@ -24,7 +24,9 @@ def test_upload_poll_download(service: Service) -> None:
     done = service.wait_job(job["id"])
     assert done["status"] == "done", done
     assert done["progress"] == 1.0
-    assert done["created_at"] and done["started_at"] and done["finished_at"]
+    assert done["created_at"]
+    assert done["started_at"]
+    assert done["finished_at"]
     assert done["links"]["dag"] == f"/dag/{job['id']}"
 
     dag = service.http.get(done["links"]["dag"])
@@ -43,7 +45,8 @@ def test_upload_poll_download(service: Service) -> None:
     assert stats["size"] == len(dag.content)
     assert stats["stats"]["depth"] == 6
     assert stats["stats"]["voxels"] == f.header["voxels"]
-    assert stats["created_at"] and stats["finished_at"]
+    assert stats["created_at"]
+    assert stats["finished_at"]
 
 
 def test_duplicate_upload_no_second_job(service: Service) -> None:
@@ -73,7 +76,8 @@ def test_concurrent_identical_uploads_share_one_job(service: Service) -> None:
     ids = {a.json()["id"] for a in answers}
     assert len(ids) == 1
     done = service.wait_job(ids.pop())
-    assert done["status"] == "done" and done["attempts"] == 1
+    assert done["status"] == "done"
+    assert done["attempts"] == 1
 
 
 def test_twenty_concurrent_uploads(service: Service) -> None:
@@ -105,7 +109,8 @@ def test_conditional_and_range_requests(service: Service) -> None:
     size = len(full.content)
 
     r = service.http.get(f"/dag/{job_id}", headers={"If-None-Match": etag})
-    assert r.status_code == 304 and r.content == b""
+    assert r.status_code == 304
+    assert r.content == b""
     assert r.headers["etag"] == etag
     r = service.http.get(f"/dag/{job_id}", headers={"If-None-Match": '"other", ' + etag})
     assert r.status_code == 304
@@ -117,17 +122,21 @@ def test_conditional_and_range_requests(service: Service) -> None:
     assert r.content == full.content[:16] == b"SVDAG\r\n\x1a" + full.content[8:16]
     assert r.headers["content-range"] == f"bytes 0-15/{size}"
     r = service.http.get(f"/dag/{job_id}", headers={"Range": "bytes=-100"})
-    assert r.status_code == 206 and r.content == full.content[-100:]
+    assert r.status_code == 206
+    assert r.content == full.content[-100:]
     r = service.http.get(f"/dag/{job_id}", headers={"Range": f"bytes=100-{size + 50}"})
-    assert r.status_code == 206 and r.content == full.content[100:]
+    assert r.status_code == 206
+    assert r.content == full.content[100:]
     r = service.http.get(f"/dag/{job_id}", headers={"Range": f"bytes={size}-"})
     assert r.status_code == 416
     assert r.headers["content-type"] == PROBLEM
     assert r.headers["content-range"] == f"bytes */{size}"
     r = service.http.get(f"/dag/{job_id}", headers={"Range": "bytes=0-1", "If-Range": '"stale"'})
-    assert r.status_code == 200 and r.content == full.content
+    assert r.status_code == 200
+    assert r.content == full.content
     r = service.http.head(f"/dag/{job_id}")
-    assert r.status_code == 200 and int(r.headers["content-length"]) == size
+    assert r.status_code == 200
+    assert int(r.headers["content-length"]) == size
 
 
 def test_unknown_ids_are_404_problems(service: Service) -> None:
@@ -136,7 +145,9 @@ def test_unknown_ids_are_404_problems(service: Service) -> None:
         assert r.status_code == 404, path
         assert r.headers["content-type"] == PROBLEM
         body = r.json()
-        assert body["status"] == 404 and body["title"] and body["detail"]
+        assert body["status"] == 404
+        assert body["title"]
+        assert body["detail"]
 
 
 def test_failed_build_gives_422_on_dag(service: Service) -> None:
@@ -174,7 +185,8 @@ def test_dags_listing_newest_first_paginated(service: Service) -> None:
     positions = [seen.index(i) for i in ids]
     assert positions == sorted(positions, reverse=True)  # newest first
     r = service.http.get("/dags", params={"cursor": "garbage!"})
-    assert r.status_code == 422 and r.headers["content-type"] == PROBLEM
+    assert r.status_code == 422
+    assert r.headers["content-type"] == PROBLEM
     assert service.http.get("/dags", params={"limit": 0}).status_code == 422
 
 

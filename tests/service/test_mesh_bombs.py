@@ -155,7 +155,9 @@ def test_memory_limit_kills_and_replaces_the_checker(bombed: Service) -> None:
     assert_problem(r, 413, "needs too much memory")
     assert bombed.upload(TRIANGLE_OBJ, "again.obj", depth=4).status_code in (200, 202)
     now = checkers(bombed)
-    assert now and len(now) <= 2 and now != old
+    assert now
+    assert len(now) <= 2
+    assert now != old
 
 
 def test_concurrent_bombs_and_good_meshes(bombed: Service) -> None:

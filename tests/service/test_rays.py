@@ -84,7 +84,8 @@ def test_every_build_traces_test_rays(built: dict[str, Any]) -> None:
     assert rays["checked"] >= 10000
     assert rays["violations"] == 0
     assert 0.05 < rays["hit_fraction"] < 0.95
-    assert rays["seconds"] > 0 and rays["mrays_per_s"] > 0
+    assert rays["seconds"] > 0
+    assert rays["mrays_per_s"] > 0
     # Voxels are hit no later than the mesh, by less than a few voxels (conservative).
     assert 0.0 <= rays["median_gap_voxels"] < 3.0
     # The rays are in the stats, not in the file: its header is the builder's alone.
@@ -141,10 +142,12 @@ def test_the_builder_answers_each_build_once(tmp_path: Any) -> None:
     try:
         first = builder.run(request(MESHES / "suzanne.obj", 4, 3000), 60, tick, 0.01)
         assert first.kind == "done", first.message
-        assert first.stats["rays"]["count"] == 3000 and first.stats["rays"]["checked"] == 1500
+        assert first.stats["rays"]["count"] == 3000
+        assert first.stats["rays"]["checked"] == 1500
         assert first.stats["rays"]["violations"] == 0
         failed = builder.run(request(bad, 4, 3000), 60, tick, 0.01)
-        assert failed.kind == "error" and "no triangles" in failed.message
+        assert failed.kind == "error"
+        assert "no triangles" in failed.message
         second = builder.run(request(MESHES / "suzanne.obj", 5, 0), 60, tick, 0.01)
         assert second.kind == "done", second.message
         assert svdag_format.decode(second.data).header["depth"] == 5
@@ -178,7 +181,8 @@ def test_npy_rays_answer_the_tracer(service: Service, built: dict[str, Any]) -> 
     assert dense[v[:, 0], v[:, 1], v[:, 2]].all()
     g = Grid.from_header(dag.header)
     point = (o[hit] + out["t"][hit, None] * d[hit] - np.asarray(g.origin)) / g.voxel_size
-    assert np.all(point >= v - 1e-3) and np.all(point <= v + 1 + 1e-3)
+    assert np.all(point >= v - 1e-3)
+    assert np.all(point <= v + 1 + 1e-3)
 
 
 def test_npy_rays_big_endian_fortran_and_empty(service: Service, built: dict[str, Any]) -> None:
@@ -203,16 +207,20 @@ def test_json_rays_match_npy(service: Service, built: dict[str, Any]) -> None:
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "application/json"
     got = r.json()
-    assert set(got) == {"t", "voxel"} and len(got["t"]) == len(got["voxel"]) == 40
-    assert got["t"][0] is None and got["voxel"][0] is None
-    assert got["t"][1] is None and got["voxel"][1] is None
+    assert set(got) == {"t", "voxel"}
+    assert len(got["t"]) == len(got["voxel"]) == 40
+    assert got["t"][0] is None
+    assert got["voxel"][0] is None
+    assert got["t"][1] is None
+    assert got["voxel"][1] is None
     ref = np.load(io.BytesIO(post_npy(service, built["id"], npy(np.c_[o, d])).content))
     for i in range(40):
         if np.isfinite(ref["t"][i]):
             assert got["voxel"][i] == ref["voxel"][i].tolist()
             assert got["t"][i] == pytest.approx(float(ref["t"][i]), rel=1e-5, abs=1e-6)
         else:
-            assert got["t"][i] is None and got["voxel"][i] is None
+            assert got["t"][i] is None
+            assert got["voxel"][i] is None
     assert any(t is not None for t in got["t"])
 
 
@@ -380,7 +388,8 @@ def test_render_parameters(service: Service, built: dict[str, Any]) -> None:
     # 30 and 30.0 are the same parameters: the same cached picture.
     a = service.http.get(f"/dag/{built['id']}/render.png", params={"width": 16, "fov": "30"})
     b = service.http.get(f"/dag/{built['id']}/render.png", params={"width": 16, "fov": "30.0"})
-    assert a.headers["etag"] == b.headers["etag"] and b.headers["x-render-cache"] == "hit"
+    assert a.headers["etag"] == b.headers["etag"]
+    assert b.headers["x-render-cache"] == "hit"
 
 
 @pytest.mark.parametrize(
@@ -436,10 +445,11 @@ def test_renders_count_toward_the_quota_and_go_with_the_dag(
     assert store.entries()[0][1] == stored.size + len(png)
     assert store.total_bytes() == stored.size + len(png)
     assert list((tmp_path / "tmp").iterdir()) == []  # written through a renamed temp file
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="bad DAG id or render key"):
         store.render_path(dag_id, "../../escape")
     # Over a quota that only the render breaks: the DAG goes, its renders with it.
     store.max_bytes = stored.size + 10
     assert store.enforce_quota() == [dag_id]
-    assert store.get_render(dag_id, key) is None and not store.has(dag_id)
+    assert store.get_render(dag_id, key) is None
+    assert not store.has(dag_id)
     assert not store.put_render(dag_id, key, png)  # no DAG, no render

@@ -92,7 +92,8 @@ def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
         quick = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
         failed = svc.wait_job(slow)
         assert failed["status"] == "failed"
-        assert "time limit" in failed["error"] and "SVDAG_JOB_TIMEOUT" in failed["error"]
+        assert "time limit" in failed["error"]
+        assert "SVDAG_JOB_TIMEOUT" in failed["error"]
         done = svc.wait_job(quick)
         assert done["status"] == "done", done
         assert done["attempts"] == 1
@@ -127,7 +128,8 @@ def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Servi
     os.kill(builder_of(worker.pid), signal.SIGKILL)
     failed = svc.wait_job(job_id)
     assert failed["status"] == "failed"
-    assert "crashed" in failed["error"] and "SIGKILL" in failed["error"], failed
+    assert "crashed" in failed["error"], failed
+    assert "SIGKILL" in failed["error"], failed
     assert worker.poll() is None  # the worker itself lives on
     after = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
     done = svc.wait_job(after)
@@ -135,7 +137,8 @@ def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Servi
     assert done["attempts"] == 1
     # uploading the failed mesh again builds it again (a crash may not repeat)
     again = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=12)
-    assert again.status_code == 202 and again.json()["id"] == job_id
+    assert again.status_code == 202
+    assert again.json()["id"] == job_id
 
 
 def test_heartbeat_interval_is_at_most_a_second() -> None:

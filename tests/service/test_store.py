@@ -59,7 +59,9 @@ def test_quota_evicts_least_recently_used_but_not_pinned(
     store.put(c, dag_bytes[0], {})
     evicted = store.enforce_quota(protect={c})
     assert evicted == [b]
-    assert store.has(a) and store.has(c) and not store.has(b)
+    assert store.has(a)
+    assert store.has(c)
+    assert not store.has(b)
 
     # A DAG being served holds a shared lock: the evictor skips it.
     cache = DagCache(store, max_entries=4, touch_seconds=3600)
@@ -68,7 +70,8 @@ def test_quota_evicts_least_recently_used_but_not_pinned(
     os.utime(store.dag_path(a), (past, past))
     store.put(b, dag_bytes[2], {})
     gone = store.enforce_quota(protect={b})
-    assert a not in gone and c in gone
+    assert a not in gone
+    assert c in gone
     assert bytes(served.view[:8]) == b"SVDAG\r\n\x1a"
     cache.release(served)
     assert store.enforce_quota(protect={b}) == [a]
@@ -90,7 +93,8 @@ def test_http_quota_evicts_and_forgets(tmp_path: Path, dag_bytes: list[bytes]) -
         assert svc.http.get(f"/dag/{first}").status_code == 404
         assert svc.http.get(f"/jobs/{first}").status_code == 404
         again = svc.upload(variant("suzanne.obj", "q1"), "s.obj", depth=6)
-        assert again.status_code == 202 and again.json()["id"] == first  # rebuilt on demand
+        assert again.status_code == 202
+        assert again.json()["id"] == first
         assert svc.wait_job(first)["status"] == "done"
     finally:
         svc.close()

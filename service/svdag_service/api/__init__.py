@@ -2,7 +2,11 @@
 
 Routers, one per resource: ``builds`` (``POST /build``), ``jobs``, ``dags``
 (``/dag/{id}``, ``/dag/{id}/stats``, ``/dags``), ``rays`` (``POST /dag/{id}/rays``,
-``GET /dag/{id}/render.png``), ``health``, ``metrics``.
+``GET /dag/{id}/render.png``), ``health``, ``metrics``, ``docs``; the
+routes stay thin: what is not HTTP lives in :mod:`svdag_service.operations` and below.
+
+May import: operations, metrics and every package below them; only :mod:`.cli` imports
+it (``make lint``'s contracts).
 """
 
 from __future__ import annotations

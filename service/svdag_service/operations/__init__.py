@@ -2,5 +2,6 @@
 and the per-key limits they respect. Routes call these and turn their exceptions into
 answers.
 
-May import: jobs, storage, access, settings and :mod:`svdag`; never api, worker or cli.
+May import: tracer, builder, jobs, storage, access, settings, fileio and :mod:`svdag`;
+never api, worker, cli or metrics (``make lint``'s contracts).
 """
