@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
 .PHONY: setup serve check test test-slow test-all lint typecheck format bench bench-trace \
-	bench-highres bench-service bench-scale clean
+	bench-highres bench-service bench-scale bench-load clean
 
 setup: $(STAMP)
 
@@ -72,3 +72,9 @@ bench-scale: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache .import_linter_cache
+
+# 64 clients for 60 s mixing uploads, reads, rays and renders (CLIENTS=, SECONDS= change it).
+CLIENTS ?= 64
+SECONDS ?= 60
+bench-load: $(STAMP)
+	$(BIN)/python bench/bench_load.py --clients $(CLIENTS) --seconds $(SECONDS)
