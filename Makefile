@@ -73,8 +73,8 @@ bench-scale: $(STAMP)
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache .import_linter_cache
 
-# 64 clients for 60 s mixing uploads, reads, rays and renders (CLIENTS=, SECONDS= change it).
+# 64 clients for 60 s mixing uploads, reads, rays and renders (CLIENTS=, LOAD_SECONDS= change it).
 CLIENTS ?= 64
-SECONDS ?= 60
+LOAD_SECONDS ?= 60
 bench-load: $(STAMP)
-	$(BIN)/python bench/bench_load.py --clients $(CLIENTS) --seconds $(SECONDS)
+	$(BIN)/python bench/bench_load.py --clients $(CLIENTS) --seconds $(LOAD_SECONDS)
