@@ -327,7 +327,8 @@ def reduce_symmetric(dag: DagNodes) -> SymmetricDag:
         dag: a plain DAG; equal nodes of a level may repeat (the result is minimal anyway).
 
     Raises:
-        ValueError: a level has ``2^29 - 1`` nodes or more (slot keys are 32-bit).
+        ValueError: a level below the root has more than ``2^29 - 1`` nodes (slot keys are
+            32-bit).
     """
     below = _reduce_leaves(np.asarray(dag.leaves, dtype=np.uint64))
     assert below.leaves is not None
