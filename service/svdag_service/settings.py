@@ -64,6 +64,9 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(
         default=256 * MIB, gt=0, description="largest accepted mesh upload"
     )
+    max_archive_bytes: int = Field(
+        default=1024 * MIB, gt=0, description="largest total uncompressed size of a .zip upload"
+    )
     check_upload_max_bytes: int = Field(
         default=1 * MIB,
         ge=0,
