@@ -51,8 +51,7 @@ RAY_DTYPE = np.dtype([("t", "<f4"), ("voxel", "<i4", (3,))])
 NPY_HEADER_MAX = 4096  # bytes of an .npy file before its data, at most
 JSON_BYTES_PER_RAY = 400  # generous: six numbers of up to ~30 characters, and punctuation
 RENDER_VERSION = 1
-ANGLE_DECIMALS = 2
-FOV_STEP = 10.0**-ANGLE_DECIMALS  # a quantized field of view stays inside (0, 180)
+DRAIN_BYTES = 8 * 1024 * 1024  # read this much of a body over the limit before the 413
 RENDER_CACHE_CONTROL = "public, max-age=86400"
 RENDER_HEADER = "X-Render-Cache"
 
@@ -60,23 +59,31 @@ RENDER_HEADER = "X-Render-Cache"
 
 
 async def _read_body(request: Request, settings: Settings, limit: int, what: str) -> bytes:
-    """The request body, at most ``limit`` bytes (413 above, before reading it if told;
-    408 when it stalls or drags on)."""
+    """The request body, at most ``limit`` bytes (413 above, 408 when it stalls or drags).
+
+    A body over the limit by at most ``DRAIN_BYTES`` is read to its end first, so that a
+    client still sending it gets the 413 rather than a reset connection; a larger one is
+    refused at once (and the connection closed).
+    """
     length = content_length(request.headers.get("content-length"))
     too_big = Problem(
         413,
         f"the body is larger than {limit} bytes, the most {what} allowed; "
         "send fewer rays per request (SVDAG_MAX_RAYS_PER_REQUEST, SVDAG_MAX_JSON_RAYS)",
+        headers={"Connection": "close"},
     )
-    if length is not None and length > limit:
+    if length is not None and length > max(limit, DRAIN_BYTES):
         raise too_big
     chunks: list[bytes] = []
     size = 0
     async for chunk in timed_chunks(request, settings.body_idle_seconds, settings.body_max_seconds):
         size += len(chunk)
-        if size > limit:
+        if size > max(limit, DRAIN_BYTES):
             raise too_big
-        chunks.append(chunk)
+        if size <= limit:
+            chunks.append(chunk)
+    if size > limit:
+        raise too_big
     return b"".join(chunks)
 
 
@@ -445,12 +452,12 @@ async def get_render(
     shadows: Annotated[bool, Query(description="hard shadows of a directional light")] = True,
     ao: Annotated[int, Query(ge=0, le=256, description="ambient-occlusion rays per pixel")] = 0,
 ) -> Response:
-    params = _render_params(
+    wanted = _render_view(
         request, services.settings, width, height, azimuth, elevation, fov, shadows, ao
     )
     dag = await _acquire(services, dag_id)
     try:
-        key = render_key(dag.stored.etag, params)
+        key = render_key(dag.stored.etag, wanted.as_dict())
         headers = {"ETag": f'"{key}"', "Cache-Control": RENDER_CACHE_CONTROL}
         inm = request.headers.get("if-none-match")
         if inm is not None and _matches(inm, headers["ETag"]):
@@ -458,13 +465,13 @@ async def get_render(
         png = await run_in_threadpool(services.store.get_render, dag_id, key)
         headers[RENDER_HEADER] = "miss" if png is None else "hit"
         if png is None:
-            png = await _render_and_store(services, tracer, dag, key, params)
+            png = await _render_and_store(services, tracer, dag, key, wanted)
     finally:
         services.cache.release(dag)
     return Response(png, media_type=PNG_TYPE, headers=headers)
 
 
-def _render_params(
+def _render_view(
     request: Request,
     settings: Settings,
     width: int,
@@ -474,33 +481,30 @@ def _render_params(
     fov: float,
     shadows: bool,
     ao: int,
-) -> dict[str, Any]:
-    """The checked render parameters, angles quantized to 0.01 degree (the cache's keys,
-    and its pictures, are then a finite set); 422 for any outside the limits."""
+) -> view.View:
+    """The checked view, its angles quantized (:meth:`~view.View.quantized`); 422 for any
+    parameter outside the limits of these settings."""
     loose = loose_query(
         request.query_params, ("width", "height", "ao"), ("azimuth", "elevation", "fov")
     )
     if loose is not None:
         raise Problem(422, loose, title="Bad render parameters")
     _check_render(settings.render_max_size, settings.render_max_ao, width, height, ao)
-    rays = width * height * (1 + int(shadows) + ao)
-    if rays > settings.render_max_rays:
+    try:
+        wanted = view.View(width, height, azimuth, elevation, fov, shadows, ao)
+    except ValueError as exc:
+        raise Problem(
+            422, f"{exc} (angles are finite degrees)", title="Bad render parameters"
+        ) from None
+    if wanted.rays > settings.render_max_rays:
         raise Problem(
             422,
-            f"this render would trace {rays:,} rays (width * height * (1 + shadows + ao)); "
-            f"the most is {settings.render_max_rays:,}: make it smaller or use fewer ao rays",
+            f"this render would trace {wanted.rays:,} rays (width * height * (1 + shadows + "
+            f"ao)); the most is {settings.render_max_rays:,}: make it smaller or use fewer ao "
+            "rays",
             title="Bad render parameters",
         )
-    _check_angles(azimuth, elevation, fov, width, height, ao)
-    return {
-        "width": width,
-        "height": height,
-        "azimuth": round(azimuth, ANGLE_DECIMALS),
-        "elevation": round(elevation, ANGLE_DECIMALS),
-        "fov": min(max(round(fov, ANGLE_DECIMALS), FOV_STEP), 180.0 - FOV_STEP),
-        "shadows": shadows,
-        "ao": ao,
-    }
+    return wanted.quantized()
 
 
 def _check_render(max_size: int, max_ao: int, width: int, height: int, ao: int) -> None:
@@ -519,22 +523,11 @@ def _check_render(max_size: int, max_ao: int, width: int, height: int, ao: int) 
         )
 
 
-def _check_angles(
-    azimuth: float, elevation: float, fov: float, width: int, height: int, ao: int
-) -> None:
-    try:
-        view.validate(width, height, azimuth, elevation, fov, ao)
-    except ValueError as exc:
-        raise Problem(
-            422, f"{exc} (angles are finite degrees)", title="Bad render parameters"
-        ) from None
-
-
 async def _render_and_store(
-    services: Services, tracer: Tracer, dag: OpenDag, key: str, params: dict[str, Any]
+    services: Services, tracer: Tracer, dag: OpenDag, key: str, wanted: view.View
 ) -> bytes:
     try:
-        png = await tracer.render(dag, **params)
+        png = await tracer.render(dag, wanted)
     except TracerUnavailable as exc:
         raise _unavailable(exc) from None
     store = services.store

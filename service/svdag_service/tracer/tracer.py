@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag_service.storage.store import OpenDag
+from svdag_service.tracer.view import View
 
 if TYPE_CHECKING:
     from svdag_service.tracer.layout import DeviceDag
@@ -99,23 +100,15 @@ class Tracer:
 
         return trace.trace_rays(self.device_dag(dag), origins, directions)
 
-    def render_sync(
-        self,
-        dag: OpenDag,
-        width: int,
-        height: int,
-        azimuth: float,
-        elevation: float,
-        fov: float,
-        shadows: bool,
-        ao: int,
-    ) -> bytes:
+    def render_sync(self, dag: OpenDag, view: View) -> bytes:
         """A PNG of the DAG (blocking; see :func:`svdag_service.tracer.render.render_png`)."""
         from svdag_service.tracer import render
 
+        v = view
         return render.render_png(
-            self.device_dag(dag), width, height, azimuth, elevation, fov, shadows, ao
-        )
+            self.device_dag(dag), v.width, v.height, v.azimuth, v.elevation, v.fov,
+            v.shadows, v.ao,
+        )  # fmt: skip
 
     async def trace(
         self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]
@@ -125,30 +118,9 @@ class Tracer:
             self.trace_sync, dag, origins, directions, limiter=self.limiter
         )
 
-    async def render(
-        self,
-        dag: OpenDag,
-        width: int,
-        height: int,
-        azimuth: float,
-        elevation: float,
-        fov: float,
-        shadows: bool,
-        ao: int,
-    ) -> bytes:
+    async def render(self, dag: OpenDag, view: View) -> bytes:
         """:meth:`render_sync` in a worker thread (at most ``threads`` at once)."""
-        return await anyio.to_thread.run_sync(
-            self.render_sync,
-            dag,
-            width,
-            height,
-            azimuth,
-            elevation,
-            fov,
-            shadows,
-            ao,
-            limiter=self.limiter,
-        )
+        return await anyio.to_thread.run_sync(self.render_sync, dag, view, limiter=self.limiter)
 
     def clear(self) -> None:
         """Forget the device handles (the process is shutting down)."""

@@ -7,6 +7,8 @@ check a request before it touches a device.
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass, replace
+from typing import Any
 
 MAX_SIZE = 4096
 MAX_AO = 256
@@ -41,3 +43,42 @@ def validate(
     _check("elevation", math.isfinite(elevation) and -90.0 <= elevation <= 90.0, elevation)
     _check("fov", math.isfinite(fov) and 0.0 < fov < 180.0, fov)
     _check("ao", isinstance(ao, int) and not isinstance(ao, bool) and 0 <= ao <= MAX_AO, ao)
+
+
+ANGLE_DECIMALS = 2
+"""Renders are cached with angles to 0.01 degree: the cache's keys are a finite set."""
+
+
+@dataclass(frozen=True)
+class View:
+    """One camera and lighting: what ``render.png`` and the viewer take (checked when
+    made: :class:`ValueError` names the first bad field)."""
+
+    width: int = DEFAULT_WIDTH
+    height: int = DEFAULT_HEIGHT
+    azimuth: float = DEFAULT_AZIMUTH
+    elevation: float = DEFAULT_ELEVATION
+    fov: float = DEFAULT_FOV
+    shadows: bool = True
+    ao: int = 0
+
+    def __post_init__(self) -> None:
+        validate(self.width, self.height, self.azimuth, self.elevation, self.fov, self.ao)
+
+    @property
+    def rays(self) -> int:
+        """Rays a render traces: ``width * height * (1 + shadows + ao)``."""
+        return self.width * self.height * (1 + int(self.shadows) + self.ao)
+
+    def quantized(self) -> View:
+        """The view with its angles to 0.01 degree (the field of view kept in (0, 180))."""
+        step = 10.0**-ANGLE_DECIMALS
+        return replace(
+            self,
+            azimuth=round(self.azimuth, ANGLE_DECIMALS),
+            elevation=round(self.elevation, ANGLE_DECIMALS),
+            fov=min(max(round(self.fov, ANGLE_DECIMALS), step), 180.0 - step),
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
