@@ -164,7 +164,7 @@ def report(load: Load, seconds: float, clients: int, peak: float) -> None:
     total = sum(load.status.values())
     fives = sum(n for (_, code), n in load.status.items() if code >= 500)
     every = [t for ts in load.latency.values() for t in ts]
-    print(f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
+    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores")
     print(
         f"{clients} clients, {seconds:.0f} s: {total} requests answered ({total / seconds:.1f}/s)"
     )
