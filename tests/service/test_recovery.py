@@ -173,3 +173,18 @@ def test_refused_heartbeat_stops_the_build_within_a_second(tmp_path: Path) -> No
         assert not builder.alive()
     finally:
         builder.stop()
+
+
+def test_sigterm_worker_gives_its_job_back(fresh_service: Service) -> None:
+    svc = fresh_service
+    worker = svc.start_worker()
+    job_id = svc.upload(variant("stanford_bunny.obj", "term"), "b.obj", depth=12).json()["id"]
+    _wait_running(svc, job_id)
+    worker.send_signal(signal.SIGTERM)  # a graceful stop (svdag serve's, a container's)
+    worker.wait(60)
+    job = svc.http.get(f"/jobs/{job_id}").json()
+    assert job["status"] == "queued", job  # given back, not failed
+    assert (svc.data / "uploads" / job_id).is_file()
+    svc.start_worker()
+    done = svc.wait_job(job_id)
+    assert done["status"] == "done", done

@@ -12,17 +12,21 @@ The worker (:class:`~svdag_service.worker.process.Builder`) starts it with
   build, then ``trace`` for the test rays) and then either :class:`~.messages.Done`,
   followed by the DAG's bytes as one ``send_bytes`` message, or
   :class:`~.messages.Failed` with the reason for a person;
-- anything else the worker sends is ignored; the child returns when the pipe closes and
-  is killed when its parent dies (``PR_SET_PDEATHSIG``).
+- anything else the worker sends is ignored; the child returns when the pipe closes, and
+  ends at once when its worker dies: a thread of the child waits on a second pipe, the
+  *lifeline*, whose only writer the worker holds, and sees it close with the worker.
+  (``PR_SET_PDEATHSIG`` is no substitute: it fires when the worker's *thread* that
+  started the child ends, which a worker shutting down does while it gives its job
+  back.)
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import multiprocessing.connection
 import os
 import signal
+import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -41,14 +45,17 @@ from svdag_service.worker.messages import BuildRequest, Done, Failed, Progress, 
 if TYPE_CHECKING:
     from svdag_service.builder.pipeline import BuildResult
 
-_PR_SET_PDEATHSIG = 1
 
+def _watch_lifeline(lifeline: multiprocessing.connection.Connection) -> None:
+    """End this process as soon as the worker holding the lifeline's other end is gone."""
 
-def _die_with_parent() -> None:
-    """Ask Linux to SIGKILL this process when its parent dies (no-op elsewhere)."""
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    def watch() -> None:
+        with contextlib.suppress(EOFError, OSError):
+            while True:
+                lifeline.recv_bytes()
+        os._exit(0)
+
+    threading.Thread(target=watch, name="svdag-lifeline", daemon=True).start()
 
 
 def _device_name(device: Any) -> str:
@@ -82,16 +89,21 @@ class ProgressSender:
         self.conn.send(Progress(stage, float(fraction)))
 
 
-def builder_main(conn: multiprocessing.connection.Connection, parent: int) -> None:
+def builder_main(
+    conn: multiprocessing.connection.Connection,
+    lifeline: multiprocessing.connection.Connection,
+    parent: int,
+) -> None:
     """The builder child's main: warm up, send :class:`~.messages.Ready`, then answer
     each :class:`~.messages.BuildRequest` until the pipe closes (see the module's text).
 
     Args:
         conn: the child's end of the worker's pipe.
+        lifeline: the reading end of the worker's lifeline (nothing is ever sent on it).
         parent: the worker's pid; the child returns at once if it is not its parent
-            (the worker died before the child could ask to die with it).
+            (the worker died before the child started watching the lifeline).
     """
-    _die_with_parent()
+    _watch_lifeline(lifeline)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if os.getppid() != parent:
         return

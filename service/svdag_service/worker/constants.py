@@ -25,6 +25,9 @@ STALE_AFTER_LEASES = 4
 START_BACKOFF_SECONDS = 1.0
 """Wait after a builder child failed to start, doubled on each failure in a row ..."""
 START_BACKOFF_MAX_SECONDS = 60.0
+# How long a stopping worker waits for its consumer's thread to give its job back (the
+# build is abandoned at the next heartbeat tick, HEARTBEAT_MAX_SECONDS at most).
+SHUTDOWN_WAIT_SECONDS = 10.0
 """... up to this long."""
 CHILD_JOIN_SECONDS = 5.0
 """How long to wait for a killed (or exited) builder child to be reaped."""

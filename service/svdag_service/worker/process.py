@@ -81,6 +81,7 @@ class Builder:
         self._ctx = multiprocessing.get_context("spawn")
         self._proc: BaseProcess | None = None
         self._conn: multiprocessing.connection.Connection | None = None
+        self._lifeline: multiprocessing.connection.Connection | None = None
         self.device: str | None = None
         self.startup_timeout = startup_timeout
 
@@ -128,12 +129,17 @@ class Builder:
     def _spawn(self) -> tuple[BaseProcess, multiprocessing.connection.Connection]:
         """Start the child process; returns it and the worker's end of its pipe."""
         parent_conn, child_conn = self._ctx.Pipe(duplex=True)
+        life_read, life_write = self._ctx.Pipe(duplex=False)  # the child ends when it closes
         proc = self._ctx.Process(
-            target=builder_main, args=(child_conn, os.getpid()), name="svdag-builder", daemon=True
+            target=builder_main,
+            args=(child_conn, life_read, os.getpid()),
+            name="svdag-builder",
+            daemon=True,
         )
         proc.start()
         child_conn.close()
-        self._proc, self._conn = proc, parent_conn
+        life_read.close()
+        self._proc, self._conn, self._lifeline = proc, parent_conn, life_write
         return proc, parent_conn
 
     def _wait_started(
@@ -166,9 +172,10 @@ class Builder:
             if self._proc.is_alive():
                 self._proc.kill()
             self._proc.join(CHILD_JOIN_SECONDS)
-        if self._conn is not None:
-            self._conn.close()
-        self._proc = self._conn = None
+        for end in (self._conn, self._lifeline):
+            if end is not None:
+                end.close()
+        self._proc = self._conn = self._lifeline = None
 
     def run(
         self, request: BuildRequest, timeout: float, tick: Tick, tick_seconds: float

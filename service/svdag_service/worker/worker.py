@@ -34,6 +34,7 @@ from svdag_service.settings import Settings
 from svdag_service.storage.disk import is_full, stale_scratch_seconds, sweep
 from svdag_service.storage.store import DagStore
 from svdag_service.worker.constants import (
+    SHUTDOWN_WAIT_SECONDS,
     START_BACKOFF_MAX_SECONDS,
     START_BACKOFF_SECONDS,
     heartbeat_seconds,
@@ -128,18 +129,31 @@ class Worker:
         self._builder_ready()
 
     def _builder_ready(self) -> bool:
-        """Start the builder child unless it runs; ``False`` (logged) when it cannot start."""
+        """Start the builder child unless it runs (or the worker is stopping); ``False``
+        (logged) when it cannot start."""
         if self.builder.alive():
             return True
+        if self._stop.is_set():
+            return False
         try:
             return self.builder.start()
         except RuntimeError as exc:
             log.error("%s; retrying before the next job", exc)
             return False
 
+    def _wait_for_current_job(self, consumer: Any) -> None:
+        """Let the consumer's threads end: one building gives its job back at its next
+        tick (at most a second away), so that no other thread touches the builder."""
+        deadline = time.monotonic() + SHUTDOWN_WAIT_SECONDS
+        for _, thread in getattr(consumer, "worker_threads", []):
+            thread.join(max(0.0, deadline - time.monotonic()))
+
     def _give_back(self, lease: Lease) -> None:
+        """Put the job back in the queue, then stop its build: released first, so that
+        the build's end (the child killed) cannot fail the job."""
+        released = self.state.release(lease)
         self.builder.stop()
-        if self.state.release(lease):
+        if released:
             self.queue.enqueue(lease.job_id)
             log.info("job %s given back to the queue", lease.job_id)
 
@@ -147,9 +161,10 @@ class Worker:
         (self.settings.uploads_dir / job_id).unlink(missing_ok=True)
 
     def _fail(self, job_id: str, message: str, lease: Lease) -> None:
-        """Fail the job with ``message`` and drop its upload."""
-        self.state.fail(job_id, message, lease)
-        self._drop_upload(job_id)
+        """Fail the job with ``message`` and drop its upload (unless the lease was lost:
+        the job is someone else's, or back in the queue, and needs its upload)."""
+        if self.state.fail(job_id, message, lease):
+            self._drop_upload(job_id)
 
     def _build(self, lease: Lease) -> None:
         """Build the claimed job, then store its DAG or fail it."""
@@ -165,7 +180,9 @@ class Worker:
             )
             return
         outcome = self._run_build(request, lease)
-        if outcome.kind == "lost":
+        if outcome.kind == "lost" and self._stop.is_set():
+            self._give_back(lease)  # the worker is stopping: another one builds it
+        elif outcome.kind == "lost":
             self._lost(job.id, outcome.message)
         elif outcome.kind != "done":
             log.warning("job %s failed: %s", job.id, outcome.message)
@@ -205,6 +222,8 @@ class Worker:
         ``error``. The build's duration and outcome go to the job state's metrics."""
 
         def tick(stage: str, progress: float) -> bool:
+            if self._stop.is_set():
+                return False  # stopping: the build is abandoned and the job given back
             return self.state.heartbeat(lease, stage, progress, self.settings.lease_seconds)
 
         started = time.monotonic()
@@ -313,6 +332,7 @@ class Worker:
             consumer.run()
         finally:
             self._stop.set()
+            self._wait_for_current_job(consumer)
             lease = self.current
             if lease is not None:
                 self._give_back(lease)
