@@ -635,3 +635,28 @@ def test_disconnect_mid_upload_is_no_error(slow: Service) -> None:
     logs = slow.logs()
     for sign in ("Traceback", "unhandled error", " 500"):
         assert sign not in logs, logs
+
+
+def test_connections_over_the_limit_get_a_503_problem(tmp_path: Path) -> None:
+    svc = Service(tmp_path / "data", {"SVDAG_MAX_CONNECTIONS": "3"})
+    held: list[socket.socket] = []
+    try:
+        svc.start_api()
+        port = svc.port
+        held = [socket.create_connection(("127.0.0.1", port)) for _ in range(3)]
+        time.sleep(0.5)  # the server has accepted them
+        with httpx.Client(base_url=svc.url, timeout=30) as fresh:
+            r = fresh.get("/healthz")
+        assert r.status_code == 503
+        assert r.headers["content-type"] == "application/problem+json"
+        assert "SVDAG_MAX_CONNECTIONS" in r.json()["detail"]
+        assert r.headers["retry-after"] == "1"
+        for s in held:
+            s.close()
+        held = []
+        time.sleep(0.5)
+        assert svc.http.get("/healthz").status_code == 200  # served again once they left
+    finally:
+        for s in held:
+            s.close()
+        svc.close()

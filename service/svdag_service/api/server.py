@@ -1,7 +1,8 @@
 """Running the API under uvicorn with the limits a public server needs.
 
 - at most ``SVDAG_MAX_CONNECTIONS`` connections and requests at once per process
-  (uvicorn answers 503 above it);
+  (a request above it gets 503 problem+json, ``Retry-After: 1``, and its connection is
+  closed);
 - a connection must send a request's headers within ``SVDAG_HEADER_TIMEOUT_SECONDS``
   of opening (or of its previous answer), else it is closed: a client that trickles
   its headers, or connects and sends nothing, cannot hold a descriptor forever;
@@ -36,9 +37,12 @@ class HeaderTimeoutProtocol(HttpToolsProtocol):
     """uvicorn's httptools protocol, closing connections whose headers do not arrive in
     ``header_timeout`` seconds."""
 
-    def __init__(self, *args: Any, header_timeout: float, **kwargs: Any) -> None:
+    def __init__(
+        self, *args: Any, header_timeout: float, connection_limit: int, **kwargs: Any
+    ) -> None:
         super().__init__(*args, **kwargs)
         self.header_timeout = header_timeout
+        self.connection_limit = connection_limit
         self._header_timer: asyncio.TimerHandle | None = None
         self._header_bytes = 0  # received while the timer waits for a request's headers
         self._head_bytes = 0  # of the request line and headers parsed so far
@@ -103,7 +107,18 @@ class HeaderTimeoutProtocol(HttpToolsProtocol):
 
     def on_headers_complete(self) -> None:
         self._disarm()
-        super().on_headers_complete()
+        if (
+            len(self.connections) <= self.connection_limit
+            and len(self.tasks) < self.connection_limit
+        ):
+            super().on_headers_complete()
+            return
+        # Over the limit: this request gets the 503 below (uvicorn's own is text/plain).
+        app, self.app = self.app, _overloaded
+        try:
+            super().on_headers_complete()
+        finally:
+            self.app = app
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
@@ -132,13 +147,35 @@ class HeaderTimeoutProtocol(HttpToolsProtocol):
             self.transport.close()
 
 
+async def _overloaded(scope: Any, receive: Any, send: Any) -> None:
+    """The answer to a request over ``SVDAG_MAX_CONNECTIONS``: 503 problem+json."""
+    body = json.dumps(
+        {
+            "type": "about:blank",
+            "title": "Service Unavailable",
+            "status": 503,
+            "detail": "the server has as many connections as it serves at once "
+            "(SVDAG_MAX_CONNECTIONS); retry shortly",
+        }
+    ).encode()
+    headers = [
+        (b"content-type", b"application/problem+json"),
+        (b"content-length", str(len(body)).encode()),
+        (b"retry-after", b"1"),
+        (b"connection", b"close"),
+    ]
+    await send({"type": "http.response.start", "status": 503, "headers": headers})
+    await send({"type": "http.response.body", "body": body, "more_body": False})
+
+
 def uvicorn_options(settings: Settings) -> dict[str, Any]:
     """The keyword arguments of ``uvicorn.run`` that bound what a connection may hold."""
     return {
         "http": functools.partial(
-            HeaderTimeoutProtocol, header_timeout=settings.header_timeout_seconds
+            HeaderTimeoutProtocol,
+            header_timeout=settings.header_timeout_seconds,
+            connection_limit=settings.max_connections,
         ),
-        "limit_concurrency": settings.max_connections,
         "timeout_keep_alive": KEEP_ALIVE_SECONDS,
         "h11_max_incomplete_event_size": MAX_HEADER_BYTES,
         "log_level": settings.log_level,
