@@ -169,6 +169,17 @@ class Service:
         data = {k: str(v) for k, v in fields.items()}
         return self.http.post("/build", files={"mesh": (filename, content)}, data=data)
 
+    def wait_running(self, job_id: str, timeout: float = STARTUP_SECONDS) -> dict[str, Any]:
+        """The job once a worker builds it (stage load, voxelize or reduce)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            job: dict[str, Any] = self.http.get(f"/jobs/{job_id}").json()
+            if job["status"] == "running" and job["stage"] in ("load", "voxelize", "reduce"):
+                return job
+            assert job["status"] in ("queued", "running"), job
+            time.sleep(0.05)
+        raise AssertionError(f"job {job_id} did not start\n{self.logs()}")
+
     def wait_job(
         self, job_id: str, until: tuple[str, ...] = ("done", "failed"), timeout: float = 600
     ) -> dict[str, Any]:

@@ -66,18 +66,6 @@ def _wait(svc: Service, job_id: str, key: str | None = None) -> dict[str, Any]:
         time.sleep(0.1)
 
 
-def _wait_running(svc: Service, job_id: str, timeout: float = 300) -> dict[str, Any]:
-    """The job once a worker builds it (stage load, voxelize or reduce)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job: dict[str, Any] = svc.http.get(f"/jobs/{job_id}").json()
-        if job["status"] == "running" and job["stage"] in ("load", "voxelize", "reduce"):
-            return job
-        assert job["status"] in ("queued", "running"), job
-        time.sleep(0.05)
-    raise AssertionError(f"job {job_id} did not start\n{svc.logs()}")
-
-
 def _auth(key: str | None) -> dict[str, str]:
     return bearer(key) if key else {}
 
@@ -152,7 +140,7 @@ def test_cancel_a_running_build(open_service: Service) -> None:
     worker = svc.start_worker()
     slow = _upload(svc, variant("stanford_bunny.obj", "cancel"), depth=12).json()["id"]
     quick = _queued(svc, variant("suzanne.obj", "after-cancel"))
-    _wait_running(svc, slow)
+    svc.wait_running(slow)
     builder = builder_of(worker.pid)
     started = time.monotonic()
     r = svc.http.delete(f"/jobs/{slow}")
@@ -180,7 +168,7 @@ def test_a_build_cancelled_and_uploaded_again_at_once_is_built(open_service: Ser
     svc.start_worker()
     mesh = variant("stanford_bunny.obj", "cancel-then-again")
     job_id = _upload(svc, mesh, depth=12).json()["id"]
-    _wait_running(svc, job_id)
+    svc.wait_running(job_id)
     assert svc.http.delete(f"/jobs/{job_id}").status_code == 200
     r = _upload(svc, mesh, depth=12)  # before the worker's next heartbeat, most likely
     assert r.status_code == 202, r.text

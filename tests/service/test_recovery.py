@@ -6,7 +6,6 @@ import os
 import signal
 import time
 from pathlib import Path
-from typing import Any
 
 from svdag import format as svdag_format
 from svdag_service.worker.constants import heartbeat_seconds, maintenance_seconds
@@ -17,24 +16,13 @@ from tests.live_service import Service
 from .conftest import builder_of, mesh_bytes, variant
 
 
-def _wait_running(svc: Service, job_id: str, timeout: float = 60) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job: dict[str, Any] = svc.http.get(f"/jobs/{job_id}").json()
-        if job["status"] == "running" and job["stage"] in ("load", "voxelize", "reduce"):
-            return job
-        assert job["status"] in ("queued", "running"), job
-        time.sleep(0.05)
-    raise AssertionError(f"job {job_id} did not start\n{svc.logs()}")
-
-
 def test_sigkill_worker_mid_build_then_done(fresh_service: Service) -> None:
     svc = fresh_service
     worker = svc.start_worker()
     builder = builder_of(worker.pid)
     r = svc.upload(variant("stanford_bunny.obj", "kill"), "bunny.obj", depth=12)
     job_id = r.json()["id"]
-    running = _wait_running(svc, job_id)
+    running = svc.wait_running(job_id)
     assert running["attempts"] == 1
     os.kill(worker.pid, signal.SIGKILL)
     worker.wait(10)
@@ -123,7 +111,7 @@ def test_crashed_build_fails_with_message_and_pool_recovers(fresh_service: Servi
     worker = svc.start_worker()
     r = svc.upload(variant("stanford_bunny.obj", "crash"), "b.obj", depth=12)
     job_id = r.json()["id"]
-    _wait_running(svc, job_id)
+    svc.wait_running(job_id)
     # SIGKILL, as the kernel's OOM killer sends it (PoCL's LLVM catches a sent SIGSEGV).
     os.kill(builder_of(worker.pid), signal.SIGKILL)
     failed = svc.wait_job(job_id)
@@ -179,7 +167,7 @@ def test_sigterm_worker_gives_its_job_back(fresh_service: Service) -> None:
     svc = fresh_service
     worker = svc.start_worker()
     job_id = svc.upload(variant("stanford_bunny.obj", "term"), "b.obj", depth=12).json()["id"]
-    _wait_running(svc, job_id)
+    svc.wait_running(job_id)
     worker.send_signal(signal.SIGTERM)  # a graceful stop (svdag serve's, a container's)
     worker.wait(60)
     job = svc.http.get(f"/jobs/{job_id}").json()

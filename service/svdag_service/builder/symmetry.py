@@ -32,7 +32,7 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from svdag.format import DagNodes, InteriorLevel, popcount8
+from svdag.format import DagNodes, InteriorLevel
 from svdag_service.builder.reduce import NodeTable
 
 ScalarT = TypeVar("ScalarT", bound=np.generic)
@@ -98,7 +98,7 @@ def mirror_masks(masks: NDArray[np.integer], m: NDArray[np.integer] | int) -> ND
 
 
 @dataclass
-class SymmetricLevel:
+class SymmetricLevel(InteriorLevel):
     """One interior level of a symmetric DAG.
 
     Attributes:
@@ -109,19 +109,7 @@ class SymmetricLevel:
             smallest of its coset under the child's invariance group.
     """
 
-    masks: NDArray[np.uint8]
-    children: NDArray[np.uint32]
     transforms: NDArray[np.uint8]
-
-    @property
-    def nodes(self) -> int:
-        return int(self.masks.shape[0])
-
-    def first_child(self) -> NDArray[np.int64]:
-        """(n + 1,) int64: node ``i``'s pointers are ``[first[i], first[i + 1])``."""
-        first = np.zeros(self.nodes + 1, dtype=np.int64)
-        np.cumsum(popcount8(self.masks), out=first[1:])
-        return first
 
 
 @dataclass
