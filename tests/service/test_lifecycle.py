@@ -88,22 +88,11 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.fixture
-def open_service(tmp_path: Path) -> Iterator[Service]:
-    """An API with no keys (every caller is an admin) and no worker yet."""
-    svc = Service(tmp_path / "data")
-    try:
-        svc.start_api()
-        yield svc
-    finally:
-        svc.close()
-
-
 # ---------------------------------------------------------------- cancelling jobs
 
 
-def test_cancel_a_queued_job_then_upload_it_again(open_service: Service) -> None:
-    svc = open_service
+def test_cancel_a_queued_job_then_upload_it_again(fresh_service: Service) -> None:
+    svc = fresh_service
     mesh = mesh_bytes("suzanne.obj")
     job_id = _queued(svc, mesh)
     assert (svc.data / "uploads" / job_id).is_file()
@@ -135,8 +124,8 @@ def test_cancel_a_queued_job_then_upload_it_again(open_service: Service) -> None
     assert svc.http.delete(f"/dag/{job_id}").status_code == 404
 
 
-def test_cancel_a_running_build(open_service: Service) -> None:
-    svc = open_service
+def test_cancel_a_running_build(fresh_service: Service) -> None:
+    svc = fresh_service
     worker = svc.start_worker()
     slow = _upload(svc, variant("stanford_bunny.obj", "cancel"), depth=12).json()["id"]
     quick = _queued(svc, variant("suzanne.obj", "after-cancel"))
@@ -163,8 +152,8 @@ def test_cancel_a_running_build(open_service: Service) -> None:
     assert "cancelled" in r.json()["detail"], r.text
 
 
-def test_a_build_cancelled_and_uploaded_again_at_once_is_built(open_service: Service) -> None:
-    svc = open_service
+def test_a_build_cancelled_and_uploaded_again_at_once_is_built(fresh_service: Service) -> None:
+    svc = fresh_service
     svc.start_worker()
     mesh = variant("stanford_bunny.obj", "cancel-then-again")
     job_id = _upload(svc, mesh, depth=12).json()["id"]

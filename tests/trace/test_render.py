@@ -13,6 +13,7 @@ from svdag.grid import Grid
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.tracer import render
 from svdag_service.tracer import tracing as trace
+from svdag_service.tracer.view import View
 
 
 def read_png(data: bytes) -> np.ndarray:
@@ -55,7 +56,7 @@ def background_mask(img: np.ndarray, empty: np.ndarray) -> np.ndarray:
 def test_png_and_hits_match_the_tracer() -> None:
     data = scene()
     w, h = 96, 64
-    img = read_png(render.render_png(data, w, h, 30.0, 25.0, 50.0, shadows=False, ao=0))
+    img = read_png(render.render_png(data, View(w, h, 30.0, 25.0, 50.0, shadows=False, ao=0)))
     assert img.shape == (h, w, 3)
     # Background pixels are exactly the rays the tracer misses (silhouette ties aside).
     empty_data = svdag_format.encode(
@@ -141,4 +142,4 @@ def test_bad_values(
     width: int, height: int, azimuth: float, elevation: float, fov: float, ao: int
 ) -> None:
     with pytest.raises(ValueError, match=r"^bad "):
-        render.render_png(scene(3), width, height, azimuth, elevation, fov, True, ao)
+        render.render_png(scene(3), View(width, height, azimuth, elevation, fov, True, ao))

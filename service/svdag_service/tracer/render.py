@@ -39,6 +39,7 @@ from svdag_service.tracer.view import (
     DEFAULT_FOV,
     DEFAULT_HEIGHT,
     DEFAULT_WIDTH,
+    View,
     validate,
 )
 
@@ -260,19 +261,9 @@ def png_bytes(rgb: NDArray[np.uint8]) -> bytes:
     )
 
 
-def render_png(
-    dag: trace.DagSource | trace.DeviceDag,
-    width: int = DEFAULT_WIDTH,
-    height: int = DEFAULT_HEIGHT,
-    azimuth: float = DEFAULT_AZIMUTH,
-    elevation: float = DEFAULT_ELEVATION,
-    fov: float = DEFAULT_FOV,
-    shadows: bool = True,
-    ao: int = 0,
-) -> bytes:
-    """Render a DAG to PNG bytes (see :func:`render_rgb`).
-
-    Raises:
-        ValueError: a bad size or angle (the endpoint answers 422).
-    """
-    return png_bytes(render_rgb(dag, width, height, azimuth, elevation, fov, shadows, ao))
+def render_png(dag: trace.DagSource | trace.DeviceDag, view: View | None = None) -> bytes:
+    """Render a DAG to PNG bytes from ``view`` (default: :class:`View`'s defaults; see
+    :func:`render_rgb`)."""
+    v = View() if view is None else view
+    rgb = render_rgb(dag, v.width, v.height, v.azimuth, v.elevation, v.fov, v.shadows, v.ao)
+    return png_bytes(rgb)

@@ -104,11 +104,7 @@ class Tracer:
         """A PNG of the DAG (blocking; see :func:`svdag_service.tracer.render.render_png`)."""
         from svdag_service.tracer import render
 
-        v = view
-        return render.render_png(
-            self.device_dag(dag), v.width, v.height, v.azimuth, v.elevation, v.fov,
-            v.shadows, v.ao,
-        )  # fmt: skip
+        return render.render_png(self.device_dag(dag), view)
 
     async def trace(
         self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]
