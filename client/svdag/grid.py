@@ -59,7 +59,8 @@ class Grid(NamedTuple):
     def voxel_center(self, ijk: ArrayLike) -> NDArray[np.float64]:
         """(..., 3) integer voxel indices -> (..., 3) mesh coordinates of the voxel centers."""
         v = np.asarray(ijk, dtype=np.float64)
-        return np.asarray(self.origin) + (v + 0.5) * self.voxel_size
+        out: NDArray[np.float64] = np.asarray(self.origin) + (v + 0.5) * self.voxel_size
+        return out
 
     def to_mesh(self, points: ArrayLike) -> NDArray[np.float64]:
         """(n, 3) grid coordinates -> (n, 3) mesh coordinates, float64."""

@@ -82,13 +82,13 @@ def mirror_leaves(leaves: NDArray[np.uint64], m: int) -> NDArray[np.uint64]:
     Voxel ``(x, y, z)`` moves to ``(3 - x, y, z)`` when bit 0 of ``m`` is set (likewise y, z):
     per flipped axis, two swaps of bit groups (halves, then quarters of the axis's span).
     """
-    v = np.array(leaves, dtype=np.uint64, copy=True)
+    v: NDArray[np.uint64] = np.array(leaves, dtype=np.uint64, copy=True)
     for axis, swaps in enumerate(_LEAF_SWAPS):
         if not (m >> axis) & 1:
             continue
         for mask_value, shift in swaps:
             mask, s = np.uint64(mask_value), np.uint64(shift)
-            v = ((v >> s) & mask) | ((v & mask) << s)
+            v = np.bitwise_or((v >> s) & mask, (v & mask) << s, dtype=np.uint64)
     return v
 
 
