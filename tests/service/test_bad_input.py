@@ -79,6 +79,10 @@ def test_upload_over_limit_is_413(limited: Service) -> None:
         ({"bounds": "a,b,c,d"}, ["four numbers"]),
         ({"bounds": "1e17,0,0,1", "depth": 4}, ["too small", "float64"]),
         ({"colour": "red"}, ["unknown form fields"]),
+        ({"colors": "maybe"}, ["colors must be true or false"]),
+        ({"color_error": "4"}, ["color_error needs colors=true"]),
+        ({"colors": "true", "color_error": "256"}, ["color_error must be an integer 0..255"]),
+        ({"colors": "true", "color_error": "-1"}, ["color_error must be an integer"]),
     ],
 )
 def test_bad_options_are_422(service: Service, fields: dict[str, object], words: list[str]) -> None:
@@ -183,3 +187,14 @@ def test_good_upload_still_works_after_bad_ones(service: Service) -> None:
     r = service.upload(mesh_bytes("teapot.obj"), "teapot.obj", depth=5)
     assert r.status_code in (200, 202)
     assert service.wait_job(r.json()["id"])["status"] == "done"
+
+
+def test_colour_options_change_the_content_address_only_when_used(service: Service) -> None:
+    plain = service.upload(TRIANGLE_OBJ, "t.obj", depth=4).json()["id"]
+    off = service.upload(TRIANGLE_OBJ, "t.obj", depth=4, colors="false").json()["id"]
+    on = service.upload(TRIANGLE_OBJ, "t.obj", depth=4, colors="true").json()["id"]
+    lossy = service.upload(TRIANGLE_OBJ, "t.obj", depth=4, colors="1", color_error="8").json()
+    assert plain == off
+    assert len({plain, on, lossy["id"]}) == 3
+    assert lossy["options"]["colors"] is True
+    assert lossy["options"]["color_error"] == 8

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import anyio
@@ -13,6 +14,7 @@ from fastapi.responses import JSONResponse
 
 from svdag import format as svdag_format
 from svdag_service.api.auth import Builder, Caller, rate_limited
+from svdag_service.api.build_form import FORM_PROPERTIES, OPTION_FIELDS, parse_color_options
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.fields import echo, parse_float, parse_int
 from svdag_service.api.models import JobOut
@@ -61,12 +63,26 @@ _FORM_SCHEMA: dict[str, Any] = {
                             "description": "x,y,z,side: the grid cube's min corner and side in "
                             "mesh units; default: fitted to the mesh",
                         },
+                        **FORM_PROPERTIES,
                     },
                 }
             }
         },
     }
 }
+
+
+_FIELDS = ("depth", "bounds", *OPTION_FIELDS)
+
+
+def _refuse_unknown_fields(fields: Mapping[str, str]) -> None:
+    unknown = sorted(set(fields) - set(_FIELDS))
+    if unknown:
+        named = ", ".join(echo(name) for name in unknown[:3])
+        more = f" and {len(unknown) - 3} more" if len(unknown) > 3 else ""
+        raise Problem(
+            422, f"unknown form fields {named}{more}; the form takes mesh, {', '.join(_FIELDS)}"
+        )
 
 
 def parse_depth(text: str | None, services: Services) -> int:
@@ -152,7 +168,8 @@ def _check_free_space(settings: Settings) -> None:
     status_code=202,
     response_model=JobOut,
     summary="Upload a mesh to build its DAG",
-    description="Multipart form: `mesh` (file), `depth` (int), `bounds` ('x,y,z,side'). "
+    description="Multipart form: `mesh` (file), `depth` (int), `bounds` ('x,y,z,side'), "
+    "`colors` (bool) and `color_error` (int 0..255). "
     "The id is the content address of mesh, options and builder version: a new one is "
     "queued (202, Location: /jobs/{id}); one already built answers 200 with no new work; "
     "one queued or running answers 202 with the same id.",
@@ -175,7 +192,8 @@ def _check_free_space(settings: Settings) -> None:
             e413="Mesh larger than SVDAG_MAX_UPLOAD_BYTES, or declaring more triangles than "
             "SVDAG_MAX_MESH_TRIANGLES, or needing too much memory or time to parse",
             e415="Not multipart/form-data",
-            e422="Bad depth or bounds, unsupported type, unparseable mesh or no triangles",
+            e422="Bad depth, bounds, colors or color_error, unsupported type, unparseable mesh or "
+            "no triangles",
             e429="Too many builds a minute (SVDAG_RATE_BUILD) or too many jobs of this key at "
             "once; Retry-After says when",
             e503="The queue cannot be reached",
@@ -191,13 +209,8 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
         await run_in_threadpool(check_key_limits, services.state, caller.key)
     upload = await receive_upload(request, settings)
     try:
-        unknown = sorted(set(upload.fields) - {"depth", "bounds"})
-        if unknown:
-            named = ", ".join(echo(name) for name in unknown[:3])
-            more = f" and {len(unknown) - 3} more" if len(unknown) > 3 else ""
-            raise Problem(
-                422, f"unknown form fields {named}{more}; the form takes mesh, depth, bounds"
-            )
+        _refuse_unknown_fields(upload.fields)
+        extra = parse_color_options(upload.fields)
         depth = parse_depth(upload.fields.get("depth"), services)
         _check_key_depth(caller, depth)
         bounds = parse_bounds(upload.fields.get("bounds"), depth)
@@ -219,7 +232,7 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
                 settings,
                 limiter=services.check_limiter,
             )
-        options_json = canonical_options(depth, bounds, file_type)
+        options_json = canonical_options(depth, bounds, file_type, extra)
         job = Job(
             id=build_id(upload.sha256, options_json),
             status=JobStatus.QUEUED,

@@ -36,6 +36,10 @@ class BuildOptionsOut(BaseModel):
         description="x, y, z of the grid's min corner and its side, mesh units; null: fitted"
     )
     type: str = Field(description="mesh file type")
+    colors: bool = Field(default=False, description="the mesh's colours are kept")
+    color_error: int = Field(
+        default=0, ge=0, le=255, description="per-channel error bound of the stored colours"
+    )
 
 
 class JobOut(BaseModel):
@@ -77,6 +81,8 @@ class JobOut(BaseModel):
                 depth=int(job.options["depth"]),
                 bounds=job.options.get("bounds"),
                 type=str(job.options.get("type", "")),
+                colors=bool(job.options.get("colors", False)),
+                color_error=int(job.options.get("color_error", 0)),
             ),
             filename=job.filename,
             mesh_bytes=job.mesh_bytes,

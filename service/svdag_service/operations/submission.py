@@ -6,8 +6,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from svdag_service import BUILDER_VERSION
 from svdag_service.access.keys import ApiKey
@@ -17,13 +19,24 @@ from svdag_service.operations.backend import Backend
 from svdag_service.operations.errors import QuotaExceeded, TooManyJobs
 
 
-def canonical_options(depth: int, bounds: list[float] | None, file_type: str) -> str:
-    """The options as canonical JSON (sorted keys, floats as repr)."""
-    return json.dumps(
-        {"bounds": bounds, "depth": depth, "type": file_type},
-        sort_keys=True,
-        separators=(",", ":"),
-    )
+def canonical_options(
+    depth: int,
+    bounds: list[float] | None,
+    file_type: str,
+    extra: Mapping[str, Any] | None = None,
+) -> str:
+    """The options as canonical JSON (sorted keys, floats as repr).
+
+    ``extra`` holds the options beyond depth, bounds and type that differ from their
+    defaults (``colors``, ``color_error``, ...): a build that uses none of them keeps the
+    content address it had before they existed.
+    """
+    options: dict[str, Any] = {"bounds": bounds, "depth": depth, "type": file_type}
+    for key, value in (extra or {}).items():
+        if key in options:
+            raise ValueError(f"option {key!r} is not an extra option")
+        options[key] = value
+    return json.dumps(options, sort_keys=True, separators=(",", ":"))
 
 
 def build_id(mesh_sha256: str, options_json: str) -> str:

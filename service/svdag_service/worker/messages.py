@@ -24,6 +24,8 @@ class BuildRequest:
         bounds: ``(x, y, z, side)`` of the grid cube in mesh units; ``None``: around the mesh.
         test_rays: rays traced through the DAG after the build (0: none).
         test_ray_sample: how many of them are checked against the mesh (``stats["rays"]``).
+        colors: keep the mesh's colours (a version 2 file).
+        color_error: with ``colors``, the per-channel error bound of the stored colours.
     """
 
     path: str
@@ -32,6 +34,8 @@ class BuildRequest:
     bounds: tuple[float, float, float, float] | None = None
     test_rays: int = 0
     test_ray_sample: int = 0
+    colors: bool = False
+    color_error: int = 0
 
 
 @dataclass(frozen=True)

@@ -215,6 +215,8 @@ class Worker:
             bounds=cast("tuple[float, float, float, float]", tuple(bounds)) if bounds else None,
             test_rays=self.settings.test_rays,
             test_ray_sample=self.settings.test_ray_sample,
+            colors=bool(job.options.get("colors", False)),
+            color_error=int(job.options.get("color_error", 0)),
         )
 
     def _run_build(self, request: BuildRequest, lease: Lease) -> Outcome:
