@@ -56,7 +56,9 @@ def background_mask(img: np.ndarray, empty: np.ndarray) -> np.ndarray:
 def test_png_and_hits_match_the_tracer() -> None:
     data = scene()
     w, h = 96, 64
-    img = read_png(render.render_png(data, View(w, h, 30.0, 25.0, 50.0, shadows=False, ao=0)))
+    img = read_png(
+        render.render_png(data, View(w, h, 30.0, 25.0, 50.0, shadows=False, ao=0, framing="grid"))
+    )
     assert img.shape == (h, w, 3)
     # Background pixels are exactly the rays the tracer misses (silhouette ties aside).
     empty_data = svdag_format.encode(

@@ -1,10 +1,13 @@
 """Pictures of a DAG, rendered by the OpenCL tracer (``opencl/svdag_opencl/trace.cl``).
 
-A camera orbits the grid's centre, looking at it, far enough for the grid's
-bounding sphere to fit the vertical field of view. ``y`` is up: azimuth turns about
-the ``y`` axis (0 looks from ``+z`` towards ``-z``), elevation lifts the camera
-towards ``+y``. Faces are shaded by their normal (a tint per axis and Lambert
-lighting from a directional light above the viewer's left shoulder); optional hard
+A camera orbits the centre of the set voxels' box (or of the grid), looking at it,
+far enough for its bounding sphere to fit the vertical field of view
+(:mod:`svdag_service.tracer.camera`, which the browser viewer shares). ``y`` is up:
+azimuth turns about the ``y`` axis (0 looks from ``+z`` towards ``-z``), elevation
+lifts the camera towards ``+y``. Anti-aliasing traces the picture once per sample,
+the image shifted by a sub-pixel offset, and averages the samples in linear light.
+Faces are shaded by their normal (a tint per axis and Lambert lighting from a
+directional light above the viewer's left shoulder); optional hard
 shadows (one secondary ray per lit pixel) and ambient occlusion (``ao`` rays per
 pixel, cosine distributed, of length 1/32 of the grid and at least 8 voxels). The
 PNG is written with zlib alone.
@@ -12,7 +15,6 @@ PNG is written with zlib alone.
 
 from __future__ import annotations
 
-import math
 import struct
 import zlib
 from typing import Any, NamedTuple
@@ -32,7 +34,9 @@ from svdag_opencl.constants import (
 from svdag_opencl.device import get_context
 
 from svdag.grid import Grid
+from svdag_service.tracer import camera as camera_model
 from svdag_service.tracer import tracing as trace
+from svdag_service.tracer.layout import Box
 from svdag_service.tracer.view import (
     DEFAULT_AZIMUTH,
     DEFAULT_ELEVATION,
@@ -47,9 +51,18 @@ SLICE_RAYS = 1 << 20  # rays of one slice of a picture (camera and secondary ray
 
 
 def camera(
-    grid: Grid, width: int, height: int, azimuth: float, elevation: float, fov: float
+    grid: Grid,
+    width: int,
+    height: int,
+    azimuth: float,
+    elevation: float,
+    fov: float,
+    box: Box | None = None,
+    framing: str = "grid",
 ) -> NDArray[np.float32]:
-    """The render kernels' camera, grid coordinates (see render.h).
+    """The render kernels' camera, grid coordinates (see render.h), as
+    :mod:`svdag_service.tracer.camera` defines it (``box``: the set voxels' box, framed
+    when ``framing`` is ``"box"``).
 
     Returns:
         (CAMERA_FLOATS,) float32, at the offsets ``CAMERA_*`` of
@@ -57,31 +70,49 @@ def camera(
         scaled to the half-width and half-height of the image plane at distance 1, light
         (3, unit, towards the light), ambient-occlusion ray length (voxels).
     """
-    n = float(grid.size)
-    centre = np.full(3, n / 2)
-    half_fov = math.radians(fov) / 2
-    distance = (math.sqrt(3.0) / 2 * n) / math.sin(half_fov) * 1.02
-    az, el = math.radians(azimuth), math.radians(elevation)
-    back = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
-    eye = centre + distance * back
-    forward = -back
-    world_up = np.array([0.0, 1.0, 0.0])
-    if abs(math.cos(el)) < 1e-9:  # straight above or below: turn the view by azimuth
-        world_up = np.array([-math.sin(az), 0.0, -math.cos(az)]) * math.copysign(1.0, elevation)
-    right = np.cross(forward, world_up)
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    tan = math.tan(half_fov)
-    light = -0.35 * right + 0.75 * up - 0.55 * forward
-    light /= np.linalg.norm(light)
+    where = camera_model.orbit(grid.size, box, framing, azimuth, elevation, fov)
+    c = camera_model.basis(where, width, height, grid.size)
     cam = np.empty(CAMERA_FLOATS, dtype=np.float32)
-    cam[CAMERA_EYE : CAMERA_EYE + 3] = eye
-    cam[CAMERA_FORWARD : CAMERA_FORWARD + 3] = forward
-    cam[CAMERA_RIGHT : CAMERA_RIGHT + 3] = right * tan * width / height
-    cam[CAMERA_UP : CAMERA_UP + 3] = up * tan
-    cam[CAMERA_LIGHT : CAMERA_LIGHT + 3] = light
-    cam[CAMERA_AO_RADIUS] = max(8.0, n / 32)
+    for at, vec in (
+        (CAMERA_EYE, c.eye),
+        (CAMERA_FORWARD, c.forward),
+        (CAMERA_RIGHT, c.right),
+        (CAMERA_UP, c.up),
+        (CAMERA_LIGHT, c.light),
+    ):
+        cam[at : at + 3] = vec
+    cam[CAMERA_AO_RADIUS] = c.ao_radius
     return cam
+
+
+def jitter(samples: int) -> NDArray[np.float64]:
+    """Sub-pixel offsets of ``samples`` anti-aliasing samples: (samples, 2) in pixels,
+    within (-0.5, 0.5); the pixel's centre for one, else the Halton (2, 3) points."""
+    if samples == 1:
+        return np.zeros((1, 2))
+
+    def halton(i: int, base: int) -> float:
+        f, r = 1.0, 0.0
+        while i:
+            f /= base
+            r += f * (i % base)
+            i //= base
+        return r
+
+    return np.array([[halton(i, 2) - 0.5, halton(i, 3) - 0.5] for i in range(1, samples + 1)])
+
+
+def _shifted(cam: NDArray[np.float32], dx: float, dy: float, width: int, height: int) -> Any:
+    """The camera with its image moved ``dx``, ``dy`` pixels (right, down): ``forward``
+    gains the shift, so ``pixel_direction`` (render.h) aims every ray off its centre."""
+    out = cam.copy()
+    right = cam[CAMERA_RIGHT : CAMERA_RIGHT + 3].astype(np.float64)
+    up = cam[CAMERA_UP : CAMERA_UP + 3].astype(np.float64)
+    forward = cam[CAMERA_FORWARD : CAMERA_FORWARD + 3].astype(np.float64)
+    out[CAMERA_FORWARD : CAMERA_FORWARD + 3] = (
+        forward + (2 * dx / width) * right - (2 * dy / height) * up
+    )
+    return out
 
 
 def camera_rays(
@@ -114,10 +145,15 @@ def render_rgb(
     fov: float = DEFAULT_FOV,
     shadows: bool = True,
     ao: int = 0,
+    samples: int = 1,
+    framing: str = "grid",
 ) -> NDArray[np.uint8]:
     """Render a DAG: (height, width, 3) uint8 RGB, rows top to bottom.
 
-    Args: see :func:`validate`; ``shadows`` casts a shadow ray from each lit hit.
+    Args: see :func:`validate`; ``shadows`` casts a shadow ray from each lit hit;
+        ``samples`` anti-aliasing samples a pixel (:func:`jitter`; their colours are
+        averaged in linear light); ``framing`` ``"box"`` or ``"grid"``
+        (:mod:`svdag_service.tracer.camera`).
 
     The picture is traced a slice of pixels at a time, each slice in three passes
     (``render_primary``, ``render_secondary``, ``render_shade`` of render.h) whose
@@ -126,19 +162,37 @@ def render_rgb(
     """
     validate(width, height, azimuth, elevation, fov, ao)
     d_dag = trace.load_dag(dag)
-    cam = camera(d_dag.grid, width, height, azimuth, elevation, fov)
+    cam = camera(d_dag.grid, width, height, azimuth, elevation, fov, d_dag.box, framing)
     k = int(shadows) + ao  # secondary rays per pixel
     pixels = width * height
     per_slice = min(pixels, max(1, SLICE_RAYS // (1 + k)))
     buffers = _render_buffers(cam, per_slice, k, pixels)
     passes = _Passes(d_dag, width, height, int(shadows), ao)
-    for first in range(0, pixels, per_slice):
-        passes.render_slice(buffers, first, min(per_slice, pixels - first))
     dev = get_context()
     out = np.empty((height, width, 3), dtype=np.uint8)
-    cl.enqueue_copy(dev.queue, out, buffers.rgb)
-    dev.queue.finish()
-    return out
+    offsets = jitter(samples)
+    linear = np.zeros((height, width, 3), dtype=np.float32) if samples > 1 else None
+    for dx, dy in offsets:
+        if linear is not None:
+            cl.enqueue_copy(dev.queue, buffers.camera, _shifted(cam, dx, dy, width, height))
+        for first in range(0, pixels, per_slice):
+            passes.render_slice(buffers, first, min(per_slice, pixels - first))
+        cl.enqueue_copy(dev.queue, out, buffers.rgb)
+        dev.queue.finish()
+        if linear is not None:
+            linear += _TO_LINEAR[out]
+    if linear is None:
+        return out
+    return _from_linear(linear / len(offsets))
+
+
+# sRGB-like gamma 2.2 of render_shade, both ways: averages of samples are taken in light.
+_TO_LINEAR = ((np.arange(256) / 255.0) ** 2.2).astype(np.float32)
+
+
+def _from_linear(light: NDArray[np.floating[Any]]) -> NDArray[np.uint8]:
+    encoded: NDArray[np.float64] = 255.0 * np.clip(light, 0.0, 1.0) ** (1 / 2.2) + 0.5
+    return encoded.astype(np.uint8)
 
 
 class _Buffers(NamedTuple):
@@ -265,5 +319,8 @@ def render_png(dag: trace.DagSource | trace.DeviceDag, view: View | None = None)
     """Render a DAG to PNG bytes from ``view`` (default: :class:`View`'s defaults; see
     :func:`render_rgb`)."""
     v = View() if view is None else view
-    rgb = render_rgb(dag, v.width, v.height, v.azimuth, v.elevation, v.fov, v.shadows, v.ao)
+    rgb = render_rgb(
+        dag, v.width, v.height, v.azimuth, v.elevation, v.fov, v.shadows, v.ao,
+        v.samples, v.framing,
+    )  # fmt: skip
     return png_bytes(rgb)

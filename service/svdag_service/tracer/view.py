@@ -17,6 +17,11 @@ DEFAULT_WIDTH, DEFAULT_HEIGHT = 640, 480
 DEFAULT_AZIMUTH = 45.0  # degrees
 DEFAULT_ELEVATION = 30.0  # degrees
 DEFAULT_FOV = 40.0  # degrees, vertical
+DEFAULT_FRAMING = "box"  # the set voxels' box (tracer.camera); "grid": the whole grid
+FRAMINGS = ("box", "grid")
+MAX_SAMPLES = 64  # anti-aliasing samples a pixel
+DEFAULT_SAMPLES = 4
+MODERATE_PIXELS = 1920 * 1080  # above this many pixels a render takes 1 sample by default
 
 
 def _check(name: str, ok: bool, value: object) -> None:
@@ -61,14 +66,20 @@ class View:
     fov: float = DEFAULT_FOV
     shadows: bool = True
     ao: int = 0
+    samples: int = 1
+    framing: str = DEFAULT_FRAMING
 
     def __post_init__(self) -> None:
         validate(self.width, self.height, self.azimuth, self.elevation, self.fov, self.ao)
+        s = self.samples
+        _check("samples", isinstance(s, int) and not isinstance(s, bool), s)
+        _check("samples", 1 <= s <= MAX_SAMPLES, s)
+        _check("framing", self.framing in FRAMINGS, self.framing)
 
     @property
     def rays(self) -> int:
-        """Rays a render traces: ``width * height * (1 + shadows + ao)``."""
-        return self.width * self.height * (1 + int(self.shadows) + self.ao)
+        """Rays a render traces: ``width * height * samples * (1 + shadows + ao)``."""
+        return self.width * self.height * self.samples * (1 + int(self.shadows) + self.ao)
 
     def quantized(self) -> View:
         """The view with its angles to 0.01 degree (the field of view kept in (0, 180))."""
@@ -82,3 +93,14 @@ class View:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def default_samples(width: int, height: int, rays_per_sample: int, max_rays: int) -> int:
+    """Anti-aliasing samples a pixel when a request names none: :data:`DEFAULT_SAMPLES`
+    up to :data:`MODERATE_PIXELS` pixels, fewer (down to 1) where the render would trace
+    more than ``max_rays`` rays (``rays_per_sample``: ``1 + shadows + ao``)."""
+    pixels = width * height
+    samples = DEFAULT_SAMPLES if pixels <= MODERATE_PIXELS else 1
+    while samples > 1 and pixels * samples * rays_per_sample > max_rays:
+        samples //= 2
+    return samples
