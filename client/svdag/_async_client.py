@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from svdag._bodies import MeshInput, render_params
+from svdag._bodies import BuildChoices, MeshInput, render_params
 from svdag._calls import Call, Flow, Sleep
 from svdag._config import DEFAULT_BASE_URL, DEFAULT_TIMEOUT, TimeoutTypes, default_headers
 from svdag._errors import transport_error
@@ -108,6 +108,8 @@ class AsyncClient:
         wait: Literal[True] = ...,
         timeout: float | None = ...,
         progress: bool = ...,
+        colors: bool = ...,
+        color_error: int = ...,
     ) -> DAG: ...
 
     @overload
@@ -120,6 +122,8 @@ class AsyncClient:
         wait: Literal[False],
         timeout: float | None = ...,
         progress: bool = ...,
+        colors: bool = ...,
+        color_error: int = ...,
     ) -> AsyncJob: ...
 
     async def build(
@@ -131,11 +135,14 @@ class AsyncClient:
         wait: bool = True,
         timeout: float | None = None,
         progress: bool = False,
+        colors: bool = False,
+        color_error: int = 0,
     ) -> DAG | AsyncJob:
         """Upload a mesh and build its DAG (see :meth:`Client.build`)."""
+        choices = BuildChoices(depth, bounds, colors=colors, color_error=color_error)
         if wait:
-            return await self._run(self._flows.build(mesh, depth, bounds, timeout, progress))
-        return AsyncJob(self, await self._run(self._flows.submit(mesh, depth, bounds)))
+            return await self._run(self._flows.build(mesh, choices, timeout, progress))
+        return AsyncJob(self, await self._run(self._flows.submit(mesh, choices)))
 
     async def job(self, job_id: str) -> AsyncJob:
         """The build job ``job_id`` as the server sees it now."""

@@ -12,6 +12,7 @@ import operator
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -53,15 +54,36 @@ def mesh_part(mesh: MeshInput) -> tuple[str, bytes | IO[bytes], str]:
     )
 
 
-def build_form(depth: int, bounds: Sequence[float] | None) -> dict[str, str]:
-    """The form fields of ``POST /build``: ``depth``, and ``bounds`` as ``x,y,z,side``."""
-    form = {"depth": str(operator.index(depth))}
-    if bounds is not None:
-        values = [float(v) for v in bounds]
-        if len(values) != 4:
-            raise ValueError(f"bounds must be (x, y, z, side), not {len(values)} numbers")
-        form["bounds"] = ",".join(repr(v) for v in values)
-    return form
+@dataclass(frozen=True)
+class BuildChoices:
+    """What ``POST /build`` is asked to build.
+
+    Attributes:
+        depth: the grid is ``2^depth`` voxels on a side.
+        bounds: ``(x, y, z, side)`` of the grid cube in mesh units; ``None``: fitted.
+        colors: keep the mesh's colours.
+        color_error: with ``colors``, the per-channel error bound (0: lossless).
+    """
+
+    depth: int = 10
+    bounds: Sequence[float] | None = None
+    colors: bool = False
+    color_error: int = 0
+
+    def form(self) -> dict[str, str]:
+        """The form fields; options at their defaults are left out."""
+        form = {"depth": str(operator.index(self.depth))}
+        if self.bounds is not None:
+            values = [float(v) for v in self.bounds]
+            if len(values) != 4:
+                raise ValueError(f"bounds must be (x, y, z, side), not {len(values)} numbers")
+            form["bounds"] = ",".join(repr(v) for v in values)
+        if self.colors:
+            form["colors"] = "true"
+            form["color_error"] = str(operator.index(self.color_error))
+        elif self.color_error:
+            raise ValueError("color_error needs colors=True")
+        return form
 
 
 def rays_npy(origins: ArrayLike, directions: ArrayLike) -> bytes:

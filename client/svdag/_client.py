@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from svdag._bodies import MeshInput, render_params
+from svdag._bodies import BuildChoices, MeshInput, render_params
 from svdag._calls import Call, Flow, Sleep
 from svdag._config import DEFAULT_BASE_URL, DEFAULT_TIMEOUT, TimeoutTypes, default_headers
 from svdag._errors import transport_error
@@ -113,6 +113,8 @@ class Client:
         wait: Literal[True] = ...,
         timeout: float | None = ...,
         progress: bool = ...,
+        colors: bool = ...,
+        color_error: int = ...,
     ) -> DAG: ...
 
     @overload
@@ -125,6 +127,8 @@ class Client:
         wait: Literal[False],
         timeout: float | None = ...,
         progress: bool = ...,
+        colors: bool = ...,
+        color_error: int = ...,
     ) -> Job: ...
 
     def build(
@@ -136,6 +140,8 @@ class Client:
         wait: bool = True,
         timeout: float | None = None,
         progress: bool = False,
+        colors: bool = False,
+        color_error: int = 0,
     ) -> DAG | Job:
         """Upload a mesh and build its DAG.
 
@@ -149,15 +155,20 @@ class Client:
             wait: wait for the build and return its DAG; ``False``: return the :class:`Job`.
             timeout: with ``wait``, seconds to wait for the build (``None``: no limit).
             progress: with ``wait``, show a progress bar (tqdm, on stderr).
+            colors: keep the mesh's colours (its textures, vertex and material colours):
+                the DAG then has :attr:`DAG.has_colors`.
+            color_error: with ``colors``, every channel of every stored colour is within
+                this of the sampled 8-bit colour (0..255; 0: lossless).
 
         Raises:
             BuildFailed: the build failed (``detail`` is the job's message).
             BuildTimeout: the build did not end within ``timeout`` (it keeps running on the server).
             APIError: the server refused the upload (bad depth, bounds or mesh: 422).
         """
+        choices = BuildChoices(depth, bounds, colors=colors, color_error=color_error)
         if wait:
-            return self._run(self._flows.build(mesh, depth, bounds, timeout, progress))
-        return Job(self, self._run(self._flows.submit(mesh, depth, bounds)))
+            return self._run(self._flows.build(mesh, choices, timeout, progress))
+        return Job(self, self._run(self._flows.submit(mesh, choices)))
 
     def job(self, job_id: str) -> Job:
         """The build job ``job_id`` as the server sees it now."""

@@ -14,7 +14,7 @@ from __future__ import annotations
 import builtins
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 from urllib.parse import quote
@@ -23,8 +23,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from svdag._bodies import (
+    BuildChoices,
     MeshInput,
-    build_form,
     check_file,
     hits_of,
     mesh_part,
@@ -71,11 +71,9 @@ class Flows:
             raise ValueError(f"a job or DAG id must be a non-empty string, not {job_id!r}")
         return f"{prefix}/{quote(job_id, safe='')}{suffix}"
 
-    def submit(
-        self, mesh: MeshInput, depth: int, bounds: Sequence[float] | None
-    ) -> Flow[dict[str, Any]]:
+    def submit(self, mesh: MeshInput, choices: BuildChoices) -> Flow[dict[str, Any]]:
         """Upload a mesh (``POST /build``); the new job object."""
-        form = build_form(depth, bounds)
+        form = choices.form()
         part = mesh_part(mesh)
         response = yield from request(Call("POST", "/build", files={"mesh": part}, data=form))
         body = json_object(response)
@@ -202,15 +200,10 @@ class Flows:
         return target
 
     def build(
-        self,
-        mesh: MeshInput,
-        depth: int,
-        bounds: Sequence[float] | None,
-        timeout: float | None,
-        progress: bool,
+        self, mesh: MeshInput, choices: BuildChoices, timeout: float | None, progress: bool
     ) -> Flow[DAG]:
         """Upload, wait for the build, download its DAG."""
-        body = yield from self.submit(mesh, depth, bounds)
+        body = yield from self.submit(mesh, choices)
         body = yield from self.wait(body, timeout, progress)
         return (yield from self.dag(str(body["id"]), progress))
 

@@ -61,6 +61,16 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--bounds", type=_bounds, metavar="X,Y,Z,SIDE", help="grid cube (default: fitted)"
     )
     submit.add_argument(
+        "--colors", action="store_true", help="keep the mesh's colours (a version 2 file)"
+    )
+    submit.add_argument(
+        "--color-error",
+        type=int,
+        default=0,
+        metavar="E",
+        help="with --colors: per-channel error bound of the stored colours, 0..255 (default 0)",
+    )
+    submit.add_argument(
         "-o", "--output", metavar="OUT.svdag", type=Path, help="where to save (default: MESH.svdag)"
     )
     submit.add_argument(
@@ -120,7 +130,14 @@ def run_submit(args: argparse.Namespace) -> int:
         return _fail(FileNotFoundError(f"no mesh file {str(mesh)!r}"))
     try:
         with _client(args) as client:
-            job = client.build(mesh, args.depth, args.bounds, wait=False)
+            job = client.build(
+                mesh,
+                args.depth,
+                args.bounds,
+                wait=False,
+                colors=args.colors,
+                color_error=args.color_error,
+            )
             if args.no_wait:
                 print(job.id)
                 return 0

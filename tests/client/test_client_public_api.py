@@ -6,6 +6,8 @@ import inspect
 import subprocess
 import sys
 
+import pytest
+
 import svdag
 from svdag import exceptions
 
@@ -103,7 +105,17 @@ def test_signatures() -> None:
     assert init["token"].default is None
     assert init["transport"].default is None
     build = inspect.signature(svdag.Client.build).parameters
-    assert list(build) == ["self", "mesh", "depth", "bounds", "wait", "timeout", "progress"]
+    assert list(build) == [
+        "self",
+        "mesh",
+        "depth",
+        "bounds",
+        "wait",
+        "timeout",
+        "progress",
+        "colors",
+        "color_error",
+    ]
     assert (build["depth"].default, build["bounds"].default) == (10, None)
     assert (build["wait"].default, build["timeout"].default, build["progress"].default) == (
         True,
@@ -139,3 +151,17 @@ def test_import_needs_only_the_light_dependencies() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == ""
+
+
+def test_build_choices_form() -> None:
+    from svdag._bodies import BuildChoices
+
+    assert BuildChoices(9).form() == {"depth": "9"}
+    assert BuildChoices(9, (0, 0, 0, 2), colors=True, color_error=4).form() == {
+        "depth": "9",
+        "bounds": "0.0,0.0,0.0,2.0",
+        "colors": "true",
+        "color_error": "4",
+    }
+    with pytest.raises(ValueError, match="color_error needs colors"):
+        BuildChoices(9, color_error=4).form()
