@@ -1,177 +1,65 @@
-"""The ``.svdag`` file, version 1: encode, decode and validate (``docs/format.md``).
+"""The ``.svdag`` file, versions 1 and 2: encode, decode and validate (``docs/format.md``).
 
 A file is ``magic | u64 H | JSON header (H bytes, space padded to H % 8 == 0) |
 payload (W little-endian u32 words)``. The payload stores the DAG level by level,
 root first; an interior node is a child-mask word followed by one word index per
 present child, a leaf is a 64-bit 4x4x4 mask in two words (low word first).
+Version 2 adds sections after the payload (:mod:`svdag.sections`): the subtree voxel
+counts and the colour stream.
 
-In memory a DAG is a :class:`DagNodes`: per interior level the child masks and
-the child indices (into the next level, in increasing child index), and the leaf
-masks. Everything here is numpy-vectorized; nothing loops over nodes in Python.
+In memory a DAG is a :class:`DagNodes` (:mod:`svdag.nodes`): per interior level the
+child masks and the child indices (into the next level, in increasing child index),
+and the leaf masks. Everything here is numpy-vectorized; nothing loops over nodes in
+Python.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from svdag import sections
+from svdag._checks import int_field, is_int, need
+from svdag.colors import ColorStream
 from svdag.exceptions import FormatError
+from svdag.nodes import DagNodes, InteriorLevel, popcount8, popcount64
+from svdag.voxel_order import subtree_counts
+
+__all__ = [
+    "LEAF_KIND",
+    "MAGIC",
+    "MIN_VOXEL_ULPS",
+    "VERSION",
+    "VERSIONS",
+    "DagNodes",
+    "InteriorLevel",
+    "LevelInfo",
+    "SvdagFile",
+    "decode",
+    "encode",
+    "grid_problem",
+    "is_minimal",
+    "popcount8",
+    "popcount64",
+    "read_header",
+    "to_nodes",
+    "to_payload",
+]
 
 MAGIC = b"SVDAG\r\n\x1a"
 VERSION = 1
+"""The version of a file without colours (the v1 layout, byte for byte)."""
+VERSIONS = (1, 2)
+"""The versions this reader reads."""
 LEAF_KIND = "4x4x4"
-
-_POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
-
-
-def popcount8(masks: NDArray[np.integer[Any]]) -> NDArray[np.uint8]:
-    """Number of set bits of each 8-bit child mask, shape as ``masks``."""
-    return _POPCOUNT8[np.asarray(masks, dtype=np.uint8)]
-
-
-def popcount64(values: NDArray[np.uint64]) -> NDArray[np.int64]:
-    """Number of set bits of each 64-bit leaf mask, shape as ``values``."""
-    as_bytes = np.ascontiguousarray(values, dtype="<u8").view(np.uint8)
-    counts: NDArray[np.int64] = (
-        _POPCOUNT8[as_bytes].reshape(*np.shape(values), 8).sum(axis=-1, dtype=np.int64)
-    )
-    return counts
-
-
-@dataclass
-class InteriorLevel:
-    """One level of interior nodes.
-
-    Attributes:
-        masks: (n,) uint8, child mask of each node; bit ``c = dx | dy << 1 | dz << 2``.
-        children: (sum(popcount(masks)),) uint32, node-major: the index, in the next
-            level, of each present child of node 0, then of node 1, ... each node's
-            children in increasing child index.
-    """
-
-    masks: NDArray[np.uint8]
-    children: NDArray[np.uint32]
-
-    @property
-    def nodes(self) -> int:
-        return int(self.masks.shape[0])
-
-    def first_child(self) -> NDArray[np.int64]:
-        """(n + 1,) int64: node ``i``'s children are ``children[first[i]:first[i+1]]``."""
-        first = np.zeros(self.nodes + 1, dtype=np.int64)
-        np.cumsum(popcount8(self.masks), out=first[1:])
-        return first
-
-
-@dataclass
-class DagNodes:
-    """A DAG of a ``2^depth`` grid, as arrays.
-
-    Attributes:
-        depth: ``D``; the grid is ``2^D`` voxels on a side.
-        interior: the ``D - 2`` interior levels, root first (empty for ``D = 2``).
-        leaves: (m,) uint64, the 4x4x4 leaf masks; voxel ``(x, y, z)`` of a leaf is
-            bit ``x + 4 y + 16 z``.
-    """
-
-    depth: int
-    interior: list[InteriorLevel]
-    leaves: NDArray[np.uint64]
-    _totals: _PathTotals | None = field(default=None, init=False, repr=False, compare=False)
-
-    def level_nodes(self) -> list[int]:
-        """Node count per level, root first, leaves last."""
-        return [lvl.nodes for lvl in self.interior] + [int(self.leaves.shape[0])]
-
-    def level_words(self) -> list[int]:
-        """Payload words per level, root first."""
-        words = [lvl.nodes + int(lvl.children.shape[0]) for lvl in self.interior]
-        return [*words, 2 * int(self.leaves.shape[0])]
-
-    def _path_totals(self) -> _PathTotals:
-        """The octree's counts, from one pass down the levels (computed once).
-
-        A node's path count is how many octree nodes it stands for: the root's is 1 and
-        a node's is the sum of its parents' over every pointer to it. Only two levels'
-        counts (float64, exact below 2^53: any grid up to depth 17 is far below) are
-        held at a time, and the pointers are read in slices.
-        """
-        if self._totals is not None:
-            return self._totals
-        nodes: list[int] = []
-        words = 0.0
-        paths = np.ones(1, dtype=np.float64)
-        below = [lvl.nodes for lvl in self.interior[1:]] + [int(self.leaves.shape[0])]
-        for lvl, n_next in zip(self.interior, below, strict=False):
-            counts = popcount8(lvl.masks)
-            nodes.append(round(float(paths.sum())))
-            words += float(np.dot(paths, 1.0 + counts))
-            paths = _spread(paths, counts, lvl.children, n_next)
-        nodes.append(round(float(paths.sum())) if paths.size else 0)
-        words += 2.0 * float(paths.sum())
-        voxels = round(float(np.dot(paths, popcount64(self.leaves)))) if self.leaves.size else 0
-        self._totals = _PathTotals(nodes=nodes, words=round(words), voxels=voxels)
-        return self._totals
-
-    def voxel_count(self) -> int:
-        """Number of set voxels: leaf popcounts weighted by the paths that reach them."""
-        return self._path_totals().voxels
-
-    def svo_level_nodes(self) -> list[int]:
-        """Node count per level of the octree this DAG reduces (no sharing), root first.
-
-        An empty grid counts its (empty) root, as the file stores it.
-        """
-        return list(self._path_totals().nodes)
-
-    def svo_bytes(self) -> int:
-        """Bytes of that octree in this layout without sharing (docs/format.md, size accounting)."""
-        return 4 * self._path_totals().words
-
-
-@dataclass(frozen=True)
-class _PathTotals:
-    nodes: list[int]  # octree nodes per level, root first
-    words: int  # the octree's payload words without sharing
-    voxels: int  # set voxels
-
-
-_SPREAD_SLICE = 1 << 26  # pointers per slice of _spread (bounds its float64 copies)
-
-
-def _spread(
-    paths: NDArray[np.float64],
-    counts: NDArray[np.uint8],
-    children: NDArray[np.uint32],
-    n_next: int,
-) -> NDArray[np.float64]:
-    """The next level's path counts: each node's count added to each of its children.
-
-    Args:
-        paths: (n,) the level's path counts.
-        counts: (n,) its nodes' child counts.
-        children: (sum(counts),) its child pointers, node-major.
-        n_next: nodes of the next level.
-    """
-    first = np.zeros(paths.shape[0] + 1, dtype=np.int64)
-    np.cumsum(counts, out=first[1:])
-    # Node boundaries about _SPREAD_SLICE pointers apart.
-    cuts = np.searchsorted(first, np.arange(0, int(first[-1]), _SPREAD_SLICE, dtype=np.int64))
-    bounds = [*np.unique(cuts).tolist(), paths.shape[0]]
-    out = np.zeros(n_next, dtype=np.float64)
-    for a, b in itertools.pairwise(bounds):
-        per_child = np.repeat(paths[a:b], counts[a:b])
-        out += np.bincount(children[first[a] : first[b]], weights=per_child, minlength=n_next)
-    return out
 
 
 @dataclass(frozen=True)
@@ -185,15 +73,43 @@ class LevelInfo:
 
 @dataclass
 class SvdagFile:
-    """A decoded file: its header object and its payload words."""
+    """A decoded file: its header object, its payload words and its version 2 sections.
+
+    Attributes:
+        header: the JSON header.
+        words: (W,) uint32, the payload.
+        levels: the header's ``levels``.
+        colors: the SVCC colour stream (version 2 with a ``"colors"`` section), or None.
+        counts: the subtree voxel counts of every node, ``D - 1`` (n_L,) uint64 arrays,
+            root first, leaves last (the leaves' from their masks, the others as stored),
+            or None without a ``"counts"`` section. :func:`to_nodes` checks them
+            against the DAG.
+    """
 
     header: dict[str, Any]
     words: NDArray[np.uint32]
     levels: list[LevelInfo] = field(default_factory=list)
+    colors: bytes | None = None
+    counts: list[NDArray[np.uint64]] | None = None
+    _stream: ColorStream | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def depth(self) -> int:
         return int(self.header["depth"])
+
+    @property
+    def version(self) -> int:
+        return int(self.header["version"])
+
+    def color_stream(self) -> ColorStream | None:
+        """The colour stream, parsed and checked once (None without colours).
+
+        Raises:
+            FormatError: the stream is not valid SVCC, or disagrees with the header.
+        """
+        if self._stream is None and self.colors is not None:
+            self._stream = _checked_stream(self.colors, self.header)
+        return self._stream
 
 
 # ----------------------------------------------------------------------------- encode
@@ -277,6 +193,7 @@ def encode(
     origin: tuple[float, float, float],
     voxel_size: float,
     extra: Mapping[str, Any] | None = None,
+    colors: bytes | None = None,
 ) -> bytes:
     """The bytes of a ``.svdag`` file of ``dag``.
 
@@ -287,6 +204,14 @@ def encode(
         voxel_size: edge of one voxel, in mesh units.
         extra: more header keys (``"stats"``, ``"builder"``, ...); must be JSON-able and
             deterministic for byte-identical rebuilds.
+        colors: the SVCC colour stream of the voxels (:func:`svdag.colors.encode`, one
+            colour per set voxel in depth-first order): the file is version 2, with the
+            subtree counts and the stream after the payload. None: version 1.
+
+    Raises:
+        ValueError: the grid cannot be resolved in float64, an ``extra`` key is reserved
+            or NaN, or ``colors`` is not an SVCC stream of ``voxels`` colours.
+        OverflowError: the payload has more than 2^32 words.
     """
     problem = grid_problem(origin, voxel_size, dag.depth)
     if problem is not None:
@@ -306,13 +231,17 @@ def encode(
         "voxels": int(voxels),
         "grid": {"origin": [float(c) for c in origin], "voxel_size": float(voxel_size)},
     }
+    tail = b""
+    if colors is not None:
+        keys, tail = sections.write(subtree_counts(dag), colors, int(voxels), len(payload))
+        header.update(keys, version=2)
     for key, value in (extra or {}).items():
-        if key in header:
+        if key in header or key in sections.KEYS:
             raise ValueError(f"header key {key!r} is reserved")
         header[key] = value
     text = json.dumps(header, separators=(",", ":"), allow_nan=False).encode("utf-8")
     text += b" " * (-len(text) % 8)
-    return b"".join((MAGIC, struct.pack("<Q", len(text)), text, payload))
+    return b"".join((MAGIC, struct.pack("<Q", len(text)), text, payload, tail))
 
 
 #: A voxel must span at least this many float64 steps (ulps) of the grid's largest
@@ -343,11 +272,6 @@ def grid_problem(origin: tuple[float, float, float], voxel_size: float, depth: i
 # ----------------------------------------------------------------------------- decode
 
 
-def _need(cond: bool, message: str) -> None:
-    if not cond:
-        raise FormatError(message)
-
-
 def _reject_constant(name: str) -> Any:
     raise FormatError(f"header is not valid JSON: {name} is not a JSON number")
 
@@ -362,15 +286,6 @@ def _finite(value: Any) -> bool:
         return False
 
 
-def _int_field(obj: Mapping[str, Any], key: str, where: str) -> int:
-    value = obj.get(key)
-    _need(
-        isinstance(value, int) and not isinstance(value, bool),
-        f"{where}: {key!r} must be an integer",
-    )
-    return int(value)  # type: ignore[arg-type]
-
-
 def read_header(data: bytes | bytearray | memoryview) -> tuple[dict[str, Any], int]:
     """Parse magic, header length and JSON header.
 
@@ -379,11 +294,11 @@ def read_header(data: bytes | bytearray | memoryview) -> tuple[dict[str, Any], i
         payload_offset: byte offset of the payload (``16 + H``).
     """
     buf = memoryview(data)
-    _need(len(buf) >= 16, f"file is {len(buf)} bytes, shorter than the 16-byte preamble")
-    _need(bytes(buf[:8]) == MAGIC, "not a .svdag file (bad magic)")
+    need(len(buf) >= 16, f"file is {len(buf)} bytes, shorter than the 16-byte preamble")
+    need(bytes(buf[:8]) == MAGIC, "not a .svdag file (bad magic)")
     (hlen,) = struct.unpack("<Q", buf[8:16])
-    _need(hlen % 8 == 0, f"header length {hlen} is not a multiple of 8")
-    _need(16 + hlen <= len(buf), f"header length {hlen} runs past the end of the file")
+    need(hlen % 8 == 0, f"header length {hlen} is not a multiple of 8")
+    need(16 + hlen <= len(buf), f"header length {hlen} runs past the end of the file")
     try:
         text = bytes(buf[16 : 16 + hlen]).decode("utf-8")
         header = json.loads(text, parse_constant=_reject_constant)
@@ -392,76 +307,109 @@ def read_header(data: bytes | bytearray | memoryview) -> tuple[dict[str, Any], i
     except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         # ValueError: JSONDecodeError, or an integer of too many digits
         raise FormatError(f"header is not UTF-8 JSON: {exc}") from None
-    _need(isinstance(header, dict), "header is not a JSON object")
+    need(isinstance(header, dict), "header is not a JSON object")
     return header, 16 + int(hlen)
 
 
-def _check_header(header: dict[str, Any]) -> tuple[int, list[LevelInfo], int]:
-    _need(header.get("format") == "svdag", "header 'format' is not 'svdag'")
+def _check_version(header: dict[str, Any], versions: Collection[int]) -> int:
+    need(header.get("format") == "svdag", "header 'format' is not 'svdag'")
     version = header.get("version")
-    _need(
-        isinstance(version, int) and not isinstance(version, bool) and version == VERSION,
-        f"unsupported version {version!r} (this reader knows {VERSION})",
+    known = ", ".join(str(v) for v in sorted(versions))
+    need(
+        is_int(version) and version in versions,
+        f"unsupported version {version!r} (this reader knows {known})",
     )
-    depth = _int_field(header, "depth", "header")
-    _need(2 <= depth <= 30, f"depth {depth} out of range (2..30)")
-    _need(header.get("leaf") == LEAF_KIND, f"leaf kind {header.get('leaf')!r} is not '4x4x4'")
+    return int(version)  # type: ignore[arg-type]
+
+
+def _check_header(header: dict[str, Any]) -> tuple[int, list[LevelInfo], int]:
+    depth = int_field(header, "depth", "header")
+    need(2 <= depth <= 30, f"depth {depth} out of range (2..30)")
+    need(header.get("leaf") == LEAF_KIND, f"leaf kind {header.get('leaf')!r} is not '4x4x4'")
     levels_raw = header.get("levels")
-    _need(isinstance(levels_raw, list), "header 'levels' must be a list")
+    need(isinstance(levels_raw, list), "header 'levels' must be a list")
     assert isinstance(levels_raw, list)
-    _need(len(levels_raw) == depth - 1, f"{len(levels_raw)} levels for depth {depth}")
+    need(len(levels_raw) == depth - 1, f"{len(levels_raw)} levels for depth {depth}")
     levels: list[LevelInfo] = []
     expect_offset = 0
     for i, lv in enumerate(levels_raw):
-        _need(isinstance(lv, dict), f"level {i} is not an object")
+        need(isinstance(lv, dict), f"level {i} is not an object")
         info = LevelInfo(
-            nodes=_int_field(lv, "nodes", f"level {i}"),
-            offset=_int_field(lv, "offset", f"level {i}"),
-            words=_int_field(lv, "words", f"level {i}"),
+            nodes=int_field(lv, "nodes", f"level {i}"),
+            offset=int_field(lv, "offset", f"level {i}"),
+            words=int_field(lv, "words", f"level {i}"),
         )
-        _need(info.nodes >= 0 and info.words >= 0, f"level {i}: negative count")
-        _need(info.offset == expect_offset, f"level {i}: offset {info.offset} != {expect_offset}")
+        need(info.nodes >= 0 and info.words >= 0, f"level {i}: negative count")
+        need(info.offset == expect_offset, f"level {i}: offset {info.offset} != {expect_offset}")
         expect_offset += info.words
         levels.append(info)
-    words = _int_field(header, "payload_words", "header")
-    _need(words == expect_offset, f"payload_words {words} != sum of level words {expect_offset}")
-    _need(_int_field(header, "voxels", "header") >= 0, "voxels is negative")
-    _int_field(header, "payload_crc32", "header")
+    words = int_field(header, "payload_words", "header")
+    need(words == expect_offset, f"payload_words {words} != sum of level words {expect_offset}")
+    need(int_field(header, "voxels", "header") >= 0, "voxels is negative")
+    int_field(header, "payload_crc32", "header")
     grid = header.get("grid")
-    _need(isinstance(grid, dict), "header 'grid' must be an object")
+    need(isinstance(grid, dict), "header 'grid' must be an object")
     assert isinstance(grid, dict)
     origin = grid.get("origin")
-    _need(
+    need(
         isinstance(origin, list) and len(origin) == 3 and all(_finite(c) for c in origin),
         "grid origin must be three finite numbers",
     )
     size = grid.get("voxel_size")
-    _need(
+    need(
         isinstance(size, int | float) and _finite(size) and size > 0,
         "grid voxel_size must be a positive finite number",
     )
     assert isinstance(origin, list)
     assert isinstance(size, int | float)
     problem = grid_problem((origin[0], origin[1], origin[2]), size, depth)
-    _need(problem is None, str(problem))
+    need(problem is None, str(problem))
     return depth, levels, words
 
 
-def decode(data: bytes | bytearray | memoryview, *, check_crc: bool = True) -> SvdagFile:
-    """Parse a file's bytes; checks magic, header and crc, not the node structure."""
+def decode(
+    data: bytes | bytearray | memoryview,
+    *,
+    check_crc: bool = True,
+    versions: Collection[int] = VERSIONS,
+) -> SvdagFile:
+    """Parse a file's bytes; checks magic, header, crcs and the version 2 sections'
+    placement, not the node structure (:func:`to_nodes`).
+
+    Args:
+        data: the file.
+        check_crc: check the payload's (and sections') CRC-32.
+        versions: the versions to accept; ``(1,)`` reads as a version 1 reader does.
+    """
     header, start = read_header(data)
+    version = _check_version(header, versions)
     _depth, levels, nwords = _check_header(header)
     buf = memoryview(data)
-    _need(
-        len(buf) - start == 4 * nwords,
-        f"payload is {len(buf) - start} bytes, header says {4 * nwords}",
+    size, end = len(buf) - start, start + 4 * nwords
+    need(
+        size == 4 * nwords or (version == 2 and size > 4 * nwords),
+        f"payload is {size} bytes, header says {4 * nwords}",
     )
-    payload = buf[start:]
+    payload = buf[start:end]
     if check_crc:
         crc = zlib.crc32(payload)
-        _need(crc == header["payload_crc32"], f"payload crc32 {crc:#010x} does not match header")
+        need(crc == header["payload_crc32"], f"payload crc32 {crc:#010x} does not match header")
     words = np.frombuffer(payload, dtype="<u4").astype(np.uint32, copy=False)
-    return SvdagFile(header=header, words=words, levels=levels)
+    f = SvdagFile(header=header, words=words, levels=levels)
+    if version == 2:
+        nodes = [lv.nodes for lv in levels]
+        found = sections.read(header, buf, end, nodes, check_crc=check_crc)
+        f.colors = found.colors
+        if found.counts is not None:
+            f.counts = [*found.counts, _leaf_counts(words, levels[-1])]
+    return f
+
+
+def _leaf_counts(words: NDArray[np.uint32], info: LevelInfo) -> NDArray[np.uint64]:
+    """(nodes,) uint64: the popcount of each leaf of the leaf level (two words a leaf)."""
+    pairs = words[info.offset : info.offset + 2 * min(info.nodes, info.words // 2)]
+    counts: NDArray[np.uint64] = popcount64(pairs.view("<u8")).astype(np.uint64)
+    return counts
 
 
 def to_nodes(f: SvdagFile) -> DagNodes:
@@ -471,10 +419,19 @@ def to_nodes(f: SvdagFile) -> DagNodes:
     pointer is the start of a node of the next level; the pointed-to nodes tile
     their level exactly, from its first word to its last (so every node is reachable
     and every word is a node's); node counts match the header; the voxel count
-    matches the header.
+    matches the header. Version 2: the stored subtree counts are the DAG's, and the
+    colour stream is valid SVCC of one colour a voxel.
     """
+    dag = _structure(f)
+    if f.counts is not None:
+        _counts_checked(f.counts, subtree_counts(dag))
+    f.color_stream()
+    return dag
+
+
+def _structure(f: SvdagFile) -> DagNodes:
     levels = f.levels
-    _need(levels[0].nodes == 1, f"level 0 holds {levels[0].nodes} nodes, not 1 (the root)")
+    need(levels[0].nodes == 1, f"level 0 holds {levels[0].nodes} nodes, not 1 (the root)")
     interior: list[InteriorLevel] = []
     # Word indices (absolute) of the nodes of the current level, in storage order.
     starts = np.zeros(1, dtype=np.int64)
@@ -483,11 +440,40 @@ def to_nodes(f: SvdagFile) -> DagNodes:
         if li == 0 and masks[0] == 0:
             empty = DagNodes(f.depth, _empty_levels(levels, masks), np.zeros(0, np.uint64))
             return _voxels_checked(empty, f.header)
-        _need(bool(np.all(masks != 0)), f"level {li}: a node below the root has no children")
+        need(bool(np.all(masks != 0)), f"level {li}: a node below the root has no children")
         children, starts = _child_pointers(f.words, starts, levels[li], levels[li + 1], li)
         interior.append(InteriorLevel(masks=masks, children=children))
     leaves = _leaves(f.words, starts, levels[-1], f.depth)
     return _voxels_checked(DagNodes(depth=f.depth, interior=interior, leaves=leaves), f.header)
+
+
+def _counts_checked(stored: list[NDArray[np.uint64]], truth: list[NDArray[np.uint64]]) -> None:
+    """The file's subtree counts equal those recomputed from the DAG, level by level."""
+    for level, (mine, real) in enumerate(zip(stored, truth, strict=True)):
+        need(mine.shape == real.shape, f"counts: level {level} holds {mine.size} counts")
+        bad = np.flatnonzero(mine != real)
+        if bad.size:
+            i = int(bad[0])
+            raise FormatError(
+                f"counts: level {level} node {i} holds {int(mine[i])} voxels, its subtree "
+                f"holds {int(real[i])}"
+            )
+
+
+def _checked_stream(colors: bytes, header: Mapping[str, Any]) -> ColorStream:
+    """The parsed colour stream, once it agrees with the header's voxels and max_error."""
+    stream = ColorStream.parse(colors)
+    voxels = header["voxels"]
+    need(
+        stream.count == voxels,
+        f"colors: the stream holds {stream.count} colours, the file {voxels} voxels",
+    )
+    claimed = header[sections.COLORS]["max_error"]
+    need(
+        stream.max_error == claimed,
+        f"colors: the stream's max_error {stream.max_error} != the header's {claimed}",
+    )
+    return stream
 
 
 def _level_masks(
@@ -496,19 +482,19 @@ def _level_masks(
     """(n,) the child masks of an interior level's nodes, which start at the (n,) word
     indices ``starts``; checks that the nodes tile the level's words exactly."""
     end = info.offset + info.words
-    _need(
+    need(
         info.words > 0 and int(starts[-1]) < end,
         f"level {li}: its {info.words} words cannot hold its nodes",
     )
-    _need(
+    need(
         int(starts[0]) == info.offset,
         f"level {li}: its first word {info.offset} is not a node (no pointer reaches it)",
     )
     masks_w = words[starts]
-    _need(not np.any(masks_w >> 8), f"level {li}: a child mask uses bits 8-31")
+    need(not np.any(masks_w >> 8), f"level {li}: a child mask uses bits 8-31")
     masks = masks_w.astype(np.uint8)
     sizes = 1 + popcount8(masks).astype(np.int64)
-    _need(
+    need(
         bool(np.all(starts[1:] == starts[:-1] + sizes[:-1])) and starts[-1] + sizes[-1] == end,
         f"level {li}: nodes do not tile words {info.offset}..{end - 1}",
     )
@@ -517,7 +503,7 @@ def _level_masks(
 
 def _empty_levels(levels: list[LevelInfo], root_mask: NDArray[np.uint8]) -> list[InteriorLevel]:
     """The interior levels of an empty grid: the empty root, then empty levels."""
-    _need(
+    need(
         all(lv.nodes == 0 and lv.words == 0 for lv in levels[1:]),
         "empty root but deeper levels are not empty",
     )
@@ -550,12 +536,12 @@ def _child_pointers(
     # Relative to the next level (uint32: a pointer below it wraps past its end).
     rel = words[info.offset : info.offset + info.words][is_ptr] - np.uint32(nxt.offset)
     del is_ptr
-    _need(bool(np.all(rel < nxt.words)), f"level {li}: a child pointer leaves level {li + 1}")
+    need(bool(np.all(rel < nxt.words)), f"level {li}: a child pointer leaves level {li + 1}")
     # The pointed-to words, in order, are the next level's node starts.
     pointed = np.zeros(nxt.words, dtype=bool)
     pointed[rel] = True
     child_starts = np.flatnonzero(pointed) + nxt.offset
-    _need(
+    need(
         len(child_starts) == nxt.nodes,
         f"level {li + 1}: {len(child_starts)} nodes are pointed to, header says {nxt.nodes}",
     )
@@ -571,17 +557,17 @@ def _leaves(
     """(m,) uint64 leaf masks of the leaf level, whose leaves the last interior level's
     pointers reach at the word indices ``starts`` (the root at word 0 for depth 2)."""
     if depth == 2:
-        _need(info.words == 2, "depth 2: the root leaf must be 2 words")
-    _need(info.words == 2 * info.nodes, "leaf level words != 2 x nodes")
+        need(info.words == 2, "depth 2: the root leaf must be 2 words")
+    need(info.words == 2 * info.nodes, "leaf level words != 2 x nodes")
     expect = info.offset + 2 * np.arange(info.nodes, dtype=np.int64)
-    _need(
+    need(
         len(starts) == info.nodes and bool(np.all(starts == expect)),
         "leaf pointers do not land on leaf starts",
     )
     lw = words[info.offset : info.offset + info.words].astype(np.uint64)
     leaves = lw[0::2] | (lw[1::2] << np.uint64(32))
     if depth > 2 or info.nodes != 1 or leaves[0] != 0:
-        _need(bool(np.all(leaves != 0)) or depth == 2, "a leaf below the root is empty")
+        need(bool(np.all(leaves != 0)) or depth == 2, "a leaf below the root is empty")
     return leaves
 
 
@@ -589,7 +575,7 @@ def _voxels_checked(dag: DagNodes, header: Mapping[str, Any]) -> DagNodes:
     """``dag``, once its voxel count is the header's."""
     voxels = dag.voxel_count()
     claimed = header["voxels"]
-    _need(voxels == claimed, f"the DAG holds {voxels} voxels, the header says {claimed}")
+    need(voxels == claimed, f"the DAG holds {voxels} voxels, the header says {claimed}")
     return dag
 
 

@@ -10,7 +10,7 @@ in its leaf. Counts depend on a subtree alone, so the DAG's sharing is untouched
 
 Everything here is numpy-vectorized over voxels or nodes, never a Python loop per node.
 
-May import: numpy and :mod:`svdag.format` only.
+May import: numpy and :mod:`svdag.nodes` only.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from svdag.format import DagNodes, InteriorLevel, popcount64
+from svdag.nodes import DagNodes, InteriorLevel, popcount64
 
 __all__ = ["depth_first_index", "depth_first_key", "sibling_prefix", "subtree_counts"]
 

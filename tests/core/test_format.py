@@ -12,6 +12,7 @@ import pytest
 
 from svdag import DAG, FormatError
 from svdag import format as svdag_format
+from svdag import nodes as svdag_nodes
 from svdag_service.builder.reduce import dag_from_voxels
 
 
@@ -200,7 +201,7 @@ def test_payload_and_counts_do_not_depend_on_slices(
     svo = dag_from_voxels(voxels, depth).svo_level_nodes()
     for step in (1, 3, 7):
         monkeypatch.setattr(svdag_format, "_PAYLOAD_SLICE", step)
-        monkeypatch.setattr(svdag_format, "_SPREAD_SLICE", step)
+        monkeypatch.setattr(svdag_nodes, "_SPREAD_SLICE", step)
         dag = dag_from_voxels(voxels, depth)
         sliced, _ = svdag_format.to_payload(dag)
         assert np.array_equal(sliced, whole)
