@@ -8,6 +8,11 @@ Coordinates: *mesh coordinates* are those of the uploaded mesh; voxel
 ``(i, j, k)`` is the box ``origin + s * (i, j, k) .. origin + s * (i + 1, j + 1, k + 1)``
 with ``s = voxel_size`` (see :class:`Grid`). A point on a face shared by two
 voxels belongs to the upper one (boxes are half-open, ``[lo, hi)``).
+
+A version 2 file may hold one 8-bit sRGB colour per set voxel (:attr:`DAG.has_colors`):
+:meth:`DAG.colors` reads the colours of voxels and ``DAG.raycast(..., colors=True)``
+those of the hit voxels, through the voxels' depth-first indices
+(:mod:`svdag.voxel_order`) and the compressed stream (:mod:`svdag.colors`).
 """
 
 from __future__ import annotations
@@ -16,14 +21,16 @@ import copy
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 import svdag.format as fmt
+from svdag.colors import ColorStream
 from svdag.exceptions import FormatError
 from svdag.grid import Grid
+from svdag.voxel_order import depth_first_index, sibling_prefix
 
 __all__ = ["DAG", "Grid"]
 
@@ -49,6 +56,8 @@ _OCTANT = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtyp
 _LEAF_LOCAL = np.array([[b & 3, (b >> 2) & 3, (b >> 4) & 3] for b in range(64)], dtype=np.int64)
 
 PathOrBytes = str | os.PathLike[str] | bytes | bytearray | memoryview
+Hits = tuple[NDArray[np.float64], NDArray[np.int64]]
+ColoredHits = tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.uint8]]
 
 
 class _Level(NamedTuple):
@@ -62,6 +71,22 @@ def _as_points(a: ArrayLike, name: str) -> NDArray[np.float64]:
     if arr.ndim == 0 or arr.shape[-1] != 3:
         raise ValueError(f"{name} must have shape (n, 3), not {arr.shape}")
     return arr
+
+
+def _as_voxels(a: ArrayLike, resolution: int) -> NDArray[np.int64]:
+    """(..., 3) integer voxel indices as int64, each checked to lie in the grid."""
+    arr = np.asarray(a)
+    if arr.ndim == 0 or arr.shape[-1] != 3:
+        raise ValueError(f"voxels must have shape (n, 3), not {arr.shape}")
+    if arr.size == 0:
+        return np.zeros(arr.shape, dtype=np.int64)
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"voxels must be integer indices, not {arr.dtype}")
+    outside = np.flatnonzero(np.any((arr < 0) | (arr >= resolution), axis=-1).reshape(-1))
+    if outside.size:
+        i, j, k = arr.reshape(-1, 3)[outside[0]].tolist()
+        raise ValueError(f"voxel ({i}, {j}, {k}) is outside the {resolution}^3 grid")
+    return arr.astype(np.int64)
 
 
 class DAG:
@@ -91,6 +116,8 @@ class DAG:
             for lvl in nodes.interior
         ]
         self._stats: dict[str, Any] | None = None
+        self._stream: ColorStream | None = file.color_stream()
+        self._prefixes: list[NDArray[np.uint64]] | None = None
 
     # ------------------------------------------------------------------ construction
 
@@ -117,6 +144,7 @@ class DAG:
         origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
         voxel_size: float = 1.0,
         extra: Mapping[str, Any] | None = None,
+        colors: bytes | None = None,
     ) -> DAG:
         """A DAG of in-memory nodes (encoded to a file and validated like one that was read).
 
@@ -125,6 +153,8 @@ class DAG:
             origin: mesh coordinates of the grid's minimum corner.
             voxel_size: voxel edge in mesh units.
             extra: more header keys (see :func:`svdag.format.encode`).
+            colors: the SVCC colour stream of its voxels in depth-first order
+                (:func:`svdag.colors.encode`): a version 2 file. None: version 1.
         """
         data = fmt.encode(
             nodes,
@@ -132,6 +162,7 @@ class DAG:
             origin=origin,
             voxel_size=voxel_size,
             extra=extra,
+            colors=colors,
         )
         return cls(data)
 
@@ -184,6 +215,21 @@ class DAG:
         return self._nodes
 
     @property
+    def version(self) -> int:
+        """The file's format version: 1, or 2 (with sections, e.g. colours)."""
+        return self._file.version
+
+    @property
+    def has_colors(self) -> bool:
+        """Whether the file holds a colour for every set voxel."""
+        return self._stream is not None
+
+    @property
+    def color_stream(self) -> bytes | None:
+        """The SVCC colour stream as stored (:mod:`svdag.colors`), or None."""
+        return self._file.colors
+
+    @property
     def nbytes(self) -> int:
         """Size of the DAG: ``4 W`` bytes of payload (docs/format.md, size accounting)."""
         return 4 * int(self._file.words.shape[0])
@@ -197,8 +243,11 @@ class DAG:
         ``svo_nodes``, ``dag_nodes``), ``svo_nodes`` and ``dag_nodes`` (totals; the SVO is
         the octree the DAG reduces), ``svo_bytes`` and ``dag_bytes`` (docs/format.md
         size accounting), ``reduction`` (``svo_nodes / dag_nodes``) and ``bits_per_voxel``
-        (``8 dag_bytes / voxels``). Other members of the header's ``"stats"`` object, if
-        the file has one (the builder's ``triangles``), are kept.
+        (``8 dag_bytes / voxels``). With colours, ``colors``: ``count`` (colours),
+        ``bytes`` (the stream's length), ``bits_per_voxel`` (``8 bytes / count``),
+        ``max_error`` (the bound every channel keeps, 0: lossless) and ``blocks``. Other
+        members of the header's ``"stats"`` object, if the file has one (the builder's
+        ``triangles``), are kept.
         """
         if self._stats is None:
             dag_nodes = self._nodes.level_nodes()
@@ -221,14 +270,75 @@ class DAG:
                 "bits_per_voxel": 8.0 * self.nbytes / self.voxels if self.voxels else 0.0,
             }
             written = self._file.header.get("stats")
-            self._stats = {**(written if isinstance(written, dict) else {}), **computed}
+            old = written if isinstance(written, dict) else {}
+            if self._stream is not None:
+                old_colors = old.get("colors")
+                computed["colors"] = {
+                    **(old_colors if isinstance(old_colors, dict) else {}),
+                    **self._color_stats(self._stream),
+                }
+            self._stats = {**old, **computed}
         return copy.deepcopy(self._stats)
 
+    def _color_stats(self, stream: ColorStream) -> dict[str, Any]:
+        size = len(self._file.colors or b"")
+        return {
+            "count": stream.count,
+            "bytes": size,
+            "bits_per_voxel": 8.0 * size / stream.count if stream.count else 0.0,
+            "max_error": stream.max_error,
+            "blocks": stream.blocks,
+        }
+
     def __repr__(self) -> str:
+        colors = " colors" if self.has_colors else ""
         return (
             f"<DAG depth={self.depth} voxels={self.voxels} "
-            f"nodes={sum(self._nodes.level_nodes())} nbytes={self.nbytes}>"
+            f"nodes={sum(self._nodes.level_nodes())} nbytes={self.nbytes}{colors}>"
         )
+
+    # ------------------------------------------------------------------ colours
+
+    def _color_source(self) -> ColorStream:
+        if self._stream is None:
+            raise ValueError("this DAG has no colours (a file written without a colour stream)")
+        return self._stream
+
+    def _sibling_prefixes(self) -> list[NDArray[np.uint64]]:
+        """Per interior level, per child pointer, the voxels of the siblings before it
+        (computed once: one uint64 a pointer)."""
+        if self._prefixes is None:
+            counts = self._file.counts
+            assert counts is not None  # a file with colours has counts (docs/format.md)
+            self._prefixes = [
+                sibling_prefix(lvl, counts[i + 1]) for i, lvl in enumerate(self._nodes.interior)
+            ]
+        return self._prefixes
+
+    def colors(self, voxels: ArrayLike) -> NDArray[np.uint8]:
+        """The colour of each voxel.
+
+        Args:
+            voxels: (n, 3) integer voxel indices ``(i, j, k)`` (any leading shape
+                ``(..., 3)``), each set.
+
+        Returns:
+            (n, 3) uint8 sRGB (shape ``voxels.shape``), within the stream's ``max_error``
+            of the colour the builder sampled on every channel.
+
+        Raises:
+            ValueError: the DAG has no colours; ``voxels`` is not integer ``(n, 3)``; a
+                voxel is outside the grid or not set (the first such is named).
+        """
+        stream = self._color_source()
+        v = _as_voxels(voxels, self.resolution)
+        flat = v.reshape(-1, 3)
+        index = depth_first_index(self._nodes, flat, self._sibling_prefixes())
+        unset = np.flatnonzero(index < 0)
+        if unset.size:
+            i, j, k = flat[unset[0]].tolist()
+            raise ValueError(f"voxel ({i}, {j}, {k}) is not set")
+        return stream.colors_at(index).reshape(v.shape)
 
     # ------------------------------------------------------------------ point queries
 
@@ -285,10 +395,40 @@ class DAG:
 
     # ------------------------------------------------------------------ rays
 
+    @overload
     def raycast(
-        self, origins: ArrayLike, directions: ArrayLike, t_max: float = np.inf
-    ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-        """First set voxel along each ray.
+        self,
+        origins: ArrayLike,
+        directions: ArrayLike,
+        t_max: float = ...,
+        *,
+        colors: Literal[False] = ...,
+    ) -> Hits: ...
+
+    @overload
+    def raycast(
+        self,
+        origins: ArrayLike,
+        directions: ArrayLike,
+        t_max: float = ...,
+        *,
+        colors: Literal[True],
+    ) -> ColoredHits: ...
+
+    @overload
+    def raycast(
+        self, origins: ArrayLike, directions: ArrayLike, t_max: float = ..., *, colors: bool
+    ) -> Hits | ColoredHits: ...
+
+    def raycast(
+        self,
+        origins: ArrayLike,
+        directions: ArrayLike,
+        t_max: float = np.inf,
+        *,
+        colors: bool = False,
+    ) -> Hits | ColoredHits:
+        """First set voxel along each ray, and with ``colors=True`` its colour.
 
         Hierarchical DDA over the DAG, vectorized over rays: each step descends all
         pending rays from the root to the largest empty cube (or set voxel) holding
@@ -300,13 +440,31 @@ class DAG:
                 length; zero components are allowed). Origins and directions broadcast
                 against each other (e.g. one origin, many directions).
             t_max: hits farther than ``t_max`` (in units of ``directions``) are misses.
+            colors: also return each hit voxel's colour (the DAG must have colours).
 
         Returns:
             t: (n,) float64, the ray parameter where the ray enters the hit voxel
                 (hit point ``origin + t * direction``); ``inf`` for a miss; 0 when the
                 origin lies in a set voxel.
             voxel: (n, 3) int64, the hit voxel's indices; -1 for a miss.
+            color: with ``colors=True`` only, (n, 3) uint8, :meth:`colors` of the hit
+                voxel; 0 for a miss.
+
+        Raises:
+            ValueError: ``colors=True`` and the DAG has no colours; bad array shapes.
         """
+        if colors:
+            self._color_source()
+        t, v = self._raycast(origins, directions, t_max)
+        if not colors:
+            return t, v
+        color = np.zeros(v.shape, dtype=np.uint8)
+        hit = v[..., 0] >= 0
+        color[hit] = self.colors(v[hit])
+        return t, v, color
+
+    def _raycast(self, origins: ArrayLike, directions: ArrayLike, t_max: float) -> Hits:
+        """:meth:`raycast` without colours."""
         o_mesh, d_mesh = np.broadcast_arrays(
             _as_points(origins, "origins"), _as_points(directions, "directions")
         )
