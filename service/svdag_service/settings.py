@@ -121,7 +121,10 @@ class Settings(BaseSettings):
     render_max_rays: int = Field(
         default=100_000_000,
         ge=1,
-        description="most rays one render may trace: width * height * (1 + shadows + ao)",
+        description="most rays one render may trace: width * height * samples * (1 + shadows + ao)",
+    )
+    render_max_samples: int = Field(
+        default=16, ge=1, le=64, description="most anti-aliasing samples per pixel of a render"
     )
     render_cache_per_dag: int = Field(
         default=32, ge=1, description="cached renders kept per DAG (the oldest go first)"

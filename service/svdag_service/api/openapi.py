@@ -93,6 +93,9 @@ def _limits(doc: dict[str, Any], settings: Settings) -> None:
     for name in ("width", "height"):
         _parameter(render, name)["maximum"] = settings.render_max_size
     _parameter(render, "ao")["maximum"] = settings.render_max_ao
+    samples = _parameter(render, "samples")
+    samples.pop("anyOf", None)
+    samples.update(type="integer", minimum=1, maximum=settings.render_max_samples)
     cursor = _parameter(paths["/dags"]["get"], "cursor")
     cursor.pop("anyOf", None)
     cursor.update(type="string", pattern=CURSOR_PATTERN)

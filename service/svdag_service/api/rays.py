@@ -22,7 +22,9 @@ import hashlib
 import io
 import json
 import logging
-from typing import Annotated, Any
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
@@ -50,7 +52,7 @@ PNG_TYPE = "image/png"
 RAY_DTYPE = np.dtype([("t", "<f4"), ("voxel", "<i4", (3,))])
 NPY_HEADER_MAX = 4096  # bytes of an .npy file before its data, at most
 JSON_BYTES_PER_RAY = 400  # generous: six numbers of up to ~30 characters, and punctuation
-RENDER_VERSION = 1
+RENDER_VERSION = 2  # 2: framing by the set voxels' box, anti-aliasing samples
 DRAIN_BYTES = 8 * 1024 * 1024  # read this much of a body over the limit before the 413
 RENDER_CACHE_CONTROL = "public, max-age=86400"
 RENDER_HEADER = "X-Render-Cache"
@@ -451,9 +453,27 @@ async def get_render(
     ] = view.DEFAULT_FOV,
     shadows: Annotated[bool, Query(description="hard shadows of a directional light")] = True,
     ao: Annotated[int, Query(ge=0, le=256, description="ambient-occlusion rays per pixel")] = 0,
+    samples: Annotated[
+        int | None,
+        Query(
+            ge=1,
+            le=view.MAX_SAMPLES,
+            description="anti-aliasing samples per pixel; default 4 up to 1920x1080 pixels "
+            "(fewer where the render would pass SVDAG_RENDER_MAX_RAYS), 1 above",
+        ),
+    ] = None,
+    framing: Annotated[
+        Literal["box", "grid"],
+        Query(description="what the camera frames: the set voxels' box, or the whole grid"),
+    ] = "box",
 ) -> Response:
     wanted = _render_view(
-        request, services.settings, width, height, azimuth, elevation, fov, shadows, ao
+        request,
+        services.settings,
+        lambda: view.View(
+            width, height, azimuth, elevation, fov, shadows, ao, samples or 1, framing
+        ),
+        samples is None,
     )
     dag = await _acquire(services, dag_id)
     try:
@@ -472,55 +492,61 @@ async def get_render(
 
 
 def _render_view(
-    request: Request,
-    settings: Settings,
-    width: int,
-    height: int,
-    azimuth: float,
-    elevation: float,
-    fov: float,
-    shadows: bool,
-    ao: int,
+    request: Request, settings: Settings, asked_view: Callable[[], view.View], auto_samples: bool
 ) -> view.View:
-    """The checked view, its angles quantized (:meth:`~view.View.quantized`); 422 for any
-    parameter outside the limits of these settings."""
+    """The checked :class:`~view.View` that ``asked_view`` makes, its angles quantized
+    (:meth:`~view.View.quantized`) and its samples chosen when the request named none;
+    422 for any parameter outside the limits of these settings."""
     loose = loose_query(
-        request.query_params, ("width", "height", "ao"), ("azimuth", "elevation", "fov")
+        request.query_params,
+        ("width", "height", "ao", "samples"),
+        ("azimuth", "elevation", "fov"),
     )
     if loose is not None:
         raise Problem(422, loose, title="Bad render parameters")
-    _check_render(settings.render_max_size, settings.render_max_ao, width, height, ao)
     try:
-        wanted = view.View(width, height, azimuth, elevation, fov, shadows, ao)
+        asked = asked_view()
     except ValueError as exc:
         raise Problem(
             422, f"{exc} (angles are finite degrees)", title="Bad render parameters"
         ) from None
+    _check_render(settings, asked)
+    wanted = asked
+    if auto_samples:
+        per_sample = asked.rays // asked.samples
+        samples = view.default_samples(
+            asked.width, asked.height, per_sample, settings.render_max_rays
+        )
+        wanted = replace(asked, samples=min(samples, settings.render_max_samples))
     if wanted.rays > settings.render_max_rays:
         raise Problem(
             422,
-            f"this render would trace {wanted.rays:,} rays (width * height * (1 + shadows + "
-            f"ao)); the most is {settings.render_max_rays:,}: make it smaller or use fewer ao "
-            "rays",
+            f"this render would trace {wanted.rays:,} rays (width * height * samples * (1 + "
+            f"shadows + ao)); the most is {settings.render_max_rays:,}: make it smaller or use "
+            "fewer samples or ao rays",
             title="Bad render parameters",
         )
     return wanted.quantized()
 
 
-def _check_render(max_size: int, max_ao: int, width: int, height: int, ao: int) -> None:
-    for name, size in (("width", width), ("height", height)):
-        if size > max_size:
+def _check_render(settings: Settings, asked: view.View) -> None:
+    for name, size in (("width", asked.width), ("height", asked.height)):
+        if size > settings.render_max_size:
             raise Problem(
                 422,
-                f"{name} {size} is above the largest render size, {max_size} pixels",
+                f"{name} {size} is above the largest render size, "
+                f"{settings.render_max_size} pixels",
                 title="Bad render parameters",
             )
-    if ao > max_ao:
-        raise Problem(
-            422,
-            f"ao {ao} is above the most ambient-occlusion rays per pixel, {max_ao}",
-            title="Bad render parameters",
-        )
+    for name, value, most, what in (
+        ("ao", asked.ao, settings.render_max_ao, "ambient-occlusion rays per pixel"),
+        ("samples", asked.samples, settings.render_max_samples, "anti-aliasing samples a pixel"),
+    ):
+        if value > most:
+            raise Problem(
+                422, f"{name} {value} is above the most {what}, {most}",
+                title="Bad render parameters",
+            )  # fmt: skip
 
 
 async def _render_and_store(
