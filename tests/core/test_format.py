@@ -1,8 +1,10 @@
-"""The .svdag writer and reader against FORMAT.md."""
+"""The .svdag writer and reader against docs/format.md: version 1, and version 2 with
+its sections (subtree counts, colours) and their hostile variants."""
 
 from __future__ import annotations
 
 import json
+import re
 import struct
 import zlib
 from typing import Any
@@ -10,10 +12,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from svdag import DAG, FormatError
+from svdag import DAG, FormatError, colors, sections
 from svdag import format as svdag_format
 from svdag import nodes as svdag_nodes
+from svdag.voxel_order import depth_first_key, subtree_counts
 from svdag_service.builder.reduce import dag_from_voxels
+from tests.paths import REPO
 
 
 def sample(depth: int = 5) -> tuple[bytes, np.ndarray]:
@@ -239,3 +243,329 @@ def test_is_minimal_compares_whole_nodes(monkeypatch: pytest.MonkeyPatch) -> Non
     assert svdag_format.is_minimal(dag)
     assert svdag_format.is_minimal(swapped)
     assert not svdag_format.is_minimal(equal)
+
+
+# ----------------------------------------------------------------------------- version 2
+
+
+def colored_sample(depth: int = 5, max_error: int = 0, seed: int = 3) -> tuple[bytes, bytes]:
+    """A version 2 file of random voxels coloured by position, and its colour stream."""
+    rng = np.random.default_rng(seed)
+    voxels = np.unique(rng.integers(0, 1 << depth, (300, 3)), axis=0)
+    ordered = voxels[np.argsort(depth_first_key(voxels, depth), kind="stable")]
+    stream = colors.encode((ordered * 9 % 256).astype(np.uint8), max_error)
+    data = svdag_format.encode(
+        dag_from_voxels(voxels, depth),
+        voxels=len(voxels),
+        origin=(1.0, -2.0, 0.5),
+        voxel_size=0.25,
+        extra={"k": 1},
+        colors=stream,
+    )
+    return data, stream
+
+
+def split(data: bytes) -> tuple[dict[str, Any], bytes, bytes]:
+    """A file's header object, payload and the bytes after the payload."""
+    (hlen,) = struct.unpack("<Q", data[8:16])
+    header = json.loads(data[16 : 16 + hlen])
+    end = 16 + hlen + 4 * header["payload_words"]
+    return header, data[16 + hlen : end], data[end:]
+
+
+def join(header: dict[str, Any], payload: bytes, tail: bytes) -> bytes:
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    return svdag_format.MAGIC + struct.pack("<Q", len(text)) + text + payload + tail
+
+
+def relaid(header: dict[str, Any], payload: bytes, bodies: dict[str, bytes]) -> bytes:
+    """The file with these section bodies, laid out by docs/format.md (version 2): the
+    area at the payload's end rounded up to 8 bytes, each section at the next multiple
+    of 8, offsets, lengths and CRCs rewritten."""
+    area = b""
+    entries = []
+    for name, body in bodies.items():
+        area += bytes(-len(area) % 8)
+        entries.append(
+            {"name": name, "offset": len(area), "length": len(body), "crc32": zlib.crc32(body)}
+        )
+        area += body
+    tail = bytes(-len(payload) % 8) + area if entries else b""
+    return join(dict(header, sections=entries), payload, tail)
+
+
+def bodies_of(data: bytes) -> dict[str, bytes]:
+    header, payload, tail = split(data)
+    area = tail[-len(payload) % 8 :]
+    return {s["name"]: area[s["offset"] : s["offset"] + s["length"]] for s in header["sections"]}
+
+
+def test_v2_layout_and_round_trip() -> None:
+    data, stream = colored_sample()
+    header, payload, tail = split(data)
+    assert header["version"] == 2
+    assert list(header)[-4:] == ["sections", "counts", "colors", "k"]
+    assert header["colors"] == {
+        "codec": "svcc1",
+        "max_error": 0,
+        "space": "srgb8",
+        "count": header["voxels"],
+    }
+    assert [s["name"] for s in header["sections"]] == ["counts", "colors"]
+    assert relaid(header, payload, bodies_of(data)) == data  # the spec's layout, exactly
+    assert bodies_of(data)["colors"] == stream
+    f = svdag_format.decode(data)
+    dag = svdag_format.to_nodes(f)
+    assert f.colors == stream
+    assert f.counts is not None
+    for mine, real in zip(f.counts, subtree_counts(dag), strict=True):
+        np.testing.assert_array_equal(mine, real)
+    v1, _ = sample_of(dag, header["voxels"])
+    assert data.startswith(v1[:8])
+    assert split(v1)[1] == payload  # the payload is version 1's
+    again = svdag_format.encode(
+        dag,
+        voxels=header["voxels"],
+        origin=(1.0, -2.0, 0.5),
+        voxel_size=0.25,
+        extra={"k": 1},
+        colors=stream,
+    )
+    assert again == data
+    assert tail
+
+
+def sample_of(dag: svdag_format.DagNodes, voxels: int) -> tuple[bytes, bytes]:
+    kwargs: dict[str, Any] = {"voxels": voxels, "origin": (1.0, -2.0, 0.5), "voxel_size": 0.25}
+    return svdag_format.encode(dag, **kwargs), svdag_format.encode(dag, colors=None, **kwargs)
+
+
+def test_without_colours_the_file_is_version_1_byte_for_byte() -> None:
+    data, _ = sample()
+    dag = svdag_format.to_nodes(svdag_format.decode(data))
+    plain = svdag_format.encode(
+        dag, voxels=dag.voxel_count(), origin=(1.0, -2.0, 0.5), voxel_size=0.25, extra={"k": 1}
+    )
+    none = svdag_format.encode(
+        dag,
+        voxels=dag.voxel_count(),
+        origin=(1.0, -2.0, 0.5),
+        voxel_size=0.25,
+        extra={"k": 1},
+        colors=None,
+    )
+    assert plain == none == data
+    f = svdag_format.decode(none)
+    assert f.colors is None
+    assert f.counts is None
+    assert "sections" not in f.header
+
+
+def _hex_dumps() -> list[bytes]:
+    """The files of docs/format.md's hex dumps, in the page's order."""
+    text = (REPO / "docs" / "format.md").read_text()
+    dumps = []
+    for block in re.findall(r"```text\n(.*?)```", text, flags=re.DOTALL):
+        if not block.startswith("00000000  53 56 44 41 47"):
+            continue
+        dumps.append(bytes.fromhex("".join(line[10:57] for line in block.splitlines())))
+    return dumps
+
+
+def test_the_format_pages_examples_are_the_encoders_bytes() -> None:
+    v1_dump, v2_dump = _hex_dumps()
+    dag = dag_from_voxels(np.array([[1, 2, 3], [1, 6, 7]]), 3)
+    grid: dict[str, Any] = {"voxels": 2, "origin": (0.0, 0.0, 0.0), "voxel_size": 0.25}
+    assert svdag_format.encode(dag, **grid) == v1_dump
+    rgb = np.array([[200, 30, 30], [30, 60, 200]], dtype=np.uint8)
+    assert svdag_format.encode(dag, colors=colors.encode(rgb, 0), **grid) == v2_dump
+    assert svdag_format.decode(v2_dump).colors == colors.encode(rgb, 0)
+
+
+def test_a_version_1_reader_names_version_2() -> None:
+    data, _ = colored_sample()
+    with pytest.raises(FormatError, match=r"^unsupported version 2 \(this reader knows 1\)$"):
+        svdag_format.decode(data, versions=(1,))
+    header, payload, tail = split(data)
+    with pytest.raises(FormatError, match=r"^unsupported version 3 \(this reader knows 1, 2\)$"):
+        svdag_format.decode(join(dict(header, version=3), payload, tail))
+    plain, _ = sample()
+    assert svdag_format.decode(plain, versions=(1,)).header["version"] == 1
+
+
+def test_the_writer_checks_the_stream() -> None:
+    data, stream = colored_sample()
+    dag = svdag_format.to_nodes(svdag_format.decode(data))
+    kwargs: dict[str, Any] = {"origin": (0.0, 0.0, 0.0), "voxel_size": 1.0}
+    with pytest.raises(ValueError, match="holds"):
+        svdag_format.encode(dag, voxels=dag.voxel_count() + 1, colors=stream, **kwargs)
+    with pytest.raises(ValueError, match="SVCC"):
+        svdag_format.encode(dag, voxels=dag.voxel_count(), colors=b"RGB8" + stream[4:], **kwargs)
+    for key in ("sections", "counts", "colors"):
+        with pytest.raises(ValueError, match="reserved"):
+            svdag_format.encode(dag, voxels=dag.voxel_count(), extra={key: 1}, **kwargs)
+
+
+def _counts_at_width(data: bytes, level: int, width: int) -> bytes:
+    """``data`` with one level of its counts section stored ``width`` bytes wide."""
+    header, payload, _ = split(data)
+    f = svdag_format.decode(data)
+    assert f.counts is not None
+    widths = list(header["counts"]["widths"])
+    widths[level] = width
+    parts = []
+    for counts, w in zip(f.counts[:-1], widths, strict=True):
+        raw = counts.astype(f"<u{w}").tobytes()
+        parts.append(raw + bytes(-len(raw) % 8))
+    bodies = dict(bodies_of(data), counts=b"".join(parts))
+    return relaid(dict(header, counts={"widths": widths}), payload, bodies)
+
+
+def _lying_counts(data: bytes) -> bytes:
+    header, payload, _ = split(data)
+    counts = bytearray(bodies_of(data)["counts"])
+    counts[8] += 1  # level 1, node 0 (the root's level is one count and 4 bytes of padding)
+    return relaid(header, payload, dict(bodies_of(data), counts=bytes(counts)))
+
+
+def _short_stream(data: bytes) -> bytes:
+    header, payload, _ = split(data)
+    fewer = colors.decode(bodies_of(data)["colors"])[:-1]
+    return relaid(header, payload, dict(bodies_of(data), colors=colors.encode(fewer, 0)))
+
+
+def _edit_section(data: bytes, index: int, **changes: Any) -> bytes:
+    header, payload, tail = split(data)
+    entries = [dict(s) for s in header["sections"]]
+    entries[index].update(changes)
+    return join(dict(header, sections=entries), payload, tail)
+
+
+def _edit_key(data: bytes, key: str, value: Any) -> bytes:
+    header, payload, tail = split(data)
+    return join(dict(header, **{key: value}), payload, tail)
+
+
+def _without(data: bytes, name: str, *, keep_key: bool = False) -> bytes:
+    header, payload, _ = split(data)
+    bodies = {k: v for k, v in bodies_of(data).items() if k != name}
+    if not keep_key:
+        header = {k: v for k, v in header.items() if k != name}
+    return relaid(header, payload, bodies)
+
+
+def _flip(data: bytes, at: int) -> bytes:
+    return data[:at] + bytes([data[at] ^ 0x40]) + data[at + 1 :]
+
+
+def _hostile_cases(data: bytes) -> list[tuple[bytes, str]]:
+    """(file, the start of the reader's message) for each broken rule of version 2."""
+    header, payload, tail = split(data)
+    colors_meta = header["colors"]
+    at = len(data) - len(bodies_of(data)["colors"])
+    bodies = bodies_of(data)
+    stream = bodies["colors"]
+    return [
+        (_edit_key(data, "sections", {"counts": 0}), "header 'sections' must be a list"),
+        (_edit_section(data, 1, name=7), "section 1: 'name' must be a string"),
+        (_edit_section(data, 1, offset=-8), "section 1: negative offset or length"),
+        (_edit_section(data, 1, name="counts"), "section 'counts' is named twice"),
+        (_without(data, "colors", keep_key=True), "header 'colors' but no 'colors' section"),
+        (_edit_key(data, "counts", {"widths": [4]}), "counts: 1 widths for 3 interior levels"),
+        (_edit_key(data, "counts", {"widths": [4, 5, 4]}), "counts: level 1 width 5 is not 4"),
+        (_edit_key(data, "colors", dict(colors_meta, codec="svcc9")), "colors: unknown codec"),
+        (_edit_key(data, "colors", dict(colors_meta, space="rgba16")), "colors: unknown colour"),
+        (_edit_key(data, "colors", dict(colors_meta, max_error=300)), "colors: max_error 300"),
+        (_edit_key(data, "colors", dict(colors_meta, count=1)), "colors: count 1 != voxels"),
+        (_without(data, "counts"), "section 'colors' needs a 'counts' section"),
+        (data[: at - 8], "section 'counts' (bytes"),
+        (data[:-1], "section 'colors' (bytes"),
+        (_edit_section(data, 1, length=len(stream) + 8), "section 'colors' (bytes"),
+        (_edit_section(data, 1, offset=4), "section 'colors': offset 4 is not a multiple"),
+        (_edit_section(data, 1, offset=0), "section 'colors' overlaps section 'counts'"),
+        (join(*_gap(header, payload, tail)), "section 'colors' at"),
+        (data + bytes(8), "the file has 8 bytes after its last section"),
+        (relaid(header, payload, dict(bodies, counts=bodies["counts"][:-8])), "counts: sect"),
+        (_flip(data, len(data) - 1), "section 'colors' crc32"),
+        (_flip(data, at - 8), "section 'counts' crc32"),
+        (_counts_at_width(data, 1, 8), "counts: level 1 is 8 bytes wide"),
+        (_lying_counts(data), "counts: level 1 node 0 holds"),
+        (_short_stream(data), "colors: the stream holds"),
+        (_edit_key(data, "colors", dict(colors_meta, max_error=3)), "colors: the stream's max"),
+        (relaid(header, payload, dict(bodies_of(data), colors=b"SVCX" + stream[4:])), "not a"),
+        (data[: 16 + len(data) - len(payload) - len(tail) - 8], "payload is"),
+    ]
+
+
+def _gap(
+    header: dict[str, Any], payload: bytes, tail: bytes
+) -> tuple[dict[str, Any], bytes, bytes]:
+    """The colours 8 bytes later than they should be (8 zero bytes before them)."""
+    entries = [dict(s) for s in header["sections"]]
+    cut = len(tail) - entries[1]["length"]
+    entries[1]["offset"] += 8
+    return dict(header, sections=entries), payload, tail[:cut] + bytes(8) + tail[cut:]
+
+
+def test_hostile_version_2_files_raise_format_errors_naming_the_problem() -> None:
+    data, _ = colored_sample()
+    assert svdag_format.to_nodes(svdag_format.decode(data))
+    for case, message in _hostile_cases(data):
+        with pytest.raises(FormatError, match="^" + re.escape(message)):
+            svdag_format.to_nodes(svdag_format.decode(case))
+        with pytest.raises(FormatError):
+            DAG.load(case)
+
+
+def test_padding_must_be_zero() -> None:
+    # Depth 3, two voxels: W = 5 (4 bytes of padding after the payload); the root's
+    # count is 4 bytes padded to 8.
+    dag = dag_from_voxels(np.array([[1, 2, 3], [1, 6, 7]]), 3)
+    stream = colors.encode(np.zeros((2, 3), np.uint8), 0)
+    data = svdag_format.encode(dag, voxels=2, origin=(0.0, 0.0, 0.0), voxel_size=1.0, colors=stream)
+    header, payload, tail = split(data)
+    assert len(payload) % 8 == 4
+    after_payload = join(header, payload, b"\1" + tail[1:])
+    with pytest.raises(FormatError, match=r"^nonzero padding after the payload"):
+        svdag_format.decode(after_payload)
+    counts = bytearray(bodies_of(data)["counts"])
+    counts[7] = 1
+    padded = relaid(header, payload, dict(bodies_of(data), counts=bytes(counts)))
+    with pytest.raises(FormatError, match=r"^counts: nonzero padding after level 0"):
+        svdag_format.decode(padded)
+
+
+def test_crc_checks_can_be_skipped() -> None:
+    data, stream = colored_sample()
+    broken = _flip(data, len(data) - 1)
+    f = svdag_format.decode(broken, check_crc=False)
+    assert f.colors is not None
+    assert f.colors[:-1] == stream[:-1]
+
+
+@pytest.mark.parametrize("depth", [2, 3, 6])
+def test_v2_at_every_depth_and_the_empty_grid(depth: int) -> None:
+    for n in (0, 200):
+        voxels = np.unique(np.random.default_rng(n).integers(0, 1 << depth, (n, 3)), axis=0)
+        voxels = voxels.reshape(-1, 3)
+        stream = colors.encode(np.full((len(voxels), 3), 7, np.uint8), 0)
+        dag = dag_from_voxels(voxels, depth)
+        data = svdag_format.encode(
+            dag, voxels=len(voxels), origin=(0.0, 0.0, 0.0), voxel_size=1.0, colors=stream
+        )
+        f = svdag_format.decode(data)
+        svdag_format.to_nodes(f)
+        assert f.colors == stream
+        assert f.counts is not None
+        assert int(f.counts[0][0]) == len(voxels)
+        assert DAG.load(data).has_colors
+
+
+def test_wide_counts_are_written_eight_bytes_wide() -> None:
+    wide = np.array([0, 1, 2**32 - 1], dtype=np.uint64)
+    assert sections.count_width(wide) == 4
+    assert sections.count_width(wide + np.uint64(1)) == 8
+    packed = sections.pack_counts([wide, wide + np.uint64(1)], [4, 8])
+    assert len(packed) == 16 + 24
+    assert np.frombuffer(packed[16:], "<u8").tolist() == [1, 2, 2**32]
