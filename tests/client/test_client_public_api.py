@@ -123,12 +123,18 @@ def test_signatures() -> None:
         False,
     )
     assert build["wait"].kind is inspect.Parameter.KEYWORD_ONLY
-    for name in ("load", "save", "contains", "raycast", "to_dense", "iter_voxels", "from_nodes"):
+    for name in (
+        "load", "save", "contains", "raycast", "to_dense", "iter_voxels", "from_nodes", "colors"
+    ):  # fmt: skip
         assert callable(getattr(svdag.DAG, name)), name
-    for name in ("depth", "resolution", "voxels", "grid", "levels", "stats", "nbytes"):
+    for name in (
+        "depth", "resolution", "voxels", "grid", "levels", "stats", "nbytes", "has_colors",
+        "color_stream",
+    ):  # fmt: skip
         assert isinstance(inspect.getattr_static(svdag.DAG, name), property), name
     ray = inspect.signature(svdag.DAG.raycast).parameters
-    assert list(ray) == ["self", "origins", "directions", "t_max"]
+    assert list(ray) == ["self", "origins", "directions", "t_max", "colors"]
+    assert ray["colors"].kind is inspect.Parameter.KEYWORD_ONLY
     for cls in (svdag.Client, svdag.AsyncClient):
         remote = inspect.signature(cls.raycast).parameters
         assert list(remote) == ["self", "dag_id", "origins", "directions"]
