@@ -158,6 +158,18 @@ def test_bad_key_commands_exit_2(tmp_path: Path) -> None:
         assert done.stderr.startswith("svdag keys: ")
 
 
+def test_a_rewrite_keeps_the_key_file_mode(tmp_path: Path) -> None:
+    """Made 0600; an operator's chmod (a container's user must read it) survives add and revoke."""
+    data = tmp_path / "data"
+    add_key(data, "one")
+    path = data / "keys.json"
+    assert path.stat().st_mode & 0o777 == 0o600
+    path.chmod(0o644)
+    add_key(data, "two")
+    assert keys_cli(data, "revoke", "one").returncode == 0
+    assert path.stat().st_mode & 0o777 == 0o644
+
+
 def test_an_open_service_limits_rates_per_address(tmp_path: Path) -> None:
     svc = Service(tmp_path / "data", {"SVDAG_RATE_BUILD": "1"})
     try:

@@ -1,6 +1,7 @@
 """API keys: the key file, its entries, and looking a presented key up.
 
-The file (``SVDAG_KEYS_FILE``, default ``SVDAG_DATA/keys.json``, mode 0600) holds, per
+The file (``SVDAG_KEYS_FILE``, default ``SVDAG_DATA/keys.json``, mode 0600 when
+``svdag keys`` creates it, kept as it is when it rewrites it) holds, per
 key, its name, the sha256 of the key, its scopes and limits; never the key itself,
 which ``svdag keys add`` prints once. A key is ``svdag_`` and 43 URL-safe characters
 (256 random bits), so one unsalted sha256 is enough to keep it secret at rest.
@@ -17,6 +18,7 @@ import hashlib
 import json
 import os
 import secrets
+import stat
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -193,9 +195,12 @@ class KeyFile:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             keys = _read(self.path) if self.path.exists() else []
+            # A new file is 0600; a rewrite keeps the file's mode (a container's user may
+            # have been given read access to it: docker/compose.yaml).
+            mode = stat.S_IMODE(self.path.stat().st_mode) if self.path.exists() else 0o600
             yield keys
             body = {"version": FILE_VERSION, "keys": [k.to_json() for k in keys]}
-            write_atomic(self.path, (json.dumps(body, indent=2) + "\n").encode(), mode=0o600)
+            write_atomic(self.path, (json.dumps(body, indent=2) + "\n").encode(), mode=mode)
         finally:
             os.close(fd)
 
