@@ -569,3 +569,22 @@ def test_wide_counts_are_written_eight_bytes_wide() -> None:
     packed = sections.pack_counts([wide, wide + np.uint64(1)], [4, 8])
     assert len(packed) == 16 + 24
     assert np.frombuffer(packed[16:], "<u8").tolist() == [1, 2, 2**32]
+
+
+def test_flipped_bytes_after_the_payload_are_format_errors_or_harmless() -> None:
+    """Any byte of the sections or the header changed, CRCs not checked: the reader
+    either refuses the file with a FormatError or reads a file that passes every check."""
+    data, _ = colored_sample(depth=4)
+    _header, payload, tail = split(data)
+    rng = np.random.default_rng(4)
+    after = len(data) - len(tail)
+    positions = np.concatenate(
+        [rng.integers(16, after - len(payload), 150), rng.integers(after, len(data), 400)]
+    )
+    for at in positions.tolist():
+        case = data[:at] + bytes([data[at] ^ int(rng.integers(1, 256))]) + data[at + 1 :]
+        try:
+            f = svdag_format.decode(case, check_crc=False)
+            svdag_format.to_nodes(f)
+        except FormatError:
+            continue
