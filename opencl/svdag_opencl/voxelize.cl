@@ -32,6 +32,7 @@
 #pragma OPENCL EXTENSION cl_khr_int64_extended_atomics : enable
 
 #include "common.h"
+#include "voxelize.h"
 
 // Per-triangle constants, TRI_DOUBLES doubles, written by setup_triangles:
 //   0..3   plane: w_lo, w_hi, dw/du, dw/dv: the voxels w of column (u, v) that the
@@ -48,31 +49,6 @@
 // z), degenerate (1 when the triangle is too thin for a reliable plane: it is
 // then voxelized as the segment it nearly is, by bounding box and edge axes).
 // (TRI_DOUBLES and TRI_INTS come from the host with -D: svdag_opencl/constants.py.)
-
-typedef struct {
-    double plane[4];
-    double edge[9][4];
-    double inner[3][2];
-} Setup;
-
-// ceil and floor to int without PoCL's library calls (common.h).
-inline int iceil(double x) {  // for |x| < 2^31
-    const int t = (int)x;
-    return t + (x > (double)t);
-}
-inline int ifloor(double x) {
-    const int t = (int)x;
-    return t - (x < (double)t);
-}
-inline int4 iceil4(double4 x) {
-    const int4 t = __builtin_convertvector(x, int4);
-    // A comparison of doubles gives 64-bit lanes, -1 where true.
-    return t - __builtin_convertvector(x > __builtin_convertvector(t, double4), int4);
-}
-inline int4 ifloor4(double4 x) {
-    const int4 t = __builtin_convertvector(x, int4);
-    return t + __builtin_convertvector(x < __builtin_convertvector(t, double4), int4);
-}
 
 // --------------------------------------------------------------------- set-up
 
@@ -147,24 +123,6 @@ __kernel void setup_triangles(__global const double *tri,
 
 // ------------------------------------------------------------------ voxelize
 
-// Spread the low LEAF_CODE_BITS = 10 bits of x to every third bit.
-#if LEAF_CODE_BITS != 10
-#error "spread3 is written for 10-bit leaf coordinates (LEAF_CODE_BITS 10)"
-#endif
-inline uint spread3(uint x) {
-    x &= (1u << LEAF_CODE_BITS) - 1u;
-    x = (x | (x << 16)) & 0x030000ffu;
-    x = (x | (x << 8)) & 0x0300f00fu;
-    x = (x | (x << 4)) & 0x030c30c3u;
-    x = (x | (x << 2)) & 0x09249249u;
-    return x;
-}
-
-// Morton code of the leaf at leaf coordinates (x, y, z) inside the brick.
-inline uint leaf_code(int x, int y, int z) {
-    return spread3((uint)x) | (spread3((uint)y) << 1) | (spread3((uint)z) << 2);
-}
-
 // Where a brick's bits go: its leaf grid; its occupancy, one bit per leaf, a
 // 64-bit word per block of 64 leaves (consecutive Morton codes: a 4x4x4 cube of
 // leaves); the list of blocks touched so far; the brick's minimum corner in
@@ -192,42 +150,6 @@ inline void flush_leaf(const Target *out, int3 leaf, ulong bits) {
     if (slot < out->capacity) out->touched[slot] = code >> 6;
 }
 
-inline Setup load_setup(__global const double *d) {
-    Setup s;
-    for (int i = 0; i < 4; ++i) s.plane[i] = d[i];
-    for (int e = 0; e < 9; ++e) {
-        for (int i = 0; i < 4; ++i) s.edge[e][i] = d[4 + 4 * e + i];
-    }
-    for (int e = 0; e < 3; ++e) {
-        s.inner[e][0] = d[40 + 2 * e];
-        s.inner[e][1] = d[41 + 2 * e];
-    }
-    return s;
-}
-
-// The tests below combine comparisons with & rather than &&: evaluating all of
-// them costs less than the mispredicted branches of short-circuit evaluation.
-inline int axis_ok(const double *axis, double a, double b) {
-    const double p = axis[0] * a + axis[1] * b;
-    return (p >= axis[2]) & (p <= axis[3]);
-}
-
-inline int inside_ok(const double *axis, const double *inner, double a, double b) {
-    const double p = axis[0] * a + axis[1] * b;
-    return (p >= inner[0]) & (p <= inner[1]);
-}
-
-// Column (u, v) overlaps the triangle's (u, v) projection (edge axes 0-2).
-inline int column_ok(const Setup *s, int u, int v) {
-    return axis_ok(s->edge[0], u, v) & axis_ok(s->edge[1], u, v) & axis_ok(s->edge[2], u, v);
-}
-
-// Voxel (u, v, w) overlaps the triangle's (v, w) and (w, u) projections (axes 3-8).
-inline int side_views_ok(const Setup *s, int u, int v, int w) {
-    return axis_ok(s->edge[3], v, w) & axis_ok(s->edge[4], v, w) & axis_ok(s->edge[5], v, w) &
-           axis_ok(s->edge[6], w, u) & axis_ok(s->edge[7], w, u) & axis_ok(s->edge[8], w, u);
-}
-
 // A leaf being filled by one work-item: its global coordinates (in leaves) and the
 // bits gathered so far, written with one atomic OR when the work-item moves on to
 // another leaf.
@@ -251,49 +173,17 @@ inline void pending_set(Pending *p, int3 voxel, const Target *out) {
     p->bits |= (ulong)1 << LEAF_BIT(q.x, q.y, q.z);
 }
 
-inline int3 to_xyz(int axis, int u, int v, int w) {
-    if (axis == 0) return (int3)(w, u, v);
-    if (axis == 1) return (int3)(v, w, u);
-    return (int3)(u, v, w);
-}
-
 // Every voxel of column (u, v) that meets the triangle, tested one by one.
 inline void column_voxels(const Setup *s, __global const int *k, int u, int v, Pending *p,
                           const Target *out) {
     if (!column_ok(s, u, v)) return;
     const bool degenerate = k[7] != 0;
-    const bool inside = !degenerate && (inside_ok(s->edge[0], s->inner[0], u, v) &
-                                        inside_ok(s->edge[1], s->inner[1], u, v) &
-                                        inside_ok(s->edge[2], s->inner[2], u, v));
-    int w0 = k[2], w1 = k[5];
-    if (!degenerate) {
-        const double shift = s->plane[2] * u + s->plane[3] * v;
-        w0 = max_i(w0, iceil(s->plane[0] + shift));
-        w1 = min_i(w1, ifloor(s->plane[1] + shift));
-    }
-    for (int w = w0; w <= w1; ++w) {
+    const bool inside = !degenerate && column_inside(s, u, v);
+    const int2 range = degenerate ? (int2)(k[2], k[5]) : column_w_range(s, k, u, v);
+    for (int w = range.x; w <= range.y; ++w) {
         if (!inside && !side_views_ok(s, u, v, w)) continue;
         pending_set(p, to_xyz(k[6], u, v, w), out);
     }
-}
-
-// Does the 4x4 square of tile (tu, tv) lie inside (> 0), outside (< 0) or
-// across (0) the triangle's (u, v) projection? Along an edge axis the triangle
-// spans [lo + max(alpha, 0) + max(beta, 0), hi + min(alpha, 0) + min(beta, 0)],
-// the square alpha a + beta b + 4 [min(alpha, 0) + min(beta, 0), max(...)].
-inline int tile_side(const Setup *s, int tu, int tv) {
-    int side = 1;
-    for (int e = 0; e < 3; ++e) {
-        const double *a = s->edge[e];
-        const double neg = (a[0] < 0 ? a[0] : 0.0) + (a[1] < 0 ? a[1] : 0.0);
-        const double pos = (a[0] > 0 ? a[0] : 0.0) + (a[1] > 0 ? a[1] : 0.0);
-        const double t_min = a[2] + pos, t_max = a[3] + neg;
-        const double p = a[0] * (4.0 * tu) + a[1] * (4.0 * tv);
-        const double p_min = p + 4.0 * neg, p_max = p + 4.0 * pos;
-        if (p_min > t_max || p_max < t_min) return -1;
-        if (p_min < t_min || p_max > t_max) side = 0;
-    }
-    return side;
 }
 
 // The 4-bit runs along w of four columns, spread to their bit positions in a
@@ -319,14 +209,10 @@ inline ulong4 column_bits(int axis, int b) {
 inline void inside_tile(const Setup *s, __global const int *k, int tu, int tv,
                         const Target *out) {
     const int axis = k[6];
-    const double4 along_u = s->plane[2] * (double4)(4 * tu, 4 * tu + 1, 4 * tu + 2, 4 * tu + 3);
     int4 lo[4], hi[4];
+    tile_plane_ranges(s, k, tu, tv, lo, hi);
     int4 low = (int4)(INT_MAX), high = (int4)(INT_MIN);
     for (int b = 0; b < 4; ++b) {
-        const double4 shift = along_u + s->plane[3] * (double)(4 * tv + b);
-        const int4 c = iceil4(s->plane[0] + shift), f = ifloor4(s->plane[1] + shift);
-        lo[b] = c > k[2] ? c : (int4)(k[2]);
-        hi[b] = f < k[5] ? f : (int4)(k[5]);
         const int4 some = lo[b] <= hi[b];
         low = some && lo[b] < low ? lo[b] : low;
         high = some && hi[b] > high ? hi[b] : high;
@@ -377,13 +263,9 @@ inline void border_tile(const Setup *s, __global const int *k, int tu, int tv,
     for (int v = v_first; v <= v_last; ++v) {
         for (int u = u_first; u <= u_last; ++u) {
             if (!column_ok(s, u, v)) continue;
-            const bool inside = inside_ok(s->edge[0], s->inner[0], u, v) &
-                                inside_ok(s->edge[1], s->inner[1], u, v) &
-                                inside_ok(s->edge[2], s->inner[2], u, v);
-            const double shift = s->plane[2] * u + s->plane[3] * v;
-            const int w0 = max_i(k[2], iceil(s->plane[0] + shift));
-            const int w1 = min_i(k[5], ifloor(s->plane[1] + shift));
-            for (int w = w0; w <= w1; ++w) {
+            const bool inside = column_inside(s, u, v);
+            const int2 range = column_w_range(s, k, u, v);
+            for (int w = range.x; w <= range.y; ++w) {
                 if (!inside && !side_views_ok(s, u, v, w)) continue;
                 const int3 q = to_xyz(axis, u & 3, v & 3, w & 3);
                 const ulong bit = (ulong)1 << LEAF_BIT(q.x, q.y, q.z);
