@@ -3,6 +3,8 @@ box, and anti-aliasing samples."""
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -24,19 +26,44 @@ def small_block(depth: int = 6) -> bytes:
 
 
 def test_grid_framing_is_the_sphere_around_the_grid() -> None:
-    centre, radius = camera.framed_sphere(64, ((3, 5, 7), (9, 9, 9)), "grid")
-    assert centre == (32.0, 32.0, 32.0)
-    assert radius == pytest.approx(math.sqrt(3) * 32)
-
-
-def test_box_framing_is_the_sphere_around_the_box() -> None:
-    centre, radius = camera.framed_sphere(64, ((3, 5, 7), (9, 9, 9)), "box")
-    assert centre == (6.0, 7.0, 8.0)
-    assert radius == pytest.approx(math.sqrt(36 + 16 + 4) / 2)
+    where = camera.orbit(64, ((3, 5, 7), (9, 9, 9)), "grid", 30.0, 20.0, 40.0)
+    assert where.centre == (32.0, 32.0, 32.0)
+    assert where.distance == pytest.approx(math.sqrt(3) * 32 / math.sin(math.radians(20)) * 1.02)
     # An empty box frames the grid.
-    assert camera.framed_sphere(64, ((0, 0, 0), (0, 0, 0)), "box")[0] == (32.0, 32.0, 32.0)
+    assert camera.orbit(64, ((0, 0, 0), (0, 0, 0)), "box", 0.0, 0.0, 40.0) == camera.orbit(
+        64, None, "grid", 0.0, 0.0, 40.0
+    )
     with pytest.raises(ValueError, match="framing"):
-        camera.framed_sphere(64, None, "tight")
+        camera.orbit(64, None, "tight", 0.0, 0.0, 40.0)
+
+
+@pytest.mark.parametrize(("azimuth", "elevation", "aspect"), [(30, 20, 2.0), (-100, 80, 0.5)])
+def test_box_framing_just_fits_the_box_corners(
+    azimuth: float, elevation: float, aspect: float
+) -> None:
+    box = ((3, 5, 7), (9, 9, 9))
+    where = camera.orbit(64, box, "box", azimuth, elevation, 40.0, aspect)
+    assert where.centre == (6.0, 7.0, 8.0)
+    # Every corner projects inside the picture; without the margin the widest one is on its
+    # edge.
+    assert 0.9 < extent(where, box, aspect) < 1.0
+    tight = dataclasses.replace(where, distance=where.distance / camera.BOX_MARGIN)
+    assert extent(tight, box, aspect) == pytest.approx(1.0, rel=1e-9)
+
+
+def extent(where: camera.Orbit, box: camera.Box, aspect: float) -> float:
+    """The largest |u| or |v| (the picture is -1..1) of the box's corners from ``where``."""
+    c = camera.basis(where, round(100 * aspect), 100, 64)
+    f, r, u, eye = (np.array(v) for v in (c.forward, c.right, c.up, c.eye))
+    most = 0.0
+    for corner in itertools.product(*zip(*box, strict=True)):
+        rel = np.array(corner, dtype=float) - eye
+        depth = float(rel @ f)
+        assert depth > 0
+        x = float(rel @ r) / float(r @ r) / depth
+        y = float(rel @ u) / float(u @ u) / depth
+        most = max(most, abs(x), abs(y))
+    return most
 
 
 def test_basis_is_orthogonal_and_the_eye_looks_at_the_centre() -> None:

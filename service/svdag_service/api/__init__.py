@@ -2,7 +2,8 @@
 
 Routers, one per resource: ``builds`` (``POST /build``), ``jobs``, ``dags``
 (``/dag/{id}``, ``/dag/{id}/stats``, ``/dags``), ``rays`` (``POST /dag/{id}/rays``,
-``GET /dag/{id}/render.png``), ``health``, ``metrics``, ``docs``; the
+``GET /dag/{id}/render.png``), ``views`` (``GET /dag/{id}/camera``), ``health``,
+``metrics``, ``docs``, ``pages`` (``/``, ``/view/{id}``: :mod:`svdag_service.web`); the
 routes stay thin: what is not HTTP lives in :mod:`svdag_service.operations` and below.
 
 May import: operations, metrics and every package below them; only :mod:`.cli` imports
@@ -23,7 +24,7 @@ from fastapi import FastAPI
 from svdag import __version__
 from svdag_service.access.keys import KeyFile, KeyFileError
 from svdag_service.access.ratelimit import RateLimiter
-from svdag_service.api import builds, dags, docs, health, jobs, metrics, rays
+from svdag_service.api import builds, dags, docs, health, jobs, metrics, pages, rays, views
 from svdag_service.api.auth import docs_dependencies
 from svdag_service.api.deps import Services
 from svdag_service.api.openapi import document
@@ -97,8 +98,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.services = services
     install_problem_handlers(app)
-    for module in (builds, jobs, dags, rays, health):
+    for module in (builds, jobs, dags, rays, views, health, pages):
         app.include_router(module.router)
+    app.include_router(docs.assets_router)
     guard = docs_dependencies(settings.public_docs)
     app.include_router(metrics.router, dependencies=guard)
     app.include_router(docs.router, dependencies=guard)

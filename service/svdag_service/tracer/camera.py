@@ -4,11 +4,14 @@ Everything is in grid coordinates (the grid is ``[0, N]^3``, ``N = 2^depth``, on
 voxel). A camera orbits a centre, looking at it, far enough for a sphere around what it
 frames to fit the vertical field of view:
 
-- **framing** ``"box"`` (the default of ``render.png``): the box of the set voxels
-  (:func:`svdag_service.tracer.layout.occupied_box`), centre its middle, radius half its
-  diagonal; ``"grid"``: the whole grid, centre ``N / 2``, radius ``sqrt(3) N / 2``. An
-  empty DAG frames the grid either way.
-- **distance** from the centre: ``1.02 radius / sin(fov / 2)``.
+- **framing** ``"grid"``: the whole grid: centre ``N / 2``, distance ``1.02 r / sin(fov /
+  2)`` for the sphere around the grid, ``r = sqrt(3) N / 2``. ``"box"`` (the default of
+  ``render.png``): the box of the set voxels
+  (:func:`svdag_service.tracer.layout.occupied_box`): centre its middle, and the least
+  distance at which all its 8 corners are in the picture, times 1.05: for a corner at
+  ``c`` from the centre, ``distance >= c.back + max(|c.right| / tan(hfov / 2), |c.up| /
+  tan(fov / 2))`` (unit ``right`` and ``up``, ``tan(hfov / 2) = tan(fov / 2) width /
+  height``). An empty DAG frames the grid either way.
 - **direction**: ``y`` is up; azimuth turns about ``y`` (0 looks from ``+z`` towards
   ``-z``), elevation lifts the camera towards ``+y``:
   ``back = (cos el sin az, sin el, cos el cos az)``, ``eye = centre + distance back``,
@@ -29,6 +32,7 @@ in JavaScript for its orbit controls, starts from the very numbers
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -36,7 +40,8 @@ Vec = tuple[float, float, float]
 Box = tuple[tuple[int, int, int], tuple[int, int, int]]  # voxels lo <= (i, j, k) < hi
 
 FRAMINGS = ("box", "grid")
-MARGIN = 1.02  # the framed sphere's radius is made this much larger
+MARGIN = 1.02  # the grid's sphere is made this much larger
+BOX_MARGIN = 1.05  # the distance that just fits the box's corners, made this much larger
 LIGHT_WEIGHTS = (-0.35, 0.75, -0.55)  # of right, up and forward
 
 
@@ -85,13 +90,42 @@ def _cross(a: Vec, b: Vec) -> Vec:
     return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
+def _dot(a: Vec, b: Vec) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def _unit(a: Vec) -> Vec:
     norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
     return (a[0] / norm, a[1] / norm, a[2] / norm)
 
 
-def framed_sphere(size: int, box: Box | None, framing: str = "box") -> tuple[Vec, float]:
-    """The centre and radius of what a camera frames (grid coordinates).
+def _empty(box: Box | None) -> bool:
+    return box is None or any(h <= lo for lo, h in zip(*box, strict=True))
+
+
+def _directions(azimuth: float, elevation: float) -> tuple[Vec, Vec, Vec]:
+    """``back`` (from the centre towards the eye), unit ``right`` and unit ``up``."""
+    az, el = math.radians(azimuth), math.radians(elevation)
+    back = (math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az))
+    forward = _scale(back, -1.0)
+    world_up: Vec = (0.0, 1.0, 0.0)
+    if abs(math.cos(el)) < 1e-9:  # straight above or below: turn the view by azimuth
+        world_up = _scale((-math.sin(az), 0.0, -math.cos(az)), math.copysign(1.0, el))
+    right = _unit(_cross(forward, world_up))
+    return back, right, _cross(right, forward)
+
+
+def orbit(
+    size: int,
+    box: Box | None,
+    framing: str,
+    azimuth: float,
+    elevation: float,
+    fov: float,
+    aspect: float = 4 / 3,
+) -> Orbit:
+    """The orbit that frames ``box`` (or the grid) from ``azimuth``, ``elevation`` (degrees)
+    in a picture of ``aspect`` = width / height.
 
     Args:
         size: ``N``, voxels a side.
@@ -100,36 +134,31 @@ def framed_sphere(size: int, box: Box | None, framing: str = "box") -> tuple[Vec
     """
     if framing not in FRAMINGS:
         raise ValueError(f"bad framing: {framing!r} (one of {', '.join(FRAMINGS)})")
-    if framing == "grid" or box is None or any(h <= lo for lo, h in zip(*box, strict=True)):
+    half_fov = math.radians(fov) / 2
+    if framing == "grid" or box is None or _empty(box):
         half = size / 2
-        return (half, half, half), math.sqrt(3.0) / 2 * size
+        radius = math.sqrt(3.0) / 2 * size
+        return Orbit((half, half, half), radius / math.sin(half_fov) * MARGIN, azimuth,
+                     elevation, fov)  # fmt: skip
     lo, hi = box
     centre = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2)
-    radius = math.sqrt(sum((h - low) ** 2 for low, h in zip(lo, hi, strict=True))) / 2
-    return centre, radius
-
-
-def orbit(
-    size: int, box: Box | None, framing: str, azimuth: float, elevation: float, fov: float
-) -> Orbit:
-    """The orbit that frames ``box`` (or the grid) from ``azimuth``, ``elevation``."""
-    centre, radius = framed_sphere(size, box, framing)
-    distance = radius / math.sin(math.radians(fov) / 2) * MARGIN
-    return Orbit(centre, distance, azimuth, elevation, fov)
+    back, right, up = _directions(azimuth, elevation)
+    tan_v = math.tan(half_fov)
+    tan_h = tan_v * aspect
+    fit = 0.0
+    for x, y, z in itertools.product(*zip(lo, hi, strict=True)):
+        c = (x - centre[0], y - centre[1], z - centre[2])
+        lateral = max(abs(_dot(c, right)) / tan_h, abs(_dot(c, up)) / tan_v)
+        fit = max(fit, _dot(c, back) + lateral)
+    return Orbit(centre, fit * BOX_MARGIN, azimuth, elevation, fov)
 
 
 def basis(where: Orbit, width: int, height: int, size: int) -> Camera:
     """The rays of a ``width`` x ``height`` picture taken from ``where`` in a grid of
     ``size`` voxels a side."""
-    az, el = math.radians(where.azimuth), math.radians(where.elevation)
-    back = (math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az))
+    back, right, up = _directions(where.azimuth, where.elevation)
     eye = _add(where.centre, back, where.distance)
     forward = _scale(back, -1.0)
-    world_up: Vec = (0.0, 1.0, 0.0)
-    if abs(math.cos(el)) < 1e-9:  # straight above or below: turn the view by azimuth
-        world_up = _scale((-math.sin(az), 0.0, -math.cos(az)), math.copysign(1.0, el))
-    right = _unit(_cross(forward, world_up))
-    up = _cross(right, forward)
     tan = math.tan(math.radians(where.fov) / 2)
     wr, wu, wf = LIGHT_WEIGHTS
     light = _unit(_add(_add(_scale(right, wr), up, wu), forward, wf))

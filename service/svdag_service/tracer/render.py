@@ -70,7 +70,7 @@ def camera(
         scaled to the half-width and half-height of the image plane at distance 1, light
         (3, unit, towards the light), ambient-occlusion ray length (voxels).
     """
-    where = camera_model.orbit(grid.size, box, framing, azimuth, elevation, fov)
+    where = camera_model.orbit(grid.size, box, framing, azimuth, elevation, fov, width / height)
     c = camera_model.basis(where, width, height, grid.size)
     cam = np.empty(CAMERA_FLOATS, dtype=np.float32)
     for at, vec in (

@@ -23,7 +23,7 @@ from svdag_service.storage.store import OpenDag
 from svdag_service.tracer.view import View
 
 if TYPE_CHECKING:
-    from svdag_service.tracer.layout import DeviceDag
+    from svdag_service.tracer.layout import Box, DeviceDag
 
 DEFAULT_ENTRIES = 8
 
@@ -53,6 +53,7 @@ class Tracer:
         self.limiter = anyio.CapacityLimiter(threads)
         self.entries = entries
         self._dags: OrderedDict[str, DeviceDag] = OrderedDict()
+        self._boxes: OrderedDict[str, Box] = OrderedDict()  # of DAGs not on the device
         self._lock = threading.Lock()
         self.uploads = 0
 
@@ -82,6 +83,27 @@ class Tracer:
             while len(self._dags) > self.entries:
                 self._dags.popitem(last=False)
         return handle
+
+    def box(self, dag: OpenDag) -> Box:
+        """The box of the set voxels of an open stored DAG (blocking; no OpenCL device
+        needed): the uploaded DAG's when it is on the device, else computed from the
+        file's payload (:func:`~svdag_service.tracer.layout.occupied_box`) and kept."""
+        from svdag import format as svdag_format
+        from svdag_service.tracer.layout import occupied_box
+
+        key = dag.stored.etag
+        with self._lock:
+            handle = self._dags.get(key)
+            box = handle.box if handle is not None else self._boxes.get(key)
+        if box is not None:
+            return box
+        f = svdag_format.decode(dag.view, check_crc=False)  # stored: checked on the way in
+        box = occupied_box(f.words, int(f.header["depth"]))
+        with self._lock:
+            self._boxes[key] = box
+            while len(self._boxes) > 4 * self.entries:
+                self._boxes.popitem(last=False)
+        return box
 
     def trace_sync(
         self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]
@@ -122,3 +144,4 @@ class Tracer:
         """Forget the device handles (the process is shutting down)."""
         with self._lock:
             self._dags.clear()
+            self._boxes.clear()
