@@ -1,11 +1,15 @@
 # svdag on one Redis queue: an API, two workers and Redis; the DAG store is a volume
 # they all mount (on several hosts, a shared file system such as NFS in its place).
-# The API listens on every address, so it needs API keys: make the key file first
-# (it holds hashes only; the key is printed once) and it travels as a secret:
-#   SVDAG_KEYS_FILE=docker/keys.json svdag keys add ops --scopes admin
-#   docker compose -f docker/compose.yaml up --build
-name: svdag
-
+# From the repository root (README.md, "docker/"):
+#   DOCKER_BUILDKIT=1 docker build -f docker/Dockerfile -t svdag:latest .
+#   mkdir -p docker/keys && SVDAG_KEYS_FILE=docker/keys/keys.json svdag keys add ops --scopes admin
+#   chmod 0644 docker/keys/keys.json     # hashes only; the containers' user must read it
+#   docker-compose -p svdag -f docker/compose.yaml up -d
+# The API listens on every address, so it needs API keys: the key file made on the host
+# is bind-mounted read-only, its folder rather than the file, so that `svdag keys add`
+# and `revoke` on the host (which replace the file) reach the running API at once.
+# Variables, all optional: IMAGE (svdag:latest), REDIS_IMAGE (redis:7-bookworm),
+# API_PORT (8000; 127.0.0.1:8000 publishes on loopback alone), KEYS_DIR (./keys).
 x-svdag-env: &svdag-env
   SVDAG_QUEUE_URL: redis://redis:6379/0
   SVDAG_DATA: /data
@@ -15,8 +19,10 @@ x-svdag-env: &svdag-env
 
 services:
   redis:
-    image: redis:7-bookworm
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec"]
+    image: ${REDIS_IMAGE:-redis:7-bookworm}
+    # The network is the stack's own; Redis is published nowhere.
+    command: ["redis-server", "--dir", "/data", "--protected-mode", "no",
+              "--appendonly", "yes", "--appendfsync", "everysec"]
     volumes:
       - redis:/data
     healthcheck:
@@ -30,18 +36,18 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    image: svdag:latest
+    image: ${IMAGE:-svdag:latest}
     command: ["svdag", "serve", "--workers", "0", "--host", "0.0.0.0", "--port", "8000"]
     environment:
       <<: *svdag-env
       SVDAG_PORT: "8000"
-      SVDAG_KEYS_FILE: /run/secrets/svdag_keys
-    secrets:
-      - svdag_keys
+      SVDAG_KEYS_FILE: /run/svdag/keys/keys.json
     ports:
-      - "8000:8000"
+      - "${API_PORT:-8000}:8000"
     volumes:
       - store:/data
+      - kernels:/home/svdag/.cache
+      - ${KEYS_DIR:-./keys}:/run/svdag/keys:ro
     depends_on:
       redis:
         condition: service_healthy
@@ -51,12 +57,13 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    image: svdag:latest
+    image: ${IMAGE:-svdag:latest}
     command: ["svdag", "worker", "--data", "/data"]
     environment:
       <<: *svdag-env
     volumes:
       - store:/data
+      - kernels:/home/svdag/.cache
     depends_on:
       redis:
         condition: service_healthy
@@ -72,7 +79,6 @@ services:
 volumes:
   store: {}
   redis: {}
-
-secrets:
-  svdag_keys:
-    file: ./keys.json
+  # PoCL's and pyopencl's compiled kernels, for this host's CPU: a container started
+  # again (or a new replica) skips the first compile.
+  kernels: {}

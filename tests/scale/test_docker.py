@@ -1,9 +1,10 @@
 """docker/: the compose file and the Dockerfile agree with the CLI and the settings.
 
-No Docker engine runs here, so the images are not built: these tests parse both
-files, run their commands through the real ``svdag`` argument parser, check every
-``SVDAG_*`` name against :class:`~svdag_service.settings.Settings`, and run the
-image's health check command against a real API.
+The quick checks, in ``make test``: both files parse, their commands go through the
+real ``svdag`` argument parser, every ``SVDAG_*`` name is a field of
+:class:`~svdag_service.settings.Settings`, the build context lets through what the
+Dockerfile copies, and the image's health check command runs against a real API.
+``tests/docker`` (``make test-docker``) builds the image and runs the stack.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import yaml
@@ -96,9 +97,15 @@ def test_compose_environment_names_are_settings() -> None:
         assert port == "6379"
 
 
+def _build_args(text: str) -> dict[str, str]:
+    return dict(a.split("=", 1) for a in _instruction(text, "ARG") if "=" in a)
+
+
 def test_dockerfile_slim_base_non_root_healthcheck_and_commands() -> None:
     text = _dockerfile()
-    (base,) = _instruction(text, "FROM")
+    stages = _instruction(text, "FROM")
+    assert stages[-1] == "${BASE_IMAGE}", "the image is the base (the build stages are not)"
+    base = _build_args(text)["BASE_IMAGE"]
     assert re.fullmatch(r"python:3\.1[1-9]-slim(-\w+)?", base), base
     users = _instruction(text, "USER")
     assert users
@@ -111,12 +118,35 @@ def test_dockerfile_slim_base_non_root_healthcheck_and_commands() -> None:
     argv = json.loads(cmd)
     assert argv[0] == "svdag"
     assert make_parser().parse_args(argv[1:]).func is run_serve
-    for src in _instruction(text, "COPY"):
-        for path in src.split()[:-1]:
-            assert (REPO / path).exists(), f"COPY {path}: not in the repository"
-    assert '".[server]"' in text  # PoCL from the pyopencl[pocl] wheels of the server extra
+    assert "['optional-dependencies']['server']" in text  # PoCL: pyopencl[pocl], server extra
     pyproject = (REPO / "pyproject.toml").read_text()
     assert "pyopencl[pocl]" in pyproject
+
+
+def _copied_sources(text: str) -> list[str]:
+    """The build-context paths the Dockerfile's ``COPY`` lines name (not ``--from``)."""
+    sources = []
+    for line in _instruction(text, "COPY"):
+        words = line.split()
+        if not any(w.startswith("--from=") for w in words):
+            sources += [w for w in words[:-1] if not w.startswith("--")]
+    return sources
+
+
+def test_the_build_context_holds_what_the_dockerfile_copies_and_no_more() -> None:
+    ignore = [
+        line.strip()
+        for line in (DOCKER / "Dockerfile.dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    assert ignore[0] == "**", "everything is left out but what is let through"
+    allowed = {line[1:].rstrip("/") for line in ignore if line.startswith("!")}
+    sources = _copied_sources(_dockerfile())
+    assert sources
+    for path in sources:
+        assert (REPO / path).exists(), f"COPY {path}: not in the repository"
+        assert path.rstrip("/") in allowed, f"COPY {path}: left out by the .dockerignore"
+    assert "**/__pycache__" in ignore
 
 
 def _healthcheck_argv() -> list[str]:
@@ -142,13 +172,17 @@ def test_healthcheck_command_follows_readyz(tmp_path: Path, redis_url: str) -> N
         svc.close()
 
 
-def test_the_exposed_api_gets_its_keys_as_a_secret() -> None:
+def test_the_exposed_api_reads_host_made_keys_from_a_read_only_folder() -> None:
     doc = _compose()
     api = doc["services"]["api"]
     assert "--host" in api["command"]
     assert "0.0.0.0" in api["command"]  # needs keys
-    keys = api["environment"]["SVDAG_KEYS_FILE"]
-    assert keys == "/run/secrets/svdag_keys"
-    assert api["secrets"] == ["svdag_keys"]
-    assert doc["secrets"]["svdag_keys"]["file"] == "./keys.json"
-    assert "docker/keys.json" in (REPO / ".gitignore").read_text()  # never committed
+    keys = PurePosixPath(api["environment"]["SVDAG_KEYS_FILE"])
+    mounts = [v.rsplit(":", 2) for v in api["volumes"]]
+    (source, _, mode) = next(
+        m for m in mounts if len(m) == 3 and PurePosixPath(m[1]) == keys.parent
+    )
+    assert mode == "ro"
+    assert source == "${KEYS_DIR:-./keys}"  # docker/keys beside the compose file
+    assert "docker/keys/" in (REPO / ".gitignore").read_text().splitlines()  # never committed
+    assert "secrets" not in doc  # a file secret is a bind of one inode: a rewrite is missed
