@@ -5,8 +5,8 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup serve check test test-slow test-all lint typecheck format bench bench-trace \
-	bench-highres bench-service bench-scale bench-load clean
+.PHONY: setup serve check test test-slow test-all test-docker lint typecheck format bench bench-trace \
+	bench-highres bench-service bench-scale bench-load bench-viewer clean
 
 setup: $(STAMP)
 
@@ -41,6 +41,11 @@ test-slow: $(STAMP)
 test-all: $(STAMP)
 	$(call pytest,-m '')
 
+# docker/ built and run (tests/docker): installs Debian's docker.io, docker-compose and
+# debootstrap when missing and starts dockerd when none runs; needs root.
+test-docker: $(STAMP)
+	$(call pytest,-m docker tests/docker)
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
@@ -69,6 +74,10 @@ bench-trace: $(STAMP)
 
 bench-scale: $(STAMP)
 	$(BIN)/python bench/bench_scale.py
+
+# The browser viewer in headless Chromium: time to first frame and full detail, fps at 1280x720.
+bench-viewer: $(STAMP)
+	$(BIN)/python bench/bench_viewer.py --screenshots docs/screenshots
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache .import_linter_cache

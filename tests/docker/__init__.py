@@ -1,0 +1,1 @@
+"""docker/ built and run for real: ``make test-docker`` (marker ``docker``)."""
