@@ -59,6 +59,10 @@ def test_the_wheel_holds_every_package_and_kernel(wheel: Path) -> None:
     kernels = {p.name for p in (REPO / "opencl").rglob("*.cl")}
     assert kernels
     assert kernels <= {Path(n).name for n in names if n.endswith(".cl")}
+    static = REPO / "service" / "svdag_service" / "web" / "static"
+    pages = {f"svdag_service/web/static/{p.name}" for p in static.iterdir() if p.is_file()}
+    assert {"svdag_service/web/static/index.html", "svdag_service/web/static/viewer.js"} <= pages
+    assert pages <= set(names), f"missing from the wheel: {sorted(pages - set(names))}"
 
 
 @pytest.fixture(scope="module")
