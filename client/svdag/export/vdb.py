@@ -1,0 +1,264 @@
+"""OpenVDB (``.vdb``): a ``BoolGrid`` of the voxels, and a ``Vec3SGrid`` ``color``.
+
+The grids are made by OpenVDB's own Python module, sparsely: every full subtree of 8^3
+voxels or more is one tile (``fill``), every other non-empty 8^3 block one leaf node
+made from the DAG's eight 4^3 leaves; no dense grid is ever made. Their transform puts
+index ``(i, j, k)`` (a VDB voxel's centre) at the centre of svdag's voxel ``(i, j, k)``:
+voxel size ``s``, translation ``origin + s / 2``, so Blender, Houdini and ``vdb_print``
+show it at the mesh's place and scale. With colours, ``color`` holds each voxel's 8-bit
+sRGB colour divided by 255 (not linearized), active exactly on the set voxels.
+
+Debian's ``python3-openvdb`` is built for Debian's ``/usr/bin/python3`` and numpy, not
+for this interpreter, so the grids are built in a child process of the Python that has
+the module (``_vdb_helper.py``), which reads the blocks from a pipe: this process walks
+the DAG in chunks and never holds the grid. The interpreter is ``$SVDAG_OPENVDB_PYTHON``
+when set, else the first of this Python and ``/usr/bin/python3`` that imports
+``pyopenvdb`` (or ``openvdb``).
+
+May import: numpy, :mod:`svdag.dag`, :mod:`svdag.colors` and this package's modules.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import os
+import shutil
+import struct
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from svdag.colors import ColorStream
+from svdag.dag import DAG
+from svdag.export._output import (
+    ExportError,
+    ExportTooLarge,
+    MissingDependency,
+    Output,
+    open_output,
+)
+from svdag.export.walk import Piece, leaf_prefix, walk
+
+__all__ = ["GRID_NAME", "export_vdb", "find_openvdb_python", "vdb_bytes_estimate"]
+
+GRID_NAME = "density"
+"""The voxels' grid (Blender shows a volume's ``density`` grid by default)."""
+PYTHON_ENV = "SVDAG_OPENVDB_PYTHON"
+HELPER = Path(__file__).with_name("_vdb_helper.py")
+_CANDIDATES = (sys.executable, "/usr/bin/python3")
+_INSTALL = (
+    "the VDB export needs OpenVDB's Python module: install Debian's python3-openvdb "
+    f"(apt-get install python3-openvdb), or set {PYTHON_ENV} to a Python that imports "
+    "pyopenvdb or openvdb"
+)
+_BLOCK_BYTES = 12 + 64  # a block's origin and masks on the pipe
+_COLOR_BYTES = 8 * 64 * 3
+
+
+@functools.cache
+def find_openvdb_python() -> str:
+    """The Python that imports OpenVDB's module (module docstring).
+
+    Raises:
+        MissingDependency: none does; the message says what to install.
+    """
+    named = os.environ.get(PYTHON_ENV)
+    candidates = (named,) if named else _CANDIDATES
+    for python in candidates:
+        if not python or shutil.which(python) is None:
+            continue
+        probe = subprocess.run(
+            [python, "-I", str(HELPER), "--probe"],
+            capture_output=True,
+            timeout=120,
+            check=False,
+        )
+        if probe.returncode == 0:
+            return python
+    tried = ", ".join(c for c in candidates if c)
+    raise MissingDependency(f"{_INSTALL} (tried {tried})")
+
+
+def vdb_bytes_estimate(dag: DAG) -> int:
+    """About the size of :func:`export_vdb`'s file: some 170 bytes per non-empty 8^3
+    block (mask, values and node records), and 12 per coloured voxel (an estimate; the
+    tiles of full subtrees make it smaller)."""
+    levels = dag.nodes.svo_level_nodes()
+    blocks = levels[-2] if len(levels) >= 2 else 1
+    size = 4096 + 170 * blocks
+    if getattr(dag, "has_colors", False):
+        size += 12 * dag.voxels + 100 * blocks
+    return size
+
+
+def _record(tag: bytes, *parts: NDArray[Any]) -> bytes:
+    body = b"".join(np.ascontiguousarray(p).tobytes() for p in parts)
+    return tag + struct.pack("<Q", len(body)) + body
+
+
+def _blocks(dag: DAG, piece: Piece) -> tuple[NDArray[np.int64], NDArray[np.uint64], NDArray[Any]]:
+    """A piece of leaves as 8^3 blocks: their origins, (m, 8) leaf masks and, per leaf, the
+    row of the piece it came from (or -1)."""
+    origin = piece.origin
+    key = origin >> 3
+    starts = np.flatnonzero(np.any(key[1:] != key[:-1], axis=1)) + 1
+    group = np.zeros(origin.shape[0], dtype=np.int64)
+    group[starts] = 1
+    group = np.cumsum(group)
+    m = int(group[-1]) + 1
+    slot = ((origin >> 2) & 1) @ np.array([1, 2, 4])
+    masks = np.zeros((m, 8), dtype=np.uint64)
+    masks[group, slot] = dag.nodes.leaves[piece.node]
+    rows = np.full((m, 8), -1, dtype=np.int64)
+    rows[group, slot] = np.arange(origin.shape[0])
+    corner = np.zeros((m, 3), dtype=np.int64)
+    corner[group] = key << 3
+    return corner, masks, rows
+
+
+def _colors(
+    stream: ColorStream, piece: Piece, masks: NDArray[np.uint64], rows: NDArray[np.int64]
+) -> NDArray[np.uint8]:
+    """(m, 8, 64, 3) uint8: each block's voxel colours (0 where a voxel is not set)."""
+    assert piece.base is not None
+    bits, below = leaf_prefix(masks.reshape(-1))
+    base = np.where(rows >= 0, piece.base[np.maximum(rows, 0)].astype(np.int64), 0)
+    index = base.reshape(-1, 1) + below
+    out = np.zeros((*bits.shape, 3), dtype=np.uint8)
+    out[bits] = stream.colors_at(index[bits])
+    return out.reshape(masks.shape[0], 8, 64, 3)
+
+
+def _records(dag: DAG) -> Iterator[bytes]:
+    """The helper's input after its header line: tiles, blocks, the end."""
+    has_colors = bool(getattr(dag, "has_colors", False))
+    stream = ColorStream.parse(dag.color_stream) if has_colors and dag.color_stream else None
+    tiles_from = None if stream is not None else 3
+    for piece in walk(dag.nodes, tiles_from=tiles_from, with_base=stream is not None):
+        if piece.full:
+            side = np.full((piece.origin.shape[0], 1), 1 << (dag.depth - piece.level))
+            yield _record(b"T", np.hstack([piece.origin, side]).astype("<i4"))
+            continue
+        corner, masks, rows = _blocks(dag, piece)
+        head = struct.pack("<Q", corner.shape[0])
+        if stream is None:
+            yield _record(b"B", np.frombuffer(head, np.uint8), corner.astype("<i4"), masks)
+        else:
+            rgb = _colors(stream, piece, masks, rows)
+            yield _record(b"C", np.frombuffer(head, np.uint8), corner.astype("<i4"), masks, rgb)
+    yield _record(b"E")
+
+
+def _header(dag: DAG, name: str) -> bytes:
+    grid = dag.grid
+    s = float(grid.voxel_size)
+    header = {
+        "name": name,
+        "voxel_size": s,
+        "translation": [float(c) + 0.5 * s for c in grid.origin],
+        "colors": bool(getattr(dag, "has_colors", False)),
+        "metadata": {
+            "svdag_depth": dag.depth,
+            "svdag_voxels": dag.voxels,
+            "svdag_origin": " ".join(repr(float(c)) for c in grid.origin),
+        },
+    }
+    return json.dumps(header).encode() + b"\n"
+
+
+def _run_helper(dag: DAG, path: Path, name: str, timeout: float | None) -> dict[str, Any]:
+    """Build ``path`` in the helper; its counts."""
+    python = find_openvdb_python()
+    with tempfile.TemporaryFile() as errors, tempfile.TemporaryFile() as answer:
+        proc = subprocess.Popen(
+            [python, "-I", str(HELPER), str(path)],
+            stdin=subprocess.PIPE,
+            stdout=answer,
+            stderr=errors,
+        )
+        try:
+            _feed(proc, dag, name)
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise ExportError(f"the VDB export took longer than {timeout} s") from None
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        if proc.returncode != 0:
+            raise ExportError(f"the VDB helper failed ({proc.returncode}): {_tail(errors)}")
+        answer.seek(0)
+        counts: dict[str, Any] = json.loads(answer.read() or b"{}")
+        return counts
+
+
+def _feed(proc: subprocess.Popen[bytes], dag: DAG, name: str) -> None:
+    pipe: IO[bytes] | None = proc.stdin
+    assert pipe is not None
+    try:
+        pipe.write(_header(dag, name))
+        for record in _records(dag):
+            pipe.write(record)
+    except BrokenPipeError:
+        pass  # the helper died: its exit status and stderr say why
+    finally:
+        with contextlib.suppress(BrokenPipeError):
+            pipe.close()
+
+
+def _tail(f: IO[bytes]) -> str:
+    f.seek(0)
+    text = f.read().decode(errors="replace").strip()
+    return text[-2000:] or "no message"
+
+
+def export_vdb(
+    dag: DAG,
+    out: Output,
+    *,
+    name: str = GRID_NAME,
+    limit: int | None = None,
+    timeout: float | None = None,
+) -> None:
+    """Write ``dag`` as an OpenVDB file (module docstring).
+
+    Args:
+        dag: the DAG.
+        out: a path or a binary file.
+        name: the voxels' grid name.
+        limit: most bytes of the file.
+        timeout: seconds the helper may take (None: no limit).
+
+    Raises:
+        MissingDependency: no Python here imports OpenVDB's module.
+        ExportError: the helper failed or took too long.
+        ExportTooLarge: the file is larger than ``limit``.
+    """
+    if isinstance(out, str | os.PathLike):
+        target = Path(out)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp.vdb")
+        try:
+            _run_helper(dag, tmp, name, timeout)
+            size = tmp.stat().st_size
+            if limit is not None and size > limit:
+                raise ExportTooLarge(f"the VDB file is {size} bytes, above the limit of {limit}")
+            os.replace(tmp, target)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return
+    with tempfile.TemporaryDirectory(prefix="svdag-vdb-") as folder:
+        path = Path(folder) / "out.vdb"
+        _run_helper(dag, path, name, timeout)
+        with open_output(out, limit) as sink, open(path, "rb") as f:
+            while chunk := f.read(1 << 22):
+                sink.write(chunk)
