@@ -19,6 +19,7 @@ COMMAND_MODULES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("svdag_service.cli.serve", ("serve", "worker")),
     ("svdag_service.cli.keys", ("keys",)),
     ("svdag.cli_client", ("submit", "get")),
+    ("svdag.cli_export", ("export",)),
 )
 
 
