@@ -112,7 +112,10 @@ def test_streaming_refines_to_the_deepest_level(service: Service, browser: Any, 
     state = wait_viewer(browser)
     assert state["state"] == "ready", state
     drawn = browser.execute_script("return window.svdagViewer.drawnLevels;")
-    assert drawn == list(range(1, DEPTH)), drawn  # one Range request and frame per level
+    # The root level first, alone (a Range request a level), then deeper after each frame.
+    assert drawn[0] == 1, drawn
+    assert drawn[-1] == DEPTH - 1, drawn
+    assert drawn == sorted(set(drawn)), drawn
     timings = browser.execute_script("return window.svdagViewer.timings;")
     assert timings["firstFrame"] <= timings["fullDetail"]
 

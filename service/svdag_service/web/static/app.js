@@ -88,6 +88,7 @@ async function loadOptions() {
   }
   if (depth.default !== undefined) $("depth").value = depth.default;
   const extra = $("extra-fields");
+  extra.replaceChildren();
   for (const [name, schema] of Object.entries(props)) {
     if (!HANDLED.has(name)) extra.append(optionField(name, schema));
   }
@@ -361,6 +362,7 @@ function installKey() {
     $("dags").replaceChildren();
     listDags();
     showJobs();
+    loadOptions();
   });
 }
 

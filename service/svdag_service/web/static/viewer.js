@@ -221,6 +221,19 @@ function describe(level, levels, detail) {
   $("detail").textContent = text;
 }
 
+/** Draw with file levels 0..last loaded, and say so. */
+function showLevel(last, levels, fits) {
+  renderer.setLoaded(last);
+  drawNow();
+  viewer.drawnLevels.push(last + 1);
+  const limited = fits < levels && last + 1 === fits;
+  describe(last, levels, last + 1 === levels ? "full" : limited ? "limited" : "coarse");
+  if (viewer.timings.firstFrame === null) {
+    viewer.timings.firstFrame = performance.now();
+    root.dataset.svdag = "ready";
+  }
+}
+
 function canvasSize(canvas) {
   const dpr = window.devicePixelRatio || 1;
   const w = params.get("width");
@@ -275,19 +288,23 @@ async function load() {
   if (fits === 0) throw new Error("even the root level exceeds this browser's texture limits");
   renderer.allocate(levels[fits - 1].offset + levels[fits - 1].words);
   viewer.levels = levels.length;
-  for (const chunk of chunks) {
-    const words = await fetchChunk(url, payloadStart, chunk);
-    renderer.upload(chunk.offset, words);
-    renderer.setLoaded(chunk.last);
-    drawNow();
-    viewer.drawnLevels.push(chunk.last + 1);
-    const detail = chunk.last + 1 === levels.length ? "full" : fits < levels.length &&
-      chunk.last + 1 === fits ? "limited" : "coarse";
-    describe(chunk.last, levels.length, detail);
-    if (viewer.timings.firstFrame === null) {
-      viewer.timings.firstFrame = performance.now();
-      root.dataset.svdag = "ready";
+  // Every request at once; a frame with what has arrived: the first level group alone
+  // (the coarse DAG at once), then after each frame all the groups that came meanwhile.
+  const arrived = new Array(chunks.length).fill(null);
+  const requests = chunks.map((chunk, i) =>
+    fetchChunk(url, payloadStart, chunk).then((words) => {
+      arrived[i] = words;
+      return words;
+    }));
+  let next = 0;
+  while (next < chunks.length) {
+    renderer.upload(chunks[next].offset, await requests[next]);
+    next += 1;
+    while (next > 1 && next < chunks.length && arrived[next] !== null) {
+      renderer.upload(chunks[next].offset, arrived[next]);
+      next += 1;
     }
+    showLevel(chunks[next - 1].last, levels.length, fits);
   }
   viewer.timings.fullDetail = performance.now();
   $("status").textContent = `${(header.voxels || 0).toLocaleString()} voxels, depth ${header.depth}`;
