@@ -24,7 +24,18 @@ from fastapi import FastAPI
 from svdag import __version__
 from svdag_service.access.keys import KeyFile, KeyFileError
 from svdag_service.access.ratelimit import RateLimiter
-from svdag_service.api import builds, dags, docs, health, jobs, metrics, pages, rays, views
+from svdag_service.api import (
+    builds,
+    dags,
+    docs,
+    exports,
+    health,
+    jobs,
+    metrics,
+    pages,
+    rays,
+    views,
+)
 from svdag_service.api.auth import docs_dependencies
 from svdag_service.api.deps import Services
 from svdag_service.api.openapi import document
@@ -100,6 +111,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_problem_handlers(app)
     for module in (builds, jobs, dags, rays, views, health, pages):
         app.include_router(module.router)
+    app.include_router(exports.router)
     app.include_router(docs.assets_router)
     guard = docs_dependencies(settings.public_docs)
     app.include_router(metrics.router, dependencies=guard)

@@ -1,15 +1,15 @@
 """The content-addressed DAG store on local disk, and the API's cache of open DAGs.
 
 Layout under ``data/dags``: ``{id[:2]}/{id}/dag.svdag`` and ``.../stats.json`` (the
-statistics, the ETag and the job's timestamps), and the DAG's cached renders,
-``.../renders/{key}.png`` (each written atomically; they count toward the quota and
-go with the DAG). An entry is written as a temporary
-directory under ``data/tmp`` (each file fsynced) and renamed into place, so it
-appears whole or not at all. A DAG's last use is its file's mtime (the API touches
-it, at most every ``store_touch_seconds``); over the quota the least recently used
-entries are removed. A DAG being served holds a shared ``flock`` on its file, which
-the evictor's exclusive non-blocking lock respects; a DAG being built is not in the
-store yet and the one just written is protected by the caller.
+statistics, the ETag and the job's timestamps), the DAG's cached renders,
+``.../renders/{key}.png``, and its cached exports, ``.../exports/{key}.{suffix}`` (each
+written atomically; they count toward the quota and go with the DAG). An entry is
+written as a temporary directory under ``data/tmp`` (each file fsynced) and renamed
+into place, so it appears whole or not at all. A DAG's last use is its file's mtime
+(the API touches it, at most every ``store_touch_seconds``); over the quota the least
+recently used entries are removed. A DAG being served holds a shared ``flock`` on its
+file, which the evictor's exclusive non-blocking lock respects; a DAG being built is not
+in the store yet and the one just written is protected by the caller.
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ from svdag_service.fileio import fsync_dir, write_atomic, write_synced
 DAG_FILE = "dag.svdag"
 STATS_FILE = "stats.json"
 RENDERS_DIR = "renders"
+EXPORTS_DIR = "exports"
+_DERIVED_DIRS = (RENDERS_DIR, EXPORTS_DIR)
 
 
 def valid_id(dag_id: str) -> bool:
@@ -131,6 +133,35 @@ class DagStore:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(old)
 
+    def export_path(self, dag_id: str, key: str, suffix: str) -> Path:
+        """Where the export ``key`` (as :func:`valid_render_key`) of a DAG is cached;
+        ``suffix``: its file name's ending (letters, digits, ``_`` and ``.``)."""
+        ok_suffix = 0 < len(suffix) <= 40 and all(c.isalnum() or c in "_." for c in suffix)
+        if not valid_id(dag_id) or not valid_render_key(key) or not ok_suffix:
+            raise ValueError(f"bad DAG id, export key or suffix: {dag_id!r}, {key!r}, {suffix!r}")
+        return self.entry_dir(dag_id) / EXPORTS_DIR / f"{key}.{suffix}"
+
+    def put_export(
+        self, dag_id: str, key: str, suffix: str, source: Path, keep: int = 8
+    ) -> Path | None:
+        """Move ``source`` (a whole file under :attr:`tmp_dir`) into the DAG's export cache;
+        its path, or ``None`` if the DAG is gone (``source`` is then left to the caller).
+
+        As :meth:`put_render`: the caller holds the DAG; at most ``keep`` exports of one
+        DAG stay, the oldest go first.
+        """
+        path = self.export_path(dag_id, key, suffix)
+        if not path.parent.parent.is_dir():
+            return None
+        try:
+            path.parent.mkdir(exist_ok=True)
+            os.rename(source, path)
+            fsync_dir(path.parent)
+        except FileNotFoundError:  # the entry was removed in between
+            return None
+        self._prune_renders(path.parent, keep)
+        return path
+
     def renders(self, dag_id: str) -> list[str]:
         """The keys of a DAG's cached renders."""
         try:
@@ -140,15 +171,17 @@ class DagStore:
         return sorted(n.removesuffix(".png") for n in names if n.endswith(".png"))
 
     def _renders_bytes(self, entry: str) -> int:
-        try:
-            it = os.scandir(os.path.join(entry, RENDERS_DIR))
-        except (FileNotFoundError, NotADirectoryError):
-            return 0
+        """Bytes of an entry's cached renders and exports."""
         total = 0
-        with it:
-            for item in it:
-                with contextlib.suppress(FileNotFoundError):
-                    total += item.stat().st_size
+        for name in _DERIVED_DIRS:
+            try:
+                it = os.scandir(os.path.join(entry, name))
+            except (FileNotFoundError, NotADirectoryError):
+                continue
+            with it:
+                for item in it:
+                    with contextlib.suppress(FileNotFoundError):
+                        total += item.stat().st_size
         return total
 
     def put(self, dag_id: str, data: bytes, meta: dict[str, Any]) -> StoredDag:
@@ -204,7 +237,7 @@ class DagStore:
             os.utime(self.dag_path(dag_id))
 
     def entries(self) -> list[tuple[float, int, str]]:
-        """``(last use, size, id)`` of every stored DAG; size: its file and its renders."""
+        """``(last use, size, id)`` of every stored DAG; size: its file, renders and exports."""
         out: list[tuple[float, int, str]] = []
         for prefix in os.scandir(self.root):
             if not prefix.is_dir():
