@@ -73,8 +73,9 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin svdag \
     && mkdir -p /data /home/svdag/.cache && chown svdag:svdag /data /home/svdag/.cache
 
 COPY --from=deps /opt/svdag /opt/svdag
-RUN --mount=type=bind,from=wheel,source=/wheels,target=/wheels \
-    pip install --no-index --no-deps /wheels/svdag-*.whl && pip check
+# (the wheel is mounted on /mnt, an empty folder of the base: no mount point is left)
+RUN --mount=type=bind,from=wheel,source=/wheels,target=/mnt \
+    pip install --no-index --no-deps /mnt/svdag-*.whl && pip check
 
 USER svdag
 WORKDIR /home/svdag
