@@ -21,8 +21,9 @@ from typing import Any
 import numpy as np
 
 from svdag import format as svdag_format
+from svdag.symmetric import to_plain
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
-from svdag_service.builder.symmetry import plain_sizes, reduce_symmetric, symmetric_sizes, to_plain
+from svdag_service.builder.symmetry import plain_sizes, reduce_symmetric, symmetric_sizes
 
 from paths import MESHES
 

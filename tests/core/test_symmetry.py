@@ -10,19 +10,17 @@ from numpy.typing import NDArray
 
 from svdag import DAG
 from svdag import format as svdag_format
-from svdag_service.builder.pipeline import BuildOptions, build_mesh
-from svdag_service.builder.reduce import dag_from_voxels
-from svdag_service.builder.symmetry import (
+from svdag.symmetric import (
     COSET_MIN,
     MASK_MIRROR,
     SymmetricDag,
     SymmetricLevel,
     mirror_leaves,
-    plain_sizes,
-    reduce_symmetric,
-    symmetric_sizes,
     to_plain,
 )
+from svdag_service.builder.pipeline import BuildOptions, build_mesh
+from svdag_service.builder.reduce import dag_from_voxels
+from svdag_service.builder.symmetry import plain_sizes, reduce_symmetric, symmetric_sizes
 
 from ..paths import MESHES
 
@@ -132,10 +130,10 @@ def test_eight_corners_are_one_leaf(depth: int) -> None:
     assert sym.level_nodes() == [1] * (depth - 1)
     assert sym.leaves.tolist() == [1]
     assert int(sym.groups[0][0]) == ALL
-    # Root child c is mirror c of the corner (0, 0, 0)'s subtree; above a leaf the canonical
-    # node keeps its child in octant 7 (empty low slots make the smallest key).
-    canonical = 0 if depth == 3 else 7
-    assert sym.interior[0].transforms.tolist() == [c ^ canonical for c in range(8)]
+    # Root child c is mirror c of the corner (0, 0, 0)'s subtree: a canonical node above a
+    # leaf keeps its child in octant 0 (the smallest mirrored mask, 0x01).
+    assert sym.interior[0].transforms.tolist() == list(range(8))
+    assert [int(lvl.masks[0]) for lvl in sym.interior[1:]] == [0x01] * (depth - 3)
     assert_minimal_and_groups(sym)
     assert_same_dag(to_plain(sym), dag)
 
@@ -146,14 +144,14 @@ def test_one_corner_voxel_anywhere_stores_the_same_nodes() -> None:
         voxel = [15 * (corner & 1), 15 * ((corner >> 1) & 1), 15 * (corner >> 2)]
         dag = dag_from_voxels(np.array([voxel]), 4)
         sym = reduce_symmetric(dag)
-        assert sym.root_transform == 7 ^ corner  # the stored subtree is voxel (15, 15, 15)
+        assert sym.root_transform == corner  # the stored subtree is voxel (0, 0, 0)
         assert_same_dag(to_plain(sym), dag)
         syms.append(sym)
     for sym in syms:
         assert sym.level_nodes() == [1, 1, 1]
         assert sym.leaves.tolist() == [1]
-        assert [int(lvl.masks[0]) for lvl in sym.interior] == [0x80, 0x80]
-        assert [int(lvl.transforms[0]) for lvl in sym.interior] == [0, 7]
+        assert [int(lvl.masks[0]) for lvl in sym.interior] == [0x01, 0x01]
+        assert [int(lvl.transforms[0]) for lvl in sym.interior] == [0, 0]
 
 
 def test_shape_symmetric_only_along_a_diagonal() -> None:
@@ -164,10 +162,11 @@ def test_shape_symmetric_only_along_a_diagonal() -> None:
     assert sym.level_nodes() == [1, 1]
     assert sym.leaves.tolist() == [1 << 4]  # voxel (0, 1, 0), the smallest of its orbit
     assert [int(g[0]) for g in sym.groups] == [0b1001, 1]
-    # The canonical root holds the leaves in octants 5 and 6 (mirror 5 or 6 of the grid's).
-    assert sym.root_transform == 5
-    assert sym.interior[0].masks.tolist() == [0b01100000]
-    assert sym.interior[0].transforms.tolist() == [5, 6]
+    # The grid's root holds the leaves in octants 0 and 3 (mask 0x09); the canonical root is
+    # its mirror 1 (or 2: the same, as 1 ^ 2 is in the group), the smallest mask 0x06.
+    assert sym.root_transform == 1
+    assert sym.interior[0].masks.tolist() == [0b0110]
+    assert sym.interior[0].transforms.tolist() == [1, 2]
     assert_minimal_and_groups(sym)
     assert_same_dag(to_plain(sym), dag)
 
@@ -211,7 +210,8 @@ def test_fully_symmetric_ball() -> None:
     assert sym.level_nodes()[:2] == [1, 1]
     assert int(sym.groups[0][0]) == ALL
     assert sym.root_transform == 0
-    assert sym.interior[0].transforms.tolist() == list(range(8))
+    # Every octant of the ball has all 8 children: the slots decide, octant 7's node wins.
+    assert sym.interior[0].transforms.tolist() == [c ^ 7 for c in range(8)]
     assert_minimal_and_groups(sym)
     assert np.array_equal(DAG.from_nodes(to_plain(sym)).to_dense(), ball)
 
