@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
 .PHONY: setup serve check test test-slow test-all test-docker lint typecheck format bench bench-trace \
-	bench-highres bench-service bench-scale bench-load bench-viewer clean
+	bench-highres bench-service bench-scale bench-load bench-viewer bench-export clean
 
 setup: $(STAMP)
 
@@ -87,3 +87,11 @@ CLIENTS ?= 64
 LOAD_SECONDS ?= 60
 bench-load: $(STAMP)
 	$(BIN)/python bench/bench_load.py --clients $(CLIENTS) --seconds $(LOAD_SECONDS)
+
+# Export time and size of the bunny at depths 10, 13 and 15 per format, beside OpenVDB's
+# own level-set conversion (needs Debian's python3-openvdb: installed when missing).
+bench-export: $(STAMP)
+	@/usr/bin/python3 -c "import pyopenvdb" 2>/dev/null || { \
+	  echo "installing Debian's python3-openvdb"; apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-openvdb; }
+	$(BIN)/python bench/bench_export.py
