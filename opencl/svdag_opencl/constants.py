@@ -45,6 +45,16 @@ TRI_INTS = 8
 # Node table: the value of an empty hash slot.
 EMPTY_SLOT = -1
 
+# Colour sampling (color_sample.cl): a texture sampler's wrap modes, along u and v
+# (OpenGL's REPEAT, CLAMP_TO_EDGE and MIRRORED_REPEAT); ints per texture record (first
+# texel, width, height, wrap u, wrap v); which per-triangle attributes a mesh has.
+COLOR_WRAP_REPEAT = 0
+COLOR_WRAP_CLAMP = 1
+COLOR_WRAP_MIRROR = 2
+TEX_INFO_INTS = 5
+COLOR_HAS_UV = 1
+COLOR_HAS_RGB = 2
+
 KERNEL_DEFINES: dict[str, int] = {
     "LEAF_DEPTH": LEAF_DEPTH,
     "LEAF_CODE_BITS": LEAF_CODE_BITS,
@@ -61,6 +71,12 @@ KERNEL_DEFINES: dict[str, int] = {
     "TRI_DOUBLES": TRI_DOUBLES,
     "TRI_INTS": TRI_INTS,
     "EMPTY_SLOT": EMPTY_SLOT,
+    "COLOR_WRAP_REPEAT": COLOR_WRAP_REPEAT,
+    "COLOR_WRAP_CLAMP": COLOR_WRAP_CLAMP,
+    "COLOR_WRAP_MIRROR": COLOR_WRAP_MIRROR,
+    "TEX_INFO_INTS": TEX_INFO_INTS,
+    "COLOR_HAS_UV": COLOR_HAS_UV,
+    "COLOR_HAS_RGB": COLOR_HAS_RGB,
 }
 
 

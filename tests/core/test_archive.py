@@ -5,8 +5,11 @@ from __future__ import annotations
 import io
 import logging
 import stat
+import struct
 import time
 import zipfile
+import zlib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,7 +19,10 @@ from PIL import Image
 
 from svdag_service.builder import archive as archive_module
 from svdag_service.builder.archive import Archive, ArchiveLimits, read_archive
+from svdag_service.builder.materials import WRAP_CLAMP, Material
+from svdag_service.builder.mesh import detect_type, load_mesh, load_triangles
 from svdag_service.builder.mesh_errors import MeshError, MeshTooLarge
+from svdag_service.builder.mesh_limits import MeshLimits
 from svdag_service.settings import Settings
 
 OBJ = b"""mtllib model.mtl
@@ -268,3 +274,111 @@ def test_corrupt_entry() -> None:
 def test_limits_from_settings() -> None:
     assert ArchiveLimits().max_total_bytes == Settings().max_archive_bytes
     assert ArchiveLimits.from_settings(Settings(max_archive_bytes=123)).max_total_bytes == 123
+
+
+# ------------------------------------------------------------- through the mesh loader
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG that declares width x height RGB pixels and holds almost no data (decoding it
+    would fail): what a texture bomb's header looks like."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        crc = zlib.crc32(kind + body) & 0xFFFFFFFF
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", crc)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    idat = zlib.compress(bytes(64))
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def test_zip_upload_loads_with_its_texture() -> None:
+    loaded = load_mesh(_zip(_good()), "zip", colors=True)
+    assert loaded.triangles.shape == (1, 3, 3)
+    assert loaded.warnings == []
+    colors = loaded.colors
+    assert colors is not None
+    assert colors.uv is not None
+    assert [t.pixels.shape for t in colors.textures] == [(8, 8, 4)]
+    material = colors.materials[int(colors.material[0])]
+    assert material.texture == 0
+    assert material.factor == (1.0, 1.0, 1.0)
+    np.testing.assert_array_equal(colors.uv[0], [[0, 0], [1, 0], [0, 1]])
+
+
+def test_zip_is_told_by_its_bytes_and_builds_geometry_alone() -> None:
+    data = _zip(_good())
+    assert detect_type(data) == "zip"
+    assert load_triangles(data).shape == (1, 3, 3)
+    assert load_mesh(data).warnings == []  # without colours its MTL and images are not read
+
+
+def test_zip_missing_texture_is_a_warning_and_its_factor_colours() -> None:
+    entries = _good()
+    entries["model/model.mtl"] = MTL.replace(b"Kd 1 1 1", b"Kd 0.5 0.25 1")
+    del entries["model/textures/wood.png"]
+    loaded = load_mesh(_zip(entries), "zip", colors=True)
+    assert (
+        loaded.warnings[0] == "the MTL refers to 'textures/wood.png', which is not in the archive"
+    )
+    assert "could not be read; its factor alone is used" in loaded.warnings[1]
+    colors = loaded.colors
+    assert colors is not None
+    assert colors.materials[int(colors.material[0])] == Material((0.5, 0.25, 1.0), -1)
+
+
+@pytest.mark.parametrize("name", ["../x.png", "/etc/passwd", "a/../../b.png", "C:/x.png"])
+def test_zip_path_tricks_through_the_loader(name: str) -> None:
+    with pytest.raises(MeshError, match="path"):
+        load_mesh(_zip({**_good(), name: b"x"}), "zip", colors=True)
+
+
+def test_zip_bomb_through_the_loader(gigabyte_bomb: bytes) -> None:
+    with pytest.raises(MeshTooLarge, match="expands"):
+        load_mesh(gigabyte_bomb, "zip", colors=True)
+
+
+@pytest.mark.parametrize(
+    ("limits", "message"),
+    [
+        (
+            MeshLimits(texture_pixels=63),
+            r"texture 'textures/wood.png' has 8 x 8 = 64 pixels; at most 63",
+        ),
+        (MeshLimits(total_texture_pixels=63), "more than 63 pixels in all"),
+    ],
+)
+def test_texture_over_the_pixel_limits(limits: MeshLimits, message: str) -> None:
+    with pytest.raises(MeshTooLarge, match=message):
+        load_mesh(_zip(_good()), "zip", colors=True, limits=limits)
+
+
+def test_texture_bomb_refused_on_its_header() -> None:
+    """Declared sizes are checked before anything decodes the image (it holds no pixels)."""
+    entries = _good()
+    entries["model/textures/wood.png"] = _png_header(10_000, 10_000)
+    with pytest.raises(MeshTooLarge, match="10000 x 10000 = 100000000 pixels"):
+        load_mesh(_zip(entries), "zip", colors=True)
+    entries["model/textures/wood.png"] = _png_header(40_000, 40_000)
+    with pytest.raises(MeshTooLarge, match="too large to decode"):
+        load_mesh(_zip(entries), "zip", colors=True)
+
+
+def test_map_kd_options(tmp_path: Path) -> None:
+    """``-clamp on`` clamps both ways; other options are ignored with a warning; an OBJ
+    given by path reads the files beside it."""
+    for name, data in _good().items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(data)
+    mtl = tmp_path / "model/model.mtl"
+    mtl.write_bytes(MTL.replace(b"map_Kd ", b"map_Kd -clamp on -s 2 2 1 "))
+    loaded = load_mesh(tmp_path / "model/model.obj", colors=True, allow_external=True)
+    assert loaded.colors is not None
+    assert [t.wrap for t in loaded.colors.textures] == [(WRAP_CLAMP, WRAP_CLAMP)]
+    assert loaded.warnings == ["material 'wood': map_Kd option -s is ignored"]
+    alone = load_mesh(tmp_path / "model/model.obj", colors=True)  # no other file opened
+    assert alone.colors is not None
+    assert alone.colors.textures == []
+    assert alone.warnings == [
+        "the mesh has no colour information: the default colour (200, 200, 200) (sRGB) is used"
+    ]

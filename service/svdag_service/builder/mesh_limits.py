@@ -30,6 +30,10 @@ from svdag_service.settings import Settings
 log = logging.getLogger(__name__)
 
 DEFAULT_MAX_TRIANGLES = 50_000_000
+DEFAULT_MAX_TEXTURE_PIXELS = 1 << 26
+"""Pixels of one texture a colour build decodes (8192 x 8192: 256 MiB as RGBA8)."""
+DEFAULT_MAX_TOTAL_TEXTURE_PIXELS = 1 << 27
+"""Pixels of all of a mesh's textures together (512 MiB as RGBA8)."""
 VIEW_BYTES_FACTOR = 4
 """glTF buffer views may declare this many times their buffers' bytes in all (each is
 copied out of its buffer); accessors as many times their views' bytes."""
@@ -58,9 +62,13 @@ class MeshLimits:
     Attributes:
         triangles: most triangles, counting every instance of a glTF mesh.
         vertices: most vertices (``3 * triangles``: a triangle soup has three each).
+        texture_pixels: most pixels of one texture (colour builds decode textures).
+        total_texture_pixels: most pixels of all of a mesh's textures together.
     """
 
     triangles: int = DEFAULT_MAX_TRIANGLES
+    texture_pixels: int = DEFAULT_MAX_TEXTURE_PIXELS
+    total_texture_pixels: int = DEFAULT_MAX_TOTAL_TEXTURE_PIXELS
 
     @property
     def vertices(self) -> int:
@@ -183,6 +191,22 @@ def _check_glb(data: bytes, limits: MeshLimits) -> None:
         else:
             raise MeshError(f"buffer {i} has no uri and the GLB file has no binary chunk for it")
     _check_document(doc, buffers, limits)
+
+
+def gltf_json(data: bytes, kind: str) -> tuple[dict[str, Any], list[tuple[int, int, int]]]:
+    """The JSON document of a glTF (``kind`` ``"gltf"``) or GLB (``"glb"``) file, and for a
+    GLB its chunks as ``(type, offset of the data, length)`` (the JSON chunk first).
+
+    Raises:
+        MeshError: not valid JSON, or a GLB whose first chunk is not JSON.
+    """
+    if kind == "gltf":
+        return _parse_json(data), []
+    chunks = list(_glb_chunks(data))
+    if not chunks or chunks[0][0] != _GLB_JSON:
+        raise MeshError("the GLB file's first chunk is not its JSON chunk")
+    _, start, length = chunks[0]
+    return _parse_json(data[start : start + length]), chunks
 
 
 def _glb_chunks(data: bytes) -> Iterable[tuple[int, int, int]]:
