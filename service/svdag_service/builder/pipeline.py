@@ -3,6 +3,12 @@
 Bricks are voxelized and reduced one at a time into shared per-level tables
 (:class:`~svdag_service.builder.reduce.DagReducer`), so memory is bounded by the DAG plus
 one brick; the top of the tree is built from the brick roots at the end.
+
+With ``colors``, each brick's set voxels also get their colours in the voxelization pass
+(:mod:`~svdag_service.builder.color_sample`); bricks come in Morton order and each one's
+colours in its depth-first order, so they stream, brick after brick, into the colour
+encoder (:class:`~svdag_service.builder.color_encode.ColorEncoder`) in the whole DAG's
+depth-first voxel order, and the file is version 2 with the encoded stream.
 """
 
 from __future__ import annotations
@@ -23,11 +29,15 @@ from numpy.typing import NDArray
 from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag_service import BUILDER_VERSION
-from svdag_service.builder.mesh import MeshError, load_triangles
+from svdag_service.builder.materials import Material, MeshColors
+from svdag_service.builder.mesh import MeshError, load_mesh
 from svdag_service.builder.reduce import DagReducer
 
 if TYPE_CHECKING:
     from svdag_opencl.device import Device
+
+    from svdag_service.builder.color_encode import ColorEncoder
+    from svdag_service.builder.color_sample import ColorSampler
 
 MIN_DEPTH = 2
 DEFAULT_DEPTH = 10
@@ -115,11 +125,17 @@ class BuildOptions:
         brick_depth: bricks of ``2^brick_depth`` voxels a side are voxelized and
             reduced one at a time (2..12; the result does not depend on it);
             ``None`` picks :func:`default_brick_depth`.
+        colors: also sample every voxel's colour from the mesh's materials and write a
+            version 2 file with the colour stream.
+        color_error: with ``colors``, the most any channel of a stored colour may differ
+            from the sampled one (0..255; 0: lossless).
     """
 
     depth: int = DEFAULT_DEPTH
     bounds: tuple[float, float, float, float] | None = None
     brick_depth: int | None = None
+    colors: bool = False
+    color_error: int = 0
 
     def validate(self, max_depth: int | None = None) -> None:
         """Raise :class:`ValueError` naming the bad option."""
@@ -134,6 +150,16 @@ class BuildOptions:
                 raise ValueError(f"bounds side must be positive, not {self.bounds[3]}")
         if self.brick_depth is not None and not 2 <= self.brick_depth <= 12:
             raise ValueError(f"brick depth must be in 2..12, not {self.brick_depth}")
+        self._validate_colors()
+
+    def _validate_colors(self) -> None:
+        if not isinstance(self.colors, bool):
+            raise ValueError(f"colors must be true or false, not {self.colors!r}")
+        error = self.color_error
+        if isinstance(error, bool) or not isinstance(error, int) or not 0 <= error <= 255:
+            raise ValueError(f"color error must be an integer in 0..255, not {error!r}")
+        if error and not self.colors:
+            raise ValueError("a color error needs colors")
 
 
 @dataclass
@@ -145,11 +171,16 @@ class BuildResult:
         stats: the statistics object (JSON-ready).
         triangles: (m, 3, 3) float64, the triangles it was built from, mesh coordinates
             (for the test rays; not part of the file or the statistics).
+        colors: the colour stream written into the file (colour builds), or None.
+        voxel_colors: (n, 3) uint8 sRGB, every set voxel's sampled colour in depth-first
+            order, when the build was asked to keep them (tests), else None.
     """
 
     data: bytes
     stats: dict[str, Any] = field(default_factory=dict)
     triangles: NDArray[np.float64] | None = field(default=None, repr=False)
+    colors: bytes | None = field(default=None, repr=False)
+    voxel_colors: NDArray[np.uint8] | None = field(default=None, repr=False)
 
 
 def grid_for(
@@ -194,15 +225,18 @@ def build_mesh(
     file_type: str | None = None,
     progress: Progress | None = None,
     allow_external: bool = False,
+    keep_voxel_colors: bool = False,
 ) -> BuildResult:
     """Build the minimal DAG of a mesh file.
 
     Args:
-        source: a path or the file's bytes (see :func:`svdag_service.builder.mesh.load_triangles`).
-        options: depth, bounds, brick size.
+        source: a path or the file's bytes (see :func:`svdag_service.builder.mesh.load_mesh`;
+            a ``.zip`` of an OBJ with its MTL and textures too).
+        options: depth, bounds, brick size, colours.
         file_type: the mesh type when it cannot be told from ``source``.
         progress: called with (stage, fraction of the build done).
         allow_external: let a mesh given by path open the files beside it.
+        keep_voxel_colors: keep the sampled colours in the result (tests).
 
     Raises:
         MeshError: the mesh cannot be read or holds no triangles.
@@ -214,13 +248,20 @@ def build_mesh(
 
     from svdag_service.builder.voxelize import warm_up
 
-    warm_up(get_context())  # OpenCL set-up stays outside the timings
+    warm_up(get_context(), colors=options.colors)  # OpenCL set-up stays outside the timings
     start = time.perf_counter()
-    triangles = load_triangles(source, file_type, allow_external=allow_external)
+    mesh = load_mesh(source, file_type, allow_external=allow_external, colors=options.colors)
     loaded = time.perf_counter()
     if progress is not None:
         progress("load", _STAGE_END["load"])
-    result = build_triangles(triangles, options, progress=progress)
+    result = build_triangles(
+        mesh.triangles,
+        options,
+        progress=progress,
+        colors=mesh.colors,
+        warnings=mesh.warnings,
+        keep_voxel_colors=keep_voxel_colors,
+    )
     timings = result.stats["timings"]
     timings["load"] = loaded - start
     timings["total"] = time.perf_counter() - start
@@ -244,13 +285,35 @@ class _Bricks:
     reduce_seconds: float = 0.0
 
 
+@dataclass
+class _Colors:
+    """A colour build's colours on their way: the mesh's colour data, the encoder the
+    bricks' colours stream into, the sampler that made them (once the producer has made
+    it), and the colours themselves if they are to be kept."""
+
+    mesh: MeshColors
+    encoder: ColorEncoder
+    sampler: list[ColorSampler] = field(default_factory=list)
+    kept: list[NDArray[np.uint8]] | None = None
+
+
 def build_triangles(
     triangles: NDArray[np.float64],
     options: BuildOptions,
     *,
     progress: Progress | None = None,
+    colors: MeshColors | None = None,
+    warnings: list[str] | None = None,
+    keep_voxel_colors: bool = False,
 ) -> BuildResult:
-    """Build the minimal DAG of triangles (n, 3, 3) float64 in mesh coordinates."""
+    """Build the minimal DAG of triangles (n, 3, 3) float64 in mesh coordinates.
+
+    Args:
+        colors: with ``options.colors``, the triangles' colour data (None: every
+            triangle the default colour, with a warning).
+        warnings: what loading the mesh had to say (into the statistics of a colour build).
+        keep_voxel_colors: keep the sampled colours in :attr:`BuildResult.voxel_colors`.
+    """
     from svdag_opencl.device import get_context
 
     from svdag_service.builder.nodetable import DeviceNodeTable
@@ -263,7 +326,8 @@ def build_triangles(
     brick_depth = _brick_depth(options, grid.depth)
     tri = to_grid(triangles, np.asarray(grid.origin), grid.voxel_size)
     reducer = DagReducer(grid.depth, table=lambda width: DeviceNodeTable(device, width))
-    bricks = _reduce_bricks(device, reducer, tri, grid.depth, brick_depth, progress)
+    colouring = _colouring(options, colors, triangles.shape[0], keep_voxel_colors)
+    bricks = _reduce_bricks(device, reducer, tri, grid.depth, brick_depth, progress, colouring)
 
     t0 = time.perf_counter()
     _report(progress, "reduce", _STAGE_END["voxelize"])
@@ -272,7 +336,8 @@ def build_triangles(
 
     t0 = time.perf_counter()
     _report(progress, "write", _STAGE_END["reduce"])
-    counts, data = _encode(dag, grid, triangles.shape[0])
+    stream = _finish_colors(colouring, dag.voxel_count())
+    counts, data = _encode(dag, grid, triangles.shape[0], stream)
     t_write = time.perf_counter() - t0
     _report(progress, "write", _STAGE_END["write"])
     stats = dict(counts)
@@ -285,7 +350,64 @@ def build_triangles(
     }
     stats["peak_rss_bytes"] = peak_rss_bytes()
     stats["device"] = device.description
-    return BuildResult(data=data, stats=stats, triangles=triangles)
+    result = BuildResult(data=data, stats=stats, triangles=triangles, colors=stream)
+    if colouring is not None:
+        stats["colors"] = _color_stats(colouring, stream, options.color_error)
+        stats["warnings"] = list(dict.fromkeys([*(warnings or []), *colouring.mesh.warnings]))
+        if colouring.kept is not None:
+            result.voxel_colors = _joined(colouring.kept)
+    return result
+
+
+def _colouring(
+    options: BuildOptions, colors: MeshColors | None, triangles: int, keep: bool
+) -> _Colors | None:
+    """A colour build's :class:`_Colors` (None without ``options.colors``)."""
+    if not options.colors:
+        return None
+    from svdag_service.builder.color_encode import ColorEncoder
+    from svdag_service.builder.materials import DEFAULT_COLOR, default_factor
+
+    if colors is None:
+        colors = MeshColors(
+            material=np.zeros(triangles, dtype=np.int32),
+            materials=[Material(default_factor())],
+            warnings=[f"no colour information: the default colour {DEFAULT_COLOR} (sRGB) is used"],
+        )
+    if colors.count != triangles:
+        raise ValueError(f"colour data for {colors.count} triangles, but there are {triangles}")
+    return _Colors(colors, ColorEncoder(options.color_error), kept=[] if keep else None)
+
+
+def _finish_colors(colouring: _Colors | None, voxels: int) -> bytes | None:
+    """The colour stream of a colour build (None without colours)."""
+    if colouring is None:
+        return None
+    if colouring.encoder.count != voxels:
+        raise RuntimeError(
+            f"{colouring.encoder.count} colours were sampled for {voxels} set voxels"
+        )
+    return colouring.encoder.finish()
+
+
+def _color_stats(colouring: _Colors, stream: bytes | None, error: int) -> dict[str, Any]:
+    """The ``colors`` member of a colour build's statistics."""
+    count = colouring.encoder.count
+    size = len(stream or b"")
+    sampler = colouring.sampler[0] if colouring.sampler else None
+    return {
+        "count": count,
+        "bytes": size,
+        "bits_per_voxel": 8.0 * size / count if count else 0.0,
+        "max_error": error,
+        "encode_seconds": colouring.encoder.encode_seconds,
+        "sample_seconds": sampler.seconds if sampler is not None else 0.0,
+    }
+
+
+def _joined(pieces: list[NDArray[np.uint8]]) -> NDArray[np.uint8]:
+    out: NDArray[np.uint8] = np.concatenate(pieces) if pieces else np.zeros((0, 3), dtype=np.uint8)
+    return out
 
 
 def _report(progress: Progress | None, stage: str, fraction: float) -> None:
@@ -307,8 +429,10 @@ def _reduce_bricks(
     depth: int,
     brick_depth: int,
     progress: Progress | None,
+    colouring: _Colors | None = None,
 ) -> _Bricks:
-    """Voxelize the grid brick by brick and reduce each brick into ``reducer``'s tables.
+    """Voxelize the grid brick by brick and reduce each brick into ``reducer``'s tables
+    (and, in a colour build, stream its colours into the encoder).
 
     Bricks are voxelized in a thread of their own, on a queue of their own, while the
     reduction of the one before goes on: the host's numpy work on one side and the
@@ -323,33 +447,50 @@ def _reduce_bricks(
     done_share = _STAGE_END["load"]
     span = _STAGE_END["voxelize"] - done_share
 
-    def voxelized() -> Iterator[tuple[float, int, NDArray[np.uint64], NDArray[np.uint64]]]:
-        return _voxelized_bricks(vox_device, tri, depth, brick_depth, bricks)
+    def voxelized() -> Iterator[tuple[Any, ...]]:
+        return _voxelized_bricks(vox_device, tri, depth, brick_depth, bricks, colouring)
 
-    for fraction, brick_code, codes, masks in in_background(voxelized, BRICKS_AHEAD):
+    for fraction, brick_code, codes, masks, *rgb in in_background(voxelized, BRICKS_AHEAD):
         t0 = time.perf_counter()
         _, ids = reducer.add_leaves(codes, masks, brick_level)
         bricks.codes.append(brick_code)
         bricks.roots.append(int(ids[0]))
         bricks.reduce_seconds += time.perf_counter() - t0
+        if colouring is not None:
+            colouring.encoder.add(rgb[0])
+            if colouring.kept is not None:
+                colouring.kept.append(rgb[0])
         _report(progress, "voxelize", done_share + span * fraction)
     return bricks
 
 
 def _voxelized_bricks(
-    device: Device, tri: NDArray[np.float64], depth: int, brick_depth: int, bricks: _Bricks
-) -> Iterator[tuple[float, int, NDArray[np.uint64], NDArray[np.uint64]]]:
+    device: Device,
+    tri: NDArray[np.float64],
+    depth: int,
+    brick_depth: int,
+    bricks: _Bricks,
+    colouring: _Colors | None = None,
+) -> Iterator[tuple[Any, ...]]:
     """Each brick as ``(fraction of the grid done, Morton code, leaf codes, leaf masks)``
-    (see :func:`~svdag_service.builder.voxelize.voxelize_grid`), adding the time the
-    voxelization took to ``bricks.voxelize_seconds``."""
-    from svdag_service.builder.voxelize import voxelize_grid
+    (see :func:`~svdag_service.builder.voxelize.voxelize_grid`), and its colours last in a
+    colour build (:func:`~svdag_service.builder.voxelize.voxelize_grid_colored`), adding
+    the time the voxelization took to ``bricks.voxelize_seconds``."""
+    from svdag_service.builder.voxelize import voxelize_grid, voxelize_grid_colored
 
     fraction = [0.0]
 
     def on_brick(f: float) -> None:
         fraction[0] = f
 
-    stream = voxelize_grid(device, tri, depth, brick_depth, progress=on_brick)
+    stream: Iterator[tuple[Any, ...]]
+    if colouring is None:
+        stream = voxelize_grid(device, tri, depth, brick_depth, progress=on_brick)
+    else:
+        stream = voxelize_grid_colored(
+            device, tri, colouring.mesh, depth, brick_depth, progress=on_brick,
+            sampler=colouring.sampler,
+        )  # fmt: skip
     while True:
         t0 = time.perf_counter()
         item = next(stream, None)
@@ -372,8 +513,11 @@ def _ascend(reducer: DagReducer, bricks: _Bricks, brick_level: int) -> svdag_for
     return reducer.finalize(int(root[0]))
 
 
-def _encode(dag: svdag_format.DagNodes, grid: Grid, triangles: int) -> tuple[dict[str, Any], bytes]:
-    """The DAG's counts (:func:`dag_counts`) and its ``.svdag`` file."""
+def _encode(
+    dag: svdag_format.DagNodes, grid: Grid, triangles: int, colors: bytes | None = None
+) -> tuple[dict[str, Any], bytes]:
+    """The DAG's counts (:func:`dag_counts`) and its ``.svdag`` file (version 2 with the
+    colour stream ``colors``, version 1 without)."""
     voxels = dag.voxel_count()
     counts = dag_counts(dag, voxels=voxels, triangles=triangles, grid=grid.to_json())
     data = svdag_format.encode(
@@ -382,6 +526,7 @@ def _encode(dag: svdag_format.DagNodes, grid: Grid, triangles: int) -> tuple[dic
         origin=grid.origin,
         voxel_size=grid.voxel_size,
         extra={"builder": BUILDER_VERSION, "stats": counts},
+        colors=colors,
     )
     return counts, data
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pyopencl as cl
@@ -25,6 +24,8 @@ from svdag_opencl.constants import LEAF_CODE_BITS, LEAF_DEPTH, TRI_DOUBLES, TRI_
 from svdag_opencl.device import Device
 
 from svdag_service.builder import morton
+from svdag_service.builder.color_sample import BrickLeaves, BrickTriangles, ColorSampler
+from svdag_service.builder.materials import MeshColors
 
 # Per-triangle constants: TRI_DOUBLES doubles and TRI_INTS ints (layouts in voxelize.cl).
 # Leaf codes inside a brick are 3 x LEAF_CODE_BITS bits.
@@ -222,13 +223,51 @@ class BrickVoxelizer:
             codes: (m,) uint64, sorted Morton codes of the occupied leaves inside the brick.
             masks: (m,) uint64, their masks (non-zero).
         """
-        ints, kept = triangle_frames(tri, self.size, corner)
-        n_tri = int(kept.shape[0])
-        if n_tri == 0:
+        prepared = self.prepare(tri, corner)
+        if prepared is None:
             return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
+        tris, _ = prepared
+        codes, masks = self._collect_leaves(self._fill(tris))
+        return codes.astype(np.uint64), masks
+
+    def voxelize_colored(
+        self,
+        tri: NDArray[np.float64],
+        corner: tuple[int, int, int],
+        sampler: ColorSampler,
+        mesh_index: NDArray[np.int64],
+    ) -> tuple[NDArray[np.uint64], NDArray[np.uint64], NDArray[np.uint8]]:
+        """:meth:`voxelize`, and the colour of every set voxel.
+
+        Args:
+            tri, corner: as for :meth:`voxelize`.
+            sampler: the mesh's materials and textures on the device.
+            mesh_index: (n,) int64, each triangle's index in the mesh.
+
+        Returns:
+            codes, masks: as :meth:`voxelize`'s.
+            rgb: (v, 3) uint8 sRGB, one row per set voxel: leaf by leaf as ``codes``,
+                within a leaf by increasing bit ``x + 4 y + 16 z``.
+        """
+        prepared = self.prepare(tri, corner)
+        if prepared is None:
+            return np.zeros(0, np.uint64), np.zeros(0, np.uint64), np.zeros((0, 3), np.uint8)
+        tris, kept = prepared
+        codes, masks = self._collect_leaves(self._fill(tris), indexed=True)
+        leaves = BrickLeaves(self.leaves, self._codes, self._masks, int(codes.shape[0]))
+        rgb = sampler.brick_colors(tris, mesh_index[kept], leaves, masks)
+        return codes.astype(np.uint64), masks, rgb
+
+    def prepare(
+        self, tri: NDArray[np.float64], corner: tuple[int, int, int]
+    ) -> tuple[BrickTriangles, NDArray[np.int64]] | None:
+        """The triangles of ``tri`` that may touch the brick at ``corner``, set up on the
+        device, and which of ``tri`` they are (int64 indices); None if none does."""
+        ints, kept = triangle_frames(tri, self.size, corner)
+        if kept.shape[0] == 0:
+            return None
         first = self._work_items(ints)
-        buffers = self._triangle_buffers(tri[kept], ints, first)
-        return self._collect_leaves(self._fill(buffers, n_tri, int(first[-1]), corner))
+        return self._triangle_buffers(tri[kept], ints, first, corner), kept
 
     def _work_items(self, ints: NDArray[np.int32]) -> NDArray[np.int64]:
         """(n + 1,) the first work-item of each triangle (and their total, last): one per
@@ -243,10 +282,14 @@ class BrickVoxelizer:
         return first
 
     def _triangle_buffers(
-        self, tri: NDArray[np.float64], ints: NDArray[np.int32], first: NDArray[np.int64]
-    ) -> tuple[Any, Any, Any]:
-        """The device's per-triangle data set up by the ``setup`` kernel: ``(doubles,
-        ints, first work-items)`` buffers of the ``n`` triangles ``tri`` ((n, 3, 3))."""
+        self,
+        tri: NDArray[np.float64],
+        ints: NDArray[np.int32],
+        first: NDArray[np.int64],
+        corner: tuple[int, int, int],
+    ) -> BrickTriangles:
+        """The device's per-triangle data of the ``n`` triangles ``tri`` ((n, 3, 3)), set
+        up by the ``setup`` kernel."""
         ctx, mf = self.device.context, cl.mem_flags
         n_tri = tri.shape[0]
         vert = np.ascontiguousarray(tri.reshape(n_tri, 9))
@@ -256,27 +299,33 @@ class BrickVoxelizer:
         d_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * TRI_DOUBLES * n_tri)
         queue = self.device.queue
         self._setup(queue, (_round_up(n_tri, 64),), (64,), v_buf, i_buf, d_buf, np.uint32(n_tri))
-        return d_buf, i_buf, f_buf
+        return BrickTriangles(
+            vertices=v_buf,
+            doubles=d_buf,
+            ints=i_buf,
+            first=f_buf,
+            count=n_tri,
+            items=int(first[-1]),
+            segment=self.segment,
+            corner=corner,
+        )
 
-    def _fill(
-        self, buffers: tuple[Any, Any, Any], n_tri: int, n_items: int, corner: tuple[int, int, int]
-    ) -> int:
+    def _fill(self, tris: BrickTriangles) -> int:
         """Run the voxelize kernel into the brick's leaves; returns how many blocks it
         touched (listed in ``self._touched``)."""
         queue, ctx, mf = self.device.queue, self.device.context, cl.mem_flags
-        d_buf, i_buf, f_buf = buffers
         while True:
             cl.enqueue_fill_buffer(queue, self.count, np.zeros(1, np.uint32), 0, 4)
             self._voxelize(
                 queue,
-                (_round_up(n_items, 64),),
+                (_round_up(tris.items, 64),),
                 (64,),
-                d_buf,
-                i_buf,
-                f_buf,
-                np.uint32(n_tri),
+                tris.doubles,
+                tris.ints,
+                tris.first,
+                np.uint32(tris.count),
                 np.int32(self.segment),
-                np.array([*corner, 0], dtype=np.int32),
+                np.array([*tris.corner, 0], dtype=np.int32),
                 self.leaves,
                 self.occupancy,
                 self._touched,
@@ -296,10 +345,14 @@ class BrickVoxelizer:
             self._capacity = max(n, 2 * self._capacity)
             self._touched = cl.Buffer(ctx, mf.READ_WRITE, 4 * self._capacity)
 
-    def _collect_leaves(self, n_blocks: int) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
-        """The occupied leaves of the ``n_blocks`` touched blocks, in Morton order; clears them."""
+    def _collect_leaves(
+        self, n_blocks: int, *, indexed: bool = False
+    ) -> tuple[NDArray[np.uint32], NDArray[np.uint64]]:
+        """The occupied leaves of the ``n_blocks`` touched blocks, in Morton order (also
+        left in ``self._codes`` and ``self._masks``); clears them, or with ``indexed``
+        leaves set leaf ``i``'s word at ``i + 1`` for the colour pass (which clears it)."""
         if n_blocks == 0:
-            return np.zeros(0, np.uint64), np.zeros(0, np.uint64)
+            return np.zeros(0, np.uint32), np.zeros(0, np.uint64)
         queue, ctx, mf = self.device.queue, self.device.context, cl.mem_flags
         blocks = np.empty(n_blocks, dtype=np.uint32)
         cl.enqueue_copy(queue, blocks, self._touched)
@@ -315,7 +368,10 @@ class BrickVoxelizer:
         n = int(first[-1] + counts[-1])
         self._grow_output(n)
         f_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=first.astype(np.uint32))
-        self._collect(
+        collect = self._collect
+        if indexed:
+            collect = self.device.kernel("color_sample", "collect_blocks_indexed")
+        collect(
             queue, *launch, self.leaves, self.occupancy, b_buf, f_buf, self._codes, self._masks,
             np.uint32(n_blocks),
         )  # fmt: skip
@@ -323,25 +379,43 @@ class BrickVoxelizer:
         masks = np.empty(n, dtype=np.uint64)
         cl.enqueue_copy(queue, codes, self._codes)
         cl.enqueue_copy(queue, masks, self._masks)
-        return codes.astype(np.uint64), masks
+        return codes, masks
 
 
 def _round_up(n: int, multiple: int) -> int:
     return max((n + multiple - 1) // multiple * multiple, multiple)
 
 
-def warm_up(device: Device) -> None:
-    """Build the program and run each kernel once on a tiny input.
+def warm_up(device: Device, colors: bool = False) -> None:
+    """Build the program and run each kernel once on a tiny input (with ``colors``, the
+    colour pass's too).
 
     PoCL specializes a kernel for its work-group size at the first launch; doing
     that here keeps it out of a build's timings (it is OpenCL set-up, cached on
     disk by PoCL for the next process).
     """
     tri = np.array([[[0.5, 0.5, 0.5], [3.0, 0.5, 0.5], [0.5, 3.0, 1.0]]])
-    BrickVoxelizer(device, 2).voxelize(tri)
+    vox = BrickVoxelizer(device, 2)
+    vox.voxelize(tri)
+    if colors:
+        from svdag_service.builder.materials import Material
+
+        sample = MeshColors(np.zeros(1, np.int32), [Material()])
+        vox.voxelize_colored(tri, (0, 0, 0), ColorSampler(device, sample), np.zeros(1, np.int64))
 
 
 Progress = Callable[[float], None]
+
+
+def _brick_walk(
+    tri: NDArray[np.float64], depth: int, brick_depth: int
+) -> Iterator[tuple[float, Brick, tuple[int, int, int]]]:
+    """The bricks triangles touch, in Morton order: the fraction of them done once this
+    one is, the brick, its minimum voxel."""
+    bricks = bin_triangles(tri, depth, brick_depth)
+    for done, brick in enumerate(bricks, start=1):
+        x, y, z = (c << brick_depth for c in brick.coords)
+        yield done / len(bricks), brick, (x, y, z)
 
 
 def voxelize_grid(
@@ -366,13 +440,52 @@ def voxelize_grid(
         Morton code among bricks, and its leaves' global Morton codes (sorted) and masks.
     """
     brick_depth = min(brick_depth, depth)
-    bricks = bin_triangles(tri, depth, brick_depth)
     vox = BrickVoxelizer(device, brick_depth)
     shift = np.uint64(3 * (brick_depth - LEAF_DEPTH))
-    for done, brick in enumerate(bricks, start=1):
-        x, y, z = (c << brick_depth for c in brick.coords)
-        codes, masks = vox.voxelize(tri[brick.triangles], (x, y, z))
+    for fraction, brick, corner in _brick_walk(tri, depth, brick_depth):
+        codes, masks = vox.voxelize(tri[brick.triangles], corner)
         if progress is not None:
-            progress(done / len(bricks))
+            progress(fraction)
         if codes.shape[0]:
             yield brick.code, (np.uint64(brick.code) << shift) | codes, masks
+
+
+def voxelize_grid_colored(
+    device: Device,
+    tri: NDArray[np.float64],
+    colors: MeshColors,
+    depth: int,
+    brick_depth: int,
+    *,
+    progress: Progress | None = None,
+    sampler: list[ColorSampler] | None = None,
+) -> Iterator[tuple[int, NDArray[np.uint64], NDArray[np.uint64], NDArray[np.uint8]]]:
+    """:func:`voxelize_grid` with the colour of every set voxel.
+
+    Bricks come in Morton order and each brick's colours in its depth-first order, so the
+    colours of the bricks end to end are the whole grid's depth-first order
+    (:mod:`svdag.voxel_order`): a brick is the subtree of its Morton code.
+
+    Args:
+        colors: the colour data of ``tri``'s triangles.
+        sampler: if given, the :class:`ColorSampler` used is appended to it (its counts
+            and time, for the statistics).
+
+    Yields:
+        ``(brick_code, leaf_codes, masks, rgb)``: as :func:`voxelize_grid`'s, and (v, 3)
+        uint8 sRGB, the brick's set voxels' colours.
+    """
+    brick_depth = min(brick_depth, depth)
+    vox = BrickVoxelizer(device, brick_depth)
+    colour = ColorSampler(device, colors)
+    if sampler is not None:
+        sampler.append(colour)
+    shift = np.uint64(3 * (brick_depth - LEAF_DEPTH))
+    for fraction, brick, corner in _brick_walk(tri, depth, brick_depth):
+        codes, masks, rgb = vox.voxelize_colored(
+            tri[brick.triangles], corner, colour, brick.triangles
+        )
+        if progress is not None:
+            progress(fraction)
+        if codes.shape[0]:
+            yield brick.code, (np.uint64(brick.code) << shift) | codes, masks, rgb

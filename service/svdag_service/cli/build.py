@@ -62,6 +62,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="voxelize in bricks of 2^N voxels a side (default 10 up to depth 12, then 11); "
         "the output does not depend on it",
     )
+    build.add_argument(
+        "--colors",
+        action="store_true",
+        help="also keep every voxel's colour (textures, vertex and material colours) in a "
+        "version 2 file; MESH may then be a .zip of an OBJ with its MTL and images",
+    )
+    build.add_argument(
+        "--color-error",
+        type=int,
+        default=0,
+        metavar="E",
+        help="with --colors, the most any channel of a stored colour may differ from the "
+        "sampled one (0..255, default 0: lossless)",
+    )
     build.set_defaults(func=run_build)
 
     reduce = sub.add_parser(
@@ -141,6 +155,8 @@ def run_build(args: argparse.Namespace) -> int:
         depth=args.depth,
         bounds=tuple(args.bounds) if args.bounds else None,
         brick_depth=args.brick_depth,
+        colors=args.colors,
+        color_error=args.color_error,
     )
     try:
         options.validate()
@@ -158,6 +174,8 @@ def run_build(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+    for warning in result.stats.get("warnings", []):
+        print(f"svdag: warning: {mesh}: {warning}", file=sys.stderr)
     t0 = time.perf_counter()
     _write(output, result.data)
     stats = result.stats
