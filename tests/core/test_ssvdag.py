@@ -17,7 +17,7 @@ from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag.nodes import DagNodes
 from svdag.symmetric import SymmetricDag, SymmetricLevel, to_plain
-from svdag_service.builder.pipeline import BuildOptions, build_mesh
+from svdag_service.builder.pipeline import BuildOptions, build_mesh, dag_counts
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.builder.ssvdag_encode import (
     encode_ssvdag,
@@ -126,6 +126,11 @@ def test_long_pointers_at_every_level_kind() -> None:
     _, levels = halfword_levels(data)
     assert any(h >> 8 for h in levels[-3])  # long flags above an interior level
     assert any(h >> 8 for h in levels[-2])  # and above the leaf level
+    grid = Grid(origin=(0.0, 0.0, 0.0), voxel_size=1.0, depth=8)
+    counts = dag_counts(dag, voxels=dag.voxel_count(), triangles=None, grid=grid.to_json())
+    stats, again = symmetric_file(dag, grid, {"stats": counts})
+    assert stats["dag_bytes"] == 4 * header_of(again)["payload_words"]
+    assert_same_dag(ssvdag.decode_ssvdag(again), dag)
 
 
 @pytest.mark.parametrize("name", SHARED)

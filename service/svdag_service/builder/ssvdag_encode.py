@@ -31,7 +31,14 @@ from svdag.ssvdag import ENCODING, MAX_LONG, NTH_BIT, SHORT_BITS, SHORT_NODES
 from svdag.symmetric import SymmetricDag, SymmetricLevel
 from svdag_service.builder.symmetry import reduce_symmetric
 
-__all__ = ["encode_ssvdag", "order_for_file", "symmetric_file", "symmetric_stats", "to_payload"]
+__all__ = [
+    "encode_ssvdag",
+    "order_for_file",
+    "payload_bytes",
+    "symmetric_file",
+    "symmetric_stats",
+    "to_payload",
+]
 
 _SLICE = 1 << 20  # nodes per slice of the layout (bounds its temporaries)
 _VERSION = 2
@@ -241,26 +248,37 @@ def encode_ssvdag(
         ValueError: a grid float64 cannot resolve, or an ``extra`` key the file uses.
         OverflowError: the DAG is beyond the encoding's addresses (:func:`to_payload`).
     """
-    problem = svdag_format.grid_problem(origin, voxel_size, sym.depth)
+    grid = Grid(origin=origin, voxel_size=voxel_size, depth=sym.depth)
+    return _file(order_for_file(sym), voxels=voxels, grid=grid, extra=extra)
+
+
+def _file(
+    ordered: SymmetricDag, *, voxels: int, grid: Grid, extra: Mapping[str, Any] | None
+) -> bytes:
+    """:func:`encode_ssvdag` of a DAG already in the file's order."""
+    problem = svdag_format.grid_problem(grid.origin, grid.voxel_size, ordered.depth)
     if problem is not None:
         raise ValueError(problem)
-    words, infos = to_payload(order_for_file(sym))
+    words, infos = to_payload(ordered)
     n_words = int(words.shape[0])
     payload = words.tobytes()
     del words
     header: dict[str, Any] = {
         "format": "svdag",
         "version": _VERSION,
-        "depth": sym.depth,
+        "depth": ordered.depth,
         "leaf": svdag_format.LEAF_KIND,
         "levels": [{"nodes": i.nodes, "offset": i.offset, "words": i.words} for i in infos],
         "payload_words": n_words,
         "payload_crc32": zlib.crc32(payload),
         "voxels": int(voxels),
-        "grid": {"origin": [float(c) for c in origin], "voxel_size": float(voxel_size)},
+        "grid": {
+            "origin": [float(c) for c in grid.origin],
+            "voxel_size": float(grid.voxel_size),
+        },
         "sections": [],
         "encoding": ENCODING,
-        ENCODING: {"root_mirror": int(sym.root_transform)},
+        ENCODING: {"root_mirror": int(ordered.root_transform)},
     }
     for key, value in (extra or {}).items():
         if key in header:
@@ -271,15 +289,17 @@ def encode_ssvdag(
     return b"".join((svdag_format.MAGIC, struct.pack("<Q", len(text)), text, payload))
 
 
-def payload_bytes(sym: SymmetricDag) -> int:
-    """``4 W``: the SSVDAG payload's size, without laying it out."""
-    return 4 * sum(_level_words(sym))
+def payload_bytes(ordered: SymmetricDag) -> int:
+    """``4 W``: the SSVDAG payload's size of a DAG in the file's order (the order decides
+    which pointers are long), without laying it out."""
+    return 4 * sum(_level_words(ordered))
 
 
 def symmetric_stats(
-    counts: Mapping[str, Any], plain: DagNodes, sym: SymmetricDag
+    counts: Mapping[str, Any], plain: DagNodes, ordered: SymmetricDag
 ) -> dict[str, Any]:
-    """The statistics object of an SSVDAG file, from its plain DAG's (``dag_counts``).
+    """The statistics object of an SSVDAG file, from its plain DAG's (``dag_counts``);
+    ``ordered`` is the symmetric DAG in the file's order (:func:`order_for_file`).
 
     ``levels[].dag_nodes``, ``dag_nodes``, ``dag_bytes``, ``reduction`` and
     ``bits_per_voxel`` become the SSVDAG's; ``levels[].svdag_nodes``, ``svdag_nodes`` and
@@ -287,12 +307,12 @@ def symmetric_stats(
     ``dag_bytes / svdag_bytes``; ``encoding`` is ``"ssvdag"``.
     """
     stats = dict(counts)
-    stored = sym.level_nodes()
+    stored = ordered.level_nodes()
     levels = [
         {**lv, "dag_nodes": n, "svdag_nodes": lv["dag_nodes"]}
         for lv, n in zip(counts["levels"], stored, strict=True)
     ]
-    dag_bytes = payload_bytes(sym)
+    dag_bytes = payload_bytes(ordered)
     svdag_bytes = 4 * sum(plain.level_words())
     voxels = int(counts["voxels"])
     stats.update(
@@ -326,14 +346,7 @@ def symmetric_file(
     Returns:
         the statistics written into the header, and the file's bytes.
     """
-    sym = reduce_symmetric(dag)
-    stats = symmetric_stats(extra["stats"], dag, sym)
-    header_keys = {**extra, "stats": stats}
-    data = encode_ssvdag(
-        sym,
-        voxels=int(stats["voxels"]),
-        origin=grid.origin,
-        voxel_size=grid.voxel_size,
-        extra=header_keys,
-    )
+    ordered = order_for_file(reduce_symmetric(dag))
+    stats = symmetric_stats(extra["stats"], dag, ordered)
+    data = _file(ordered, voxels=int(stats["voxels"]), grid=grid, extra={**extra, "stats": stats})
     return stats, data
