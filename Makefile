@@ -66,6 +66,12 @@ MAX_DEPTH ?= 17
 bench-highres: $(STAMP)
 	$(BIN)/python bench/bench_highres.py --max-depth $(MAX_DEPTH) $(if $(MESHES),--meshes $(MESHES))
 
+# SSVDAG against the plain DAG, depths 10..SYM_MAX_DEPTH (17 possible); MESHES= picks meshes.
+SYM_MAX_DEPTH ?= 15
+.PHONY: bench-symmetry
+bench-symmetry: $(STAMP)
+	$(BIN)/python bench/bench_symmetry.py --max-depth $(SYM_MAX_DEPTH) $(if $(MESHES),--meshes $(MESHES))
+
 bench-service: $(STAMP)
 	$(BIN)/python bench/bench_service.py
 
