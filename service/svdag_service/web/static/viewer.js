@@ -20,6 +20,7 @@ const params = new URLSearchParams(location.search);
 const dagId = decodeURIComponent(location.pathname.split("/").filter(Boolean).pop() || "");
 const $ = (id) => document.getElementById(id);
 const WORD_BUDGET = 1 << 26; // 256 MB of payload words at most, whatever the texture allows
+const SLOW_FRAME_MS = 1000; // after a frame this slow, refine straight to all that is coming
 
 const VERTEX = `#version 300 es
 void main() {
@@ -289,7 +290,8 @@ async function load() {
   renderer.allocate(levels[fits - 1].offset + levels[fits - 1].words);
   viewer.levels = levels.length;
   // Every request at once; a frame with what has arrived: the first level group alone
-  // (the coarse DAG at once), then after each frame all the groups that came meanwhile.
+  // (the coarse DAG at once), then after each frame all the groups that came meanwhile
+  // (after a frame slower than SLOW_FRAME_MS, software rendering: all of them).
   const arrived = new Array(chunks.length).fill(null);
   const requests = chunks.map((chunk, i) =>
     fetchChunk(url, payloadStart, chunk).then((words) => {
@@ -298,8 +300,12 @@ async function load() {
     }));
   let next = 0;
   while (next < chunks.length) {
+    if (next > 0 && viewer.frameMs > SLOW_FRAME_MS) {
+      await Promise.all(requests); // frames this slow: the next one shows everything
+    }
     renderer.upload(chunks[next].offset, await requests[next]);
     next += 1;
+    if (next > 1) await new Promise((resolve) => setTimeout(resolve, 0)); // let answers land
     while (next > 1 && next < chunks.length && arrived[next] !== null) {
       renderer.upload(chunks[next].offset, arrived[next]);
       next += 1;
