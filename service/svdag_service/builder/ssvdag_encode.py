@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag.nodes import DagNodes, popcount8
-from svdag.ssvdag import ENCODING, MAX_LONG, NTH_BIT, SHORT_BITS, SHORT_NODES
+from svdag.ssvdag import ENCODING, MAX_LONG, SHORT_BITS, SHORT_NODES
 from svdag.symmetric import SymmetricDag, SymmetricLevel
 from svdag_service.builder.symmetry import reduce_symmetric
 
@@ -88,8 +88,10 @@ def order_for_file(sym: SymmetricDag) -> SymmetricDag:
     below = [lvl.nodes for lvl in sym.interior[1:]] + [int(sym.leaves.shape[0])]
     current = sym.interior[0]
     for i, n in enumerate(below):
-        refs = np.bincount(current.children, minlength=n)
-        order = np.lexsort((_first_use(current.children, n), -refs))
+        # One sort key: fewer references first once negated, then the first use.
+        refs = np.bincount(current.children, minlength=n).astype(np.int64)
+        key = ((int(refs.max(initial=0)) - refs) << 32) | _first_use(current.children, n)
+        order = np.argsort(key)
         rank = _rank(order)
         levels.append(SymmetricLevel(current.masks, rank[current.children], current.transforms))
         groups.append(sym.groups[i + 1][order])
@@ -103,18 +105,19 @@ def order_for_file(sym: SymmetricDag) -> SymmetricDag:
 # ----------------------------------------------------------------------------- layout
 
 
-def _node_sizes(lvl: SymmetricLevel) -> NDArray[np.int64]:
-    """(n,) int64 halfwords of each node: its header, one per child, one more per long one."""
-    longs = (lvl.children >= SHORT_NODES).astype(np.int64)
+def _node_sizes(lvl: SymmetricLevel) -> NDArray[np.uint8]:
+    """(n,) uint8 halfwords of each node: its header, one per child, one more per long one
+    (at most 17)."""
     first = lvl.first_child()
-    per_node = np.zeros(lvl.nodes, dtype=np.int64)
     has = np.diff(first) > 0
-    if longs.size:
-        per_node[has] = np.add.reduceat(longs, first[:-1][has])
-    return 1 + popcount8(lvl.masks).astype(np.int64) + per_node
+    sizes = 1 + popcount8(lvl.masks)
+    if lvl.children.size:
+        longs = (lvl.children >= SHORT_NODES).astype(np.uint8)
+        sizes[has] += np.add.reduceat(longs, first[:-1][has], dtype=np.uint8)
+    return sizes
 
 
-def _starts(sizes: NDArray[np.int64]) -> NDArray[np.int64]:
+def _starts(sizes: NDArray[np.uint8]) -> NDArray[np.int64]:
     """(n + 1,) int64: each node's first halfword in its level, then the level's end."""
     starts = np.zeros(sizes.shape[0] + 1, dtype=np.int64)
     np.cumsum(sizes, out=starts[1:])
@@ -139,27 +142,28 @@ def _encode_slice(
             level below is the leaf level (a long pointer then holds the leaf number).
     """
     p0, p1 = int(first[a]), int(first[b])
-    kids = lvl.children[p0:p1].astype(np.int64)
-    t = lvl.transforms[p0:p1].astype(np.int64)
-    counts = np.diff(first[a : b + 1])
-    owner = np.repeat(np.arange(a, b), counts)
-    local = np.arange(p0, p1) - first[owner]
+    kids = lvl.children[p0:p1]
+    t = lvl.transforms[p0:p1].astype(np.uint32)
+    masks = lvl.masks[a:b]
+    counts = popcount8(masks)
     long = kids >= SHORT_NODES
-    # Halfwords before each pointer inside its node: the header, the pointers before it
-    # and one more for each long one among them.
+    # A pointer's halfword: its node's start, the header, the pointers before it and one
+    # more for each long one among them (``running`` counts the slice's long pointers).
     running = np.zeros(kids.shape[0] + 1, dtype=np.int64)
     np.cumsum(long, out=running[1:])
-    longs_before = running[:-1] - np.repeat(running[first[a:b] - p0], counts)
-    pos = starts[owner] + 1 + local + longs_before
-    c = NTH_BIT[lvl.masks[owner], local].astype(np.int64)
-    flags = np.bincount(owner - a, weights=(long << c), minlength=b - a).astype(np.uint16)
-    out[starts[a:b]] = lvl.masks[a:b].astype(np.uint16) | (flags << np.uint16(8))
-    short = ~long
-    out[pos[short]] = ((t[short] << SHORT_BITS) | kids[short]).astype(np.uint16)
-    value = kids[long] if target is None else target[kids[long]]
-    word = (t[long] << 29) | value
-    out[pos[long]] = (word & 0xFFFF).astype(np.uint16)
-    out[pos[long] + 1] = (word >> 16).astype(np.uint16)
+    node_first = first[a:b] - p0
+    base = starts[a:b] + 1 - node_first - running[node_first]
+    pos = np.repeat(base, counts) + np.arange(p1 - p0) + running[:-1]
+    present = ((masks[:, None] >> np.arange(8, dtype=np.uint8)) & 1).astype(bool)
+    long_slots = np.zeros(present.shape, dtype=bool)
+    long_slots[present] = long
+    flags = np.packbits(long_slots, axis=1, bitorder="little").reshape(-1)
+    out[starts[a:b]] = masks.astype(np.uint16) | (flags.astype(np.uint16) << np.uint16(8))
+    value = kids if target is None else np.where(long, target[kids * long], kids)
+    word = (t << np.uint32(29)) | value.astype(np.uint32)
+    short16 = (t << np.uint32(SHORT_BITS)) | kids
+    out[pos] = np.where(long, word, short16).astype(np.uint16)  # the low halves
+    out[pos[long] + 1] = (word[long] >> np.uint32(16)).astype(np.uint16)
 
 
 def _encode_level(
@@ -174,20 +178,24 @@ def _encode_level(
         _encode_slice(lvl, a, min(a + _SLICE, lvl.nodes), first, starts, target, out)
 
 
-def _level_words(sym: SymmetricDag) -> list[int]:
+def _level_words(sizes: list[NDArray[np.uint8]], leaves: int) -> list[int]:
     """Payload words of each level, root first: interior levels padded to whole words."""
-    words = []
-    for lvl in sym.interior:
-        halfwords = int(_node_sizes(lvl).sum())
-        words.append((halfwords + 1) // 2)
-    return [*words, 2 * int(sym.leaves.shape[0])]
+    words = [(int(s.sum(dtype=np.int64)) + 1) // 2 for s in sizes]
+    return [*words, 2 * leaves]
+
+
+def payload_bytes(ordered: SymmetricDag) -> int:
+    """``4 W``: the SSVDAG payload's size of a DAG in the file's order (the order decides
+    which pointers are long), without laying it out."""
+    sizes = [_node_sizes(lvl) for lvl in ordered.interior]
+    return 4 * sum(_level_words(sizes, int(ordered.leaves.shape[0])))
 
 
 def to_payload(sym: SymmetricDag) -> tuple[NDArray[np.uint32], list[svdag_format.LevelInfo]]:
     """Lay out a symmetric DAG, already in the file's order (:func:`order_for_file`).
 
     Level by level from the leaves up, each interior level in slices of nodes: besides
-    the payload, two levels' node offsets and one slice's temporaries.
+    the payload, a byte a node, two levels' node offsets and one slice's temporaries.
 
     Returns:
         words: (W,) little-endian uint32, the payload.
@@ -197,7 +205,8 @@ def to_payload(sym: SymmetricDag) -> tuple[NDArray[np.uint32], list[svdag_format
         OverflowError: a long pointer's target lies beyond halfword ``2^29 - 1`` of its
             level (or leaf ``2^29 - 1``), or the payload has more than ``2^32`` words.
     """
-    sizes = _level_words(sym)
+    node_sizes = [_node_sizes(lvl) for lvl in sym.interior]
+    sizes = _level_words(node_sizes, int(sym.leaves.shape[0]))
     offsets = [0, *np.cumsum(sizes).tolist()]
     if offsets[-1] > 1 << 32:
         raise OverflowError("payload exceeds 2^32 words")
@@ -209,7 +218,7 @@ def to_payload(sym: SymmetricDag) -> tuple[NDArray[np.uint32], list[svdag_format
     target: NDArray[np.int64] | None = None
     for li in reversed(range(len(sym.interior))):
         lvl = sym.interior[li]
-        starts = _starts(_node_sizes(lvl))
+        starts = _starts(node_sizes[li])
         if li > 0 and lvl.nodes > SHORT_NODES and int(starts[lvl.nodes - 1]) > MAX_LONG:
             raise OverflowError(
                 f"level {li} is {int(starts[-1])} halfwords: ssvdag's long pointers reach 2^29"
@@ -248,21 +257,28 @@ def encode_ssvdag(
         ValueError: a grid float64 cannot resolve, or an ``extra`` key the file uses.
         OverflowError: the DAG is beyond the encoding's addresses (:func:`to_payload`).
     """
+    problem = svdag_format.grid_problem(origin, voxel_size, sym.depth)
+    if problem is not None:
+        raise ValueError(problem)
+    ordered = order_for_file(sym)
+    words, infos = to_payload(ordered)
     grid = Grid(origin=origin, voxel_size=voxel_size, depth=sym.depth)
-    return _file(order_for_file(sym), voxels=voxels, grid=grid, extra=extra)
+    return _file(ordered, words, infos, voxels=voxels, grid=grid, extra=extra)
 
 
 def _file(
-    ordered: SymmetricDag, *, voxels: int, grid: Grid, extra: Mapping[str, Any] | None
+    ordered: SymmetricDag,
+    words: NDArray[np.uint32],
+    infos: list[svdag_format.LevelInfo],
+    *,
+    voxels: int,
+    grid: Grid,
+    extra: Mapping[str, Any] | None,
 ) -> bytes:
-    """:func:`encode_ssvdag` of a DAG already in the file's order."""
-    problem = svdag_format.grid_problem(grid.origin, grid.voxel_size, ordered.depth)
-    if problem is not None:
-        raise ValueError(problem)
-    words, infos = to_payload(ordered)
+    """The file of a DAG in the file's order and its payload (:func:`to_payload`)."""
     n_words = int(words.shape[0])
-    payload = words.tobytes()
-    del words
+    # One copy of the payload: crc and join read the words' buffer in place.
+    payload = np.ascontiguousarray(words, dtype="<u4").view(np.uint8).data
     header: dict[str, Any] = {
         "format": "svdag",
         "version": _VERSION,
@@ -289,17 +305,11 @@ def _file(
     return b"".join((svdag_format.MAGIC, struct.pack("<Q", len(text)), text, payload))
 
 
-def payload_bytes(ordered: SymmetricDag) -> int:
-    """``4 W``: the SSVDAG payload's size of a DAG in the file's order (the order decides
-    which pointers are long), without laying it out."""
-    return 4 * sum(_level_words(ordered))
-
-
 def symmetric_stats(
-    counts: Mapping[str, Any], plain: DagNodes, ordered: SymmetricDag
+    counts: Mapping[str, Any], plain: DagNodes, sym: SymmetricDag, dag_bytes: int
 ) -> dict[str, Any]:
-    """The statistics object of an SSVDAG file, from its plain DAG's (``dag_counts``);
-    ``ordered`` is the symmetric DAG in the file's order (:func:`order_for_file`).
+    """The statistics object of an SSVDAG file, from its plain DAG's (``dag_counts``),
+    its symmetric DAG and its payload's size (``4 W``, :func:`payload_bytes`).
 
     ``levels[].dag_nodes``, ``dag_nodes``, ``dag_bytes``, ``reduction`` and
     ``bits_per_voxel`` become the SSVDAG's; ``levels[].svdag_nodes``, ``svdag_nodes`` and
@@ -307,12 +317,11 @@ def symmetric_stats(
     ``dag_bytes / svdag_bytes``; ``encoding`` is ``"ssvdag"``.
     """
     stats = dict(counts)
-    stored = ordered.level_nodes()
+    stored = sym.level_nodes()
     levels = [
         {**lv, "dag_nodes": n, "svdag_nodes": lv["dag_nodes"]}
         for lv, n in zip(counts["levels"], stored, strict=True)
     ]
-    dag_bytes = payload_bytes(ordered)
     svdag_bytes = 4 * sum(plain.level_words())
     voxels = int(counts["voxels"])
     stats.update(
@@ -347,6 +356,8 @@ def symmetric_file(
         the statistics written into the header, and the file's bytes.
     """
     ordered = order_for_file(reduce_symmetric(dag))
-    stats = symmetric_stats(extra["stats"], dag, ordered)
-    data = _file(ordered, voxels=int(stats["voxels"]), grid=grid, extra={**extra, "stats": stats})
+    words, infos = to_payload(ordered)
+    stats = symmetric_stats(extra["stats"], dag, ordered, 4 * int(words.shape[0]))
+    header_keys = {**extra, "stats": stats}
+    data = _file(ordered, words, infos, voxels=int(stats["voxels"]), grid=grid, extra=header_keys)
     return stats, data

@@ -63,8 +63,8 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
     if below.groups.shape[0] > _MAX_BELOW:
         raise ValueError(f"a level of {below.groups.shape[0]} nodes is too many to key")
     first = level.first_child()
-    table = NodeTable(8)
     n = level.nodes
+    table = NodeTable(8, capacity=1 << max(12, (n - 1).bit_length()))  # no regrowth
     ids = np.zeros(n, dtype=np.uint32)
     transforms = np.zeros(n, dtype=np.uint8)
     plain_groups = np.zeros(n, dtype=np.uint8)
@@ -85,7 +85,7 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
 def _stored_level(rows: NDArray[np.uint32]) -> SymmetricLevel:
     """The stored nodes of a level from their canonical keys, (n, 8) slots."""
     present = rows != 0
-    masks = (present.astype(np.uint8) << np.arange(8, dtype=np.uint8)).sum(axis=1, dtype=np.uint8)
+    masks = np.packbits(present, axis=1, bitorder="little").reshape(-1)
     keyed = rows[present]
     return SymmetricLevel(
         masks=masks,
