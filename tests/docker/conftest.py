@@ -43,14 +43,26 @@ def docker(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Docker]:
 def images(docker: Docker, tmp_path_factory: pytest.TempPathFactory) -> Images:
     tree = tmp_path_factory.mktemp("tree")
     commit = export_head(tree)
+    start = time.monotonic()
     base = python_base(docker)
+    FIGURES["base ready (s)"] = f"{time.monotonic() - start:.1f}"  # debootstrap, if made
     tag = "svdag-e2e/svdag:latest"
+    previous = _image_id(docker, tag)
     FIGURES["build (s)"] = f"{build_svdag(docker, tree, base, tag):.1f}"
+    if previous and previous != _image_id(docker, tag):
+        docker.run("rmi", previous, check=False)  # the previous run's image, untagged now
     size = int(docker.run("image", "inspect", "--format", "{{.Size}}", tag).stdout)
     FIGURES["image (MB)"] = f"{size / 1e6:.0f}"
     FIGURES["base"] = base
-    docker.run("image", "prune", "--force", check=False)  # the previous run's svdag image
-    return Images(tag, redis_image(docker, base), base, tree, commit)
+    start = time.monotonic()
+    redis = redis_image(docker, base)
+    FIGURES["redis image ready (s)"] = f"{time.monotonic() - start:.1f}"
+    return Images(tag, redis, base, tree, commit)
+
+
+def _image_id(docker: Docker, tag: str) -> str | None:
+    done = docker.run("image", "inspect", "--format", "{{.Id}}", tag, check=False)
+    return done.stdout.strip() if done.returncode == 0 else None
 
 
 def keys_command(folder: Path, *args: str) -> str:
