@@ -4,7 +4,8 @@ The light package (numpy, httpx, platformdirs, tqdm): :class:`DAG`, the ``.svdag
 reader and its queries (:mod:`svdag.dag`, format in :mod:`svdag.format`), its
 :class:`Grid` (:mod:`svdag.grid`);
 :class:`Client` and :class:`AsyncClient`, the HTTP client of the service
-(:mod:`svdag.client`); the exceptions (:mod:`svdag.exceptions`).
+(:mod:`svdag.client`); :func:`open_remote`, a stored DAG queried through HTTP ranges
+(:mod:`svdag.remote`); the exceptions (:mod:`svdag.exceptions`).
 
 May import: third-party packages only; never :mod:`svdag_opencl` or :mod:`svdag_service`
 (``svdag build``/``serve`` load the service's commands by name where it is installed:
@@ -28,6 +29,7 @@ from svdag.exceptions import (
     TransportError,
 )
 from svdag.grid import Grid
+from svdag.remote import open_remote
 
 __all__ = [
     "DAG",
@@ -46,4 +48,5 @@ __all__ = [
     "Timeout",
     "TransportError",
     "__version__",
+    "open_remote",
 ]

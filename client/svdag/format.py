@@ -43,13 +43,19 @@ __all__ = [
     "InteriorLevel",
     "LevelInfo",
     "SvdagFile",
+    "checked_stream",
     "decode",
+    "decode_head",
+    "decode_mapped",
     "encode",
     "grid_problem",
     "is_minimal",
+    "payload_crc_problem",
+    "payload_view",
     "popcount8",
     "popcount64",
     "read_header",
+    "read_sections",
     "to_nodes",
     "to_payload",
 ]
@@ -80,17 +86,18 @@ class SvdagFile:
         words: (W,) uint32, the payload.
         levels: the header's ``levels``.
         colors: the SVCC colour stream (version 2 with a ``"colors"`` section), or None.
-        counts: the subtree voxel counts of every node, ``D - 1`` (n_L,) uint64 arrays,
-            root first, leaves last (the leaves' from their masks, the others as stored),
-            or None without a ``"counts"`` section. :func:`to_nodes` checks them
-            against the DAG.
+        counts: the subtree voxel counts of every node, ``D - 1`` (n_L,) arrays, root
+            first, leaves last (the leaves' from their masks, uint64; the others as
+            stored: uint64, or for :func:`decode_mapped` little-endian views of the
+            section, 4 or 8 bytes wide), or None without a ``"counts"`` section.
+            :func:`to_nodes` checks them against the DAG.
     """
 
     header: dict[str, Any]
     words: NDArray[np.uint32]
     levels: list[LevelInfo] = field(default_factory=list)
     colors: bytes | None = None
-    counts: list[NDArray[np.uint64]] | None = None
+    counts: list[NDArray[np.unsignedinteger[Any]]] | None = None
     _stream: ColorStream | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -108,7 +115,7 @@ class SvdagFile:
             FormatError: the stream is not valid SVCC, or disagrees with the header.
         """
         if self._stream is None and self.colors is not None:
-            self._stream = _checked_stream(self.colors, self.header)
+            self._stream = checked_stream(self.colors, self.header)
         return self._stream
 
 
@@ -381,28 +388,105 @@ def decode(
         check_crc: check the payload's (and sections') CRC-32.
         versions: the versions to accept; ``(1,)`` reads as a version 1 reader does.
     """
+    f = decode_mapped(data, versions=versions)
+    if check_crc:
+        problem = payload_crc_problem(payload_view(memoryview(data), f.header), f.header)
+        need(problem is None, str(problem))
+    read_sections(f, data, check_crc=check_crc)
+    return f
+
+
+def decode_mapped(
+    data: bytes | bytearray | memoryview, *, versions: Collection[int] = VERSIONS
+) -> SvdagFile:
+    """Checks 1-16 of :func:`decode`: the file with its payload words as a view of
+    ``data`` (a mapped file's stays mapped), and no sections yet.
+
+    The caller runs check 17 (:func:`payload_crc_problem`, e.g. in a thread beside the
+    structure checks) and then :func:`read_sections`, and reports a failed check 17
+    before any later check's failure.
+    """
     header, start = read_header(data)
     version = _check_version(header, versions)
     _depth, levels, nwords = _check_header(header)
-    buf = memoryview(data)
-    size, end = len(buf) - start, start + 4 * nwords
+    size = len(memoryview(data)) - start
     need(
         size == 4 * nwords or (version == 2 and size > 4 * nwords),
         f"payload is {size} bytes, header says {4 * nwords}",
     )
-    payload = buf[start:end]
-    if check_crc:
-        crc = zlib.crc32(payload)
-        need(crc == header["payload_crc32"], f"payload crc32 {crc:#010x} does not match header")
+    payload = memoryview(data)[start : start + 4 * nwords]
     words = np.frombuffer(payload, dtype="<u4").astype(np.uint32, copy=False)
-    f = SvdagFile(header=header, words=words, levels=levels)
-    if version == 2:
-        nodes = [lv.nodes for lv in levels]
-        found = sections.read(header, buf, end, nodes, check_crc=check_crc)
-        f.colors = found.colors
-        if found.counts is not None:
-            f.counts = [*found.counts, _leaf_counts(words, levels[-1])]
-    return f
+    return SvdagFile(header=header, words=words, levels=levels)
+
+
+def decode_head(
+    head: bytes, file_size: int, *, versions: Collection[int] = VERSIONS
+) -> tuple[dict[str, Any], list[LevelInfo], int]:
+    """Checks 1-16 of a file of ``file_size`` bytes from its first bytes alone (a remote
+    file): ``head`` holds at least the preamble and the header, or the whole file.
+
+    Returns:
+        the header, its levels and the payload's byte offset (``16 + H``).
+    """
+    need(file_size >= 16, f"file is {file_size} bytes, shorter than the 16-byte preamble")
+    need(len(head) >= 16, "the first bytes of the file do not hold its preamble")
+    (hlen,) = struct.unpack("<Q", head[8:16])
+    need(
+        bytes(head[:8]) != MAGIC or hlen % 8 != 0 or 16 + hlen <= file_size,
+        f"header length {hlen} runs past the end of the file",
+    )
+    header, start = read_header(head)
+    version = _check_version(header, versions)
+    _depth, levels, nwords = _check_header(header)
+    size = file_size - start
+    need(
+        size == 4 * nwords or (version == 2 and size > 4 * nwords),
+        f"payload is {size} bytes, header says {4 * nwords}",
+    )
+    return header, levels, start
+
+
+def read_sections(
+    f: SvdagFile,
+    data: bytes | bytearray | memoryview,
+    *,
+    check_crc: bool = True,
+    copy_counts: bool = True,
+) -> None:
+    """Checks 2.1-2.12 of a version 2 file (nothing for version 1): sets ``f.colors``
+    and ``f.counts`` (``copy_counts=False``: the stored counts stay views of ``data``).
+    """
+    if f.version != 2:
+        return
+    buf = memoryview(data)
+    end = 16 + int.from_bytes(bytes(buf[8:16]), "little") + 4 * f.words.shape[0]
+    nodes = [lv.nodes for lv in f.levels]
+    found = sections.read(f.header, buf, end, nodes, check_crc=check_crc, copy_counts=copy_counts)
+    f.colors = found.colors
+    if found.counts is not None:
+        f.counts = [*found.counts, _leaf_counts(f.words, f.levels[-1])]
+
+
+def payload_view(data: memoryview, header: Mapping[str, Any]) -> memoryview:
+    """The payload bytes of a file whose header passed :func:`decode`'s checks."""
+    start = 16 + int.from_bytes(bytes(data[8:16]), "little")
+    return data[start : start + 4 * int(header["payload_words"])]
+
+
+_CRC_SLICE = 1 << 26  # bytes per zlib.crc32 call (each releases the GIL)
+
+
+def payload_crc_problem(payload: memoryview, header: Mapping[str, Any]) -> str | None:
+    """Check 17's message when the payload's CRC-32 is not the header's, else None.
+
+    Computed in slices of 64 MiB, so that a mapped payload is read once, in order.
+    """
+    crc = 0
+    for a in range(0, len(payload), _CRC_SLICE):
+        crc = zlib.crc32(payload[a : a + _CRC_SLICE], crc)
+    if crc == header["payload_crc32"]:
+        return None
+    return f"payload crc32 {crc:#010x} does not match header"
 
 
 def _leaf_counts(words: NDArray[np.uint32], info: LevelInfo) -> NDArray[np.uint64]:
@@ -447,7 +531,9 @@ def _structure(f: SvdagFile) -> DagNodes:
     return _voxels_checked(DagNodes(depth=f.depth, interior=interior, leaves=leaves), f.header)
 
 
-def _counts_checked(stored: list[NDArray[np.uint64]], truth: list[NDArray[np.uint64]]) -> None:
+def _counts_checked(
+    stored: list[NDArray[np.unsignedinteger[Any]]], truth: list[NDArray[np.uint64]]
+) -> None:
     """The file's subtree counts equal those recomputed from the DAG, level by level."""
     for level, (mine, real) in enumerate(zip(stored, truth, strict=True)):
         need(mine.shape == real.shape, f"counts: level {level} holds {mine.size} counts")
@@ -460,8 +546,9 @@ def _counts_checked(stored: list[NDArray[np.uint64]], truth: list[NDArray[np.uin
             )
 
 
-def _checked_stream(colors: bytes, header: Mapping[str, Any]) -> ColorStream:
-    """The parsed colour stream, once it agrees with the header's voxels and max_error."""
+def checked_stream(colors: bytes, header: Mapping[str, Any]) -> ColorStream:
+    """Checks 2.14-2.15: the parsed colour stream, once it agrees with the header's
+    voxels and max_error."""
     stream = ColorStream.parse(colors)
     voxels = header["voxels"]
     need(

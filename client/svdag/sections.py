@@ -84,19 +84,19 @@ class SectionData:
     """What a version 2 file's sections hold.
 
     Attributes:
-        counts: per interior level, root first, (nodes,) uint64 subtree voxel counts;
-            None without a ``"counts"`` section.
+        counts: per interior level, root first, (nodes,) subtree voxel counts (uint64,
+            or views of the section as stored); None without a ``"counts"`` section.
         colors: the SVCC colour stream; None without a ``"colors"`` section.
     """
 
-    counts: list[NDArray[np.uint64]] | None
+    counts: list[NDArray[np.unsignedinteger[Any]]] | None
     colors: bytes | None
 
 
 # ----------------------------------------------------------------------------- write
 
 
-def count_width(counts: NDArray[np.uint64]) -> int:
+def count_width(counts: NDArray[np.unsignedinteger[Any]]) -> int:
     """Bytes a count of a level with these counts is stored in: 4, or 8 from ``2^32``."""
     return 8 if counts.size and int(counts.max()) >= _WIDE else 4
 
@@ -169,6 +169,7 @@ def read(
     level_nodes: list[int],
     *,
     check_crc: bool = True,
+    copy_counts: bool = True,
 ) -> SectionData:
     """Find, check and read the sections of a version 2 file.
 
@@ -178,6 +179,8 @@ def read(
         payload_end: the byte after the payload's last word (``16 + H + 4 W``).
         level_nodes: the header's node count of each level, root first.
         check_crc: check the sections' CRC-32s.
+        copy_counts: the counts as uint64 copies; False: read-only little-endian views
+            of ``data``, 4 or 8 bytes wide as stored (for a mapped file).
 
     Raises:
         FormatError: the sections, their header keys or their bytes are not valid.
@@ -198,7 +201,9 @@ def read(
         for s in sections:
             crc = zlib.crc32(blobs[s.name])
             need(crc == s.crc32, f"section {s.name!r} crc32 {crc:#010x} does not match header")
-    counts = None if widths is None else _unpack_counts(blobs[COUNTS], level_nodes, widths)
+    counts = (
+        None if widths is None else _unpack_counts(blobs[COUNTS], level_nodes, widths, copy_counts)
+    )
     return SectionData(counts, bytes(blobs[COLORS]) if COLORS in blobs else None)
 
 
@@ -291,18 +296,18 @@ def _place(sections: list[Section], data: memoryview, payload_end: int) -> None:
 
 
 def _unpack_counts(
-    blob: memoryview, level_nodes: list[int], widths: list[int]
-) -> list[NDArray[np.uint64]]:
+    blob: memoryview, level_nodes: list[int], widths: list[int], copy: bool
+) -> list[NDArray[np.unsignedinteger[Any]]]:
     """The interior levels' counts from the ``"counts"`` section (whose length is checked):
     each level's padding zero, its width the narrowest that holds its largest count."""
-    out: list[NDArray[np.uint64]] = []
+    out: list[NDArray[np.unsignedinteger[Any]]] = []
     at = 0
     for level, (nodes, width) in enumerate(zip(level_nodes, widths, strict=False)):
         raw = np.frombuffer(blob, "<u4" if width == 4 else "<u8", count=nodes, offset=at)
         at += nodes * width
         need(not any(blob[at : _align(at)]), f"counts: nonzero padding after level {level}")
         at = _align(at)
-        counts = raw.astype(np.uint64)
+        counts = raw.astype(np.uint64) if copy else raw
         need(
             count_width(counts) == width,
             f"counts: level {level} is {width} bytes wide, its largest count needs 4",

@@ -28,6 +28,7 @@ PUBLIC = {
     "Timeout",
     "TransportError",
     "__version__",
+    "open_remote",
 }
 
 
