@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
 .PHONY: setup serve check test test-slow test-all test-docker lint typecheck format bench bench-trace \
-	bench-highres bench-service bench-scale bench-load bench-viewer bench-export clean
+	bench-highres bench-service bench-scale bench-load bench-reader bench-viewer bench-export clean
 
 setup: $(STAMP)
 
@@ -101,3 +101,14 @@ bench-export: $(STAMP)
 	  echo "installing Debian's python3-openvdb"; apt-get update -qq && \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-openvdb; }
 	$(BIN)/python bench/bench_export.py
+
+# DAG.load's time and memory per depth (READER_FILES=...; READER_OLD=a checkout of the old
+# reader), 1M contains, 1M camera rays on RAY_FILE, open_remote's bytes at REMOTE_DEPTH.
+READER_FILES ?=
+READER_OLD ?=
+RAY_FILE ?=
+REMOTE_DEPTH ?= 15
+bench-reader: $(STAMP)
+	$(BIN)/python bench/bench_reader.py $(if $(READER_FILES),--files $(READER_FILES)) \
+	  $(if $(READER_OLD),--old $(READER_OLD)) $(if $(RAY_FILE),--ray-file $(RAY_FILE)) \
+	  --remote-depth $(REMOTE_DEPTH)

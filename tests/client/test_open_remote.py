@@ -11,8 +11,20 @@ import pytest
 import svdag
 from svdag import DAG, Client, NotFound
 from svdag.remote import PAGE_BYTES, RemoteDAG
-from tests.live_service import Service
+from tests.live_service import STARTUP_SECONDS, Service
 from tests.paths import MESHES
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    """A service of this module's own, with the generous start-up bound."""
+    pytest.importorskip("svdag_service.api", reason="the service is not importable")
+    service = Service(tmp_path_factory.mktemp("remote") / "data")
+    try:
+        service.start_api(workers=1, timeout=STARTUP_SECONDS)
+        yield service
+    finally:
+        service.close()
 
 
 @pytest.fixture(scope="module")
