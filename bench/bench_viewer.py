@@ -147,10 +147,11 @@ def measure(base: str, dag_id: str, size: int, frames: int) -> dict[str, Any]:
 
 
 def screenshots(base: str, dag_id: str, folder: Path) -> None:
+    """dashboard.png (1280x1350) and viewer.png (the viewer filling a 1280x800 window)."""
     folder.mkdir(parents=True, exist_ok=True)
     driver = browser()
     try:
-        driver.set_window_size(1280, 900)
+        driver.set_window_size(1280, 1350)
         driver.get(base + "/")
         deadline = time.monotonic() + WAIT_SECONDS
         while time.monotonic() < deadline:
@@ -163,8 +164,8 @@ def screenshots(base: str, dag_id: str, folder: Path) -> None:
                 break
             time.sleep(0.2)
         driver.save_screenshot(str(folder / "dashboard.png"))
-        driver.set_window_size(1280, 720)
-        load_viewer(driver, f"{base}/view/{dag_id}?width=1280&height=720")
+        driver.set_window_size(1280, 800)
+        load_viewer(driver, f"{base}/view/{dag_id}")
         driver.save_screenshot(str(folder / "viewer.png"))
     finally:
         driver.quit()
@@ -190,6 +191,7 @@ def main() -> int:
     parser.add_argument("--depths", type=int, nargs="+", default=[10, 13])
     parser.add_argument("--frames", type=int, default=5, help="frames drawn for the fps")
     parser.add_argument("--screenshots", type=Path, help="save dashboard.png and viewer.png here")
+    parser.add_argument("--no-figures", action="store_true", help="the screenshots alone")
     args = parser.parse_args()
     ensure_chromium()
     data = Path(tempfile.mkdtemp(prefix="svdag-bench-viewer-"))
@@ -202,9 +204,12 @@ def main() -> int:
             ids = {d: build(http, MESHES / "stanford_bunny.obj", d) for d in args.depths}
             results = {}
             for depth, dag_id in ids.items():
+                if args.no_figures:
+                    break
                 size = int(http.head(f"/dag/{dag_id}").headers["content-length"])
                 results[depth] = measure(base, dag_id, size, args.frames)
-        report(results)
+        if results:
+            report(results)
         if args.screenshots is not None:
             screenshots(base, ids[min(ids)], args.screenshots)
     finally:
