@@ -26,14 +26,7 @@ from numpy.typing import NDArray
 from svdag import format as fmt
 from svdag._checks import int_field, is_int, need
 from svdag.nodes import DagNodes, popcount8
-from svdag.symmetric import (
-    COSET_MIN,
-    SymmetricDag,
-    SymmetricLevel,
-    invariance_groups,
-    is_minimal,
-    to_plain,
-)
+from svdag.symmetric import COSET_MIN, SymmetricDag, SymmetricLevel, analyse, to_plain
 
 __all__ = [
     "ENCODING",
@@ -290,11 +283,12 @@ def _interior(f: fmt.SvdagFile) -> list[SymmetricLevel] | None:
     return levels
 
 
-def read_symmetric(f: fmt.SvdagFile) -> SymmetricDag:
+def read_symmetric(f: fmt.SvdagFile, *, check_minimal: bool = True) -> SymmetricDag:
     """Check an SSVDAG file's payload and return its symmetric DAG (in file order).
 
     Args:
         f: a decoded file (:func:`svdag.format.decode`: header, crc and sections checked).
+        check_minimal: also check that no level stores two nodes equal up to a mirror.
 
     Raises:
         FormatError: the SSVDAG keys or the payload break ``docs/format_ssvdag.md``.
@@ -312,8 +306,13 @@ def read_symmetric(f: fmt.SvdagFile) -> SymmetricDag:
     else:
         leaves = _leaves(f.words, f.levels[-1], f.depth)
     sym = SymmetricDag(f.depth, interior, leaves, [], root)
-    sym.groups = invariance_groups(sym)
+    found = analyse(sym, check_minimal=check_minimal)
+    sym.groups = found.groups
     _check_mirrors(sym)
+    need(
+        found.minimal is not False,
+        "the SSVDAG is not minimal: one level holds two nodes equal up to a mirror",
+    )
     return sym
 
 
@@ -346,12 +345,7 @@ def to_nodes(f: fmt.SvdagFile, *, check_minimal: bool = True) -> DagNodes:
     Raises:
         FormatError: the payload is invalid, not minimal, or holds another voxel count.
     """
-    sym = read_symmetric(f)
-    need(
-        not check_minimal or is_minimal(sym),
-        "the SSVDAG is not minimal: one level holds two nodes equal up to a mirror",
-    )
-    plain = to_plain(sym)
+    plain = to_plain(read_symmetric(f, check_minimal=check_minimal))
     voxels, claimed = plain.voxel_count(), f.header["voxels"]
     need(voxels == claimed, f"the DAG holds {voxels} voxels, the header says {claimed}")
     return plain

@@ -36,6 +36,7 @@ May import: numpy and :mod:`svdag.nodes` only.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,9 +47,11 @@ __all__ = [
     "COSET_MIN",
     "MASK_MIRROR",
     "MIRRORS",
+    "Analysis",
     "Canonical",
     "SymmetricDag",
     "SymmetricLevel",
+    "analyse",
     "canonical_interior",
     "canonical_leaves",
     "invariance_groups",
@@ -341,23 +344,58 @@ def canonical_interior(
     return Canonical(keys, mirrors, groups)
 
 
-def invariance_groups(sym: SymmetricDag) -> list[NDArray[np.uint8]]:
-    """The invariance group of every stored node, per level, root first (bottom up).
+@dataclass
+class Analysis:
+    """What the canonical forms of a stored DAG's nodes say about it.
 
-    The pointers' mirrors need not be normalized: a group does not depend on them.
+    Attributes:
+        groups: the invariance group of every stored node, per level, root first.
+        minimal: no two stored nodes of a level are equal up to a mirror (None when not
+            checked).
     """
-    below = canonical_leaves(sym.leaves).groups
+
+    groups: list[NDArray[np.uint8]]
+    minimal: bool | None
+
+
+def analyse(sym: SymmetricDag, *, check_minimal: bool = True) -> Analysis:
+    """The invariance groups of a stored DAG's nodes and, optionally, its minimality.
+
+    One pass from the leaves up, in slices of nodes. The pointers' mirrors need not be
+    normalized: neither groups nor canonical keys depend on it. Minimality compares the
+    canonical keys (with the mirrored mask) by a 64-bit hash first, in full where hashes
+    meet.
+    """
+    leaves = canonical_leaves(sym.leaves)
+    below = leaves.groups
     groups = [below]
+    leaf_keys = np.asarray(leaves.keys, dtype=np.uint64)[:, None]
+    minimal = not check_minimal or not _has_equal(leaf_keys)
     for lvl in reversed(sym.interior):
         level = np.zeros(lvl.nodes, dtype=np.uint8)
+        keys = np.zeros((lvl.nodes if check_minimal else 0, 9), dtype=np.uint32)
         for a, b, kids in _slices(lvl):
             part = canonical_interior(
                 lvl.masks[a:b], lvl.children[kids], lvl.transforms[kids], below
             )
             level[a:b] = part.groups
+            if check_minimal:
+                keys[a:b, :8] = part.keys
+                keys[a:b, 8] = mirror_masks(lvl.masks[a:b], part.mirrors)
+        minimal = minimal and not (check_minimal and _has_equal(keys))
         below = level
         groups.insert(0, level)
-    return groups
+    return Analysis(groups, minimal if check_minimal else None)
+
+
+def invariance_groups(sym: SymmetricDag) -> list[NDArray[np.uint8]]:
+    """The invariance group of every stored node, per level, root first."""
+    return analyse(sym, check_minimal=False).groups
+
+
+def is_minimal(sym: SymmetricDag) -> bool:
+    """True when no two stored nodes of one level are equal up to a mirror."""
+    return bool(analyse(sym).minimal)
 
 
 def _slices(lvl: InteriorLevel) -> list[tuple[int, int, slice]]:
@@ -371,39 +409,21 @@ def _slices(lvl: InteriorLevel) -> list[tuple[int, int, slice]]:
     return out
 
 
-def is_minimal(sym: SymmetricDag) -> bool:
-    """True when no two stored nodes of one level are equal up to a mirror.
-
-    Canonical keys (with ``sym.groups``, which must be the true invariance groups) are
-    compared by a 64-bit hash first and in full where hashes meet.
-    """
-    leaves = np.sort(canonical_leaves(sym.leaves).keys)
-    if np.any(leaves[1:] == leaves[:-1]):
-        return False
-    for lvl, below in zip(sym.interior, sym.groups[1:], strict=True):
-        keys = np.zeros((lvl.nodes, 9), dtype=np.uint32)
-        for a, b, kids in _slices(lvl):
-            part = canonical_interior(
-                lvl.masks[a:b], lvl.children[kids], lvl.transforms[kids], below
-            )
-            keys[a:b, :8] = part.keys
-            keys[a:b, 8] = mirror_masks(lvl.masks[a:b], part.mirrors)
-        if _has_equal_rows(keys):
-            return False
-    return True
-
-
-def _has_equal_rows(rows: NDArray[np.uint32]) -> bool:
-    """Whether two rows of an (n, w) array are equal (hash sort, then full compares)."""
+def _has_equal(rows: NDArray[np.unsignedinteger[Any]]) -> bool:
+    """Whether two rows of an (n, w) array are equal: a 64-bit hash of each row sorted,
+    then the rows whose hash is not unique compared in full."""
     h = np.zeros(rows.shape[0], dtype=np.uint64)
     with np.errstate(over="ignore"):
         for col in range(rows.shape[1]):
             h ^= rows[:, col].astype(np.uint64)
             h *= np.uint64(0x9E3779B97F4A7C15)
             h ^= h >> np.uint64(29)
-    order = np.argsort(h, kind="stable")
+    order = np.argsort(h)
     meet = np.flatnonzero(h[order][1:] == h[order][:-1])
-    return bool(np.any(np.all(rows[order[meet]] == rows[order[meet + 1]], axis=1)))
+    if meet.size == 0:
+        return False
+    suspects = rows[np.unique(order[np.concatenate([meet, meet + 1])])]
+    return bool(np.unique(suspects, axis=0).shape[0] < suspects.shape[0])
 
 
 def _expand_level(
@@ -435,6 +455,23 @@ def _expand_level(
     return masks, keys
 
 
+def _first_use_ranks(
+    keys: NDArray[np.int64], space: int
+) -> tuple[NDArray[np.uint32], NDArray[np.int64]]:
+    """Each key's rank among the distinct keys by first appearance, (k,) uint32, and the
+    distinct keys in that order.
+
+    Keys lie in ``0 .. space - 1``; linear in ``k + space`` (no sort).
+    """
+    first = np.full(space, keys.shape[0], dtype=np.int64)
+    np.minimum.at(first, keys, np.arange(keys.shape[0], dtype=np.int64))
+    fresh = keys[first[keys] == np.arange(keys.shape[0])]  # distinct keys, in order
+    rank = np.zeros(space, dtype=np.uint32)
+    rank[fresh] = np.arange(fresh.shape[0], dtype=np.uint32)
+    ranks: NDArray[np.uint32] = rank[keys]
+    return ranks, fresh
+
+
 def to_plain(sym: SymmetricDag) -> DagNodes:
     """The plain DAG of a symmetric DAG, in canonical order (first use from the root).
 
@@ -445,15 +482,12 @@ def to_plain(sym: SymmetricDag) -> DagNodes:
     inst_id = np.zeros(1, dtype=np.int64)
     inst_t = np.full(1, sym.root_transform, dtype=np.uint8)
     interior: list[InteriorLevel] = []
-    for lvl, groups_below in zip(sym.interior, sym.groups[1:], strict=True):
+    below_nodes = [*sym.level_nodes()[1:]]
+    for lvl, groups_below, n_below in zip(sym.interior, sym.groups[1:], below_nodes, strict=True):
         masks, keys = _expand_level(lvl, groups_below, inst_id, inst_t)
-        below, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-        order = np.argsort(first, kind="stable")
-        rank = np.empty(order.shape[0], dtype=np.uint32)
-        rank[order] = np.arange(order.shape[0], dtype=np.uint32)
-        interior.append(InteriorLevel(masks=masks, children=rank[inverse.reshape(-1)]))
-        below = below[order]
-        inst_id, inst_t = below >> 3, (below & 7).astype(np.uint8)
+        children, fresh = _first_use_ranks(keys, 8 * n_below)
+        interior.append(InteriorLevel(masks=masks, children=children))
+        inst_id, inst_t = fresh >> 3, (fresh & 7).astype(np.uint8)
     leaves = np.zeros(inst_id.shape[0], dtype=np.uint64)
     for m in range(MIRRORS):
         sel = inst_t == m
