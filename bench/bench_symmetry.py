@@ -135,6 +135,7 @@ def main() -> None:
             for depth in range(args.min_depth, args.max_depth + 1):
                 build_mesh(MESHES / name, BuildOptions(depth=depth))
         return
+    build_mesh(MESHES / args.meshes[0], BuildOptions(depth=8))  # warm-up: kernels, imports
     print(HEADER)
     rows = []
     for name in args.meshes:
