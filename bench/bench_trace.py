@@ -8,19 +8,33 @@ and kernel), after one warm-up call. Embree: embreex through trimesh's
 is the best of ``--repeat`` runs, the two taking turns. Builds are cached under
 ``build/bench-trace/``.
 
+``--colors``: the tracer with the hit voxels' colours returned (the index walk and the
+SVCC decode in the kernel, ``trace_grid(..., colors=True)``) against without, on the
+same DAG and the same rays, taking turns; default depths 10 to 13. The colours are a
+procedural texture of the voxel's position (smooth gradients, stripes and a checker
+of 8-voxel cells), encoded at ``--color-error`` by the builder's encoder
+(``ColorEncoder``); the streams are cached beside the builds.
+
     .venv/bin/python bench/bench_trace.py [--meshes bunny sponza] [--depths 10 12]
+    .venv/bin/python bench/bench_trace.py --colors [--depths 10 11 12 13]
 """
 
 from __future__ import annotations
 
 import argparse
+import platform
 import time
 from collections.abc import Callable
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from svdag import DAG
+from svdag.voxel_order import depth_first_key
+from svdag_service.builder.color_encode import ColorEncoder
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
 from svdag_service.tracer import render, testrays
@@ -56,14 +70,88 @@ def built(name: str, depth: int) -> bytes:
     return path.read_bytes()
 
 
+def cpu_name() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.machine()
+
+
+def texture(ijk: NDArray[np.int64], size: int) -> NDArray[np.uint8]:
+    """(n, 3) uint8 sRGB of voxels ``ijk`` (n, 3) of a ``size`` grid: gradients, stripes
+    of 24 voxels and a checker of 8-voxel cells."""
+    p = ijk.astype(np.float64) / size
+    stripe = ((ijk[:, 0] + ijk[:, 1] // 2) // 24) % 3
+    checker = ((ijk >> 3).sum(axis=1) & 1) * 40.0
+    r = 128 + 90 * np.sin(2 * np.pi * (p[:, 0] + 0.5 * p[:, 1])) + 30 * (stripe == 0)
+    g = 120 + 80 * np.sin(2 * np.pi * (1.5 * p[:, 1] - p[:, 2]) + 1.0) + checker
+    b = 110 + 70 * np.cos(2 * np.pi * (p[:, 2] + p[:, 0])) + 40 * (stripe == 2)
+    rgb: NDArray[np.uint8] = np.clip(np.rint(np.stack([r, g, b], axis=1)), 0, 255).astype(np.uint8)
+    return rgb
+
+
+def colored(name: str, depth: int, error: int) -> tuple[bytes, bytes]:
+    """The build of a mesh and the colour stream of :func:`texture` on its voxels."""
+    data = built(name, depth)
+    path = CACHE / f"{name}-{depth}-e{error}.svcc"
+    if not path.exists():
+        ijk = np.concatenate(list(DAG(data).iter_voxels()))
+        ijk = ijk[np.argsort(depth_first_key(ijk, depth), kind="stable")]
+        encoder = ColorEncoder(error)
+        encoder.add(texture(ijk, 1 << depth))
+        path.write_bytes(encoder.finish())
+    return data, path.read_bytes()
+
+
+def bench_colors(args: argparse.Namespace) -> None:
+    """Rays/s with colours against without, same DAG and rays (see the docstring)."""
+    print(f"CPU: {cpu_name()}; colours at E = {args.color_error}")
+    print(
+        f"{'mesh':8} {'depth':>5} {'rays':8} {'count':>9} {'hit':>6} {'bits/vox':>8} "
+        f"{'plain Mrays/s':>13} {'colour Mrays/s':>14} {'slower':>7}"
+    )
+    for name in args.meshes:
+        for depth in args.depths:
+            data, stream = colored(name, depth, args.color_error)
+            dag = trace.load_dag(data, colors=stream)
+            grid = dag.grid
+            cases = [
+                ("camera", render.camera_rays(grid, args.size, args.size, 30.0, 20.0, 40.0)),
+                ("random", grid.to_grid(*testrays.make_rays(grid, args.random, seed=1))),
+            ]
+            for kind, (o, d) in cases:
+                for with_colors in (False, True):  # warm up (and build) both
+                    trace.trace_grid(dag, o[:4096], d[:4096], colors=with_colors)
+                (t_plain, plain), (t_color, with_color) = best_of(
+                    args.repeat,
+                    partial(trace.trace_grid, dag, o, d),
+                    partial(trace.trace_grid, dag, o, d, colors=True),
+                )
+                np.testing.assert_array_equal(plain.voxel, with_color.voxel)
+                count = o.shape[0]
+                print(
+                    f"{name:8} {depth:>5} {kind:8} {count:>9} {np.isfinite(plain.t).mean():>6.3f} "
+                    f"{8 * len(stream) / max(dag.voxels, 1):>8.2f} {count / t_plain / 1e6:>13.2f} "
+                    f"{count / t_color / 1e6:>14.2f} {100 * (t_color / t_plain - 1):>6.1f}%",
+                    flush=True,
+                )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--meshes", nargs="+", default=list(MESHES), choices=list(MESHES))
-    parser.add_argument("--depths", nargs="+", type=int, default=[10, 12])
+    parser.add_argument("--depths", nargs="+", type=int, default=None)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--size", type=int, default=1024, help="camera image side, pixels")
     parser.add_argument("--random", type=int, default=1_000_000, help="random rays")
+    parser.add_argument("--colors", action="store_true", help="with colours against without")
+    parser.add_argument("--color-error", type=int, default=4, help="the stream's E")
     args = parser.parse_args()
+    if args.colors:
+        args.depths = args.depths or [10, 11, 12, 13]
+        bench_colors(args)
+        return
+    args.depths = args.depths or [10, 12]
 
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector

@@ -258,18 +258,18 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
 }
 
 // The first set voxel along o + t d, 0 <= t <= t_max (grid coordinates):
-// t (INFINITY for a miss) and (i, j, k, axis), all -1 for a miss.
-static inline float trace_one(global const uint *restrict words, const int depth,
+// t (INFINITY for a miss) and (i, j, k, axis), all -1 for a miss. The traversal
+// ends in *tr (at a hit, its stack holds the voxel's path).
+static inline float trace_one(Trace *tr, global const uint *restrict words, const int depth,
                               const int4 box_lo, const int4 box_hi, float ox, float oy,
                               float oz, float dx, float dy, float dz, float t_max, int4 *hit) {
-    Trace tr;
-    int status = trace_start(&tr, words, depth, box_lo, box_hi, ox, oy, oz, dx, dy, dz, t_max);
+    int status = trace_start(tr, words, depth, box_lo, box_hi, ox, oy, oz, dx, dy, dz, t_max);
     while (status == TRACE_GOING) {
-        status = trace_step(&tr, words, depth);
+        status = trace_step(tr, words, depth);
     }
     if (status == TRACE_HIT) {
-        *hit = (int4)(tr.vx, tr.vy, tr.vz, tr.axis);
-        return tr.t;
+        *hit = (int4)(tr->vx, tr->vy, tr->vz, tr->axis);
+        return tr->t;
     }
     *hit = (int4)(-1);
     return INFINITY;
@@ -282,6 +282,8 @@ static inline float trace_one(global const uint *restrict words, const int depth
 //   t_out[i]         : entry parameter of the hit voxel, INFINITY for a miss
 //   voxel_out[3 i..] : (i, j, k) of the hit voxel, all -1 for a miss
 //   axis_out[i]      : axis of the face entered through (-1: origin inside, or a miss)
+// With -DTRACE_COLORS, COLOR_PARAMS follow (colors.h): color_out[3 i..] is the hit
+// voxel's colour (left as it is for a miss).
 kernel void trace_rays(global const uint *restrict words, const int depth,
                        const int4 box_lo, const int4 box_hi,
                        global const float *restrict origins,
@@ -289,17 +291,28 @@ kernel void trace_rays(global const uint *restrict words, const int depth,
                        global const float *restrict t_max, const int t_max_step,
                        const int count,
                        global float *restrict t_out, global int *restrict voxel_out,
-                       global char *restrict axis_out) {
+                       global char *restrict axis_out COLOR_PARAMS) {
     const int i = get_global_id(0);
     if (i >= count) {
         return;
     }
+    Colors colors;
+    COLOR_INIT(colors);
+    Trace tr;
     int4 hit;
-    t_out[i] = trace_one(words, depth, box_lo, box_hi, origins[3 * i], origins[3 * i + 1],
-                         origins[3 * i + 2], directions[3 * i], directions[3 * i + 1],
-                         directions[3 * i + 2], t_max[t_max_step * i], &hit);
+    t_out[i] = trace_one(&tr, words, depth, box_lo, box_hi, origins[3 * i],
+                         origins[3 * i + 1], origins[3 * i + 2], directions[3 * i],
+                         directions[3 * i + 1], directions[3 * i + 2], t_max[t_max_step * i],
+                         &hit);
     voxel_out[3 * i] = hit.x;
     voxel_out[3 * i + 1] = hit.y;
     voxel_out[3 * i + 2] = hit.z;
     axis_out[i] = (char)hit.w;
+#ifdef TRACE_COLORS
+    if (hit.x >= 0) {
+        write_color(&colors, words, depth, i, hit.x, hit.y, hit.z);
+    }
+#else
+    (void)colors;
+#endif
 }

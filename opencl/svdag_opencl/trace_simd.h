@@ -292,7 +292,7 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end,
 // One step of every active lane (trace_step).
 static inline void lanes_step(Lanes *g, global const uint *restrict words, const int depth,
                               global float *restrict t_out, global int *restrict voxel_out,
-                              global char *restrict axis_out) {
+                              global char *restrict axis_out, Colors *colors) {
     const int n = 1 << depth;
     const int leaf_level = depth - LEAF_DEPTH;
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
@@ -396,11 +396,18 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     // Finished lanes: write the hits and the misses.
     const intw done = is_hit | gone;
     if (lane_bits(done)) {
+        const intw vx = g->mx ? (n - 1) - cx : cx, vy = g->my ? (n - 1) - cy : cy,
+                   vz = g->mz ? (n - 1) - cz : cz;
         write_results(lane_bits(done), g->ray, is_hit ? tc : (floatw)(INFINITY),
-                      is_hit ? (g->mx ? (n - 1) - cx : cx) : -1,
-                      is_hit ? (g->my ? (n - 1) - cy : cy) : -1,
-                      is_hit ? (g->mz ? (n - 1) - cz : cz) : -1, is_hit ? axc : -1, t_out,
-                      voxel_out, axis_out);
+                      is_hit ? vx : -1, is_hit ? vy : -1, is_hit ? vz : -1, is_hit ? axc : -1,
+                      t_out, voxel_out, axis_out);
+#ifdef TRACE_COLORS
+        if (lane_bits(is_hit)) {
+            lanes_colors(colors, words, depth, is_hit, g->ray, vx, vy, vz);
+        }
+#else
+        (void)colors;
+#endif
         g->active = active & ~done;
     }
 }
@@ -409,8 +416,8 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
 // Each work-item traces the rays [first, first + per_item), GROUPS W at a time,
 // the groups stepping in turn: a lane takes the next untraced ray as soon as its
 // own ends, so that the lanes stay busy whatever the rays' lengths. Arguments as
-// trace_rays, plus per_item; launch with a small work-group (the private state is
-// about 11 KiB a work-item).
+// trace_rays, plus per_item (COLOR_PARAMS last, with -DTRACE_COLORS); launch with a
+// small work-group (the private state is about 11 KiB a work-item).
 kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             const int4 box_lo, const int4 box_hi,
                             global const float *restrict origins,
@@ -418,12 +425,15 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                             global const float *restrict t_maxs, const int t_max_step,
                             const int count,
                             const int per_item, global float *restrict t_out,
-                            global int *restrict voxel_out, global char *restrict axis_out) {
+                            global int *restrict voxel_out,
+                            global char *restrict axis_out COLOR_PARAMS) {
     const int first = get_global_id(0) * per_item;
     const int end = count < first + per_item ? count : first + per_item;
     if (first >= end) {
         return;
     }
+    Colors colors;
+    COLOR_INIT(colors);
     const intw root = (intw)((int)root_mask(words, depth));
     Lanes groups[GROUPS];
     for (int k = 0; k < GROUPS; ++k) {
@@ -440,8 +450,11 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
                          t_max_step, t_out, voxel_out, axis_out);
             if (lane_bits(g->active)) {  // (else no ray is left: it took every queued one)
                 busy = 1;
-                lanes_step(g, words, depth, t_out, voxel_out, axis_out);
+                lanes_step(g, words, depth, t_out, voxel_out, axis_out, &colors);
             }
         }
     }
+#ifdef TRACE_COLORS
+    flush_colors(&colors, words, depth);
+#endif
 }

@@ -28,7 +28,8 @@ from numpy.typing import NDArray
 from svdag_opencl.constants import LEAF_DEPTH, PACKED_INDEX_BITS, TRACE_MAX_DEPTH
 from svdag_opencl.device import get_context
 
-from svdag.format import SvdagFile, decode
+from svdag.colors import ColorStream
+from svdag.format import SvdagFile, decode, popcount64
 from svdag.grid import Grid
 
 MAX_DEPTH = TRACE_MAX_DEPTH  # integer plane coordinates stay exact in float32 (2^24)
@@ -61,6 +62,40 @@ _LEAF_PLANES = tuple(
 
 DagSource = bytes | bytearray | memoryview | SvdagFile
 Box = tuple[tuple[int, int, int], tuple[int, int, int]]  # voxels lo <= (i, j, k) < hi
+PointerLevels = list[tuple[int, NDArray[np.int64], NDArray[np.int64]]]  # of pointer_levels
+COLOR_OPTIONS = ("-DTRACE_COLORS",)
+WIDE_COUNT = 1 << 32  # a level with a node of this many voxels has ulong sibling prefixes
+_MAX_VOXELS = 2.0**63  # (uint64 sums of counts stay exact below this)
+
+
+@dataclass(frozen=True)
+class DeviceColors:
+    """What the colour tracers (``-DTRACE_COLORS``, ``opencl/svdag_opencl/colors.h``) read
+    beside a DAG's words to find a hit's colour.
+
+    Attributes:
+        prefix32: uint32 on the device, indexed as the device words: at each child
+            pointer of the levels from ``wide_levels`` down, the voxels of its node's
+            children before it (its sibling prefix, :func:`sibling_prefixes`).
+        prefix64: uint64 on the device, the same for the top ``wide_levels`` levels
+            (where a node can hold ``2^32`` voxels or more; at least one entry).
+        wide_levels: levels, from the root, whose prefixes are in ``prefix64``.
+        stream: the SVCC stream (:mod:`svdag.colors`) on the device, as little-endian
+            uint32 words and two zero words.
+        count: voxels (colours) of the stream.
+        max_error: the stream's ``E``.
+    """
+
+    prefix32: Any  # pyopencl.Buffer
+    prefix64: Any
+    wide_levels: int
+    stream: Any
+    count: int
+    max_error: int
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.prefix32.size) + int(self.prefix64.size) + int(self.stream.size)
 
 
 @dataclass(frozen=True)
@@ -77,6 +112,7 @@ class DeviceDag:
             ray only where it crosses that box.
         packed: whether ``words`` holds packed child pointers (else the kernels need
             :attr:`build_options`).
+        colors: what the colour tracers read (``None``: the DAG has no colours).
     """
 
     grid: Grid
@@ -85,18 +121,46 @@ class DeviceDag:
     voxels: int
     box: Box
     packed: bool = True
+    colors: DeviceColors | None = None
 
     @property
     def depth(self) -> int:
         return self.grid.depth
 
     @property
+    def has_colors(self) -> bool:
+        return self.colors is not None
+
+    @property
     def build_options(self) -> tuple[str, ...]:
         """OpenCL build options of ``opencl/svdag_opencl/trace.cl`` for this layout."""
         return () if self.packed else UNPACKED_OPTIONS
 
+    def color_options(self) -> tuple[str, ...]:
+        """Build options of the tracers that also return colours (:attr:`colors`).
 
-_cache: OrderedDict[tuple[int, ...], tuple[Any, Box]] = OrderedDict()  # (buffer, box)
+        Raises:
+            ValueError: the DAG has no colours.
+        """
+        if self.colors is None:
+            raise ValueError("this DAG has no colours")
+        return (*self.build_options, *COLOR_OPTIONS)
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """A cached upload: the words, their box, and the colour data (if any)."""
+
+    words: Any
+    box: Box
+    colors: DeviceColors | None
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.words.size) + (0 if self.colors is None else self.colors.nbytes)
+
+
+_cache: OrderedDict[tuple[int, ...], _Entry] = OrderedDict()
 _cache_lock = threading.Lock()
 
 
@@ -215,9 +279,18 @@ def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
     for ``m``); nodes are found from the root down (every node below the root is some
     pointer's target), checked by :func:`pointer_levels`.
     """
+    return packed_layout(words, depth, list(pointer_levels(words, depth)))[0]
+
+
+def packed_layout(
+    words: NDArray[np.uint32],
+    depth: int,
+    levels: list[tuple[int, NDArray[np.int64], NDArray[np.int64]]],
+) -> tuple[NDArray[np.uint32], NDArray[np.int64]]:
+    """:func:`pack_words` of a payload whose :func:`pointer_levels` are ``levels``, and the
+    new index of every word of the payload ((W,) int64; that of a dropped word unused)."""
     if words.shape[0] >= PACKED_WORDS:
         raise ValueError(f"{words.shape[0]} words: packed pointers need fewer than 2^24")
-    levels = list(pointer_levels(words, depth))
     keep = np.ones(words.shape[0], dtype=bool)
     for level, _, ptrs in levels:
         if level + 1 < depth - LEAF_DEPTH:
@@ -232,11 +305,162 @@ def pack_words(words: NDArray[np.uint32], depth: int) -> NDArray[np.uint32]:
             child_masks = leaf_blocks(words[ptrs], words[ptrs + 1])
             targets = index[ptrs]
         out[slots] = targets.astype(np.uint32) | (child_masks << np.uint32(PACKED_INDEX_BITS))
-    return out[keep]
+    return out[keep], index
+
+
+def sibling_prefixes(
+    words: NDArray[np.uint32], depth: int, levels: PointerLevels
+) -> tuple[list[NDArray[np.uint64]], list[int], int]:
+    """The depth-first order's sibling prefixes of a payload's child pointers
+    (:func:`svdag.voxel_order.sibling_prefix`, found from the payload's words).
+
+    Args:
+        words: the payload (docs/format.md).
+        depth: its depth.
+        levels: its :func:`pointer_levels`.
+
+    Returns:
+        ``(prefixes, widest, total)``: per interior level, root first, the (len(slots),)
+        uint64 prefix of each pointer of ``levels`` (the voxels of its node's children
+        before it); per level its largest node's voxel count; the DAG's voxel count.
+
+    Raises:
+        ValueError: the DAG has ``2^63`` voxels or more.
+    """
+    if not levels:  # the root is a leaf, or the grid is empty
+        root = words[:2] if depth == LEAF_DEPTH and words.size >= 2 else np.zeros(2, np.uint32)
+        return [], [], int(popcount64(_leaf_masks(root, np.zeros(1, np.int64)))[0])
+    prefixes: list[NDArray[np.uint64]] = []
+    widest: list[int] = []
+    counts: NDArray[np.uint64] | None = None  # the voxels of each node of the level below
+    for level, slots, ptrs in reversed(levels):
+        if level + 1 == depth - LEAF_DEPTH:  # pointers to leaves
+            sizes = popcount64(_leaf_masks(words, ptrs)).astype(np.uint64)
+        elif counts is None:  # (nodes without children below: a hostile payload's)
+            sizes = np.zeros(ptrs.size, dtype=np.uint64)
+        else:
+            sizes = counts[np.searchsorted(np.unique(ptrs), ptrs)]
+        if float(sizes.sum(dtype=np.float64)) >= _MAX_VOXELS:
+            raise ValueError(f"level {level}: 2^63 voxels or more, too many to colour")
+        starts = np.unique(levels[level - 1][2]) if level else np.zeros(1, dtype=np.int64)
+        prefix, counts = _level_prefixes(starts, slots, sizes)
+        prefixes.append(prefix)
+        widest.append(int(counts.max()) if counts.size else 0)
+    prefixes.reverse()
+    widest.reverse()
+    return prefixes, widest, 0 if counts is None else int(counts.sum())
+
+
+def _leaf_masks(words: NDArray[np.uint32], at: NDArray[np.int64]) -> NDArray[np.uint64]:
+    """(len(at),) uint64: the leaves at word indices ``at`` (``words[a] | words[a + 1] << 32``)."""
+    lo = words[at].astype(np.uint64)
+    masks: NDArray[np.uint64] = lo | (words[at + 1].astype(np.uint64) << np.uint64(32))
+    return masks
+
+
+def _level_prefixes(
+    starts: NDArray[np.int64], slots: NDArray[np.int64], sizes: NDArray[np.uint64]
+) -> tuple[NDArray[np.uint64], NDArray[np.uint64]]:
+    """Sibling prefixes of one level's pointers, and its nodes' voxel counts.
+
+    Args:
+        starts: (n,) the level's nodes (word indices, increasing).
+        slots: (p,) its pointers' word indices, node by node, increasing.
+        sizes: (p,) the voxels of the child each pointer points to.
+    """
+    owner = np.searchsorted(starts, slots, side="right") - 1
+    inclusive = np.cumsum(sizes, dtype=np.uint64)
+    exclusive = inclusive - sizes
+    first = np.searchsorted(owner, np.arange(starts.size), side="left")
+    end = np.searchsorted(owner, np.arange(starts.size), side="right")
+    prefix: NDArray[np.uint64] = exclusive - exclusive[first[owner]]
+    has = end > first  # (a node of no children: a hostile payload's)
+    last = np.maximum(end - 1, 0)
+    first_c = np.minimum(first, max(slots.size - 1, 0))
+    counts: NDArray[np.uint64] = np.where(
+        has, inclusive[last] - exclusive[first_c], np.uint64(0)
+    ).astype(np.uint64)
+    return prefix, counts
+
+
+def device_prefixes(
+    dev: Any,
+    words: NDArray[np.uint32],
+    depth: int,
+    levels: PointerLevels,
+    index: NDArray[np.int64] | None,
+) -> tuple[Any, Any, int, int]:
+    """The sibling prefixes of a payload on the device, in the device words' indexing.
+
+    Args:
+        dev: the :class:`svdag_opencl.device.Device`.
+        words, depth, levels: the payload and its :func:`pointer_levels`.
+        index: the device index of every payload word (the packed layout's, from
+            :func:`packed_layout`), ``None`` for the payload as it is.
+
+    Returns:
+        ``(prefix32, prefix64, wide_levels, voxels)``: the buffers and the count of
+        :class:`DeviceColors`, and the DAG's voxel count.
+    """
+    prefixes, widest, total = sibling_prefixes(words, depth, levels)
+    wide = max((i + 1 for i, w in enumerate(widest) if w >= WIDE_COUNT), default=0)
+    slots = [lv[1] if index is None else index[lv[1]] for lv in levels]
+    p32 = np.zeros(max((int(a.max()) + 1 for a in slots if a.size), default=1), np.uint32)
+    p64 = np.zeros(max((int(a.max()) + 1 for a in slots[:wide] if a.size), default=1), np.uint64)
+    for level, (at, prefix) in enumerate(zip(slots, prefixes, strict=True)):
+        if level < wide:
+            p64[at] = prefix
+        else:
+            p32[at] = prefix.astype(np.uint32)
+    mf = cl.mem_flags
+    b64 = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=p64)
+    return _device_words(dev, p32), b64, wide, total
+
+
+def device_stream(dev: Any, stream: bytes) -> Any:
+    """A colour stream on the device: its bytes as little-endian uint32 words (the last
+    one zero-padded) and two zero words."""
+    padded = bytes(stream) + bytes(8 + -len(stream) % 4)
+    return _device_words(dev, np.frombuffer(padded, dtype="<u4").astype(np.uint32))
+
+
+def device_colors(
+    dev: Any,
+    stream: bytes,
+    words: NDArray[np.uint32],
+    depth: int,
+    levels: PointerLevels,
+    index: NDArray[np.int64] | None,
+) -> DeviceColors:
+    """The colour data of a DAG on the device (see :class:`DeviceColors`; arguments as
+    :func:`device_prefixes`, and the SVCC stream of the DAG's colours).
+
+    Raises:
+        FormatError: the stream is not a valid SVCC stream.
+        ValueError: it does not hold one colour per set voxel of the DAG.
+    """
+    checked = ColorStream.parse(stream)
+    p32, p64, wide, total = device_prefixes(dev, words, depth, levels, index)
+    if checked.count != total:
+        raise ValueError(
+            f"the colour stream holds {checked.count} colours; the DAG has {total} voxels"
+        )
+    return DeviceColors(
+        prefix32=p32,
+        prefix64=p64,
+        wide_levels=wide,
+        stream=device_stream(dev, stream),
+        count=checked.count,
+        max_error=checked.max_error,
+    )
 
 
 def load_dag(
-    source: DagSource | DeviceDag, *, packed: bool = True, trusted: bool = False
+    source: DagSource | DeviceDag,
+    *,
+    packed: bool = True,
+    trusted: bool = False,
+    colors: bytes | None = None,
 ) -> DeviceDag:
     """The DAG of a ``.svdag`` file on the device, uploading its payload unless cached.
 
@@ -249,13 +473,22 @@ def load_dag(
         trusted: the payload was written by this project's builder (a build's own
             result, a DAG from the store), so an unpacked one goes up without the
             pointer walk of :func:`pointer_levels` (which costs minutes and gigabytes
-            on a depth-17 payload). The packed layout walks the pointers anyway.
+            on a depth-17 payload). The packed layout, and colours, walk the pointers
+            anyway.
+        colors: the SVCC stream of the DAG's colours (:mod:`svdag.colors`) for a file
+            that does not carry it (version 1); by default the file's own
+            (``SvdagFile.colors``, version 2). With a stream, :attr:`DeviceDag.colors`
+            is uploaded too.
 
     Raises:
-        ValueError: the depth is beyond the tracer, or (untrusted) a pointer or mask
-            would take the kernels outside the payload.
+        ValueError: the depth is beyond the tracer, (untrusted) a pointer or mask
+            would take the kernels outside the payload, or the colours do not fit the
+            DAG (one per set voxel); ``colors`` given with a :class:`DeviceDag`.
+        FormatError: the colour stream is not valid.
     """
     if isinstance(source, DeviceDag):
+        if colors is not None:
+            raise ValueError("colours are uploaded with the DAG, not added to a DeviceDag")
         return source
     if isinstance(source, SvdagFile):
         f = source
@@ -263,6 +496,7 @@ def load_dag(
     else:
         f = decode(source)  # verifies the payload CRC-32 against the header
         crc = int(f.header["payload_crc32"])
+    stream = colors if colors is not None else f.colors
     grid = Grid.from_header(f.header)
     if grid.depth > MAX_DEPTH:
         raise ValueError(f"depth {grid.depth} is above the tracer's limit of {MAX_DEPTH}")
@@ -270,30 +504,49 @@ def load_dag(
     words = np.ascontiguousarray(f.words, dtype=np.uint32)
     packed = packed and words.shape[0] < PACKED_WORDS
     key = (id(dev.context), int(packed), *_payload_key(words, grid.depth, crc))
+    if stream is not None:
+        key = (*key, len(stream), zlib.crc32(stream), zlib.adler32(stream))
     with _cache_lock:
         entry = _cache.get(key)
         if entry is not None:
             _cache.move_to_end(key)
-            buf, box = entry
         else:
-            host = words if words.size else np.zeros(2, dtype=np.uint32)
-            if packed:
-                host = pack_words(host, grid.depth)
-            elif not trusted:
-                for _ in pointer_levels(host, grid.depth):  # checks the pointers
-                    pass
-            buf = _device_words(dev, host)
-            box = occupied_box(words, grid.depth)
-            _cache[key] = (buf, box)
+            entry = _upload(dev, words, grid.depth, packed=packed, trusted=trusted, stream=stream)
+            _cache[key] = entry
             _evict()
     return DeviceDag(
         grid=grid,
-        words=buf,
+        words=entry.words,
         payload_words=int(words.shape[0]),
         voxels=int(f.header["voxels"]),
-        box=box,
+        box=entry.box,
         packed=packed,
+        colors=entry.colors,
     )
+
+
+def _upload(
+    dev: Any,
+    words: NDArray[np.uint32],
+    depth: int,
+    *,
+    packed: bool,
+    trusted: bool,
+    stream: bytes | None,
+) -> _Entry:
+    """A payload's device words (packed or as it is), its box and its colour data."""
+    host = words if words.size else np.zeros(2, dtype=np.uint32)
+    walk = packed or stream is not None or not trusted
+    levels = list(pointer_levels(host, depth)) if walk else []  # (checks the pointers)
+    index: NDArray[np.int64] | None = None
+    if packed:
+        device_host, index = packed_layout(host, depth, levels)
+    else:
+        device_host = host
+    colors = None
+    if stream is not None:
+        colors = device_colors(dev, stream, host, depth, levels, index)
+    return _Entry(_device_words(dev, device_host), occupied_box(words, depth), colors)
 
 
 def _device_words(dev: Any, host: NDArray[np.uint32]) -> Any:
@@ -317,10 +570,10 @@ def _device_words(dev: Any, host: NDArray[np.uint32]) -> Any:
 
 def _evict() -> None:
     """Drop the least recently used payloads beyond the cache's limits (lock held)."""
-    total = sum(int(b.size) for b, _ in _cache.values())
+    total = sum(e.nbytes for e in _cache.values())
     while len(_cache) > 1 and (len(_cache) > CACHE_ENTRIES or total > CACHE_BYTES):
-        _, (old, _) = _cache.popitem(last=False)
-        total -= int(old.size)
+        _, old = _cache.popitem(last=False)
+        total -= old.nbytes
 
 
 def clear_cache() -> None:
@@ -333,3 +586,9 @@ def cached_payloads() -> int:
     """How many payloads the device cache holds."""
     with _cache_lock:
         return len(_cache)
+
+
+def cached_bytes() -> int:
+    """The device bytes of the cache's entries (words and colour data)."""
+    with _cache_lock:
+        return sum(e.nbytes for e in _cache.values())

@@ -50,6 +50,7 @@ __all__ = [
     "box_args",
     "cached_payloads",
     "clear_cache",
+    "color_args",
     "enqueue_scalar",
     "enqueue_simd",
     "get_kernel",
@@ -81,11 +82,14 @@ class Hits(NamedTuple):
         axis: (n,) int8, axis (0, 1, 2) of the voxel face the ray entered through
             (the face's normal is ``-sign(direction[axis])`` along it); ``-1`` when the
             origin is inside the hit voxel, and for a miss.
+        color: (n, 3) uint8, the hit voxel's 8-bit sRGB colour (0 for a miss), when
+            the rays were traced with colours; else ``None``.
     """
 
     t: NDArray[np.float32]
     voxel: NDArray[np.int32]
     axis: NDArray[np.int8]
+    color: NDArray[np.uint8] | None = None
 
 
 _kernels = threading.local()  # this thread's kernel objects, by (name, options)
@@ -146,6 +150,7 @@ def trace_grid(
     *,
     kernel: str = "simd",
     options: tuple[str, ...] = (),
+    colors: bool = False,
 ) -> Hits:
     """Trace rays given in grid coordinates (voxels; the grid is ``[0, 2^depth]^3``).
 
@@ -159,22 +164,31 @@ def trace_grid(
             ``"scalar"`` (``trace_rays``, one ray per work-item); same results bit for bit.
         options: extra OpenCL build options (``("-DTRACE_NO_GATHER",)`` takes the
             portable path of ``trace_rays_simd`` on AVX-512 machines too).
+        colors: also return each hit voxel's colour (:attr:`Hits.color`), found by the
+            kernel (``-DTRACE_COLORS``); the DAG must have colours.
 
     Returns:
         The :class:`Hits` of the ``n`` rays.
+
+    Raises:
+        ValueError: an unknown kernel, or ``colors`` for a DAG without colours.
     """
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, not {kernel!r}")
     d_dag = load_dag(dag)
+    build = d_dag.color_options() if colors else d_dag.build_options
     rays = _host_rays(origins, directions, t_max)
     n = rays.origins.shape[0]
     hits = Hits(
-        np.empty(n, dtype=np.float32), np.empty((n, 3), dtype=np.int32), np.empty(n, dtype=np.int8)
+        np.empty(n, dtype=np.float32),
+        np.empty((n, 3), dtype=np.int32),
+        np.empty(n, dtype=np.int8),
+        np.zeros((n, 3), dtype=np.uint8) if colors else None,
     )
     if n == 0:
         return hits
     name = "trace_rays_simd" if kernel == "simd" else "trace_rays"
-    k = get_kernel(name, (*d_dag.build_options, *options))
+    k = get_kernel(name, (*build, *options))
     for start in range(0, n, CHUNK_RAYS):
         _trace_chunk(k, kernel, d_dag, rays, hits, start, min(n, start + CHUNK_RAYS))
     get_context().queue.finish()
@@ -198,10 +212,11 @@ def _trace_chunk(
         cl.Buffer(dev.context, ins, hostbuf=a)
         for a in (rays.origins[start:stop], rays.directions[start:stop], t_max)
     ]
-    host_out: list[NDArray[Any]] = [a[start:stop] for a in hits]
+    host_out: list[NDArray[Any]] = [a[start:stop] for a in hits if a is not None]
     b_out = [cl.Buffer(dev.context, outs, hostbuf=a) for a in host_out]
     enqueue = enqueue_simd if kernel == "simd" else enqueue_scalar
-    enqueue(k, d_dag, stop - start, b_in, b_out, t_max_each=rays.each)
+    color = b_out[3] if hits.color is not None else None
+    enqueue(k, d_dag, stop - start, b_in, b_out[:3], t_max_each=rays.each, colors=color)
     for buf, a in zip(b_out, host_out, strict=True):
         mapped, _ = cl.enqueue_map_buffer(dev.queue, buf, cl.map_flags.READ, 0, a.shape, a.dtype)
         mapped.base.release(dev.queue)
@@ -221,6 +236,7 @@ def enqueue_simd(
     hits: Sequence[Any],
     *,
     t_max_each: bool = True,
+    colors: Any = None,
 ) -> None:
     """Enqueue ``trace_rays_simd`` (``kernel``, of ``d_dag``'s program) on device buffers.
 
@@ -231,6 +247,9 @@ def enqueue_simd(
             ``t_max_each``).
         hits: buffers for t, voxel and axis ((count,) float32, (count, 3) int32,
             (count,) int8: as :class:`Hits`).
+        colors: a buffer for the hits' colours ((count, 3) uint8, written for hits
+            only), for a kernel built with :meth:`DeviceDag.color_options`; ``None``
+            for one without.
     """
     dev = get_context()
     per_item = rays_per_item(count, int(dev.device.max_compute_units))
@@ -243,6 +262,7 @@ def enqueue_simd(
         np.int32(count),
         np.int32(per_item),
         *hits,
+        *color_args(d_dag, colors),
     )
     cl.enqueue_nd_range_kernel(dev.queue, kernel, (-(-count // per_item),), (1,))
 
@@ -255,6 +275,7 @@ def enqueue_scalar(
     hits: Sequence[Any],
     *,
     t_max_each: bool = True,
+    colors: Any = None,
 ) -> None:
     """Enqueue ``trace_rays`` (``kernel``, of ``d_dag``'s program: one ray a work-item, in
     work-groups of 64) on device buffers; arguments as :func:`enqueue_simd`."""
@@ -266,8 +287,24 @@ def enqueue_scalar(
         np.int32(t_max_each),
         np.int32(count),
         *hits,
+        *color_args(d_dag, colors),
     )
     cl.enqueue_nd_range_kernel(get_context().queue, kernel, (-(-count // 64) * 64,), (64,))
+
+
+def color_args(d_dag: DeviceDag, out: Any) -> tuple[Any, ...]:
+    """The colour tracers' last arguments (``COLOR_PARAMS`` of colors.h) writing into the
+    buffer ``out`` ((count, 3) uint8); none when ``out`` is ``None``.
+
+    Raises:
+        ValueError: ``out`` given for a DAG without colours.
+    """
+    if out is None:
+        return ()
+    c = d_dag.colors
+    if c is None:
+        raise ValueError("this DAG has no colours")
+    return (c.prefix32, c.prefix64, np.int32(c.wide_levels), c.stream, out)
 
 
 def rays_per_item(count: int, units: int) -> int:
@@ -282,6 +319,8 @@ def trace(
     origins: ArrayLike,
     directions: ArrayLike,
     t_max: ArrayLike = np.inf,
+    *,
+    colors: bool = False,
 ) -> Hits:
     """Trace rays given in mesh coordinates.
 
@@ -297,6 +336,7 @@ def trace(
         directions: (n, 3) ray directions, mesh units per unit of ``t`` (need not be
             normalized; zero components are fine).
         t_max: scalar or (n,), in units of ``t``: hits with ``t > t_max`` are misses.
+        colors: also return the hit voxels' colours (see :func:`trace_grid`).
 
     Returns:
         The :class:`Hits`; ``t`` is in the same units as ``t_max`` (the hit point is
@@ -304,19 +344,20 @@ def trace(
 
     Raises:
         ValueError: a ray whose first hit lies beyond float32's range of ``t`` (its
-            direction so small that the hit is more than 3.4e38 of them away).
+            direction so small that the hit is more than 3.4e38 of them away);
+            ``colors`` for a DAG without colours.
     """
     d_dag = load_dag(dag)
     g_o, g_d = d_dag.grid.to_grid(origins, directions)
     o64, d64 = _grid_rays64(d_dag.grid, origins, directions)
     odd = _needs_reframe(o64, d64)
     if not odd.any():
-        return trace_grid(d_dag, g_o, g_d, t_max)
+        return trace_grid(d_dag, g_o, g_d, t_max, colors=colors)
     limit = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (g_o.shape[0],)).copy()
     start, scale, g_o[odd], g_d[odd], limit[odd] = _reframe(
         o64[odd], d64[odd], limit[odd], float(2**d_dag.depth)
     )
-    hits = trace_grid(d_dag, g_o, g_d, limit)
+    hits = trace_grid(d_dag, g_o, g_d, limit, colors=colors)
     t = hits.t.astype(np.float64)
     t[odd] = (start + t[odd]) / scale
     beyond = np.isfinite(t) & (t > np.finfo(np.float32).max)
@@ -325,7 +366,7 @@ def trace(
             f"ray {int(np.argmax(beyond))} hits at t = {t[beyond][0]:.3g}, beyond float32's "
             "range (3.4e38): scale its direction up"
         )
-    return Hits(t.astype(np.float32), hits.voxel, hits.axis)
+    return Hits(t.astype(np.float32), hits.voxel, hits.axis, hits.color)
 
 
 FAR_VOXELS = 2.0**22  # float32 places an origin this far to within a quarter voxel
