@@ -513,9 +513,9 @@ def _render_view(
     _check_render(settings, asked)
     wanted = asked
     if auto_samples:
-        per_sample = asked.rays // asked.samples
+        per_pixel = 1 + int(asked.shadows) + asked.ao  # rays of one sample of a pixel
         samples = view.default_samples(
-            asked.width, asked.height, per_sample, settings.render_max_rays
+            asked.width, asked.height, per_pixel, settings.render_max_rays
         )
         wanted = replace(asked, samples=min(samples, settings.render_max_samples))
     if wanted.rays > settings.render_max_rays:
