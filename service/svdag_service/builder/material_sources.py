@@ -364,4 +364,3 @@ def _option_arguments(words: list[str], i: int, most: int) -> int:
             break
         count += 1
     return count
-
