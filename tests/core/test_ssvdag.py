@@ -17,6 +17,7 @@ from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag.nodes import DagNodes
 from svdag.symmetric import SymmetricDag, SymmetricLevel, to_plain
+from svdag_service.builder import ssvdag_encode, symmetry
 from svdag_service.builder.pipeline import BuildOptions, build_mesh, dag_counts
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.builder.ssvdag_encode import (
@@ -453,3 +454,30 @@ def test_short_starts_are_the_first_nodes() -> None:
     hw = hw[2 * f.levels[li].offset :]
     sizes = [1 + bin(h & 0xFF).count("1") + bin(h >> 8).count("1") for h in hw[starts[:50]]]
     assert np.array_equal(starts[1:50], np.cumsum(sizes)[:49])
+
+
+def test_threaded_slices_give_the_same_file(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Small slices (many of them, canonicalized and laid out in threads) give the same
+    reduction and the same bytes as one slice a level."""
+    rng = np.random.default_rng(8)
+    dag = dag_from_voxels(rng.integers(0, 128, (60000, 3)), 7)
+    whole = file_of(dag)
+    monkeypatch.setattr(symmetry, "_SLICE", 1000)
+    monkeypatch.setattr(ssvdag_encode, "_SLICE", 700)
+    assert file_of(dag) == whole
+    assert_same_dag(ssvdag.decode_ssvdag(whole), dag)
+
+
+def test_threaded_keeps_the_order_and_a_bounded_window() -> None:
+    running: list[int] = []
+
+    def work(i: int) -> int:
+        running.append(i)
+        return i * i
+
+    items = iter(range(100))
+    out = []
+    for value in symmetry.threaded(work, items, workers=2):
+        out.append(value)
+        assert len(running) <= len(out) + 4  # at most 2 x workers pending
+    assert out == [i * i for i in range(100)]

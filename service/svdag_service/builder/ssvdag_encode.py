@@ -29,7 +29,7 @@ from svdag.grid import Grid
 from svdag.nodes import DagNodes, popcount8
 from svdag.ssvdag import ENCODING, MAX_LONG, SHORT_BITS, SHORT_NODES
 from svdag.symmetric import SymmetricDag, SymmetricLevel
-from svdag_service.builder.symmetry import reduce_symmetric
+from svdag_service.builder.symmetry import reduce_symmetric, threaded
 
 __all__ = [
     "encode_ssvdag",
@@ -40,7 +40,7 @@ __all__ = [
     "to_payload",
 ]
 
-_SLICE = 1 << 20  # nodes per slice of the layout (bounds its temporaries)
+_SLICE = 1 << 18  # nodes per slice of the layout (a thread's piece; bounds temporaries)
 _VERSION = 2
 
 
@@ -172,10 +172,15 @@ def _encode_level(
     target: NDArray[np.int64] | None,
     out: NDArray[np.uint16],
 ) -> None:
-    """Write an interior level into its halfwords ``out`` (the padding stays 0)."""
+    """Write an interior level into its halfwords ``out`` (the padding stays 0), slices of
+    nodes in threads (each writes its own halfwords)."""
     first = lvl.first_child()
-    for a in range(0, lvl.nodes, _SLICE):
+
+    def encode(a: int) -> None:
         _encode_slice(lvl, a, min(a + _SLICE, lvl.nodes), first, starts, target, out)
+
+    for _ in threaded(encode, range(0, lvl.nodes, _SLICE)):
+        pass
 
 
 def _level_words(sizes: list[NDArray[np.uint8]], leaves: int) -> list[int]:

@@ -17,14 +17,18 @@ payload is :mod:`svdag_service.builder.ssvdag_encode`'s).
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from svdag.nodes import DagNodes, InteriorLevel
 from svdag.symmetric import (
-    SLICE,
+    Canonical,
     SymmetricDag,
     SymmetricLevel,
     canonical_interior,
@@ -32,9 +36,33 @@ from svdag.symmetric import (
 )
 from svdag_service.builder.reduce import NodeTable
 
-__all__ = ["SizeEstimate", "plain_sizes", "reduce_symmetric", "symmetric_sizes"]
+__all__ = ["SizeEstimate", "plain_sizes", "reduce_symmetric", "symmetric_sizes", "threaded"]
 
 _MAX_BELOW = (1 << 29) - 1  # a slot key (id + 1) << 3 | mirror must fit in 32 bits
+_SLICE = 1 << 18  # plain nodes per slice of a level (a thread's piece of work)
+WORKERS = max(1, min(4, os.cpu_count() or 1))
+"""Threads that compute canonical forms (numpy releases the GIL in their array work)."""
+
+ItemT = TypeVar("ItemT")
+ResultT = TypeVar("ResultT")
+
+
+def threaded(
+    work: Callable[[ItemT], ResultT], items: Iterable[ItemT], workers: int = WORKERS
+) -> Iterator[ResultT]:
+    """``work(item)`` of each item, in order, computed by ``workers`` threads with at most
+    ``2 * workers`` results pending (so memory holds a few slices, not a level)."""
+    if workers <= 1:
+        yield from map(work, items)
+        return
+    with ThreadPoolExecutor(workers) as pool:
+        pending: list[Future[ResultT]] = []
+        for item in items:
+            pending.append(pool.submit(work, item))
+            if len(pending) >= 2 * workers:
+                yield pending.pop(0).result()
+        for future in pending:
+            yield future.result()
 
 
 @dataclass
@@ -59,7 +87,11 @@ def _reduce_leaves(leaves: NDArray[np.uint64]) -> _Reduced:
 
 
 def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
-    """Canonicalize one interior level of the plain DAG, given its reduced level below."""
+    """Canonicalize one interior level of the plain DAG, given its reduced level below.
+
+    Slices of nodes are canonicalized in threads and entered into the level's key table
+    in order (so the ids do not depend on the threads).
+    """
     if below.groups.shape[0] > _MAX_BELOW:
         raise ValueError(f"a level of {below.groups.shape[0]} nodes is too many to key")
     first = level.first_child()
@@ -68,18 +100,41 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
     ids = np.zeros(n, dtype=np.uint32)
     transforms = np.zeros(n, dtype=np.uint8)
     plain_groups = np.zeros(n, dtype=np.uint8)
-    for start in range(0, n, SLICE):
-        stop = min(start + SLICE, n)
+
+    def canonical(start: int) -> Canonical:
+        stop = min(start + _SLICE, n)
         kids = level.children[first[start] : first[stop]]
-        c = canonical_interior(
+        return canonical_interior(
             level.masks[start:stop], below.ids[kids], below.transforms[kids], below.groups
         )
+
+    starts = range(0, n, _SLICE)
+    for start, c in zip(starts, threaded(canonical, starts), strict=True):
+        stop = start + c.mirrors.shape[0]
         transforms[start:stop], plain_groups[start:stop] = c.mirrors, c.groups
         ids[start:stop] = table.insert(c.keys.astype(np.uint32, copy=False))
+    # Stored nodes numbered by their first plain node (whatever order the table gave
+    # them within a slice): so the numbering, and the canonical choices it steers one
+    # level up, depend on the plain DAG's order alone.
+    order, ids = _by_first_use(ids, table.count)
     groups = np.zeros(table.count, dtype=np.uint8)
     groups[ids] = plain_groups
     del plain_groups
-    return _Reduced(_stored_level(table.rows), None, groups, ids, transforms)
+    return _Reduced(_stored_level(table.rows[order]), None, groups, ids, transforms)
+
+
+def _by_first_use(
+    ids: NDArray[np.uint32], count: int
+) -> tuple[NDArray[np.int64], NDArray[np.uint32]]:
+    """Renumber ids ``0..count-1`` by first appearance in ``ids``: the old id of each new
+    one, and ``ids`` renumbered."""
+    first = np.full(count, ids.shape[0], dtype=np.int64)
+    np.minimum.at(first, ids, np.arange(ids.shape[0], dtype=np.int64))
+    order = np.argsort(first)
+    rank = np.empty(count, dtype=np.uint32)
+    rank[order] = np.arange(count, dtype=np.uint32)
+    renumbered: NDArray[np.uint32] = rank[ids]
+    return order, renumbered
 
 
 def _stored_level(rows: NDArray[np.uint32]) -> SymmetricLevel:
