@@ -96,7 +96,7 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
         raise ValueError(f"a level of {below.groups.shape[0]} nodes is too many to key")
     first = level.first_child()
     n = level.nodes
-    table = NodeTable(8, capacity=1 << max(12, (n - 1).bit_length()))  # no regrowth
+    table = NodeTable(8)  # grows with the stored nodes (a table sized for n would not)
     ids = np.zeros(n, dtype=np.uint32)
     transforms = np.zeros(n, dtype=np.uint8)
     plain_groups = np.zeros(n, dtype=np.uint8)
@@ -117,10 +117,12 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
     # them within a slice): so the numbering, and the canonical choices it steers one
     # level up, depend on the plain DAG's order alone.
     order, ids = _by_first_use(ids, table.count)
-    groups = np.zeros(table.count, dtype=np.uint8)
+    rows = table.rows[order]
+    del table, order
+    groups = np.zeros(rows.shape[0], dtype=np.uint8)
     groups[ids] = plain_groups
     del plain_groups
-    return _Reduced(_stored_level(table.rows[order]), None, groups, ids, transforms)
+    return _Reduced(_stored_level(rows), None, groups, ids, transforms)
 
 
 def _by_first_use(
@@ -152,8 +154,9 @@ def _stored_level(rows: NDArray[np.uint32]) -> SymmetricLevel:
 def reduce_symmetric(dag: DagNodes) -> SymmetricDag:
     """The minimal DAG under mirror symmetry of a plain DAG (any node order).
 
-    Memory: besides the result, one level's map from plain to stored nodes (5 bytes a
-    plain node), its key table and one slice's temporaries.
+    Memory: besides the result, one level's map from plain to stored nodes (6 bytes a
+    plain node), its key table (48 bytes a slot, at most twice as many slots as stored
+    nodes plus a slice) and a few slices' temporaries.
 
     Args:
         dag: a plain DAG; equal nodes of a level may repeat (the result is minimal anyway).
