@@ -12,9 +12,10 @@ with the same 16/32-bit pointers (``symmetry.plain_sizes``) over the v1 payload,
 pointer compaction alone would give; *build s* the plain build's wall time; *sym s* the
 reduction and the SSVDAG file; *over* ``sym s / build s`` (goal <= 0.30); *cpu over* the same
 for CPU seconds (process time: less sensitive to a loaded machine); *read s* the reader.
+Timings are the best of ``--repeat`` runs (1 by default).
 
     python bench/bench_symmetry.py [--max-depth 15] [--min-depth 10] [--meshes NAME ...]
-        [--json OUT] [--plain-only]
+        [--json OUT] [--plain-only] [--repeat N]
 
 ``--plain-only`` builds the plain DAGs and stops (for a peak-memory baseline with
 ``/usr/bin/time -v``).
@@ -68,18 +69,30 @@ def clock() -> tuple[float, float]:
     return time.perf_counter(), time.process_time()
 
 
-def measure(mesh: Path, depth: int) -> dict[str, Any]:
-    """One mesh at one depth: bytes, counts, timings (seconds)."""
-    wall0, cpu0 = clock()
-    built = build_mesh(mesh, BuildOptions(depth=depth))
-    wall1, cpu1 = clock()
+def _timed(run: Any, repeat: int) -> tuple[Any, float, float]:
+    """``run()``'s result and its smallest wall and CPU seconds over ``repeat`` runs."""
+    best_wall = best_cpu = float("inf")
+    result = None
+    for _ in range(repeat):
+        wall0, cpu0 = clock()
+        result = run()
+        wall1, cpu1 = clock()
+        best_wall, best_cpu = min(best_wall, wall1 - wall0), min(best_cpu, cpu1 - cpu0)
+    return result, best_wall, best_cpu
+
+
+def measure(mesh: Path, depth: int, repeat: int = 1) -> dict[str, Any]:
+    """One mesh at one depth: bytes, counts, timings (seconds, the best of ``repeat``)."""
+    built, build_s, build_cpu_s = _timed(
+        lambda: build_mesh(mesh, BuildOptions(depth=depth)), repeat
+    )
     plain_file = svdag_format.decode(built.data)
     plain = svdag_format.to_nodes(plain_file)
     header = plain_file.header
     extra = {"builder": header["builder"], "stats": header["stats"]}
-    wall2, cpu2 = clock()
-    stats, data = symmetric_file(plain, Grid.from_header(header), extra)
-    wall3, cpu3 = clock()
+    grid = Grid.from_header(header)
+    (stats, data), sym_s, sym_cpu_s = _timed(lambda: symmetric_file(plain, grid, extra), repeat)
+    wall3, _ = clock()
     same = same_dag(decode_ssvdag(data), plain)
     wall4, _ = clock()
     return {
@@ -94,11 +107,11 @@ def measure(mesh: Path, depth: int) -> dict[str, Any]:
         "plain_level_nodes": [lv["svdag_nodes"] for lv in stats["levels"]],
         "ssvdag_level_nodes": [lv["dag_nodes"] for lv in stats["levels"]],
         "file_bytes": len(data),
-        "build_s": wall1 - wall0,
-        "build_cpu_s": cpu1 - cpu0,
+        "build_s": build_s,
+        "build_cpu_s": build_cpu_s,
         "plain_write_s": built.stats["timings"]["write"],
-        "sym_s": wall3 - wall2,
-        "sym_cpu_s": cpu3 - cpu2,
+        "sym_s": sym_s,
+        "sym_cpu_s": sym_cpu_s,
         "read_s": wall4 - wall3,
         "same": same,
     }
@@ -128,6 +141,7 @@ def main() -> None:
     parser.add_argument("--meshes", nargs="+", default=DEFAULT_MESHES)
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     parser.add_argument("--plain-only", action="store_true", help="build the plain DAGs only")
+    parser.add_argument("--repeat", type=int, default=1, help="timings: the best of N runs")
     args = parser.parse_args()
     print(f"CPU: {cpu_name()}")
     if args.plain_only:
@@ -140,7 +154,7 @@ def main() -> None:
     rows = []
     for name in args.meshes:
         for depth in range(args.min_depth, args.max_depth + 1):
-            rows.append(measure(MESHES / name, depth))
+            rows.append(measure(MESHES / name, depth, args.repeat))
             print(row(rows[-1]), flush=True)
             if args.json is not None:
                 args.json.write_text(json.dumps(rows, indent=1))
