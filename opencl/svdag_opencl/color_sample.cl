@@ -34,7 +34,8 @@
 // wrap along u, wrap along v (COLOR_WRAP_*); texels are RGBA8 words (r in the low
 // byte), row by row from the image's top. srgb_to_linear[256]: the linear value of
 // each 8-bit sRGB code; srgb_steps[255]: the linear value at which code c + 1 starts
-// (the 8-bit code of a linear value is the number of steps at or below it).
+// (the 8-bit code of a linear value is the number of steps at or below it);
+// srgb_start[SRGB_START_BINS]: the code of each value b / SRGB_START_BINS.
 
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 #pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
@@ -45,6 +46,12 @@
 
 #define NO_KEY 0xffffffffffffffffUL
 
+// dot and cross products with plain operators (PoCL calls its builtins: common.h).
+inline double dot3(double3 a, double3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+inline double3 cross3(double3 a, double3 b) {
+    return (double3)(a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x);
+}
+
 // ------------------------------------------------------------------ geometry
 
 // The point of triangle (a, b, c) nearest to the origin, as weights (wa, wb, wc) of
@@ -53,11 +60,11 @@
 // in: a vertex's, an edge's, or the face's.
 inline double3 nearest_on_face(double3 a, double3 b, double3 c) {
     const double3 ab = b - a, ac = c - a;
-    const double d1 = -dot(ab, a), d2 = -dot(ac, a);  // ab.(p - a), ac.(p - a), p = 0
+    const double d1 = -dot3(ab, a), d2 = -dot3(ac, a);  // ab.(p - a), ac.(p - a), p = 0
     if (d1 <= 0.0 && d2 <= 0.0) return (double3)(1.0, 0.0, 0.0);
-    const double d3 = -dot(ab, b), d4 = -dot(ac, b);
+    const double d3 = -dot3(ab, b), d4 = -dot3(ac, b);
     if (d3 >= 0.0 && d4 <= d3) return (double3)(0.0, 1.0, 0.0);
-    const double d5 = -dot(ab, c), d6 = -dot(ac, c);
+    const double d5 = -dot3(ab, c), d6 = -dot3(ac, c);
     if (d6 >= 0.0 && d5 <= d6) return (double3)(0.0, 0.0, 1.0);
     // Twice the signed areas of the sub-triangles (p', b, c), (a, p', c), (a, b, p'),
     // p' the origin's projection on the plane, over |ab x ac|: its barycentrics.
@@ -83,9 +90,9 @@ inline double3 nearest_on_face(double3 a, double3 b, double3 c) {
 // The point of segment (a, b) nearest to the origin: the weight of b.
 inline double nearest_on_segment(double3 a, double3 b) {
     const double3 ab = b - a;
-    const double len2 = dot(ab, ab);
+    const double len2 = dot3(ab, ab);
     if (!(len2 > 0.0)) return 0.0;
-    const double t = -dot(a, ab) / len2;
+    const double t = -dot3(a, ab) / len2;
     return t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
 }
 
@@ -96,8 +103,8 @@ inline double3 mix3(double3 w, double3 a, double3 b, double3 c) {
 // The weights of the point of triangle (a, b, c) nearest to the origin; a
 // triangle of zero area (a segment or a point): the nearest point of its three sides.
 inline double3 nearest_weights(double3 a, double3 b, double3 c) {
-    const double3 n = cross(b - a, c - a);
-    if (dot(n, n) > 0.0) return nearest_on_face(a, b, c);
+    const double3 n = cross3(b - a, c - a);
+    if (dot3(n, n) > 0.0) return nearest_on_face(a, b, c);
     const double tab = nearest_on_segment(a, b), tbc = nearest_on_segment(b, c),
                  tca = nearest_on_segment(c, a);
     const double3 sides[3] = {(double3)(1.0 - tab, tab, 0.0), (double3)(0.0, 1.0 - tbc, tbc),
@@ -106,7 +113,7 @@ inline double3 nearest_weights(double3 a, double3 b, double3 c) {
     double best_d = INFINITY;
     for (int e = 0; e < 3; ++e) {
         const double3 q = mix3(sides[e], a, b, c);
-        const double d = dot(q, q);
+        const double d = dot3(q, q);
         if (d < best_d) {
             best_d = d;
             best = sides[e];
@@ -127,11 +134,15 @@ inline double3 voxel_centre(int3 voxel) {
 
 // The key of triangle t at the voxel: (the squared distance from the voxel's centre
 // to the triangle, as a float's bits: for non-negative floats their order) << 32 | t.
+inline ulong nearest_key_of(double3 a, double3 b, double3 c, uint t) {
+    const double3 q = mix3(nearest_weights(a, b, c), a, b, c);
+    return ((ulong)as_uint((float)dot3(q, q)) << 32) | t;
+}
+
 inline ulong nearest_key(__global const double *tri, uint t, int3 voxel) {
     double3 v[3];
     triangle_at(tri, t, voxel_centre(voxel), v);
-    const double3 q = mix3(nearest_weights(v[0], v[1], v[2]), v[0], v[1], v[2]);
-    return ((ulong)as_uint((float)dot(q, q)) << 32) | t;
+    return nearest_key_of(v[0], v[1], v[2], t);
 }
 
 // ------------------------------------------------------------ 1. set leaves
@@ -169,49 +180,70 @@ __kernel void clear_leaves(__global ulong *leaves, __global const uint *codes, u
 
 // ------------------------------------------------------ 2. nearest triangles
 
-// Where a brick's voxels keep their nearest triangle.
+// One work-item's walk: where the brick's voxels keep their nearest triangle, the
+// triangle it walks (its index and vertices), and the last leaf it looked up (the
+// voxels of a column and of the next columns mostly share leaves).
 typedef struct {
     __global const ulong *leaves;  // set leaf i + 1 by leaf code, 0 elsewhere
     __global const ulong *masks;
     __global const uint *base;
     __global ulong *keys;          // one per set voxel of the brick
-    __global const double *tri;
     int3 origin;                   // the brick's minimum corner, in leaves
-} Slots;
+    uint t;
+    double3 v[3];
+    double3 normal;                // the triangle's unit normal (0 for no area), and
+    double offset;                 // normal . v[0]: its plane, for a lower bound
+    int3 leaf;                     // the last leaf looked up (global, in leaves)
+    ulong mask;                    // its mask (0: not set)
+    uint base_slot;                // the slot of its first set voxel
+} Walk;
 
-// Keep triangle t for the voxel (global coordinates) if it is the nearest so far.
-inline void offer(const Slots *s, int3 voxel, uint t) {
-    const int3 at = (voxel >> 2) - s->origin;
-    const ulong entry = s->leaves[leaf_code(at.x, at.y, at.z)];
-    if (entry == 0) return;
-    const uint leaf = (uint)(entry - 1);
+inline void walk_leaf(Walk *w, int3 leaf) {
+    w->leaf = leaf;
+    const int3 at = leaf - w->origin;
+    const ulong entry = w->leaves[leaf_code(at.x, at.y, at.z)];
+    w->mask = entry == 0 ? 0 : w->masks[entry - 1];
+    w->base_slot = entry == 0 ? 0 : w->base[entry - 1];
+}
+
+// Keep the walk's triangle for the voxel (global coordinates) if it is the nearest so far.
+inline void offer(Walk *w, int3 voxel) {
+    const int3 leaf = voxel >> 2;
+    if (leaf.x != w->leaf.x || leaf.y != w->leaf.y || leaf.z != w->leaf.z) walk_leaf(w, leaf);
     const int3 q = voxel & 3;
     const uint bit = LEAF_BIT(q.x, q.y, q.z);
-    const ulong mask = s->masks[leaf];
-    if (((mask >> bit) & 1) == 0) return;  // (the walk is the voxelizer's: not expected)
-    const uint slot = s->base[leaf] + (uint)__builtin_popcountl(mask & (((ulong)1 << bit) - 1));
-    __atomic_fetch_min(&s->keys[slot], nearest_key(s->tri, t, voxel), __ATOMIC_RELAXED);
+    if (((w->mask >> bit) & 1) == 0) return;  // (the walk is the voxelizer's: not expected)
+    const uint slot = w->base_slot + (uint)__builtin_popcountl(w->mask & (((ulong)1 << bit) - 1));
+    const double3 p = voxel_centre(voxel);
+    // The voxel's best key so far (it only decreases). The squared distance to the
+    // plane bounds the distance to the triangle from below: a triangle whose bound
+    // exceeds the best distance by more than the float keys' and the doubles' rounding
+    // cannot be nearer, nor tie, and is skipped unchanged by the order of the walks.
+    const ulong best = __atomic_load_n(&w->keys[slot], __ATOMIC_RELAXED);
+    const double plane = dot3(w->normal, p) - w->offset;
+    const double bound = (double)as_float((uint)(best >> 32));  // NaN while none: no skip
+    if (plane * plane > bound * (1.0 + 1e-6) + 1e-12) return;
+    const ulong key = nearest_key_of(w->v[0] - p, w->v[1] - p, w->v[2] - p, w->t);
+    if (key < best) __atomic_fetch_min(&w->keys[slot], key, __ATOMIC_RELAXED);
 }
 
 // A tile inside the triangle's (u, v) projection: every voxel of each column's plane
 // range (voxelize.cl's inside_tile, voxel by voxel).
-inline void offer_inside_tile(const Slots *s, const Setup *st, __global const int *k, int tu,
-                              int tv, uint t) {
+inline void offer_inside_tile(Walk *s, const Setup *st, __global const int *k, int tu, int tv) {
     int4 lo[4], hi[4];
     tile_plane_ranges(st, k, tu, tv, lo, hi);
     for (int b = 0; b < 4; ++b) {
         const int l[4] = {lo[b].x, lo[b].y, lo[b].z, lo[b].w};
         const int h[4] = {hi[b].x, hi[b].y, hi[b].z, hi[b].w};
         for (int i = 0; i < 4; ++i) {
-            for (int w = l[i]; w <= h[i]; ++w) offer(s, to_xyz(k[6], 4 * tu + i, 4 * tv + b, w), t);
+            for (int w = l[i]; w <= h[i]; ++w) offer(s, to_xyz(k[6], 4 * tu + i, 4 * tv + b, w));
         }
     }
 }
 
 // A tile across the projection's edges, or any tile of a degenerate triangle,
 // column by column and voxel by voxel (voxelize.cl's border_tile and column_voxels).
-inline void offer_columns(const Slots *s, const Setup *st, __global const int *k, int tu, int tv,
-                          uint t) {
+inline void offer_columns(Walk *s, const Setup *st, __global const int *k, int tu, int tv) {
     const bool degenerate = k[7] != 0;
     const int u_first = max_i(4 * tu, k[0]), u_last = min_i(4 * tu + 3, k[3]);
     const int v_first = max_i(4 * tv, k[1]), v_last = min_i(4 * tv + 3, k[4]);
@@ -222,7 +254,7 @@ inline void offer_columns(const Slots *s, const Setup *st, __global const int *k
             const int2 range = degenerate ? (int2)(k[2], k[5]) : column_w_range(st, k, u, v);
             for (int w = range.x; w <= range.y; ++w) {
                 if (!inside && !side_views_ok(st, u, v, w)) continue;
-                offer(s, to_xyz(k[6], u, v, w), t);
+                offer(s, to_xyz(k[6], u, v, w));
             }
         }
     }
@@ -240,7 +272,6 @@ __kernel void nearest_triangles(__global const double *tri_d,
                                 __global const ulong *masks,
                                 __global const uint *base,
                                 __global ulong *keys) {
-    const Slots s = {leaves, masks, base, keys, tri, brick.xyz >> 2};
     const uint item = get_global_id(0);
     if (item >= first[n_tri]) return;
     uint lo = 0, hi = n_tri;
@@ -257,14 +288,21 @@ __kernel void nearest_triangles(__global const double *tri_d,
     const int tu_first = tu0 + (j % per_row) * segment;
     const int tu_last = min_i(tu_first + segment - 1, tu1);
     const Setup st = load_setup(tri_d + (size_t)t * TRI_DOUBLES);
+    Walk s = {leaves, masks, base, keys, brick.xyz >> 2, t};
+    triangle_at(tri, t, (double3)(0.0, 0.0, 0.0), s.v);
+    const double3 n = cross3(s.v[1] - s.v[0], s.v[2] - s.v[0]);
+    const double len = sqrt(dot3(n, n));
+    s.normal = len > 0.0 ? n / len : (double3)(0.0, 0.0, 0.0);
+    s.offset = dot3(s.normal, s.v[0]);
+    walk_leaf(&s, brick.xyz >> 2);
     const bool degenerate = k[7] != 0;
     for (int tu = tu_first; tu <= tu_last; ++tu) {
         const int side = tile_side(&st, tu, tv);
         if (side < 0) continue;
         if (!degenerate && side > 0) {
-            offer_inside_tile(&s, &st, k, tu, tv, t);
+            offer_inside_tile(&s, &st, k, tu, tv);
         } else {
-            offer_columns(&s, &st, k, tu, tv, t);
+            offer_columns(&s, &st, k, tu, tv);
         }
     }
 }
@@ -283,6 +321,7 @@ typedef struct {
     __global const uint *texels;
     __global const double *srgb_to_linear;
     __global const double *srgb_steps;
+    __global const uchar *srgb_start;
     uint flags;  // COLOR_HAS_UV | COLOR_HAS_RGB: whether tri_uv, tri_rgb hold data
 } Scene;
 
@@ -292,22 +331,27 @@ inline long lfloor(double x) {
     return t - (x < (double)t);
 }
 
-// Texel index i of a texture n texels wide, by the sampler's wrap mode (OpenGL's).
-inline long wrap_texel(long i, long n, int mode) {
-    if (mode == COLOR_WRAP_CLAMP) return i < 0 ? 0 : (i >= n ? n - 1 : i);
-    if (mode == COLOR_WRAP_MIRROR) {
-        long m = i % (2 * n);
-        m = m < 0 ? m + 2 * n : m;
-        return m < n ? m : 2 * n - 1 - m;
+// The two texels (i, i + 1) that a texel coordinate f (texel centres at integers) lies
+// between, along an axis n texels long, by the sampler's wrap mode (OpenGL's: repeat
+// modulo n, clamp to the edge, mirror with period 2 n), and f's fraction past i.
+inline int2 texel_pair(double f, int n, int mode, double *frac) {
+    const long i = lfloor(f);
+    *frac = f - (double)i;
+    if (mode == COLOR_WRAP_CLAMP) {
+        const long lo = i < 0 ? 0 : (i >= n ? n - 1 : i);
+        const long hi = i + 1 < 0 ? 0 : (i + 1 >= n ? n - 1 : i + 1);
+        return (int2)((int)lo, (int)hi);
     }
-    const long m = i % n;
-    return m < 0 ? m + n : m;
+    const long period = mode == COLOR_WRAP_MIRROR ? 2 * (long)n : (long)n;
+    long a = i % period;
+    a = a < 0 ? a + period : a;
+    const long b = a + 1 == period ? 0 : a + 1;
+    if (mode == COLOR_WRAP_REPEAT) return (int2)((int)a, (int)b);
+    return (int2)((int)(a < n ? a : period - 1 - a), (int)(b < n ? b : period - 1 - b));
 }
 
-inline double3 texel(const Scene *sc, __global const int *info, long x, long y) {
-    const long w = info[1], h = info[2];
-    const long i = wrap_texel(x, w, info[3]), j = wrap_texel(y, h, info[4]);
-    const uint px = sc->texels[(size_t)info[0] + (size_t)(j * w + i)];
+inline double3 texel(const Scene *sc, __global const int *info, int x, int y) {
+    const uint px = sc->texels[(size_t)info[0] + (size_t)y * (size_t)info[1] + (size_t)x];
     return (double3)(sc->srgb_to_linear[px & 255], sc->srgb_to_linear[(px >> 8) & 255],
                      sc->srgb_to_linear[(px >> 16) & 255]);
 }
@@ -316,24 +360,24 @@ inline double3 texel(const Scene *sc, __global const int *info, long x, long y) 
 // has its centre at u = (i + 0.5) / width, v = 1 - (j + 0.5) / height), in linear RGB.
 inline double3 sample_texture(const Scene *sc, int x, double u, double v) {
     __global const int *info = sc->tex_info + (size_t)x * TEX_INFO_INTS;
-    const double fx = u * info[1] - 0.5, fy = (1.0 - v) * info[2] - 0.5;
-    const long x0 = lfloor(fx), y0 = lfloor(fy);
-    const double ax = fx - (double)x0, ay = fy - (double)y0;
-    const double3 top = (1.0 - ax) * texel(sc, info, x0, y0) + ax * texel(sc, info, x0 + 1, y0);
+    double ax, ay;
+    const int2 i = texel_pair(u * info[1] - 0.5, info[1], info[3], &ax);
+    const int2 j = texel_pair((1.0 - v) * info[2] - 0.5, info[2], info[4], &ay);
+    const double3 top = (1.0 - ax) * texel(sc, info, i.x, j.x) + ax * texel(sc, info, i.y, j.x);
     const double3 bottom =
-        (1.0 - ax) * texel(sc, info, x0, y0 + 1) + ax * texel(sc, info, x0 + 1, y0 + 1);
+        (1.0 - ax) * texel(sc, info, i.x, j.y) + ax * texel(sc, info, i.y, j.y);
     return (1.0 - ay) * top + ay * bottom;
 }
 
-// The 8-bit sRGB code of a linear value: the number of steps at or below it (a binary
-// search; below 0 gives 0, above 1 gives 255, NaN gives 0).
+// The 8-bit sRGB code of a linear value: the number of steps at or below it (below 0
+// or NaN: 0; 1 and above: 255). srgb_start[b] is the code at b / SRGB_START_BINS;
+// steps are further apart than a bin, so at most one more step lies in x's bin.
 inline uchar encode_srgb(const Scene *sc, double x) {
-    uint lo = 0, hi = 255;
-    while (lo < hi) {
-        const uint mid = (lo + hi) / 2;
-        if (sc->srgb_steps[mid] <= x) lo = mid + 1; else hi = mid;
-    }
-    return (uchar)lo;
+    if (!(x > 0.0)) return 0;
+    if (x >= 1.0) return 255;
+    uint c = sc->srgb_start[(int)(x * SRGB_START_BINS)];
+    while (c < 255 && sc->srgb_steps[c] <= x) ++c;
+    return (uchar)c;
 }
 
 // The colour of triangle t at its point nearest to the voxel's centre.
@@ -389,13 +433,14 @@ __kernel void shade_leaves(__global const uint *codes,
                            __global const uint *texels,
                            __global const double *srgb_to_linear,
                            __global const double *srgb_steps,
+                           __global const uchar *srgb_start,
                            uint flags,
                            __global uchar *rgb,
                            __global int4 *missing,
                            __global uint *missing_count,
                            uint missing_capacity) {
     const Scene sc = {tri, tri_material, tri_uv, tri_rgb, mat_rgb, mat_texture, tex_info,
-                      texels, srgb_to_linear, srgb_steps, flags};
+                      texels, srgb_to_linear, srgb_steps, srgb_start, flags};
     const uint i = get_global_id(0);
     if (i >= n) return;
     const uint code = codes[i];
@@ -458,10 +503,11 @@ __kernel void shade_listed(__global const int4 *listed,
                            __global const uint *texels,
                            __global const double *srgb_to_linear,
                            __global const double *srgb_steps,
+                           __global const uchar *srgb_start,
                            uint flags,
                            __global uchar *rgb) {
     const Scene sc = {tri, tri_material, tri_uv, tri_rgb, mat_rgb, mat_texture, tex_info,
-                      texels, srgb_to_linear, srgb_steps, flags};
+                      texels, srgb_to_linear, srgb_steps, srgb_start, flags};
     const uint i = get_global_id(0);
     if (i >= n) return;
     const int4 e = listed[i];

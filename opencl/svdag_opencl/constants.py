@@ -54,6 +54,8 @@ COLOR_WRAP_MIRROR = 2
 TEX_INFO_INTS = 5
 COLOR_HAS_UV = 1
 COLOR_HAS_RGB = 2
+# Bins of the table that starts the encoding of linear values to 8-bit sRGB codes.
+SRGB_START_BINS = 4096
 
 KERNEL_DEFINES: dict[str, int] = {
     "LEAF_DEPTH": LEAF_DEPTH,
@@ -77,6 +79,7 @@ KERNEL_DEFINES: dict[str, int] = {
     "TEX_INFO_INTS": TEX_INFO_INTS,
     "COLOR_HAS_UV": COLOR_HAS_UV,
     "COLOR_HAS_RGB": COLOR_HAS_RGB,
+    "SRGB_START_BINS": SRGB_START_BINS,
 }
 
 

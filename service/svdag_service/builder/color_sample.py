@@ -21,11 +21,11 @@ from typing import Any
 import numpy as np
 import pyopencl as cl
 from numpy.typing import NDArray
-from svdag_opencl.constants import COLOR_HAS_RGB, COLOR_HAS_UV, TEX_INFO_INTS
+from svdag_opencl.constants import COLOR_HAS_RGB, COLOR_HAS_UV, SRGB_START_BINS, TEX_INFO_INTS
 from svdag_opencl.device import Device
 
 from svdag.format import popcount64
-from svdag_service.builder.materials import MeshColors, srgb8_to_linear, srgb_steps
+from svdag_service.builder.materials import MeshColors, srgb8_to_linear, srgb_start, srgb_steps
 from svdag_service.builder.mesh_errors import MeshTooLarge
 
 __all__ = ["MAX_BRICK_VOXELS", "BrickLeaves", "BrickTriangles", "ColorSampler"]
@@ -103,6 +103,7 @@ class ColorSampler:
             self._upload(texels),
             self._upload(srgb8_to_linear(np.arange(256))),
             self._upload(srgb_steps()),
+            self._upload(srgb_start(SRGB_START_BINS)),
         ]
         self._nearest = device.kernel("color_sample", "nearest_triangles")
         self._shade = device.kernel("color_sample", "shade_leaves")

@@ -49,6 +49,7 @@ __all__ = [
     "TextureBudget",
     "linear_to_srgb8",
     "srgb8_to_linear",
+    "srgb_start",
     "srgb_steps",
 ]
 
@@ -66,9 +67,7 @@ UV_LIMIT = float(1 << 20)
 def srgb8_to_linear(codes: NDArray[Any]) -> NDArray[np.float64]:
     """Linear values (float64, 0..1) of 8-bit sRGB codes (any shape, 0..255)."""
     s = np.asarray(codes, dtype=np.float64) / 255.0
-    out: NDArray[np.float64] = np.where(
-        s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4
-    )
+    out: NDArray[np.float64] = np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4)
     return out
 
 
@@ -76,6 +75,12 @@ def srgb_steps() -> NDArray[np.float64]:
     """(255,) float64: the linear value at which 8-bit sRGB code ``c + 1`` begins, the
     decoded midpoint of codes ``c`` and ``c + 1`` (a value at a step goes up)."""
     return srgb8_to_linear(np.arange(255) + 0.5)
+
+
+def srgb_start(bins: int) -> NDArray[np.uint8]:
+    """(bins,) uint8: the 8-bit sRGB code of each linear value ``b / bins``
+    (:func:`linear_to_srgb8`), where the kernel's encoding starts its search."""
+    return linear_to_srgb8(np.arange(bins) / bins)
 
 
 def linear_to_srgb8(linear: NDArray[Any]) -> NDArray[np.uint8]:
