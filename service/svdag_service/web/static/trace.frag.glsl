@@ -13,7 +13,10 @@
 // voxels a side); with every level loaded u_hit_level = depth - 1 and the hits are
 // voxels, as in the OpenCL tracer.
 //
-// Colours: not yet (the colours issue): the hook is viewer.js's colourSupport().
+// Colours (u_colours, with every level loaded): the hit voxel's colour index by the
+// index walk, its 8-bit sRGB colour decoded from the SVCC stream (colors.h's
+// voxel_index and svcc_color; colours.js has the data), and that colour, made linear,
+// as the albedo in place of the face's tint.
 precision highp float;
 precision highp int;
 precision highp usampler2D;
@@ -31,6 +34,14 @@ uniform vec3 u_up;
 uniform vec3 u_light;
 uniform vec2 u_size;  // the canvas, pixels
 uniform bool u_shadows;
+uniform bool u_colours;
+uniform usampler2D u_prefix;  // the sibling prefix of the pointer at each payload word
+uniform usampler2D u_svcc;  // the SVCC stream's words, then two zero words
+uniform int u_svcc_shift;  // log2 of u_svcc's width
+uniform uint u_svcc_k;  // the chunk size's log2
+uniform uint u_svcc_base_at;  // the word of weight_base[0]
+uniform uint u_svcc_records_bit;  // the bit of block record 0
+uniform uint u_svcc_weights_bit;  // the bit of the weight section
 
 out vec4 colour;
 
@@ -216,6 +227,110 @@ Hit trace(vec3 o, vec3 d, float t_max) {
     return none;
 }
 
+// --- colours ------------------------------------------------------------------------
+
+uint texel(usampler2D t, int shift, uint i) {
+    uint row_mask = (1u << uint(shift)) - 1u;
+    return texelFetch(t, ivec2(int(i & row_mask), int(i >> uint(shift))), 0).r;
+}
+
+uint popcount32(uint x) {
+    x = x - ((x >> 1) & 0x55555555u);
+    x = (x & 0x33333333u) + ((x >> 2) & 0x33333333u);
+    return (((x + (x >> 4)) & 0x0f0f0f0fu) * 0x01010101u) >> 24;
+}
+
+// colors.h's voxel_index: the depth-first index of the set voxel v. A descent from the
+// root along v's path adding each pointer's sibling prefix, then in its leaf the set
+// bits before v's bit x + 4 y + 16 z.
+uint voxel_index(ivec3 v) {
+    int leaf_level = u_depth - 2;
+    uint node = 0u;
+    uint mask = word(0u);
+    uint index = 0u;
+    for (int level = 0; level < MAX_LEVELS; ++level) {
+        if (level >= leaf_level) {
+            break;
+        }
+        int s = u_depth - 1 - level;  // the level's bit of the voxel's coordinates
+        ivec3 b = (v >> s) & 1;
+        uint c = uint(b.x | (b.y << 1) | (b.z << 2));
+        uint slot = node + 1u + popcount8(mask & ((1u << c) - 1u));
+        index += texel(u_prefix, u_row_shift, slot);
+        node = word(slot);
+        mask = word(node);
+    }
+    uint bit = uint((v.x & 3) + 4 * (v.y & 3) + 16 * (v.z & 3));
+    uint lo = word(node), hi = word(node + 1u);
+    return index + (bit < 32u ? popcount32(lo & ((1u << bit) - 1u))
+                              : popcount32(lo) + popcount32(hi & ((1u << (bit - 32u)) - 1u)));
+}
+
+uint svcc_word(uint i) {
+    return texel(u_svcc, u_svcc_shift, i);
+}
+
+// The stream's field of `width` (1 .. 31) bits at bit p, the first the least significant.
+uint svcc_bits(uint p, uint width) {
+    uint w = p >> 5, s = p & 31u;
+    uint lo = svcc_word(w) >> s;
+    uint v = s == 0u ? lo : lo | (svcc_word(w + 1u) << (32u - s));
+    return v & ((1u << width) - 1u);
+}
+
+// colors.h's svcc_color: the colour r | g << 8 | b << 16 of voxel v. Its block is the
+// last of its chunk (chunk = v >> k) whose start <= v's place in the chunk, by binary
+// search over the chunk's records (R = 2 k + 57 bits: start k, offset k + 5, mode 4, e0
+// and e1 24 each); then its b-bit weight w and the exact integer lerp per channel,
+//   d = 2^b - 1,  c = (e0 (d - w) + e1 w + (d - 1) / 2) / d   (b >= 1),  e0 (b = 0),
+// or, mode 9, the raw 24-bit colour.
+uint svcc_color(uint v) {
+    uint k = u_svcc_k, R = 2u * k + 57u;
+    uint chunk = v >> k;
+    uint place = v - (chunk << k);
+    uint lo = svcc_word(8u + 2u * chunk), hi = svcc_word(10u + 2u * chunk);
+    for (int i = 0; i < 40; ++i) {  // (at most 2^12 blocks a chunk: 13 halvings)
+        if (hi - lo <= 1u) {
+            break;
+        }
+        uint mid = (lo + hi) >> 1;
+        bool before = svcc_bits(u_svcc_records_bit + mid * R, k) <= place;
+        lo = before ? mid : lo;
+        hi = before ? hi : mid;
+    }
+    uint r = u_svcc_records_bit + lo * R;
+    uint head = svcc_bits(r, 2u * k + 5u);  // start | offset << k
+    uint start = head & ((1u << k) - 1u), offset = head >> k;
+    uint mode_e0 = svcc_bits(r + 2u * k + 5u, 28u);  // mode | e0 << 4
+    uint mode = mode_e0 & 15u;
+    uint bits = mode == 9u ? 24u : mode;
+    uint at = u_svcc_weights_bit + svcc_word(u_svcc_base_at + 2u * chunk) + offset +
+              (place - start) * bits;
+    uint w = bits > 0u ? svcc_bits(at, bits) : 0u;
+    if (mode == 9u) {
+        return w;
+    }
+    uint e0 = mode_e0 >> 4;
+    if (bits == 0u) {
+        return e0;
+    }
+    uint e1 = svcc_bits(r + 2u * k + 33u, 24u);
+    uint d = (1u << bits) - 1u, bias = (d - 1u) >> 1;
+    uint rgb = 0u;
+    for (uint ch = 0u; ch < 24u; ch += 8u) {
+        uint a = (e0 >> ch) & 0xffu, b = (e1 >> ch) & 0xffu;
+        rgb |= ((a * (d - w) + b * w + bias) / d) << ch;
+    }
+    return rgb;
+}
+
+// 8-bit sRGB to linear (materials.py's srgb8_to_linear).
+vec3 srgb_to_linear(uint rgb) {
+    vec3 s = vec3(uvec3(rgb, rgb >> 8, rgb >> 16) & 0xffu) / 255.0;
+    vec3 low = vec3(lessThanEqual(s, vec3(0.04045)));
+    return mix(pow((s + 0.055) / 1.055, vec3(2.4)), s / 12.92, low);
+}
+
 // render.h's direct_light: Lambert for a face entered along `axis`.
 float direct_light(vec3 d, int axis) {
     if (axis < 0) {
@@ -240,6 +355,9 @@ void main() {
         vec3 tint = a == 0 ? vec3(0.90, 0.62, 0.50)
                   : a == 1 ? vec3(0.85, 0.85, 0.80)
                   : a == 2 ? vec3(0.55, 0.68, 0.90) : vec3(0.75);
+        if (u_colours && h.edge == 1) {
+            tint = srgb_to_linear(svcc_color(voxel_index(h.lo)));
+        }
         float direct = direct_light(d, a);
         if (u_shadows && direct > 0.0) {
             // From the face plane, just off it on the ray's side (render_secondary).

@@ -8,11 +8,14 @@
 // State for people and tests on <html>: data-svdag = "loading" | "ready" (the first
 // complete frame is drawn) | "error" (the message is shown); data-svdag-level (file levels
 // drawn), data-svdag-levels (the file's levels), data-svdag-detail = "coarse" | "full" |
-// "limited" (the deeper levels do not fit this browser's textures). window.svdagViewer has
-// the numbers (timings, camera) and benchmark(frames).
+// "limited" (the deeper levels do not fit this browser's textures), data-svdag-colours
+// (a DAG with colours: "colours" once they are drawn, after the last level; else why
+// not). Colours come from the file's counts and colors sections (colours.js).
+// window.svdagViewer has the numbers (timings, camera) and benchmark(frames).
 
 import { ApiError, getJSON } from "./api.js";
 import * as cam from "./camera.js";
+import { colourLimit, fetchColours, siblingPrefixes, streamLayout } from "./colours.js";
 import { fetchChunk, planChunks, readHeader } from "./dag-stream.js";
 
 const root = document.documentElement;
@@ -88,11 +91,31 @@ function textureShape(gl, words) {
   return { shift, width: 1 << shift, rows: Math.max(1, Math.ceil(words / (1 << shift))) };
 }
 
-/** Colours (the colours issue): the hook where the viewer will take them. For now it only
- * says whether the DAG has them: the header's "colors" section or the build's option. */
+/** Colours: "none" (the DAG has none), "loading" (its sections are on their way: they
+ * are drawn once every level is), or why the viewer cannot show them (colours.js). */
 function colourSupport(header, stats) {
   const has = Boolean(header.colors) || Boolean(stats && stats.options && stats.options.colors);
-  return has ? "colours: not yet in the viewer" : "none";
+  if (!has) return "none";
+  if (!header.colors) return "colours: the file has no colors section";
+  return colourLimit(header) || "loading";
+}
+
+function integerTexture(gl, shape) {
+  const texture = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_2D, texture);
+  gl.texStorage2D(gl.TEXTURE_2D, 1, gl.R32UI, shape.width, shape.rows);
+  for (const p of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) {
+    gl.texParameteri(gl.TEXTURE_2D, p, gl.NEAREST);
+  }
+  return texture;
+}
+
+/** All of `data` (shape.width * shape.rows words) into `texture`. */
+function fillTexture(gl, texture, shape, data) {
+  gl.bindTexture(gl.TEXTURE_2D, texture);
+  gl.pixelStorei(gl.UNPACK_ALIGNMENT, 4);
+  gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, shape.width, shape.rows, gl.RED_INTEGER,
+    gl.UNSIGNED_INT, data);
 }
 
 class Renderer {
@@ -111,11 +134,13 @@ class Renderer {
     this.prog = program(gl, shaderSource);
     this.u = {};
     const names = ["words", "row_shift", "depth", "hit_level", "box_lo", "box_hi", "eye",
-      "forward", "right", "up", "light", "size", "shadows"];
+      "forward", "right", "up", "light", "size", "shadows", "colours", "prefix", "svcc",
+      "svcc_shift", "svcc_k", "svcc_base_at", "svcc_records_bit", "svcc_weights_bit"];
     for (const name of names) this.u[name] = gl.getUniformLocation(this.prog, `u_${name}`);
     this.boxLo = camera.box_lo;
     this.boxHi = camera.box_hi;
     this.hitLevel = -1;
+    this.colours = null; // {prefix, svcc, svccShape, layout} once setColours ran
     this.vao = gl.createVertexArray();
   }
 
@@ -125,12 +150,45 @@ class Renderer {
     const shape = textureShape(gl, words);
     this.shape = shape;
     this.cpu = new Uint32Array(shape.width * shape.rows);
-    this.texture = gl.createTexture();
-    gl.bindTexture(gl.TEXTURE_2D, this.texture);
-    gl.texStorage2D(gl.TEXTURE_2D, 1, gl.R32UI, shape.width, shape.rows);
-    for (const p of [gl.TEXTURE_MIN_FILTER, gl.TEXTURE_MAG_FILTER]) {
-      gl.texParameteri(gl.TEXTURE_2D, p, gl.NEAREST);
+    this.texture = integerTexture(gl, shape);
+  }
+
+  /** The colours ({counts, stream} of colours.js), with every level loaded: the sibling
+   * prefixes (parallel to the payload words, the same texture shape) and the stream. */
+  setColours({ counts, stream }) {
+    const gl = this.gl;
+    const prefixWords = siblingPrefixes(this.cpu, this.header, counts);
+    const prefix = integerTexture(gl, this.shape);
+    fillTexture(gl, prefix, this.shape, prefixWords);
+    const layout = streamLayout(stream);
+    const svccShape = textureShape(gl, stream.length);
+    if (svccShape.rows > gl.getParameter(gl.MAX_TEXTURE_SIZE)) {
+      throw new Error("the colour stream exceeds this browser's texture limits");
     }
+    const words = new Uint32Array(svccShape.width * svccShape.rows);
+    words.set(stream);
+    const svcc = integerTexture(gl, svccShape);
+    fillTexture(gl, svcc, svccShape, words);
+    this.colours = { prefix, svcc, svccShape, layout };
+  }
+
+  bindColours() {
+    const { gl, u, colours } = this;
+    const on = colours !== null && this.hitLevel === this.depth - 1;
+    gl.uniform1i(u.colours, on ? 1 : 0);
+    gl.uniform1i(u.prefix, 1);
+    gl.uniform1i(u.svcc, 2);
+    if (!on) return; // (units 1 and 2 stay unbound: the shader does not read them)
+    const { layout } = colours;
+    gl.activeTexture(gl.TEXTURE1);
+    gl.bindTexture(gl.TEXTURE_2D, colours.prefix);
+    gl.activeTexture(gl.TEXTURE2);
+    gl.bindTexture(gl.TEXTURE_2D, colours.svcc);
+    gl.uniform1i(u.svcc_shift, colours.svccShape.shift);
+    gl.uniform1ui(u.svcc_k, layout.k);
+    gl.uniform1ui(u.svcc_base_at, layout.baseAt);
+    gl.uniform1ui(u.svcc_records_bit, layout.recordsBit);
+    gl.uniform1ui(u.svcc_weights_bit, layout.weightsBit);
   }
 
   /** Words offset.. of the payload arrived: into the texture. */
@@ -171,6 +229,7 @@ class Renderer {
     for (const name of ["eye", "forward", "right", "up", "light"]) gl.uniform3fv(u[name], c[name]);
     gl.uniform2f(u.size, this.canvas.width, this.canvas.height);
     gl.uniform1i(u.shadows, shadows ? 1 : 0);
+    this.bindColours();
     gl.drawArrays(gl.TRIANGLES, 0, 3);
     const pixel = new Uint8Array(4); // reading a pixel waits for the frame
     gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, pixel);
@@ -275,7 +334,10 @@ async function load() {
   viewer.orbit = { ...camera.orbit };
   viewer.colours = colourSupport(header, stats);
   currentBasis = camera;
+  const colours = viewer.colours === "loading" ? fetchColours(url, header, payloadStart) : null;
+  colours?.catch(() => null); // (awaited below, once every level is drawn)
   $("colours").textContent = viewer.colours === "none" ? "" : viewer.colours;
+  root.dataset.svdagColours = viewer.colours;
   renderer = new Renderer(canvas, shaderSource, header, camera);
   const gl = renderer.gl;
   const maxSize = gl.getParameter(gl.MAX_TEXTURE_SIZE);
@@ -313,7 +375,27 @@ async function load() {
     showLevel(chunks[next - 1].last, levels.length, fits);
   }
   viewer.timings.fullDetail = performance.now();
+  if (colours !== null) await showColours(colours, fits === levels.length);
   $("status").textContent = `${(header.voxels || 0).toLocaleString()} voxels, depth ${header.depth}`;
+}
+
+/** With every level loaded, the colours: uploaded, drawn, and said so. A DAG whose
+ * colours cannot be shown (a bad section, a stream over the textures) stays drawn. */
+async function showColours(colours, complete) {
+  if (!complete) {
+    viewer.colours = "colours: not shown (the deeper levels exceed this browser's "
+      + "textures)";
+  } else {
+    try {
+      renderer.setColours(await colours);
+      drawNow();
+      viewer.colours = "colours";
+    } catch (err) {
+      viewer.colours = `colours: not shown (${err.message || err})`;
+    }
+  }
+  $("colours").textContent = viewer.colours;
+  root.dataset.svdagColours = viewer.colours;
 }
 
 /** Draw `frames` frames turning the camera a little each time: frames per second. */
