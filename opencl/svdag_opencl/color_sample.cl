@@ -342,6 +342,7 @@ inline int2 texel_pair(double f, int n, int mode, double *frac) {
         const long hi = i + 1 < 0 ? 0 : (i + 1 >= n ? n - 1 : i + 1);
         return (int2)((int)lo, (int)hi);
     }
+    if (i >= 0 && i + 1 < n) return (int2)((int)i, (int)i + 1);  // inside: every mode alike
     const long period = mode == COLOR_WRAP_MIRROR ? 2 * (long)n : (long)n;
     long a = i % period;
     a = a < 0 ? a + period : a;
