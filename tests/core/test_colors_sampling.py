@@ -23,7 +23,7 @@ from svdag_service.builder import morton
 from svdag_service.builder.color_sample import ColorSampler
 from svdag_service.builder.materials import DEFAULT_COLOR, Material, MeshColors
 from svdag_service.builder.mesh import load_mesh, load_triangles
-from svdag_service.builder.pipeline import BuildOptions, BuildResult, build_mesh
+from svdag_service.builder.pipeline import BuildOptions, BuildResult, build_mesh, grid_for
 from svdag_service.builder.voxelize import BrickVoxelizer, to_grid, voxelize_grid_colored
 from tests.paths import MESHES
 
@@ -426,3 +426,24 @@ def test_cli_refuses_a_colour_error_without_colours(
     assert "a color error needs colors" in capsys.readouterr().err
     assert main([*args, "--colors", "--color-error", "300"]) == 2
     assert not (tmp_path / "x.svdag").exists()
+
+
+def test_one_plain_material_skips_the_kernels_with_the_same_colours(device: Device) -> None:
+    """A brick whose triangles share one material without texture or vertex colours is
+    coloured without the kernels; the kernels give the same colours (two equal materials)."""
+    triangles = load_triangles(MESHES / "suzanne.obj")
+    grid = grid_for(triangles, 6)
+    tri = to_grid(triangles, np.asarray(grid.origin), grid.voxel_size)
+    factor = (0.3, 0.55, 0.021)
+    one = MeshColors(np.zeros(len(tri), np.int32), [Material(factor)])
+    two = MeshColors((np.arange(len(tri)) % 2).astype(np.int32), [Material(factor)] * 2)
+    runs = []
+    for colors in (one, two):
+        samplers: list[ColorSampler] = []
+        pieces = list(voxelize_grid_colored(device, tri, colors, 6, 4, sampler=samplers))
+        runs.append((np.concatenate([rgb for *_, rgb in pieces]), samplers[0]))
+    (fast, skipped), (slow, walked) = runs
+    assert skipped.constant_bricks == len(pieces) > 8
+    assert walked.constant_bricks < len(pieces) / 4  # bricks of one triangle, or of even ones
+    np.testing.assert_array_equal(fast, slow)
+    assert len(np.unique(slow, axis=0)) == 1

@@ -25,7 +25,13 @@ from svdag_opencl.constants import COLOR_HAS_RGB, COLOR_HAS_UV, SRGB_START_BINS,
 from svdag_opencl.device import Device
 
 from svdag.format import popcount64
-from svdag_service.builder.materials import MeshColors, srgb8_to_linear, srgb_start, srgb_steps
+from svdag_service.builder.materials import (
+    MeshColors,
+    linear_to_srgb8,
+    srgb8_to_linear,
+    srgb_start,
+    srgb_steps,
+)
 from svdag_service.builder.mesh_errors import MeshTooLarge
 
 __all__ = ["MAX_BRICK_VOXELS", "BrickLeaves", "BrickTriangles", "ColorSampler"]
@@ -82,6 +88,9 @@ class ColorSampler:
     Attributes:
         fallback_voxels: set voxels that no triangle visited in the walk, coloured by the
             fallback search (none expected).
+        constant_bricks: bricks whose triangles all have one material that colours every
+            point alike (no texture, no vertex colours): their voxels get its colour
+            without the kernels (the rule's result all the same).
         seconds: time spent in the colour pass.
     """
 
@@ -89,6 +98,7 @@ class ColorSampler:
         self.device = device
         self.colors = colors
         self.fallback_voxels = 0
+        self.constant_bricks = 0
         self.seconds = 0.0
         self.flags = (COLOR_HAS_UV if colors.uv is not None else 0) | (
             COLOR_HAS_RGB if colors.rgb is not None else 0
@@ -162,6 +172,10 @@ class ColorSampler:
             )
         if total == 0:
             return np.zeros((0, 3), dtype=np.uint8)
+        constant = self._constant_colour(mesh_index)
+        if constant is not None:
+            self.constant_bricks += 1
+            return np.tile(constant, (total, 1))
         base = np.zeros(len(masks), dtype=np.uint32)
         base[1:] = np.cumsum(counts[:-1])
         ctx, queue, mf = self.device.context, self.device.queue, cl.mem_flags
@@ -181,6 +195,21 @@ class ColorSampler:
         out = np.empty((total, 3), dtype=np.uint8)
         cl.enqueue_copy(queue, out, rgb)
         return out
+
+    def _constant_colour(self, mesh_index: NDArray[np.int64]) -> NDArray[np.uint8] | None:
+        """The one colour every voxel of a brick gets when all its triangles have the same
+        material, which a point's position cannot change (no vertex colours, no texture
+        sampled): that material's factor, encoded as the kernel encodes it. None otherwise."""
+        if self.colors.rgb is not None or mesh_index.size == 0:
+            return None
+        used = self.colors.material[mesh_index]
+        first = int(used[0])
+        if not np.all(used == first):
+            return None
+        material = self.colors.materials[first]
+        if material.texture >= 0 and self.colors.uv is not None:
+            return None
+        return linear_to_srgb8(np.asarray(material.factor, dtype=np.float64))
 
     def _attributes(self, mesh_index: NDArray[np.int64]) -> list[Any]:
         """The brick's triangles' material, UV and vertex colour buffers."""
