@@ -23,6 +23,8 @@ from svdag_service.builder import morton
 from svdag_service.builder.color_sample import ColorSampler
 from svdag_service.builder.materials import DEFAULT_COLOR, Material, MeshColors
 from svdag_service.builder.mesh import load_mesh, load_triangles
+from svdag_service.builder.mesh_errors import MeshTooLarge
+from svdag_service.builder.mesh_limits import MeshLimits
 from svdag_service.builder.pipeline import BuildOptions, BuildResult, build_mesh, grid_for
 from svdag_service.builder.voxelize import BrickVoxelizer, to_grid, voxelize_grid_colored
 from tests.paths import MESHES
@@ -447,3 +449,19 @@ def test_one_plain_material_skips_the_kernels_with_the_same_colours(device: Devi
     assert walked.constant_bricks < len(pieces) / 4  # bricks of one triangle, or of even ones
     np.testing.assert_array_equal(fast, slow)
     assert len(np.unique(slow, axis=0)) == 1
+
+
+def test_gltf_texture_problems() -> None:
+    """An unreadable texture is a warning naming the file's material (its factor colours);
+    one over the pixel limit is refused on its declared size."""
+    vertices, faces, uv = uv_sphere((0.0, 0.0, 0.0), 0.8, 12, 6)
+    broken = glb(vertices, faces, uv=uv, image=b"not an image", factor=(0.5, 0.5, 0.5, 1.0))
+    loaded = load_mesh(broken, "glb", colors=True)
+    assert loaded.warnings == [
+        "material 0 ('surface'): its texture (image 0) could not be read; its factor alone is used"
+    ]
+    assert loaded.colors is not None
+    assert loaded.colors.materials[int(loaded.colors.material[0])] == Material((0.5, 0.5, 0.5))
+    big = glb(vertices, faces, uv=uv, image=png(quadrants(64, QUADRANT_COLOURS)))
+    with pytest.raises(MeshTooLarge, match="texture image 0 has 64 x 64 = 4096 pixels"):
+        load_mesh(big, "glb", colors=True, limits=MeshLimits(texture_pixels=4000))

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import dataclasses
 import json
 import math
 import struct
@@ -60,12 +61,14 @@ class SourceMaterial:
         texture: what names its base colour texture (an image index, a file), or None.
         wrap: the texture's wrap modes along u and v.
         notes: warnings to give if the material is used (options that are ignored).
+        label: how messages name it (None: by the name trimesh gives it).
     """
 
     factor: tuple[float, float, float] | None = None
     texture: str | None = None
     wrap: tuple[int, int] = (WRAP_REPEAT, WRAP_REPEAT)
     notes: tuple[str, ...] = ()
+    label: str | None = None
 
 
 @dataclass
@@ -111,7 +114,10 @@ def _gltf_sources(data: bytes, kind: str, resolver: Any, budget: TextureBudget) 
     for i, material in enumerate(materials if isinstance(materials, list) else []):
         if not isinstance(material, dict):
             continue
-        found[MATERIAL_TAG.format(i)] = _gltf_material(doc, i, material, blobs, budget)
+        source = _gltf_material(doc, i, material, blobs, budget)
+        name = material.get("name")
+        label = f"{i} ({name!r})" if isinstance(name, str) and name else str(i)
+        found[MATERIAL_TAG.format(i)] = dataclasses.replace(source, label=label)
         material["name"] = MATERIAL_TAG.format(i)
     if not found:
         return MaterialSources(data)

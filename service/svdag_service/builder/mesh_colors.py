@@ -127,8 +127,9 @@ class ColorCollector:
             if raw is not None and np.asarray(raw).shape == (n_vertices, 2):
                 uv = clean_uv(np.asarray(raw)[faces])
             else:
+                source = self.sources.materials.get(str(getattr(visual.material, "name", "")))
                 self.warnings.append(
-                    f"material {_name(visual.material)} has a texture but its triangles no "
+                    f"material {_name(visual.material, source)} has a texture but its triangles no "
                     "UVs: its factor alone is used"
                 )
                 index = self._untextured(index)
@@ -173,10 +174,10 @@ class ColorCollector:
         image = _trimesh_image(material)
         texture = -1
         if image is not None:
-            texture = self._texture(image, source, _name(material))
+            texture = self._texture(image, source, _name(material, source))
         elif source is not None and source.texture is not None:
             self.warnings.append(
-                f"material {_name(material)}: its texture ({source.texture}) could not be "
+                f"material {_name(material, source)}: its texture ({source.texture}) could not be "
                 "read; its factor alone is used"
             )
         self.materials.append(Material(factor, texture))
@@ -213,7 +214,10 @@ def _stand_in(material: Any) -> bool:
     return isinstance(material, SimpleMaterial) and getattr(material, "_name", None) is None
 
 
-def _name(material: Any) -> str:
+def _name(material: Any, source: SourceMaterial | None = None) -> str:
+    """How messages name a material: its file's label, else trimesh's name, quoted."""
+    if source is not None and source.label is not None:
+        return source.label
     return repr(str(getattr(material, "name", "") or "(unnamed)"))
 
 
