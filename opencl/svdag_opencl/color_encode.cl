@@ -27,12 +27,12 @@
 #define RAW_MODE 9
 #define RAW_BITS 24
 #define MAX_LERP_BITS 8
-#define AXIS_ITERATIONS 8
+#define AXIS_ITERATIONS 4
 #define AXIS_BITS 15     // the principal axis is kept below 2^AXIS_BITS a component
 #define FIT_CACHE 16     // endpoint candidates remembered per block start (by length)
-#define SHORT_RUN 6      // a chain's run shorter than this is short: the next searches skip
-#define MAX_SKIP 32      // ... over up to this many voxels
-#define REFINE 1         // bisection steps after a chain's search doubled its length
+#define SHORT_RUN 4      // a chain's run shorter than this is short: the next searches skip
+#define MAX_SKIP 16      // ... over up to this many voxels
+#define REFINE 2         // bisection steps after a chain's search doubled its length
 
 typedef struct {
     int len;
@@ -88,9 +88,10 @@ static int iabs(int v) { return v < 0 ? -v : v; }
 
 static long labs_(long v) { return v < 0 ? -v : v; }
 
-// floor(x / d) for 0 <= x < 2^16 and 1 <= d <= 255 is (x * ceil(2^24 / d)) >> 24: with
-// e = ceil(2^24 / d) d - 2^24 < d, the product overshoots x / d by x e / (d 2^24) < 1 / d.
-static uint recip24(int d) { return (uint)(((1u << 24) + (uint)d - 1u) / (uint)d); }
+// floor(x / D) for 0 <= x < 2^16 and D = 2^b - 1 <= 255 is (x * ceil(2^24 / D)) >> 24: with
+// e = ceil(2^24 / D) D - 2^24 < D, the product overshoots x / D by x e / (D 2^24) < 1 / D.
+__constant uint RECIP24[MAX_LERP_BITS + 1] = {
+    0, 16777216, 5592406, 2396746, 1118482, 541201, 266306, 132105, 65794};
 
 
 // ---- fits --------------------------------------------------------------------------
@@ -234,14 +235,14 @@ static void endpoint_candidates(__global const uchar *rgb, __global const int *s
 typedef struct {
     int base[3], span[3], e0[3];
     int d, norm;
-    uint recip;  // recip24(d)
-    long inv;    // floor(2^32 / (2 |span|^2)), 0 for e0 = e1
+    uint recip;  // RECIP24[bits]
+    long inv;    // floor(2^31 / |span|^2) = floor(2^32 / (2 |span|^2)); 0 for e0 = e1 or D = 1
 } Lerp;
 
 static Lerp make_lerp(const int e0[3], const int e1[3], int bits) {
     Lerp l;
     l.d = (1 << bits) - 1;
-    l.recip = recip24(l.d);
+    l.recip = RECIP24[bits];
     l.norm = 0;
     for (int ch = 0; ch < 3; ++ch) {
         l.e0[ch] = e0[ch];
@@ -249,7 +250,7 @@ static Lerp make_lerp(const int e0[3], const int e1[3], int bits) {
         l.base[ch] = e0[ch] * l.d + (l.d - 1) / 2;
         l.norm += l.span[ch] * l.span[ch];
     }
-    l.inv = l.norm > 0 ? (1L << 32) / (2 * l.norm) : 0;
+    l.inv = l.norm > 0 && bits > 1 ? (long)((1u << 31) / (uint)l.norm) : 0;  // (D = 1: unused)
     return l;
 }
 
@@ -345,21 +346,14 @@ static void set_block(Block *out, int len, int bits, const int e0[3], const int 
     }
 }
 
-// Whether voxels lo .. lo + len - 1 fit one bits-bit block (bits >= 1), given that the
-// block *known (the same bits, shorter) fits: its endpoints if the voxels past it fit
-// them too, else the first candidate pair that fits (the voxels past *known checked
-// first: that is where a pair fails). The block goes to *out.
-static bool fit(__global const uchar *rgb, __global const int *sums, int lo, int len, int bits,
-                int error, Candidates cache[FIT_CACHE], const Block *known, Block *out) {
-    int split = lo + known->len;
-    Lerp l = make_lerp(known->e0, known->e1, bits);
-    if (weights_fit(rgb, split, lo + len, &l, error)) {
-        set_block(out, len, bits, known->e0, known->e1);
-        return true;
-    }
+// Whether voxels lo .. lo + len - 1 fit one bits-bit block (bits >= 1) with one of the
+// candidate pairs (the first that does goes to *out); the voxels from split on are
+// checked first (where a pair fails, when the voxels before split fit another pair).
+static bool fit(__global const uchar *rgb, __global const int *sums, int lo, int len,
+                int split, int bits, int error, Candidates cache[FIT_CACHE], Block *out) {
     const Candidates *cand = candidates_of(rgb, sums, lo, len, error, cache);
     for (int p = 0; p < cand->pairs; ++p) {
-        l = make_lerp(cand->e[p][0], cand->e[p][1], bits);
+        Lerp l = make_lerp(cand->e[p][0], cand->e[p][1], bits);
         if (weights_fit(rgb, split, lo + len, &l, error) && weights_fit(rgb, lo, split, &l, error)) {
             set_block(out, len, bits, cand->e[p][0], cand->e[p][1]);
             return true;
@@ -373,9 +367,10 @@ static bool fit(__global const uchar *rgb, __global const int *sums, int lo, int
 // A chunk's blocks are a shortest path: from voxel p, a block of mode m may end at any q
 // with p < q <= reach_m[p], costing RECORD_BITS + bits(m) (q - p); a raw block may end
 // anywhere. reach_0 is exact for one-colour blocks (every channel's range within 2 E).
-// For b-bit blocks, chains give it: a chain cuts the chunk greedily into the longest
-// b-bit blocks the fits find, and each chain block's endpoint pair is then extended over
-// every neighbouring voxel that it holds within the error (a *run*); any part of a run
+// For b-bit blocks, chains give it: a chain cuts the chunk greedily into long b-bit
+// blocks that the fits find (grow below; where they stay short it searches at every few
+// voxels only), and each chain block's endpoint pair holds within the error over all of
+// its neighbouring voxels that the search and a backward scan reach (a *run*); any part of a run
 // is a block with the run's endpoints, so reach_b[p] is the furthest run end over the
 // runs of p (p itself when none), with the pair of that run. reach_m is non-decreasing
 // in p, so the shortest path's minima over q are sliding-window minima (deques).
@@ -387,7 +382,7 @@ static bool fit(__global const uchar *rgb, __global const int *sums, int lo, int
 #define PAIR_AT (CHOICE_AT + 4 * CHUNK)
 #define REACH_AT (PAIR_AT + 8 * MAX_LERP_BITS * CHUNK)
 #define DEQUE_AT (REACH_AT + 2 * (MAX_LERP_BITS + 1) * CHUNK)
-#define SCRATCH_BYTES (DEQUE_AT + 2 * (MAX_LERP_BITS + 1) * (CHUNK + 1))
+#define SCRATCH_BYTES ((DEQUE_AT + 2 * (MAX_LERP_BITS + 1) * (CHUNK + 1) + 63) / 64 * 64)
 
 typedef struct {
     __global int *sums;      // SUMS (CHUNK + 1)
@@ -454,9 +449,10 @@ static bool holds(__global const uchar *rgb, int i, const Lerp *l, int error) {
     return weight_within(c, l, error) >= 0;
 }
 
-// A long bits-bit block from lo (not past hi) that the fits find: lengths from start
-// (halved while they fail), doubled while they fit, then REFINE bisection steps between
-// the last that fits and the first that fails. (The chain extends its pair further.)
+// A long bits-bit block from lo (not past hi): a fit at length start (halved while none
+// is found), its pair extended over every next voxel that it holds; then fits at twice
+// the length, each pair found extended in turn, until one fails, then REFINE bisection
+// steps. Its length is where its pair stops holding.
 static Block grow(__global const uchar *rgb, __global const int *sums, int lo, int hi,
                   int bits, int start, int error) {
     Candidates cache[FIT_CACHE];
@@ -466,27 +462,31 @@ static Block grow(__global const uchar *rgb, __global const int *sums, int lo, i
     int c0[3];
     colour_at(rgb, lo, c0);
     set_block(&good, 1, bits, c0, c0);  // one voxel always fits
-    int len = clamp_int(start, 2, limit), bad_len = limit + 1;
-    while (len > 1 && !fit(rgb, sums, lo, len, bits, error, cache, &good, &trial)) {
-        bad_len = len;
+    if (limit == 1) return good;
+    int len = clamp_int(start, 2, limit), bad = limit + 1, refine = REFINE;
+    while (len > 1 && !fit(rgb, sums, lo, len, lo + 1, bits, error, cache, &trial)) {
+        bad = len;
         len /= 2;
     }
     if (len > 1) good = trial;
-    for (len = 2 * good.len; len < bad_len; len *= 2) {
-        len = min(len, limit);
-        if (!fit(rgb, sums, lo, len, bits, error, cache, &good, &trial)) {
-            bad_len = len;
-            break;
+    for (;;) {
+        Lerp l = make_lerp(good.e0, good.e1, bits);
+        int end = lo + good.len;
+        while (end < hi && holds(rgb, end, &l, error)) ++end;
+        good.len = end - lo;
+        if (good.len == limit) break;
+        if (bad <= good.len) bad = limit + 1;
+        len = min(2 * good.len, limit);
+        if (len >= bad) {
+            if (refine-- <= 0) break;
+            len = (good.len + bad) / 2;
+            if (len <= good.len) break;
         }
-        good = trial;
-        if (len == limit) break;
-    }
-    for (int step = 0; step < REFINE && bad_len - good.len > 1; ++step) {
-        int middle = (good.len + bad_len) / 2;
-        if (fit(rgb, sums, lo, middle, bits, error, cache, &good, &trial))
+        if (fit(rgb, sums, lo, len, lo + good.len, bits, error, cache, &trial)) {
             good = trial;
-        else
-            bad_len = middle;
+        } else {
+            bad = len;
+        }
     }
     return good;
 }
@@ -500,8 +500,7 @@ static void chain(__global const uchar *rgb, int n, int bits, int error, Scratch
     for (int pos = 0; pos < n;) {
         Block b = grow(rgb, s->sums, pos, n, bits, hint / 2, error);
         Lerp l = make_lerp(b.e0, b.e1, bits);
-        int lo = pos, hi = pos + b.len;
-        while (hi < n && holds(rgb, hi, &l, error)) ++hi;
+        int lo = pos, hi = pos + b.len;  // (grow extended the pair forwards)
         while (lo > 0 && holds(rgb, lo - 1, &l, error)) --lo;
         uint e0 = pack_rgb(b.e0), e1 = pack_rgb(b.e1);
         for (int p = lo; p < hi; ++p) {

@@ -5,10 +5,12 @@ svdag.colors.encode's."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from svdag_opencl.device import Device
+from svdag_opencl.device import Device, kernel_source
 
 from svdag import colors
 from svdag_service.builder.color_encode import CHUNK, ColorEncoder
@@ -145,3 +147,16 @@ def test_bad_input(device: Device) -> None:
         encoder.add(np.zeros((1, 3), np.uint8))
     with pytest.raises(ValueError, match="finished"):
         encoder.finish()
+
+
+def test_the_kernels_reciprocals_divide_exactly() -> None:
+    """color_encode.cl decodes a level as (x * RECIP24[b]) >> 24 for x < 2^16: exactly
+    x // (2^b - 1), the decoder's division, for every x and b."""
+    table = re.search(r"RECIP24\[[^]]*\] = \{([^}]*)\}", kernel_source("color_encode"))
+    assert table is not None
+    recip = [int(v) for v in table.group(1).split(",")]
+    x = np.arange(1 << 16, dtype=np.int64)
+    for bits in range(1, 9):
+        d = (1 << bits) - 1
+        assert recip[bits] == -(-(1 << 24) // d)
+        assert np.array_equal((x * recip[bits]) >> 24, x // d)

@@ -43,12 +43,10 @@ def chain_modes(max_error: int) -> int:
     low errors gain from more levels, high errors from fewer and longer blocks (the
     figures of ``make bench-colors-codec`` chose them)."""
     if max_error == 0:
-        return 0b1110
+        return 0b110
     if max_error <= 3:
         return 0b11110
-    if max_error <= 5:
-        return 0b1110
-    return 0b110
+    return 0b1110
 
 
 def _scratch_bytes(device: Device) -> int:
