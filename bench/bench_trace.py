@@ -33,7 +33,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag import DAG
-from svdag.voxel_order import depth_first_key
 from svdag_service.builder.color_encode import ColorEncoder
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
@@ -95,10 +94,9 @@ def colored(name: str, depth: int, error: int) -> tuple[bytes, bytes]:
     data = built(name, depth)
     path = CACHE / f"{name}-{depth}-e{error}.svcc"
     if not path.exists():
-        ijk = np.concatenate(list(DAG(data).iter_voxels()))
-        ijk = ijk[np.argsort(depth_first_key(ijk, depth), kind="stable")]
         encoder = ColorEncoder(error)
-        encoder.add(texture(ijk, 1 << depth))
+        for ijk in DAG(data).iter_voxels():  # (in the depth-first order of the colours)
+            encoder.add(texture(ijk, 1 << depth))
         path.write_bytes(encoder.finish())
     return data, path.read_bytes()
 

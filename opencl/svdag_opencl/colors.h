@@ -10,13 +10,21 @@
 //
 // Device data (layout.py's device_colors, in the words' own indexing, packed or
 // unpacked):
-//   prefix32[slot]  the sibling prefix of the child pointer at words[slot], for
-//                   the levels from `wide_levels` down (every node of them holds
-//                   fewer than 2^32 voxels); other entries unused;
-//   prefix64[slot]  the same as a ulong, for the top `wide_levels` levels (their
-//                   slots are the lowest word indices: levels are stored root first);
-//   svcc            the SVCC stream (client/svdag/colors.py) as little-endian
-//                   uint words, then two zero words (a field read takes two).
+//   prefixes   the sibling prefix of each child pointer (slot) of the levels from
+//              `wide_levels` down (every node of them holds fewer than 2^32 voxels),
+//              level by level in the narrowest of 1, 2 or 4 bytes that holds the
+//              level's largest: words 2 L and 2 L + 1 (L < PREFIX_LEVELS) give level
+//              L's first slot, and its data's first word | log2(bytes) << 30; the
+//              prefix of slot s is the field of that width at byte (s - first) << log2
+//              of the data (a surface's deepest levels take a byte or two: the walk's
+//              loads hit the caches more often). Words 2 PREFIX_LEVELS and the next:
+//              where the lane walk's table of the top levels is, and their number
+//              (colors_simd.h);
+//   prefix64   a ulong per slot, for the top `wide_levels` levels (their slots are the
+//              lowest word indices: levels are stored root first);
+//   svcc       the SVCC stream (client/svdag/colors.py) as little-endian uint
+//              words, then two zero words (a field read takes two), then its group
+//              table (below).
 //
 // The index walk is a descent from the root along the hit voxel's path: the nodes
 // the traversal has just visited, mostly still in the caches.
@@ -24,12 +32,30 @@
 #ifndef SVCC_RAW_MODE
 #define SVCC_RAW_MODE 9  // a block of 24-bit raw colours (colors.py's RAW_MODE)
 #endif
+#ifdef TRACE_COLORS
+#if !defined(SVCC_GROUP_LOG2) || SVCC_GROUP_LOG2 < 1 || SVCC_GROUP_LOG2 > 12
+#error "build with layout.py's COLOR_OPTIONS: -DSVCC_GROUP_LOG2=1..12"
+#endif
+#else
+#define SVCC_GROUP_LOG2 12  // (unused without colours)
+#endif
 
 // The depth-first index of the set voxel (vx, vy, vz): a descent from the root
 // along its path, adding at each interior level the prefix of the pointer taken,
 // and in its leaf the set bits before its bit.
+#define PREFIX_LEVELS (TRACE_MAX_DEPTH - LEAF_DEPTH)  // (interior levels at most)
+
+// The sibling prefix of slot `slot` of level `level` (not a wide one).
+static inline uint slot_prefix(global const uint *restrict prefixes, const int level,
+                               const uint slot) {
+    const uint first = prefixes[2 * level], info = prefixes[2 * level + 1];
+    const uint width_log2 = info >> 30, pos = (slot - first) << width_log2;
+    const uint word = prefixes[(info & 0x3fffffffu) + (pos >> 2)];
+    return (word >> ((pos & 3) << 3)) & (0xffffffffu >> (32 - (8 << width_log2)));
+}
+
 static inline ulong voxel_index(global const uint *restrict words,
-                                global const uint *restrict prefix32,
+                                global const uint *restrict prefixes,
                                 global const ulong *restrict prefix64, const int wide_levels,
                                 const int depth, const int vx, const int vy, const int vz) {
     const int leaf_level = depth - LEAF_DEPTH;
@@ -39,7 +65,7 @@ static inline ulong voxel_index(global const uint *restrict words,
         const int s = depth - 1 - level;  // the level's bit of the voxel's coordinates
         const uint c = ((vx >> s) & 1) | (((vy >> s) & 1) << 1) | (((vz >> s) & 1) << 2);
         const uint slot = node + POINTERS_AT + __builtin_popcount(mask & ((1u << c) - 1u));
-        index += level < wide_levels ? prefix64[slot] : (ulong)prefix32[slot];
+        index += level < wide_levels ? prefix64[slot] : (ulong)slot_prefix(prefixes, level, slot);
         const uint p = words[slot];
 #ifdef TRACE_UNPACKED
         node = p;
@@ -60,10 +86,19 @@ static inline ulong voxel_index(global const uint *restrict words,
 // m bit-packed block records of R = 2k + 57 bits (start: k, offset: k + 5, mode: 4,
 // e0 and e1: 3 x 8), then the bit-packed weights. Bit p of the stream is bit p & 31
 // of word p >> 5.
+//
+// After the stream's words and two zero words, the host adds a *group table*
+// (layout.py's group_table): for every group of 2^H voxels (H = min(k,
+// SVCC_GROUP_LOG2); groups never cross a chunk) a word lo | hi << 16, the blocks
+// lo .. hi - 1 that hold its voxels, counted from its chunk's first block: the
+// binary search over the chunk's records becomes one over a block or two.
 
 typedef struct {
     uint k;             // chunk_log2: 2^k voxels a chunk
+    uint group_log2;    // H
     uint record_bits;   // R
+    ulong count;        // n
+    ulong groups_at;    // word of the group table
     ulong chunks;       // C
     ulong base_at;      // word of weight_base[0] (first_block[0] is word 8)
     ulong records_bit;  // bit of block record 0
@@ -86,27 +121,34 @@ static inline Svcc svcc_open(global const uint *restrict s) {
     Svcc h;
     h.k = (s[1] >> 8) & 0xff;
     h.record_bits = 2 * h.k + 57;
+    h.group_log2 = h.k < SVCC_GROUP_LOG2 ? h.k : SVCC_GROUP_LOG2;
     const ulong count = svcc_u64(s, 2), blocks = svcc_u64(s, 4);
+    h.count = count;
     h.chunks = (count + (1ul << h.k) - 1ul) >> h.k;
     h.base_at = 8 + 2 * (h.chunks + 1);
     const ulong records_byte = 32 + 8 * (2 * h.chunks + 1);
     h.records_bit = 8 * records_byte;
     h.weights_bit = 8 * (records_byte + (blocks * h.record_bits + 7) / 8);
     const ulong end = h.weights_bit + svcc_u64(s, 6);  // (the header's W: weight bits)
+    h.groups_at = (end + 31) / 32 + 2;
     h.narrow = count < (1ul << 32) && end < (1ul << 32) - 64;
     return h;
 }
 
+
+
 // Colour of voxel v (< n): r | g << 8 | b << 16. Its block: the last of its chunk's
-// whose start <= v's place in the chunk (a binary search: the chunk's first block
-// starts at 0); then its weight, and colors.py's exact integer lerp per channel,
+// whose start <= v's place in the chunk (a binary search over its group's blocks);
+// then its weight, and colors.py's exact integer lerp per channel,
 //   D = 2^b - 1,  c = (e0 (D - w) + e1 w + (D - 1) / 2) / D  (b >= 1),  e0 (b = 0),
 // or the raw 24-bit colour.
 static inline uint svcc_color(global const uint *restrict s, const Svcc *h, const ulong v) {
     const uint k = h->k, R = h->record_bits;
-    const ulong chunk = v >> k;
+    const ulong chunk = v >> k, g = v >> h->group_log2;
     const uint place = (uint)(v - (chunk << k));
-    ulong lo = svcc_u64(s, 8 + 2 * chunk), hi = svcc_u64(s, 10 + 2 * chunk);
+    const ulong first = svcc_u64(s, 8 + 2 * chunk);
+    const uint group = s[h->groups_at + g];
+    ulong lo = first + (group & 0xffff), hi = first + (group >> 16);
     while (hi - lo > 1) {
         const ulong mid = (lo + hi) >> 1;
         const int before = svcc_bits(s, h->records_bit + mid * R, k) <= place;
@@ -145,10 +187,10 @@ static inline uint svcc_color(global const uint *restrict s, const Svcc *h, cons
 // The kernel parameters a colour tracer adds after its own (color_out: 3 uchar a
 // ray, written for hits only).
 #define COLOR_PARAMS                                                                    \
-    , global const uint *restrict prefix32, global const ulong *restrict prefix64,     \
+    , global const uint *restrict prefixes, global const ulong *restrict prefix64,     \
         const int wide_levels, global const uint *restrict svcc,                        \
         global uchar *restrict color_out
-#define COLOR_INIT(c) colors_init(&(c), prefix32, prefix64, wide_levels, svcc, color_out)
+#define COLOR_INIT(c) colors_init(&(c), prefixes, prefix64, wide_levels, svcc, color_out)
 #else
 #define COLOR_PARAMS
 #define COLOR_INIT(c) ((c).wide_levels = 0)
@@ -165,7 +207,7 @@ typedef struct {
 
 typedef struct {
 #ifdef TRACE_COLORS
-    global const uint *prefix32;
+    global const uint *prefixes;
     global const ulong *prefix64;
     global const uint *svcc;
     global uchar *out;
@@ -176,10 +218,10 @@ typedef struct {
 } Colors;
 
 #ifdef TRACE_COLORS
-static inline void colors_init(Colors *c, global const uint *restrict prefix32,
+static inline void colors_init(Colors *c, global const uint *restrict prefixes,
                                global const ulong *restrict prefix64, const int wide_levels,
                                global const uint *restrict svcc, global uchar *restrict out) {
-    c->prefix32 = prefix32;
+    c->prefixes = prefixes;
     c->prefix64 = prefix64;
     c->wide_levels = wide_levels;
     c->svcc = svcc;
@@ -193,7 +235,7 @@ static inline void write_color(const Colors *c, global const uint *restrict word
                                const int depth, const int i, const int vx, const int vy,
                                const int vz) {
     const ulong index =
-        voxel_index(words, c->prefix32, c->prefix64, c->wide_levels, depth, vx, vy, vz);
+        voxel_index(words, c->prefixes, c->prefix64, c->wide_levels, depth, vx, vy, vz);
     const uint rgb = svcc_color(c->svcc, &c->h, index);
     c->out[3 * i] = (uchar)rgb;
     c->out[3 * i + 1] = (uchar)(rgb >> 8);
@@ -203,13 +245,13 @@ static inline void write_color(const Colors *c, global const uint *restrict word
 // The depth-first index of each set voxel voxels[3 i ..] (i < count): the index walk
 // alone, for the tests.
 kernel void voxel_indices(global const uint *restrict words, const int depth,
-                          global const uint *restrict prefix32,
+                          global const uint *restrict prefixes,
                           global const ulong *restrict prefix64, const int wide_levels,
                           global const int *restrict voxels, const int count,
                           global ulong *restrict out) {
     const int i = get_global_id(0);
     if (i < count) {
-        out[i] = voxel_index(words, prefix32, prefix64, wide_levels, depth, voxels[3 * i],
+        out[i] = voxel_index(words, prefixes, prefix64, wide_levels, depth, voxels[3 * i],
                              voxels[3 * i + 1], voxels[3 * i + 2]);
     }
 }

@@ -1,14 +1,19 @@
 // The colours of trace_rays_simd's hits (trace_simd.h, -DTRACE_COLORS), W at a time.
 //
-// A hit's colour is a chain of dependent loads (colors.h: the chunk table, the binary
-// search's records, the weight), each a likely cache miss on a DAG and stream larger
-// than the caches; lane by lane those misses come one after the other. Here every
-// load is a gather of W lanes, whose misses overlap:
+// A hit's colour is a chain of dependent loads (colors.h: the index walk's pointers,
+// then the stream's tables, records and weight), each a likely cache miss on a DAG
+// and stream larger than the caches; lane by lane those misses come one after the
+// other. Here every load is a gather of W lanes, whose misses overlap:
 //   * a step's hits wait in a queue (DecodeQueue: ray, voxel) until W of them are
-//     there;
-//   * then their index walks run in the lanes (one gather per level for the
-//     pointers, one for the prefixes), and their decodes (one gather per step of
-//     the binary search).
+//     there (the step itself only appends them: work in it slows every step);
+//   * then their index walks run in the lanes: the node of level `top` and the
+//     voxels before it from a table of the top levels (layout.py's top_table, after
+//     the prefixes' header), then one gather per level for the pointers and one
+//     for the prefixes;
+//   * and their decodes: one gather each for the chunk's first block, the group's
+//     blocks and the chunk's weight base, one pair per step of the binary search
+//     (rarely more than one), four words for the block's record, one pair for the
+//     weight.
 // For streams of fewer than 2^32 voxels and bits (Svcc.narrow: uint lanes); the
 // others take colors.h's lane-by-lane write_color.
 
@@ -31,16 +36,40 @@ static inline uintw popcount32w(uintw x) {
 // colors.h, every lane at once, for a narrow stream's DAG (no prefix64 level: every
 // node holds fewer than 2^32 voxels).
 static inline uintw index_walk_w(global const uint *restrict words,
-                                 global const uint *restrict prefix32, const int depth,
+                                 global const uint *restrict prefixes, const int depth,
                                  const intw m, const intw vx, const intw vy, const intw vz) {
     const int leaf_level = depth - LEAF_DEPTH;
     intw node = root_node(depth), mask = (int)words[0];
     uintw index = 0;
-    for (int level = 0; level < leaf_level; ++level) {
+    // The top levels from the table (layout.py's top_table): the cell of level `top`.
+    const int top = (int)prefixes[2 * PREFIX_LEVELS + 1];
+    if (top > 0) {
+        intw cell = 0;
+        for (int level = 0; level < top; ++level) {
+            const int s = depth - 1 - level;
+            cell = (cell << 3) | ((vx >> s) & 1) | (((vy >> s) & 1) << 1) | (((vz >> s) & 1) << 2);
+        }
+        const intw at = (int)prefixes[2 * PREFIX_LEVELS] + 2 * cell;
+        const intw e = gather_global(prefixes, at, m, 0);
+        index = as_uint16(gather_global(prefixes, at + 1, m, 0));
+#ifdef TRACE_UNPACKED
+        node = e;
+        mask = gather_global(words, e, m, 0);
+#else
+        node = NODE_INDEX(e);
+        mask = NODE_MASK(e);
+#endif
+    }
+    for (int level = top; level < leaf_level; ++level) {
         const int s = depth - 1 - level;
         const intw c = ((vx >> s) & 1) | (((vy >> s) & 1) << 1) | (((vz >> s) & 1) << 2);
         const intw slot = node + POINTERS_AT + popcount16w(mask & (((intw)(1) << c) - 1));
-        index += as_uint16(gather_global(prefix32, slot, m, 0));
+        const uint first = prefixes[2 * level], info = prefixes[2 * level + 1];
+        const uint width_log2 = info >> 30;
+        const uintw pos = as_uint16(slot - (int)first) << width_log2;
+        const uintw word = as_uint16(
+            gather_global(prefixes, (int)(info & 0x3fffffffu) + as_int16(pos >> 2), m, 0));
+        index += (word >> ((pos & 3) << 3)) & (0xffffffffu >> (32 - (8 << width_log2)));
         const intw p = gather_global(words, slot, m, 0);
 #ifdef TRACE_UNPACKED
         node = p;
@@ -70,6 +99,16 @@ static inline uintw svcc_bits_w(global const uint *restrict s, const uintw p, co
     return ((a >> sh) | ((b << 1) << (31 - sh))) & mask;
 }
 
+// The field at bit q (< 96) of the 128 bits w0 | w1 << 32 | w2 << 64 | w3 << 96, `mask`
+// wide (mask = 2^width - 1, width <= 32).
+static inline uintw record_field(const uintw w0, const uintw w1, const uintw w2, const uintw w3,
+                                 const uintw q, const uint mask) {
+    const uintw i = q >> 5, sh = q & 31;
+    const uintw a = i == 0u ? w0 : i == 1u ? w1 : w2;
+    const uintw b = i == 0u ? w1 : i == 1u ? w2 : w3;
+    return ((a >> sh) | ((b << 1) << (31 - sh))) & mask;
+}
+
 // floor(num / d), num < 2^24, 1 <= d < 2^24: a float quotient, corrected by one.
 static inline uintw divide_w(const uintw num, const uintw d) {
     const floatw q = __builtin_convertvector(num, floatw) / __builtin_convertvector(d, floatw);
@@ -83,11 +122,13 @@ static inline uintw divide_w(const uintw num, const uintw d) {
 // svcc_color of colors.h, every lane at once.
 static inline uintw svcc_color_w(global const uint *restrict s, const Svcc *h, const uintw v,
                                  const intw m) {
-    const uint k = h->k, R = h->record_bits;
-    const uintw chunk = v >> k;
+    const uint k = h->k, R = h->record_bits, H = h->group_log2;
+    const uintw chunk = v >> k, g = v >> H;
     const uintw place = v - (chunk << k);
-    uintw lo = as_uint16(gather_global(s, as_int16(8 + 2 * chunk), m, 0));
-    uintw hi = as_uint16(gather_global(s, as_int16(10 + 2 * chunk), m, 0));
+    const uintw first = as_uint16(gather_global(s, as_int16(8 + 2 * chunk), m, 0));
+    const uintw group = as_uint16(gather_global(s, (int)h->groups_at + as_int16(g), m, 0));
+    const uintw base = as_uint16(gather_global(s, as_int16((uint)h->base_at + 2 * chunk), m, 0));
+    uintw lo = first + (group & 0xffff), hi = first + (group >> 16);
     const uint records = (uint)h->records_bit;
     for (intw going = m & (hi - lo > 1u); lane_bits(going); going &= hi - lo > 1u) {
         const uintw mid = (lo + hi) >> 1;
@@ -95,14 +136,19 @@ static inline uintw svcc_color_w(global const uint *restrict s, const Svcc *h, c
         lo = going & before ? mid : lo;
         hi = going & ~before ? mid : hi;
     }
-    const uintw r = records + lo * R;
-    const uintw head = svcc_bits_w(s, r, (1u << (2 * k + 5)) - 1u, m);  // start | offset << k
-    const uintw mode_e0 = svcc_bits_w(s, r + (2 * k + 5), 0x0fffffffu, m);
-    const uintw e1 = svcc_bits_w(s, r + (2 * k + 33), 0xffffffu, m);
+    // The record: its R <= 81 bits lie in 4 words from bit r & ~31.
+    const uintw r = records + lo * R, sh = r & 31;
+    const intw word = as_int16(r >> 5);
+    const uintw w0 = as_uint16(gather_global(s, word, m, 0));
+    const uintw w1 = as_uint16(gather_global(s, word + 1, m, 0));
+    const uintw w2 = as_uint16(gather_global(s, word + 2, m, 0));
+    const uintw w3 = as_uint16(gather_global(s, word + 3, m, 0));
+    const uintw head = record_field(w0, w1, w2, w3, sh, (1u << (2 * k + 5)) - 1u);  // start | offset << k
+    const uintw mode_e0 = record_field(w0, w1, w2, w3, sh + (2 * k + 5), 0x0fffffffu);
+    const uintw e1 = record_field(w0, w1, w2, w3, sh + (2 * k + 33), 0xffffffu);
     const uintw mode = mode_e0 & 15, e0 = mode_e0 >> 4;
     const intw raw = mode == SVCC_RAW_MODE;
     const uintw bits = raw ? (uintw)(24) : mode;
-    const uintw base = as_uint16(gather_global(s, as_int16((uint)h->base_at + 2 * chunk), m, 0));
     const uintw at = (uint)h->weights_bit + base + (head >> k) +
                      (place - (head & ((1u << k) - 1u))) * bits;
     const uintw ones = ((uintw)(1) << bits) - 1;
@@ -129,7 +175,7 @@ __attribute__((noinline)) static void decode_queued(Colors *c, global const uint
     __builtin_memcpy(&z.v, q->vz, sizeof(z.v));
     if (c->h.narrow) {
         const intw m = lane_id < n;
-        const uintw index = index_walk_w(words, c->prefix32, depth, m, x.v, y.v, z.v);
+        const uintw index = index_walk_w(words, c->prefixes, depth, m, x.v, y.v, z.v);
         rgb.v = as_int16(svcc_color_w(c->svcc, &c->h, index, m));
         for (int l = 0; l < n; ++l) {
             const int i = r.s[l];
@@ -174,44 +220,47 @@ static inline void lanes_colors(Colors *c, global const uint *restrict words, co
 #undef QUEUE_STORE
 #undef QUEUE_SHIFT
 
-// voxel_indices (colors.h) W voxels a work-item, in the lanes (a DAG of fewer than
-// 2^32 voxels): the lane index walk alone, for the tests.
+// voxel_indices (colors.h) in the lanes, W voxels at a time, work-items taking every
+// get_global_size(0)-th W (a DAG of fewer than 2^32 voxels): the lane index walk
+// alone, for the tests.
 kernel void voxel_indices_w(global const uint *restrict words, const int depth,
-                            global const uint *restrict prefix32,
+                            global const uint *restrict prefixes,
                             global const int *restrict voxels, const int count,
                             global uint *restrict out) {
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    const int first = get_global_id(0) * W;
-    const intw m = first + lane_id < count;
-    lanes_i x, y, z, index;
-    for (int l = 0; l < W; ++l) {
-        const int i = first + l < count ? first + l : first;
-        x.s[l] = voxels[3 * i], y.s[l] = voxels[3 * i + 1], z.s[l] = voxels[3 * i + 2];
-    }
-    index.v = as_int16(index_walk_w(words, prefix32, depth, m, x.v, y.v, z.v));
-    for (int l = 0; l < W && first + l < count; ++l) {
-        out[first + l] = (uint)index.s[l];
+    for (int first = get_global_id(0) * W; first < count; first += get_global_size(0) * W) {
+        const intw m = first + lane_id < count;
+        lanes_i x, y, z, index;
+        for (int l = 0; l < W; ++l) {
+            const int i = first + l < count ? first + l : first;
+            x.s[l] = voxels[3 * i], y.s[l] = voxels[3 * i + 1], z.s[l] = voxels[3 * i + 2];
+        }
+        index.v = as_int16(index_walk_w(words, prefixes, depth, m, x.v, y.v, z.v));
+        for (int l = 0; l < W && first + l < count; ++l) {
+            out[first + l] = (uint)index.s[l];
+        }
     }
 }
 
-// decode_colors (colors.h) W indices a work-item, in the lanes (a narrow stream):
-// the lane decoder alone, for the tests.
+// decode_colors (colors.h) in the lanes, W indices at a time, work-items taking every
+// get_global_size(0)-th W (a narrow stream): the lane decoder alone, for the tests.
 kernel void decode_colors_w(global const uint *restrict svcc, global const ulong *restrict index,
                             const int count, global uchar *restrict out) {
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    const int first = get_global_id(0) * W;
-    const intw m = first + lane_id < count;
-    lanes_i v, rgb;
-    for (int l = 0; l < W; ++l) {
-        v.s[l] = first + l < count ? (int)index[first + l] : 0;
-    }
     const Svcc h = svcc_open(svcc);
-    rgb.v = as_int16(svcc_color_w(svcc, &h, as_uint16(v.v), m));
-    for (int l = 0; l < W && first + l < count; ++l) {
-        const int i = first + l;
-        out[3 * i] = (uchar)rgb.s[l];
-        out[3 * i + 1] = (uchar)(rgb.s[l] >> 8);
-        out[3 * i + 2] = (uchar)(rgb.s[l] >> 16);
+    for (int first = get_global_id(0) * W; first < count; first += get_global_size(0) * W) {
+        const intw m = first + lane_id < count;
+        lanes_i v, rgb;
+        for (int l = 0; l < W; ++l) {
+            v.s[l] = first + l < count ? (int)index[first + l] : 0;
+        }
+        rgb.v = as_int16(svcc_color_w(svcc, &h, as_uint16(v.v), m));
+        for (int l = 0; l < W && first + l < count; ++l) {
+            const int i = first + l;
+            out[3 * i] = (uchar)rgb.s[l];
+            out[3 * i + 1] = (uchar)(rgb.s[l] >> 8);
+            out[3 * i + 2] = (uchar)(rgb.s[l] >> 16);
+        }
     }
 }
 

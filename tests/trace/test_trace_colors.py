@@ -190,7 +190,7 @@ def device_indices(
     if packed:
         device_words, index = layout.packed_layout(words, depth, levels)
     dev = get_context()
-    p32, p64, wide, _ = layout.device_prefixes(dev, words, depth, levels, index)
+    p32, p64, wide, _ = layout.device_prefixes(dev, words, depth, levels, index, device_words)
     mf = cl.mem_flags
     b_words = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=device_words)
     vox = np.ascontiguousarray(voxels, dtype=np.int32)

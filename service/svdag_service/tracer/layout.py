@@ -29,7 +29,7 @@ from svdag_opencl.constants import LEAF_DEPTH, PACKED_INDEX_BITS, TRACE_MAX_DEPT
 from svdag_opencl.device import get_context
 
 from svdag.colors import ColorStream
-from svdag.format import SvdagFile, decode, popcount64
+from svdag.format import SvdagFile, decode, popcount8, popcount64
 from svdag.grid import Grid
 
 MAX_DEPTH = TRACE_MAX_DEPTH  # integer plane coordinates stay exact in float32 (2^24)
@@ -63,8 +63,11 @@ _LEAF_PLANES = tuple(
 DagSource = bytes | bytearray | memoryview | SvdagFile
 Box = tuple[tuple[int, int, int], tuple[int, int, int]]  # voxels lo <= (i, j, k) < hi
 PointerLevels = list[tuple[int, NDArray[np.int64], NDArray[np.int64]]]  # of pointer_levels
-COLOR_OPTIONS = ("-DTRACE_COLORS",)
+GROUP_LOG2 = 6  # voxels a group of the colour stream's group table: 2^GROUP_LOG2
+COLOR_OPTIONS = ("-DTRACE_COLORS", f"-DSVCC_GROUP_LOG2={GROUP_LOG2}")
 WIDE_COUNT = 1 << 32  # a level with a node of this many voxels has ulong sibling prefixes
+PREFIX_LEVELS = TRACE_MAX_DEPTH - LEAF_DEPTH  # interior levels, at most (colors.h)
+TOP_LEVELS = 4  # levels the lane index walk takes from a table (8^4 cells, 32 KiB)
 _MAX_VOXELS = 2.0**63  # (uint64 sums of counts stay exact below this)
 
 
@@ -74,9 +77,10 @@ class DeviceColors:
     beside a DAG's words to find a hit's colour.
 
     Attributes:
-        prefix32: uint32 on the device, indexed as the device words: at each child
-            pointer of the levels from ``wide_levels`` down, the voxels of its node's
-            children before it (its sibling prefix, :func:`sibling_prefixes`).
+        prefixes: uint32 words on the device: for each child pointer of the levels
+            from ``wide_levels`` down, the voxels of its node's children before it (its
+            sibling prefix, :func:`sibling_prefixes`), level by level in 1, 2 or 4
+            bytes (:func:`level_prefixes`).
         prefix64: uint64 on the device, the same for the top ``wide_levels`` levels
             (where a node can hold ``2^32`` voxels or more; at least one entry).
         wide_levels: levels, from the root, whose prefixes are in ``prefix64``.
@@ -86,7 +90,7 @@ class DeviceColors:
         max_error: the stream's ``E``.
     """
 
-    prefix32: Any  # pyopencl.Buffer
+    prefixes: Any  # pyopencl.Buffer
     prefix64: Any
     wide_levels: int
     stream: Any
@@ -95,7 +99,7 @@ class DeviceColors:
 
     @property
     def nbytes(self) -> int:
-        return int(self.prefix32.size) + int(self.prefix64.size) + int(self.stream.size)
+        return int(self.prefixes.size) + int(self.prefix64.size) + int(self.stream.size)
 
 
 @dataclass(frozen=True)
@@ -389,6 +393,7 @@ def device_prefixes(
     depth: int,
     levels: PointerLevels,
     index: NDArray[np.int64] | None,
+    device_words: NDArray[np.uint32],
 ) -> tuple[Any, Any, int, int]:
     """The sibling prefixes of a payload on the device, in the device words' indexing.
 
@@ -397,31 +402,148 @@ def device_prefixes(
         words, depth, levels: the payload and its :func:`pointer_levels`.
         index: the device index of every payload word (the packed layout's, from
             :func:`packed_layout`), ``None`` for the payload as it is.
+        device_words: the words as uploaded (packed, or ``words``).
 
     Returns:
-        ``(prefix32, prefix64, wide_levels, voxels)``: the buffers and the count of
+        ``(prefixes, prefix64, wide_levels, voxels)``: the buffers and the count of
         :class:`DeviceColors`, and the DAG's voxel count.
     """
     prefixes, widest, total = sibling_prefixes(words, depth, levels)
     wide = max((i + 1 for i, w in enumerate(widest) if w >= WIDE_COUNT), default=0)
     slots = [lv[1] if index is None else index[lv[1]] for lv in levels]
-    p32 = np.zeros(max((int(a.max()) + 1 for a in slots if a.size), default=1), np.uint32)
     p64 = np.zeros(max((int(a.max()) + 1 for a in slots[:wide] if a.size), default=1), np.uint64)
-    for level, (at, prefix) in enumerate(zip(slots, prefixes, strict=True)):
-        if level < wide:
-            p64[at] = prefix
-        else:
-            p32[at] = prefix.astype(np.uint32)
+    for at, prefix in zip(slots[:wide], prefixes[:wide], strict=True):
+        p64[at] = prefix
+    top = 0 if wide else min(TOP_LEVELS, len(levels))
+    table = top_table(device_words, depth, slots, prefixes, top, packed=index is not None)
+    narrow = level_prefixes(slots, prefixes, wide, table, top)
     mf = cl.mem_flags
     b64 = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=p64)
-    return _device_words(dev, p32), b64, wide, total
+    return _device_words(dev, narrow), b64, wide, total
 
 
-def device_stream(dev: Any, stream: bytes) -> Any:
+def top_table(
+    device_words: NDArray[np.uint32],
+    depth: int,
+    slots: list[NDArray[np.int64]],
+    prefixes: list[NDArray[np.uint64]],
+    top: int,
+    *,
+    packed: bool,
+) -> NDArray[np.uint32]:
+    """The lane index walk's table of the top ``top`` levels (colors_simd.h): for each
+    cell of level ``top`` (``8^top`` of them, child indices from the root down, the
+    root's the most significant), the node that holds it (what the walk would hold
+    there: the pointer word to it, packed; its word index, unpacked) and the voxels
+    before it in the depth-first order (below 2^32); 0, 0 for an empty cell.
+
+    Returns:
+        (2 * 8^top,) uint32, node and count of cell ``i`` at ``2 i`` and ``2 i + 1``.
+    """
+    table = np.zeros(2 << (3 * top), dtype=np.uint32)
+    if top == 0:
+        return table
+    cells = np.zeros(1, dtype=np.int64)
+    node = np.full(1, 1 if packed else 0, dtype=np.int64)  # (the root: dag.h's root_node)
+    mask = device_words[:1].astype(np.int64) & 0xFF
+    base = np.zeros(1, dtype=np.uint64)
+    entry = np.zeros(1, dtype=np.uint32)
+    for level in range(top):
+        owner, child = np.nonzero((mask[:, None] >> np.arange(8)) & 1)
+        rank = popcount8((mask[owner] & ((1 << child) - 1)).astype(np.uint8)).astype(np.int64)
+        slot = node[owner] + (0 if packed else 1) + rank
+        entry = device_words[slot]
+        base = base[owner] + prefixes[level][np.searchsorted(slots[level], slot)]
+        cells = cells[owner] << 3 | child
+        if packed:
+            node, mask = (entry & 0xFFFFFF).astype(np.int64), (entry >> 24).astype(np.int64)
+        else:
+            node = entry.astype(np.int64)
+            mask = device_words[node].astype(np.int64) & 0xFF  # (a leaf's: unused)
+    table[2 * cells] = entry
+    table[2 * cells + 1] = base.astype(np.uint32)
+    return table
+
+
+def level_prefixes(
+    slots: list[NDArray[np.int64]],
+    prefixes: list[NDArray[np.uint64]],
+    wide: int,
+    table: NDArray[np.uint32],
+    top: int,
+) -> NDArray[np.uint32]:
+    """The ``prefixes`` buffer of colors.h: a header of two words per level (its first
+    slot; its data's first word | log2(bytes a prefix) << 30) and two more (the first
+    word of the :func:`top_table`, its levels), then each level's prefixes from level
+    ``wide`` on, indexed by slot minus the level's first, in the narrowest of 1, 2 or 4
+    bytes that holds them, then the table.
+
+    Args:
+        slots: per interior level, its pointers' device word indices (increasing).
+        prefixes: per level, their sibling prefixes (below 2^32 from level ``wide`` on).
+        wide: the levels (from the root) left to ``prefix64``.
+        table, top: the :func:`top_table` and its levels.
+    """
+    header = np.zeros(2 * PREFIX_LEVELS + 2, dtype=np.uint32)
+    parts: list[bytes] = []
+    at = header.size  # words
+    for level in range(wide, len(slots)):
+        prefix, where = prefixes[level], slots[level]
+        if not where.size:
+            continue
+        first = int(where.min())
+        largest = int(prefix.max())
+        width_log2 = 0 if largest < 1 << 8 else 1 if largest < 1 << 16 else 2
+        data = np.zeros(int(where.max()) - first + 1, dtype=f"<u{1 << width_log2}")
+        data[where - first] = prefix
+        raw = data.tobytes()
+        raw += bytes(-len(raw) % 4)
+        header[2 * level : 2 * level + 2] = (first, at | width_log2 << 30)
+        parts.append(raw)
+        at += len(raw) // 4
+    header[2 * PREFIX_LEVELS : 2 * PREFIX_LEVELS + 2] = (at, top)
+    if at + table.size >= 1 << 30:
+        raise ValueError(f"{at + table.size} words of prefixes: more than 2^30")
+    raw = header.astype("<u4").tobytes() + b"".join(parts) + table.astype("<u4").tobytes()
+    out: NDArray[np.uint32] = np.frombuffer(raw + bytes(4), dtype="<u4").astype(np.uint32)
+    return out
+
+
+def device_stream(dev: Any, stream: bytes, parsed: ColorStream | None = None) -> Any:
     """A colour stream on the device: its bytes as little-endian uint32 words (the last
-    one zero-padded) and two zero words."""
-    padded = bytes(stream) + bytes(8 + -len(stream) % 4)
+    one zero-padded), two zero words, and its :func:`group_table`.
+
+    Args:
+        dev: the :class:`svdag_opencl.device.Device`.
+        stream: the SVCC stream.
+        parsed: ``ColorStream.parse(stream)``, when the caller has it.
+
+    Raises:
+        FormatError: the stream is not a valid SVCC stream.
+    """
+    checked = ColorStream.parse(stream) if parsed is None else parsed
+    table = group_table(checked)
+    padded = bytes(stream) + bytes(8 + -len(stream) % 4) + table.tobytes()
+    padded += bytes(-len(padded) % 4)
     return _device_words(dev, np.frombuffer(padded, dtype="<u4").astype(np.uint32))
+
+
+def group_table(stream: ColorStream) -> NDArray[np.uint32]:
+    """The decoders' group table of a colour stream (colors.h): for each group of
+    ``2^H`` voxels, ``H = min(k, GROUP_LOG2)``, ``lo | hi << 16``: its voxels lie in the
+    blocks ``lo .. hi - 1`` counted from the first block of its chunk.
+
+    Returns:
+        (ceil(n / 2^H),) little-endian uint32 (a chunk has at most 4096 blocks).
+    """
+    k = stream.chunk_log2
+    shift = min(k, GROUP_LOG2)
+    first_voxel = np.arange(0, stream.count, 1 << shift, dtype=np.int64)
+    last_voxel = np.minimum(first_voxel + (1 << shift), stream.count) - 1
+    lo = np.searchsorted(stream.starts, first_voxel, side="right") - 1
+    hi = np.searchsorted(stream.starts, last_voxel, side="right")
+    chunk_first = np.searchsorted(stream.starts, (first_voxel >> k) << k, side="left")
+    return ((lo - chunk_first) | (hi - chunk_first) << 16).astype("<u4")
 
 
 def device_colors(
@@ -431,6 +553,7 @@ def device_colors(
     depth: int,
     levels: PointerLevels,
     index: NDArray[np.int64] | None,
+    device_words: NDArray[np.uint32],
 ) -> DeviceColors:
     """The colour data of a DAG on the device (see :class:`DeviceColors`; arguments as
     :func:`device_prefixes`, and the SVCC stream of the DAG's colours).
@@ -440,16 +563,16 @@ def device_colors(
         ValueError: it does not hold one colour per set voxel of the DAG.
     """
     checked = ColorStream.parse(stream)
-    p32, p64, wide, total = device_prefixes(dev, words, depth, levels, index)
+    p32, p64, wide, total = device_prefixes(dev, words, depth, levels, index, device_words)
     if checked.count != total:
         raise ValueError(
             f"the colour stream holds {checked.count} colours; the DAG has {total} voxels"
         )
     return DeviceColors(
-        prefix32=p32,
+        prefixes=p32,
         prefix64=p64,
         wide_levels=wide,
-        stream=device_stream(dev, stream),
+        stream=device_stream(dev, stream, checked),
         count=checked.count,
         max_error=checked.max_error,
     )
@@ -545,7 +668,7 @@ def _upload(
         device_host = host
     colors = None
     if stream is not None:
-        colors = device_colors(dev, stream, host, depth, levels, index)
+        colors = device_colors(dev, stream, host, depth, levels, index, device_host)
     return _Entry(_device_words(dev, device_host), occupied_box(words, depth), colors)
 
 
