@@ -13,8 +13,11 @@ import numpy as np
 import pytest
 
 from svdag import DAG
+from svdag import colors as svdag_colors
 from svdag import format as svdag_format
 from svdag.grid import Grid
+from svdag.voxel_order import depth_first_index
+from svdag_service.builder.color_encode import ColorEncoder
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.storage.store import DagStore
@@ -222,6 +225,48 @@ def test_json_rays_match_npy(service: Service, built: dict[str, Any]) -> None:
             assert got["t"][i] is None
             assert got["voxel"][i] is None
     assert any(t is not None for t in got["t"])
+
+
+@pytest.fixture(scope="module")
+def colored(service: Service, built: dict[str, Any]) -> dict[str, Any]:
+    """The suzanne build with colours (a function of the voxel's position), as a version-2
+    file put in the service's store: ``{"id", "data", "stream"}``."""
+    f = svdag_format.decode(built["data"])
+    ijk = np.concatenate(list(DAG(built["data"]).iter_voxels()))  # (the colours' order)
+    rgb = np.stack([ijk[:, 0] * 4, 255 - ijk[:, 1] * 4, (ijk[:, 2] * 8) & 255], axis=1)
+    encoder = ColorEncoder(0)
+    encoder.add(rgb.astype(np.uint8))
+    stream = encoder.finish()
+    grid = f.header["grid"]
+    data = svdag_format.encode(
+        svdag_format.to_nodes(f), voxels=int(f.header["voxels"]),
+        origin=tuple(grid["origin"]), voxel_size=grid["voxel_size"], colors=stream,
+    )  # fmt: skip
+    dag_id = "c0" * 32
+    DagStore(service.data / "dags", service.data / "tmp").put(dag_id, data, {})
+    return {"id": dag_id, "data": data, "stream": stream}
+
+
+def test_rays_of_a_dag_with_colors_answer_them(service: Service, colored: dict[str, Any]) -> None:
+    """A DAG with colours: the npy answer's records gain color u1 (3,), the JSON answer
+    "color" lists (null for a miss), each hit's the host reader's colour of its voxel."""
+    o, d = rays_of(colored["data"], 2000, seed=14)
+    r = post_npy(service, colored["id"], npy(np.concatenate([o, d], axis=1)))
+    assert r.status_code == 200, r.text
+    out = np.load(io.BytesIO(r.content), allow_pickle=False)
+    assert out.dtype == np.dtype([("t", "<f4"), ("voxel", "<i4", (3,)), ("color", "u1", (3,))])
+    hit = np.isfinite(out["t"])
+    assert 0.05 < hit.mean() < 0.95
+    nodes = svdag_format.to_nodes(svdag_format.decode(colored["data"]))
+    index = depth_first_index(nodes, out["voxel"][hit])
+    want = svdag_colors.decode_at(colored["stream"], index)
+    np.testing.assert_array_equal(out["color"][hit], want)
+    assert not out["color"][~hit].any()
+    body = {"origins": o[:50].tolist(), "directions": d[:50].tolist()}
+    got = service.http.post(f"/dag/{colored['id']}/rays", json=body).json()
+    assert set(got) == {"t", "voxel", "color"}
+    for i in range(50):
+        assert got["color"][i] == (out["color"][i].tolist() if hit[i] else None)
 
 
 def test_rays_over_the_limit_are_413(service: Service, built: dict[str, Any]) -> None:

@@ -8,9 +8,11 @@ failed.
 Rays, in mesh coordinates: an ``application/x-npy`` body holds a float32 array of
 shape (n, 6), a row ``ox oy oz dx dy dz``; the answer is an ``application/x-npy``
 structured array of n records, ``t`` (``<f4``: the first hit is ``o + t d``;
-``inf`` for a miss) and ``voxel`` (``<i4``, shape 3: ``i j k``, ``-1`` for a miss).
-An ``application/json`` body ``{"origins": [[x, y, z], ...], "directions": [...]}``
-is answered ``{"t": [...], "voxel": [[i, j, k], ...]}`` with ``null`` for a miss.
+``inf`` for a miss) and ``voxel`` (``<i4``, shape 3: ``i j k``, ``-1`` for a miss),
+and for a DAG with colours ``color`` (``u1``, shape 3: the hit voxel's 8-bit sRGB, 0
+for a miss). An ``application/json`` body ``{"origins": [[x, y, z], ...],
+"directions": [...]}`` is answered ``{"t": [...], "voxel": [[i, j, k], ...]}`` (and
+``"color": [[r, g, b], ...]``) with ``null`` for a miss.
 
 Renders are cached in the store, beside the DAG, under a key of the DAG's ETag,
 the parameters and :data:`RENDER_VERSION`; the key is the answer's ETag.
@@ -50,6 +52,7 @@ log = logging.getLogger("svdag.api")
 NPY_TYPE = "application/x-npy"
 PNG_TYPE = "image/png"
 RAY_DTYPE = np.dtype([("t", "<f4"), ("voxel", "<i4", (3,))])
+COLOR_RAY_DTYPE = np.dtype([("t", "<f4"), ("voxel", "<i4", (3,)), ("color", "u1", (3,))])
 NPY_HEADER_MAX = 4096  # bytes of an .npy file before its data, at most
 JSON_BYTES_PER_RAY = 400  # generous: six numbers of up to ~30 characters, and punctuation
 RENDER_VERSION = 2  # 2: framing by the set voxels' box, anti-aliasing samples
@@ -239,22 +242,34 @@ def in_float32_range(
             )
 
 
-def npy_answer(t: NDArray[np.float32], voxel: NDArray[np.int32]) -> bytes:
-    """An ``.npy`` file of (n,) records ``t <f4``, ``voxel <i4 (3,)``."""
-    out = np.empty(t.shape[0], dtype=RAY_DTYPE)
+def npy_answer(
+    t: NDArray[np.float32], voxel: NDArray[np.int32], color: NDArray[np.uint8] | None = None
+) -> bytes:
+    """An ``.npy`` file of (n,) records ``t <f4``, ``voxel <i4 (3,)`` (and ``color u1
+    (3,)`` when ``color`` is given)."""
+    out = np.empty(t.shape[0], dtype=RAY_DTYPE if color is None else COLOR_RAY_DTYPE)
     out["t"] = t
     out["voxel"] = voxel
+    if color is not None:
+        out["color"] = color
     buf = io.BytesIO()
     np.save(buf, out, allow_pickle=False)
     return buf.getvalue()
 
 
-def json_answer(t: NDArray[np.float32], voxel: NDArray[np.int32]) -> bytes:
-    """``{"t": [...], "voxel": [[i, j, k], ...]}``, ``null`` for a miss (``t = inf``)."""
-    hit = np.isfinite(t)
-    ts = [float(v) if h else None for v, h in zip(t.tolist(), hit.tolist(), strict=True)]
-    vs = [v if h else None for v, h in zip(voxel.tolist(), hit.tolist(), strict=True)]
-    return json.dumps({"t": ts, "voxel": vs}, separators=(",", ":")).encode()
+def json_answer(
+    t: NDArray[np.float32], voxel: NDArray[np.int32], color: NDArray[np.uint8] | None = None
+) -> bytes:
+    """``{"t": [...], "voxel": [[i, j, k], ...]}`` (and ``"color": [[r, g, b], ...]`` when
+    ``color`` is given), ``null`` for a miss (``t = inf``)."""
+    hit = np.isfinite(t).tolist()
+    doc: dict[str, list[Any]] = {
+        "t": [float(v) if h else None for v, h in zip(t.tolist(), hit, strict=True)],
+        "voxel": [v if h else None for v, h in zip(voxel.tolist(), hit, strict=True)],
+    }
+    if color is not None:
+        doc["color"] = [c if h else None for c, h in zip(color.tolist(), hit, strict=True)]
+    return json.dumps(doc, separators=(",", ":")).encode()
 
 
 # ----------------------------------------------------------------------------- routes
@@ -308,11 +323,13 @@ _RAYS_BODY: dict[str, Any] = {
 _RAYS_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {
         "description": "The first hit of each ray: t (the hit is origin + t direction) and "
-        "the voxel; a miss is t = inf, voxel (-1, -1, -1) in .npy, null in JSON",
+        "the voxel, and for a DAG with colours the voxel's 8-bit sRGB colour; a miss is "
+        "t = inf, voxel (-1, -1, -1), color (0, 0, 0) in .npy, null in JSON",
         "content": {
             NPY_TYPE: {
                 "schema": {"type": "string", "format": "binary"},
-                "example": "an .npy file: (n,) records t <f4, voxel <i4 (3,)",
+                "example": "an .npy file: (n,) records t <f4, voxel <i4 (3,) "
+                "[, color u1 (3,) for a DAG with colours]",
             },
             "application/json": {
                 "schema": {
@@ -324,6 +341,14 @@ _RAYS_RESPONSES: dict[int | str, dict[str, Any]] = {
                             "items": {
                                 "type": ["array", "null"],
                                 "items": {"type": "integer"},
+                            },
+                        },
+                        "color": {
+                            "type": "array",
+                            "description": "for a DAG with colours: r, g, b (0..255)",
+                            "items": {
+                                "type": ["array", "null"],
+                                "items": {"type": "integer", "minimum": 0, "maximum": 255},
                             },
                         },
                     },
@@ -385,7 +410,7 @@ async def post_rays(
             origins, directions = await run_in_threadpool(parse_json_rays, body, limit)
         await run_in_threadpool(in_float32_range, dag.view, origins, directions)
         try:
-            t, voxel = await tracer.trace(dag, origins, directions)
+            t, voxel, color = await tracer.trace(dag, origins, directions)
         except TracerUnavailable as exc:
             raise _unavailable(exc) from None
         except ValueError as exc:  # a ray float32 cannot answer (see tracing.trace)
@@ -393,8 +418,10 @@ async def post_rays(
     finally:
         services.cache.release(dag)
     if kind == NPY_TYPE:
-        return Response(await run_in_threadpool(npy_answer, t, voxel), media_type=NPY_TYPE)
-    return Response(await run_in_threadpool(json_answer, t, voxel), media_type="application/json")
+        return Response(await run_in_threadpool(npy_answer, t, voxel, color), media_type=NPY_TYPE)
+    return Response(
+        await run_in_threadpool(json_answer, t, voxel, color), media_type="application/json"
+    )
 
 
 def render_key(etag: str, params: dict[str, Any]) -> str:

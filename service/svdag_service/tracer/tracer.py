@@ -26,6 +26,8 @@ if TYPE_CHECKING:
     from svdag_service.tracer.layout import Box, DeviceDag
 
 DEFAULT_ENTRIES = 8
+RayHits = tuple[NDArray[np.float32], NDArray[np.int32], NDArray[np.uint8] | None]
+"""``t`` (n,), ``voxel`` (n, 3) and ``color`` (n, 3) or ``None``: :meth:`Tracer.trace_sync`."""
 
 
 class TracerUnavailable(RuntimeError):
@@ -105,10 +107,9 @@ class Tracer:
                 self._boxes.popitem(last=False)
         return box
 
-    def trace_sync(
-        self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]
-    ) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
-        """First hits of rays in mesh coordinates (blocking; see :func:`trace.trace_rays`).
+    def trace_sync(self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]) -> RayHits:
+        """First hits of rays in mesh coordinates (blocking; see :func:`trace.trace`), and
+        their voxels' colours when the DAG has colours.
 
         Args:
             dag: the stored DAG, held by the caller.
@@ -116,11 +117,14 @@ class Tracer:
             directions: (n, 3) mesh units per unit of ``t``.
 
         Returns:
-            ``t`` (n,) float32 (``inf`` for a miss) and ``voxel`` (n, 3) int32 (``-1``).
+            ``t`` (n,) float32 (``inf`` for a miss), ``voxel`` (n, 3) int32 (``-1``) and
+            ``color`` (n, 3) uint8 sRGB (0 for a miss; ``None`` without colours).
         """
         from svdag_service.tracer import tracing as trace
 
-        return trace.trace_rays(self.device_dag(dag), origins, directions)
+        handle = self.device_dag(dag)
+        hits = trace.trace(handle, origins, directions, colors=handle.has_colors)
+        return hits.t, hits.voxel, hits.color
 
     def render_sync(self, dag: OpenDag, view: View) -> bytes:
         """A PNG of the DAG (blocking; see :func:`svdag_service.tracer.render.render_png`)."""
@@ -128,9 +132,7 @@ class Tracer:
 
         return render.render_png(self.device_dag(dag), view)
 
-    async def trace(
-        self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]
-    ) -> tuple[NDArray[np.float32], NDArray[np.int32]]:
+    async def trace(self, dag: OpenDag, origins: NDArray[Any], directions: NDArray[Any]) -> RayHits:
         """:meth:`trace_sync` in a worker thread (at most ``threads`` at once)."""
         return await anyio.to_thread.run_sync(
             self.trace_sync, dag, origins, directions, limiter=self.limiter

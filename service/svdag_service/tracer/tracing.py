@@ -304,7 +304,7 @@ def color_args(d_dag: DeviceDag, out: Any) -> tuple[Any, ...]:
     c = d_dag.colors
     if c is None:
         raise ValueError("this DAG has no colours")
-    return (c.prefix32, c.prefix64, np.int32(c.wide_levels), c.stream, out)
+    return (c.prefixes, c.prefix64, np.int32(c.wide_levels), c.stream, out)
 
 
 def rays_per_item(count: int, units: int) -> int:
