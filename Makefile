@@ -78,6 +78,11 @@ bench-service: $(STAMP)
 bench-trace: $(STAMP)
 	$(BIN)/python bench/bench_trace.py
 
+# The colour stream's codec: bits/voxel, speed and PSNR at E = 0, 4, 8 (scenes at depths 8-10).
+.PHONY: bench-colors-codec
+bench-colors-codec: $(STAMP)
+	$(BIN)/python bench/bench_colors_codec.py
+
 bench-scale: $(STAMP)
 	$(BIN)/python bench/bench_scale.py
 

@@ -1,32 +1,62 @@
-"""Bits per voxel of the colour stream (:mod:`svdag.colors`) against plain RGB8 and a palette.
+"""The colour stream's codec (issue 14): bits per voxel, encode speed and PSNR of the builder's
+encoder (:class:`svdag_service.builder.color_encode.ColorEncoder`, OpenCL) beside plain RGB8,
+a palette and the client's reference encoder (:func:`svdag.colors.encode`).
 
-Synthetic surfaces: the voxels of a sphere shell in a ``2^depth`` grid, in the DAG's
-depth-first voxel order (Morton order of the 4x4x4 leaves, ``x + 4 y + 16 z`` inside a
-leaf), coloured by a procedural 3D texture of the voxel's position:
+Colours, each set in the DAG's depth-first voxel order:
 
-- ``smooth``: a few low-frequency sines per channel (a painted gradient);
-- ``textured``: wood-like rings tinted by value noise of four octaves a channel;
-- ``noise``: uniform random colours (the worst case).
+- *scenes*: the lossless sampled colours of the colour benchmark's scenes
+  (``bench/color_scenes.py``: a textured sphere with a detailed procedural image, a box room
+  of several materials, a vertex-coloured scan), built at ``--depths``;
+- *synthetic*: the voxels of a sphere shell in a ``2^depth`` grid coloured by a procedural
+  3-D texture of their position: ``smooth`` (low-frequency sines), ``textured`` (wood-like
+  rings tinted by four octaves of value noise), ``noise`` (uniform random, the worst case).
 
-RGB8 is 24 bits a voxel; the palette is ``ceil(log2(unique))`` bits a voxel plus 24 bits
-a palette entry. The block codec's figure is the whole stream (header and tables
-included) at ``E`` = 0, 4 and 8, checked to decode within ``E``.
+RGB8 is 24 bits a voxel; the palette ``ceil(log2(unique))`` bits a voxel plus 24 bits an
+entry. The encoders' figures are whole streams (header and tables included) at ``E`` =
+``--errors``, each checked to decode within ``E``; PSNR is of the decoded colours against
+the lossless ones (all channels). Speed: voxels a second of wall time (the OpenCL device's
+threads on every core) and a second of this process's CPU time (all its threads: the
+figure that does not depend on the other load of the machine), colours given in pieces of
+64 Ki voxels as a build gives them. The reference encoder (a Python loop a block) runs on
+the first ``--reference-voxels`` voxels of each set only, beside the builder's on the same.
 
-    .venv/bin/python bench/bench_colors_codec.py [--depth 7] [--errors 0 4 8]
+    .venv/bin/python bench/bench_colors_codec.py [--depths 8 9 10] [--errors 0 4 8]
+        [--synthetic-depth 8] [--reference-voxels 8192] [--no-scenes]
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from svdag import colors
 from svdag_service.builder import morton
+from svdag_service.builder.color_encode import ColorEncoder
+
+PIECE = 1 << 16
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), or what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as info:
+            for line in info:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+# --- synthetic colours ----------------------------------------------------------------
 
 
 def shell_voxels(depth: int) -> NDArray[np.int64]:
@@ -88,22 +118,6 @@ def noise(p: NDArray[np.float64]) -> NDArray[np.uint8]:
     return np.random.default_rng(3).integers(0, 256, (len(p), 3), dtype=np.uint8)
 
 
-def palette_bits(rgb: NDArray[np.uint8]) -> float:
-    """Bits a voxel of a palette: an index of ceil(log2(unique)) bits, 24 bits an entry."""
-    unique = len(np.unique(rgb, axis=0))
-    return math.ceil(math.log2(max(unique, 2))) + 24 * unique / len(rgb)
-
-
-def codec_bits(rgb: NDArray[np.uint8], error: int) -> tuple[float, float, int]:
-    """Bits a voxel, encoding seconds and measured error of the block codec at ``error``."""
-    start = time.perf_counter()
-    data = colors.encode(rgb, error)
-    seconds = time.perf_counter() - start
-    stats = colors.measure(rgb, data)
-    assert stats.max_error <= error, (stats.max_error, error)
-    return stats.bits_per_voxel, seconds, stats.max_error
-
-
 TEXTURES: dict[str, Callable[[NDArray[np.float64]], NDArray[np.uint8]]] = {
     "smooth": smooth_texture,
     "textured": textured,
@@ -111,22 +125,136 @@ TEXTURES: dict[str, Callable[[NDArray[np.float64]], NDArray[np.uint8]]] = {
 }
 
 
+def synthetic_sets(depth: int) -> Iterator[tuple[str, NDArray[np.uint8]]]:
+    ijk = shell_voxels(depth)
+    p = (ijk + 0.5) / (1 << depth)
+    for name, texture in TEXTURES.items():
+        yield f"{name} shell d{depth}", texture(p)
+
+
+# --- scene colours --------------------------------------------------------------------
+
+
+def scene_sets(depths: list[int]) -> Iterator[tuple[str, NDArray[np.uint8]]]:
+    """The lossless sampled colours of bench/color_scenes.py's scenes at each depth."""
+    import color_scenes  # type: ignore[import-not-found]  # (bench/, beside this script)
+
+    from svdag_service.builder.pipeline import BuildOptions, build_mesh
+
+    scenes = [
+        ("textured sphere", color_scenes.textured_sphere),
+        ("box room", color_scenes.box_room),
+        ("vertex-coloured scan", color_scenes.vertex_colored_scan),
+    ]
+    for title, make in scenes:
+        data, name = make()
+        for depth in depths:
+            options = BuildOptions(depth=depth, colors=True, color_error=0)
+            kind = name.rsplit(".", 1)[1]
+            built = build_mesh(data, options, file_type=kind, keep_voxel_colors=True)
+            assert built.voxel_colors is not None
+            yield f"{title} d{depth}", built.voxel_colors
+
+
+# --- figures ----------------------------------------------------------------------------
+
+
+def palette_bits(rgb: NDArray[np.uint8]) -> float:
+    """Bits a voxel of a palette: an index of ceil(log2(unique)) bits, 24 bits an entry."""
+    unique = len(np.unique(rgb, axis=0))
+    return math.ceil(math.log2(max(unique, 2))) + 24 * unique / len(rgb)
+
+
+def psnr(decoded: NDArray[np.uint8], rgb: NDArray[np.uint8]) -> float:
+    """dB of the decoded colours against ``rgb`` over all channels (inf: equal)."""
+    mse = float(np.mean((decoded.astype(np.float64) - rgb) ** 2))
+    return math.inf if mse == 0 else 10 * math.log10(255**2 / mse)
+
+
+@dataclass(frozen=True)
+class Figures:
+    bits: float  # bits a voxel, the whole stream
+    psnr: float  # dB
+    wall_rate: float  # voxels a second
+    cpu_rate: float  # voxels a CPU second
+
+
+def checked(rgb: NDArray[np.uint8], data: bytes, error: int) -> float:
+    """The PSNR of the stream ``data``, after checking every channel within ``error``."""
+    decoded = colors.decode(data)
+    worst = int(np.abs(decoded.astype(np.int16) - rgb.astype(np.int16)).max(initial=0))
+    assert worst <= error, (worst, error)
+    return psnr(decoded, rgb)
+
+
+def builder_figures(rgb: NDArray[np.uint8], error: int) -> Figures:
+    encoder = ColorEncoder(error)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for lo in range(0, len(rgb), PIECE):
+        encoder.add(rgb[lo : lo + PIECE])
+    data = encoder.finish()
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    quality = checked(rgb, data, error)
+    return Figures(8 * len(data) / len(rgb), quality, len(rgb) / wall, len(rgb) / cpu)
+
+
+def reference_figures(rgb: NDArray[np.uint8], error: int) -> Figures:
+    wall, cpu = time.perf_counter(), time.process_time()
+    data = colors.encode(rgb, error)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    quality = checked(rgb, data, error)
+    return Figures(8 * len(data) / len(rgb), quality, len(rgb) / wall, len(rgb) / cpu)
+
+
+def _rate(rate: float) -> str:
+    """Voxels a second, in millions (or thousands below 10k)."""
+    return f"{rate / 1e6:6.2f} M" if rate >= 1e4 else f"{rate / 1e3:6.1f} k"
+
+
+def report(name: str, rgb: NDArray[np.uint8], errors: list[int], reference: int) -> None:
+    print(f"{name}: {len(rgb)} voxels, RGB8 24.00, palette {palette_bits(rgb):.2f} bits/voxel")
+    sample = rgb[:reference]
+    for error in errors:
+        ours = builder_figures(rgb, error)
+        line = (
+            f"  E={error:<3} {ours.bits:6.2f} bits/voxel  PSNR {ours.psnr:6.2f} dB  "
+            f"{_rate(ours.wall_rate)}vox/s {_rate(ours.cpu_rate)}vox/CPU-s"
+        )
+        if len(sample):
+            ref = reference_figures(sample, error)
+            mine = builder_figures(sample, error)
+            line += (
+                f"  | first {len(sample)}: reference {ref.bits:6.2f} "
+                f"({_rate(ref.cpu_rate)}vox/CPU-s), builder {mine.bits:6.2f}"
+            )
+        print(line, flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--depth", type=int, default=7, help="grid of 2^depth voxels a side")
+    parser.add_argument("--depths", type=int, nargs="+", default=[8, 9, 10])
     parser.add_argument("--errors", type=int, nargs="+", default=[0, 4, 8])
+    parser.add_argument("--synthetic-depth", type=int, default=8)
+    parser.add_argument("--reference-voxels", type=int, default=8192)
+    parser.add_argument("--no-scenes", action="store_true", help="synthetic shells only")
     args = parser.parse_args()
-    ijk = shell_voxels(args.depth)
-    p = (ijk + 0.5) / (1 << args.depth)
-    print(f"sphere shell, depth {args.depth}: {len(ijk)} voxels; bits per voxel")
-    head = " ".join(f"{'E=' + str(e):>7}" for e in args.errors)
-    print(f"{'texture':<9} {'RGB8':>6} {'palette':>8} {head}  (encode s)")
-    for name, texture in TEXTURES.items():
-        rgb = texture(p)
-        figures = [codec_bits(rgb, e) for e in args.errors]
-        cells = " ".join(f"{bits:7.2f}" for bits, _, _ in figures)
-        times = " ".join(f"{s:.1f}" for _, s, _ in figures)
-        print(f"{name:<9} {24:6.2f} {palette_bits(rgb):8.2f} {cells}  ({times})")
+    warm = ColorEncoder(0)  # the kernel's build stays out of the timings
+    warm.add(np.zeros((1, 3), np.uint8))
+    warm.finish()
+    from svdag_opencl.device import get_context
+
+    device = get_context().description
+    print(
+        f"CPU: {cpu_name()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; "
+        f"OpenCL: {device['device']} ({device['platform']})"
+    )
+    sets = list(synthetic_sets(args.synthetic_depth))
+    for name, rgb in sets:
+        report(name, rgb, args.errors, args.reference_voxels)
+    if not args.no_scenes:
+        for name, rgb in scene_sets(args.depths):
+            report(name, rgb, args.errors, args.reference_voxels)
+    print(f"load average at the end {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":
