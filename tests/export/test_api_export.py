@@ -114,7 +114,7 @@ def test_vdb(
     ("name", "fmt", "status", "words"),
     [
         ("d11", "binvox", 422, "above the largest it exports, 1024^3"),
-        ("d5", "hashdag-colors", 422, "has no colours"),
+        ("d5", "hashdag-colors", 404, "has no colours"),
         ("d5", "obj", 422, "vdb"),
         ("missing", "binvox", 404, "no DAG with id"),
     ],

@@ -94,11 +94,12 @@ def _refuse_early(dag: OpenDag, fmt: str) -> None:
 
 
 def _loaded(dag: OpenDag, fmt: str) -> DAG:
-    """The DAG, with 422 for an export it cannot have or that would pass the size limit."""
+    """The DAG; 404 for a colours file of a DAG without colours (it has none), 422 for an
+    export that would pass the size limit."""
     loaded = DAG(dag.view)
     if fmt == "hashdag-colors" and not loaded.has_colors:
         raise Problem(
-            422,
+            404,
             "this DAG has no colours (build it with colors=true): there is no colours file",
             title="No colours",
         )
@@ -191,9 +192,9 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
         409,
         422,
         503,
-        e404="No such DAG (or evicted)",
+        e404="No such DAG (or evicted), or hashdag-colors of a DAG without colours",
         e409="Not built yet; the body has the job's status",
-        e422="Unknown format, the build failed, no colours (hashdag-colors), binvox above "
+        e422="Unknown format, the build failed, binvox above "
         f"1024^3, the DAG above {EXPORT_MAX_DAG_BYTES} bytes or the export above "
         f"{EXPORT_MAX_BYTES} bytes",
         e503="A program the export needs is missing here (vdb: python3-openvdb), or the "
