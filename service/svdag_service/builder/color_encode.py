@@ -53,7 +53,8 @@ def _scratch_bytes(device: Device) -> int:
     """A chunk's scratch bytes in the kernel; checks the host's row sizes against it."""
     out = np.zeros(3, dtype=np.uint64)
     buffer = cl.Buffer(device.context, cl.mem_flags.WRITE_ONLY, out.nbytes)
-    device.kernel("color_encode", "layout", _OPTIONS)(device.queue, (1,), (1,), buffer)
+    layout = cl.Kernel(device.program("color_encode", _OPTIONS), "layout")
+    layout(device.queue, (1,), (1,), buffer)
     cl.enqueue_copy(device.queue, out, buffer)
     if (int(out[1]), int(out[2])) != (RECORD_WORDS, WEIGHT_WORDS):
         raise RuntimeError(f"color_encode.cl's row sizes {out[1:]} are not the host's")
@@ -238,7 +239,8 @@ class _ChunkKernel:
 
             device = get_context()
         self._device = device
-        self._kernel = device.kernel("color_encode", "encode_chunks", _OPTIONS)
+        # a kernel object of its own: encoders in several threads set their arguments apart
+        self._kernel = cl.Kernel(device.program("color_encode", _OPTIONS), "encode_chunks")
         ctx, mf = device.context, cl.mem_flags
         scratch = _scratch_bytes(device)
         self._chunks = chunks
