@@ -7,8 +7,10 @@
 //                    and ao_samples cosine-distributed ambient-occlusion rays of
 //                    length ao_radius (where there is nothing to cast, a zero
 //                    direction: no ray, a miss);
-//   render_shade     the colour: the face's tint by its axis, Lambert lighting
-//                    darkened by the shadow ray and the open AO rays.
+//   render_shade     the colour: the face's albedo (its tint by its axis; with
+//                    -DTRACE_COLORS the voxel's colour, traced with the camera ray),
+//                    times Lambert lighting darkened by the shadow ray and the open
+//                    AO rays.
 // Pixel p of a slice is pixel first + p of the picture (rows top to bottom); its
 // secondary rays are k p .. k p + k - 1, k = shadows + ao_samples, the shadow ray
 // first.
@@ -136,13 +138,24 @@ kernel void render_secondary(const int depth, const int width, const int height,
     }
 }
 
+// sRGB (8 bits) to linear light.
+static inline float srgb_to_linear(uchar c) {
+    const float v = (float)c * (1.0f / 255.0f);
+    return v <= 0.04045f ? v * (1.0f / 12.92f) : exp2(2.4f * log2((v + 0.055f) * (1.0f / 1.055f)));
+}
+
 // rgb: width * height * 3 bytes of the whole picture; t and axis of the camera
-// rays; t2 of the secondary rays.
+// rays; t2 of the secondary rays; with -DTRACE_COLORS, albedo: the camera rays' hit
+// colours (3 uchar each, sRGB).
 kernel void render_shade(const int width, const int height, const int first, const int count,
                          global const float *restrict camera, const int shadows,
                          const int ao_samples, global const float *restrict t,
                          global const char *restrict axis, global const float *restrict t2,
-                         global uchar *restrict rgb) {
+                         global uchar *restrict rgb
+#ifdef TRACE_COLORS
+                         , global const uchar *restrict albedo
+#endif
+                         ) {
     const int i = get_global_id(0);
     if (i >= count) {
         return;
@@ -162,8 +175,14 @@ kernel void render_shade(const int width, const int height, const int first, con
         // Tint by the normal: x faces warm, y faces neutral, z faces cool.
         const float tints[3][3] = {{0.90f, 0.62f, 0.50f}, {0.85f, 0.85f, 0.80f},
                                    {0.55f, 0.68f, 0.90f}};
+#ifdef TRACE_COLORS
+        const float tr = srgb_to_linear(albedo[3 * i]), tg = srgb_to_linear(albedo[3 * i + 1]),
+                    tb = srgb_to_linear(albedo[3 * i + 2]);
+        (void)tints;
+#else
         const float tr = a >= 0 ? tints[a][0] : 0.75f, tg = a >= 0 ? tints[a][1] : 0.75f,
                     tb = a >= 0 ? tints[a][2] : 0.75f;
+#endif
         const float3 d = pixel_direction(camera, width, height, pixel % width, py);
         float direct = direct_light(camera, d, a);
         if (shadows && direct > 0.0f && t2[k * i] < INFINITY) {

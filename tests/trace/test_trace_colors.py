@@ -24,7 +24,7 @@ from svdag.exceptions import FormatError
 from svdag.format import DagNodes, InteriorLevel, decode, encode, to_nodes
 from svdag.voxel_order import depth_first_index, depth_first_key
 from svdag_service.builder.reduce import dag_from_voxels
-from svdag_service.tracer import layout
+from svdag_service.tracer import layout, render
 from svdag_service.tracer import tracing as trace
 
 HITS = 100_000
@@ -429,3 +429,50 @@ def test_load_dag_with_colors(scene: Scene, streams: dict[str, bytes]) -> None:
         trace.load_dag(scene.data, colors=b"SVCC" + bytes(40))
     with pytest.raises(ValueError, match="DeviceDag"):
         trace.load_dag(dag, colors=streams["e0"])
+
+
+# --- render.png --------------------------------------------------------------------------
+
+TINTS = np.array([[0.90, 0.62, 0.50], [0.85, 0.85, 0.80], [0.55, 0.68, 0.90]])  # render.h
+
+
+def srgb_to_linear(c: NDArray[Any]) -> NDArray[np.float64]:
+    v = np.asarray(c, dtype=np.float64) / 255.0
+    out: NDArray[np.float64] = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    return out
+
+
+def test_render_shades_the_colors() -> None:
+    """A flat-coloured box renders as its colour times the lighting that the tinted
+    render (no colours) shows: on each face, albedo x light, gamma 2.2 encoded as
+    render_shade does; the background is the same."""
+    depth = 5
+    ijk = np.argwhere(np.ones((22, 16, 24), dtype=bool)) + np.array([4, 7, 3])
+    ijk = ijk[np.argsort(depth_first_key(ijk, depth), kind="stable")]
+    data = encode(dag_from_voxels(ijk, depth), voxels=len(ijk), origin=(0.0,) * 3, voxel_size=1.0)
+    albedo = np.array([200, 60, 30], dtype=np.uint8)
+    stream = colors.encode(np.tile(albedo, (len(ijk), 1)), 0)
+    view = (96, 80, 30.0, 25.0, 40.0)
+    plain = render.render_rgb(data, *view, shadows=False, ao=0, framing="grid")
+    shaded = render.render_rgb(
+        trace.load_dag(data, colors=stream), *view, shadows=False, ao=0, framing="grid"
+    )
+    grid = trace.load_dag(data).grid
+    hits = trace.trace_grid(data, *render.camera_rays(grid, *view))
+    hit = np.isfinite(hits.t).reshape(80, 96)
+    assert 0.05 < hit.mean() < 0.9
+    np.testing.assert_array_equal(shaded[~hit], plain[~hit])
+    assert (shaded[hit] != plain[hit]).any()
+    axis = hits.axis.reshape(80, 96)[hit].astype(np.int64)
+    light = (plain[hit][:, 1] / 255.0) ** 2.2 / TINTS[axis, 1]  # (green: no face saturates)
+    want = 255 * np.clip(srgb_to_linear(albedo)[None, :] * light[:, None], 0, 1) ** (1 / 2.2)
+    np.testing.assert_allclose(shaded[hit], want + 0.5, atol=3)
+    # With shadows, ambient occlusion and samples too (secondary rays go without colours).
+    lit, grey = (
+        render.render_rgb(source, *view, shadows=True, ao=4, samples=2, framing="grid")
+        for source in (trace.load_dag(data, colors=stream), data)
+    )
+    assert (lit[hit] != grey[hit]).any()
+    far = ~hit
+    far[1:-1, 1:-1] &= ~hit[:-2, 1:-1] & ~hit[2:, 1:-1] & ~hit[1:-1, :-2] & ~hit[1:-1, 2:]
+    np.testing.assert_array_equal(lit[far], grey[far])  # (the background, off the edges)

@@ -6,8 +6,9 @@ far enough for its bounding sphere to fit the vertical field of view
 azimuth turns about the ``y`` axis (0 looks from ``+z`` towards ``-z``), elevation
 lifts the camera towards ``+y``. Anti-aliasing traces the picture once per sample,
 the image shifted by a sub-pixel offset, and averages the samples in linear light.
-Faces are shaded by their normal (a tint per axis and Lambert lighting from a
-directional light above the viewer's left shoulder); optional hard
+Faces are shaded by their albedo (a DAG's colours, found by the tracer with the
+camera rays, sRGB decoded to linear; a tint per axis for a DAG without) times Lambert
+lighting from a directional light above the viewer's left shoulder; optional hard
 shadows (one secondary ray per lit pixel) and ambient occlusion (``ao`` rays per
 pixel, cosine distributed, of length 1/32 of the grid and at least 8 voxels). The
 PNG is written with zlib alone.
@@ -166,7 +167,7 @@ def render_rgb(
     k = int(shadows) + ao  # secondary rays per pixel
     pixels = width * height
     per_slice = min(pixels, max(1, SLICE_RAYS // (1 + k)))
-    buffers = _render_buffers(cam, per_slice, k, pixels)
+    buffers = _render_buffers(cam, per_slice, k, pixels, colors=d_dag.has_colors)
     passes = _Passes(d_dag, width, height, int(shadows), ao)
     dev = get_context()
     out = np.empty((height, width, 3), dtype=np.uint8)
@@ -203,12 +204,15 @@ class _Buffers(NamedTuple):
         primary: a slice's camera rays and their hits (:func:`_ray_buffers`).
         secondary: its secondary rays and their hits (``primary`` when there are none).
         rgb: the picture, (height, width, 3) uint8.
+        albedo: the camera rays' hit colours, (slice, 3) uint8 sRGB (a DAG with
+            colours; else ``None``).
     """
 
     camera: Any
     primary: list[Any]
     secondary: list[Any]
     rgb: Any
+    albedo: Any = None
 
 
 def _ray_buffers(count: int) -> list[Any]:
@@ -222,23 +226,29 @@ def _ray_buffers(count: int) -> list[Any]:
     ]
 
 
-def _render_buffers(cam: NDArray[np.float32], per_slice: int, k: int, pixels: int) -> _Buffers:
+def _render_buffers(
+    cam: NDArray[np.float32], per_slice: int, k: int, pixels: int, *, colors: bool = False
+) -> _Buffers:
     """The buffers of a render of ``pixels`` pixels, ``per_slice`` a slice, with ``k``
-    secondary rays a pixel; the camera rays' t_max is infinite."""
+    secondary rays a pixel (and the albedo of a DAG with ``colors``); the camera rays'
+    t_max is infinite."""
     dev = get_context()
     mf = cl.mem_flags
     b_cam = cl.Buffer(dev.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=cam)
     primary = _ray_buffers(per_slice)
     cl.enqueue_fill_buffer(dev.queue, primary[2], np.full(1, np.inf, np.float32), 0, 4 * per_slice)
     secondary = _ray_buffers(per_slice * k) if k else primary  # (unused without any)
+    albedo = cl.Buffer(dev.context, mf.READ_WRITE, size=3 * per_slice) if colors else None
     return _Buffers(
-        b_cam, primary, secondary, cl.Buffer(dev.context, mf.WRITE_ONLY, size=3 * pixels)
+        b_cam, primary, secondary, cl.Buffer(dev.context, mf.WRITE_ONLY, size=3 * pixels), albedo
     )
 
 
 class _Passes:
     """The kernels of a picture of ``d_dag``, ``width`` x ``height`` pixels, with
-    ``shadows`` (0 or 1) shadow rays and ``ao`` ambient-occlusion rays a pixel."""
+    ``shadows`` (0 or 1) shadow rays and ``ao`` ambient-occlusion rays a pixel. A DAG
+    with colours traces its camera rays with them and shades with them as albedo
+    (``-DTRACE_COLORS``); its secondary rays go without."""
 
     def __init__(self, d_dag: trace.DeviceDag, width: int, height: int, shadows: int, ao: int):
         self.d_dag = d_dag
@@ -246,6 +256,12 @@ class _Passes:
             trace.get_kernel(name, d_dag.build_options)
             for name in ("render_primary", "render_secondary", "render_shade", "trace_rays_simd")
         )
+        self.camera_simd = self.simd
+        if d_dag.has_colors:
+            self.shade, self.camera_simd = (
+                trace.get_kernel(name, d_dag.color_options())
+                for name in ("render_shade", "trace_rays_simd")
+            )
         self.width, self.height = np.int32(width), np.int32(height)
         self.shadows, self.ao = np.int32(shadows), np.int32(ao)
         self.k = shadows + ao
@@ -254,7 +270,9 @@ class _Passes:
         """Enqueue the three passes over pixels ``first .. first + count - 1``."""
         f, c = np.int32(first), np.int32(count)
         self.enqueue_primary(b, f, c)
-        trace.enqueue_simd(self.simd, self.d_dag, count, b.primary[:3], b.primary[3:])
+        trace.enqueue_simd(
+            self.camera_simd, self.d_dag, count, b.primary[:3], b.primary[3:], colors=b.albedo
+        )
         if self.k:
             self.enqueue_secondary(b, f, c)
             trace.enqueue_simd(
@@ -287,6 +305,7 @@ class _Passes:
         self.shade.set_args(
             self.width, self.height, first, count, b.camera, self.shadows, self.ao,
             b.primary[3], b.primary[5], b.secondary[3], b.rgb,
+            *(() if b.albedo is None else (b.albedo,)),
         )  # fmt: skip
         cl.enqueue_nd_range_kernel(get_context().queue, self.shade, (int(count),), None)
 
