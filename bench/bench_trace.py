@@ -10,10 +10,12 @@ is the best of ``--repeat`` runs, the two taking turns. Builds are cached under
 
 ``--colors``: the tracer with the hit voxels' colours returned (the index walk and the
 SVCC decode in the kernel, ``trace_grid(..., colors=True)``) against without, on the
-same DAG and the same rays, taking turns; default depths 10 to 13. The colours are a
-procedural texture of the voxel's position (smooth gradients, stripes and a checker
-of 8-voxel cells), encoded at ``--color-error`` by the builder's encoder
-(``ColorEncoder``); the streams are cached beside the builds.
+same DAG and the same rays, taking turns; default depths 10 to 13. Rays/s are the
+best of ``--repeat`` turns; "slower" is the median over the turns of the time with
+colours over the time without (steadier than the ratio of the bests on a busy
+machine). The colours are a procedural texture of the voxel's position (smooth
+gradients, stripes and a checker of 8-voxel cells), encoded at ``--color-error`` by
+the builder's encoder (``ColorEncoder``); the streams are cached beside the builds.
 
     .venv/bin/python bench/bench_trace.py [--meshes bunny sponza] [--depths 10 12]
     .venv/bin/python bench/bench_trace.py --colors [--depths 10 11 12 13]
@@ -120,17 +122,24 @@ def bench_colors(args: argparse.Namespace) -> None:
             for kind, (o, d) in cases:
                 for with_colors in (False, True):  # warm up (and build) both
                     trace.trace_grid(dag, o[:4096], d[:4096], colors=with_colors)
-                (t_plain, plain), (t_color, with_color) = best_of(
-                    args.repeat,
-                    partial(trace.trace_grid, dag, o, d),
-                    partial(trace.trace_grid, dag, o, d, colors=True),
-                )
+                rounds = [
+                    best_of(
+                        1,
+                        partial(trace.trace_grid, dag, o, d),
+                        partial(trace.trace_grid, dag, o, d, colors=True),
+                    )
+                    for _ in range(args.repeat)
+                ]
+                (_, plain), (_, with_color) = rounds[-1]
                 np.testing.assert_array_equal(plain.voxel, with_color.voxel)
+                t_plain = min(r[0][0] for r in rounds)
+                t_color = min(r[1][0] for r in rounds)
+                slower = float(np.median([r[1][0] / r[0][0] for r in rounds])) - 1
                 count = o.shape[0]
                 print(
                     f"{name:8} {depth:>5} {kind:8} {count:>9} {np.isfinite(plain.t).mean():>6.3f} "
                     f"{8 * len(stream) / max(dag.voxels, 1):>8.2f} {count / t_plain / 1e6:>13.2f} "
-                    f"{count / t_color / 1e6:>14.2f} {100 * (t_color / t_plain - 1):>6.1f}%",
+                    f"{count / t_color / 1e6:>14.2f} {100 * slower:>6.1f}%",
                     flush=True,
                 )
 

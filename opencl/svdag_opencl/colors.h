@@ -40,9 +40,6 @@
 #define SVCC_GROUP_LOG2 12  // (unused without colours)
 #endif
 
-// The depth-first index of the set voxel (vx, vy, vz): a descent from the root
-// along its path, adding at each interior level the prefix of the pointer taken,
-// and in its leaf the set bits before its bit.
 #define PREFIX_LEVELS (TRACE_MAX_DEPTH - LEAF_DEPTH)  // (interior levels at most)
 
 // The sibling prefix of slot `slot` of level `level` (not a wide one).
@@ -54,6 +51,9 @@ static inline uint slot_prefix(global const uint *restrict prefixes, const int l
     return (word >> ((pos & 3) << 3)) & (0xffffffffu >> (32 - (8 << width_log2)));
 }
 
+// The depth-first index of the set voxel (vx, vy, vz): a descent from the root
+// along its path, adding at each interior level the prefix of the pointer taken,
+// and in its leaf the set bits before its bit.
 static inline ulong voxel_index(global const uint *restrict words,
                                 global const uint *restrict prefixes,
                                 global const ulong *restrict prefix64, const int wide_levels,
