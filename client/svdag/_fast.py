@@ -23,25 +23,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from svdag._words import SUBBLOCK as _SUB
+
 __all__ = ["available", "scan_level", "walk"]
 
 MASK_BITS, TILING, EMPTY, POINTER = 1, 2, 4, 8
 """The failure flags of :func:`scan_level` (checks 20, 21, 23 and 24)."""
 
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
-_SUB = np.array(
-    [
-        sum(
-            1 << ((2 * bx + x) + 4 * (2 * by + y) + 16 * (2 * bz + z))
-            for x in (0, 1)
-            for y in (0, 1)
-            for z in (0, 1)
-        )
-        for b in range(8)
-        for bx, by, bz in [(b & 1, (b >> 1) & 1, (b >> 2) & 1)]
-    ],
-    dtype=np.uint64,
-)
 
 
 def _descend(words: Any, depth: int, path: Any, start: int, x: int, y: int, z: int) -> Any:

@@ -158,19 +158,7 @@ __kernel void collect_blocks_indexed(__global ulong *leaves,
                                      uint n) {
     const uint i = get_global_id(0);
     if (i >= n) return;
-    const uint block = blocks[i];
-    ulong word = occupancy[block];
-    occupancy[block] = 0;
-    uint at = first[i];
-    while (word) {
-        const uint bit = (uint)__builtin_ctzl(word);
-        word &= word - 1;
-        const uint code = (block << 6) | bit;
-        codes[at] = code;
-        masks[at] = leaves[code];
-        leaves[code] = (ulong)at + 1;
-        ++at;
-    }
+    collect_block(leaves, occupancy, blocks, first, codes, masks, i, 1);
 }
 
 __kernel void clear_leaves(__global ulong *leaves, __global const uint *codes, uint n) {

@@ -368,17 +368,5 @@ __kernel void collect_blocks(__global ulong *leaves,
                              uint n) {
     const uint i = get_global_id(0);
     if (i >= n) return;
-    const uint block = blocks[i];
-    ulong word = occupancy[block];
-    occupancy[block] = 0;
-    uint at = first[i];
-    while (word) {
-        const uint bit = (uint)__builtin_ctzl(word);
-        word &= word - 1;
-        const uint code = (block << 6) | bit;
-        codes[at] = code;
-        masks[at] = leaves[code];
-        leaves[code] = 0;
-        ++at;
-    }
+    collect_block(leaves, occupancy, blocks, first, codes, masks, i, 0);
 }

@@ -141,3 +141,25 @@ inline void tile_plane_ranges(const Setup *s, __global const int *k, int tu, int
     }
 }
 
+
+// The occupied leaves of block blocks[i], in increasing Morton code, written to codes
+// and masks from first[i] on; the block's occupancy is cleared and each leaf's word in
+// the leaf grid becomes its output position + 1 when `index_leaves`, else 0.
+inline void collect_block(__global ulong *leaves, __global ulong *occupancy,
+                          __global const uint *blocks, __global const uint *first,
+                          __global uint *codes, __global ulong *masks, uint i,
+                          int index_leaves) {
+    const uint block = blocks[i];
+    ulong word = occupancy[block];
+    occupancy[block] = 0;
+    uint at = first[i];
+    while (word) {
+        const uint bit = (uint)__builtin_ctzl(word);
+        word &= word - 1;
+        const uint code = (block << 6) | bit;
+        codes[at] = code;
+        masks[at] = leaves[code];
+        leaves[code] = index_leaves ? (ulong)at + 1 : 0;
+        ++at;
+    }
+}

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .reference import _sat
+from .reference import _sat, candidate_cells
 
 REPEAT, CLAMP, MIRROR = 0, 1, 2
 
@@ -132,14 +132,7 @@ def _pairs(
     size = int(voxels.max()) + 3 if len(voxels) else 1
     rows = np.full((size,) * 3, -1, dtype=np.int64)
     rows[voxels[:, 0], voxels[:, 1], voxels[:, 2]] = np.arange(len(voxels))
-    lo = np.clip(np.floor(tri.min(axis=1)).astype(np.int64) - 1, 0, size - 1)
-    hi = np.clip(np.floor(tri.max(axis=1)).astype(np.int64) + 1, 0, size - 1)
-    span = np.maximum(hi - lo + 1, 0)
-    counts = span.prod(axis=1)
-    owner = np.repeat(np.arange(tri.shape[0]), counts)
-    rank = np.arange(owner.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
-    sx, sy = span[owner, 0], span[owner, 1]
-    cells = lo[owner] + np.stack([rank % sx, (rank // sx) % sy, rank // (sx * sy)], axis=1)
+    owner, cells = candidate_cells(tri, size)
     row = rows[cells[:, 0], cells[:, 1], cells[:, 2]]
     keep = row >= 0
     return owner[keep], row[keep]

@@ -36,6 +36,22 @@ def _sat(v: NDArray[np.float64], h: float) -> NDArray[np.bool_]:
     return ok
 
 
+def candidate_cells(
+    tri: NDArray[np.float64], size: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Every (triangle, voxel) pair of a grid ``size`` voxels a side whose voxel lies in the
+    triangle's bounding box grown by one voxel: ``(owner (m,), cells (m, 3))``."""
+    lo = np.clip(np.floor(tri.min(axis=1)).astype(np.int64) - 1, 0, size - 1)
+    hi = np.clip(np.floor(tri.max(axis=1)).astype(np.int64) + 1, 0, size - 1)
+    span = np.maximum(hi - lo + 1, 0)
+    counts = span.prod(axis=1)
+    owner = np.repeat(np.arange(tri.shape[0]), counts)
+    rank = np.arange(owner.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
+    sx, sy = span[owner, 0], span[owner, 1]
+    cells = lo[owner] + np.stack([rank % sx, (rank // sx) % sy, rank // (sx * sy)], axis=1)
+    return owner, cells
+
+
 def voxelize_reference(
     tri: NDArray[np.float64], depth: int, eps: float = 1e-4
 ) -> tuple[set[tuple[int, int, int]], set[tuple[int, int, int]]]:
@@ -46,16 +62,8 @@ def voxelize_reference(
         maybe: voxels within ``eps`` of a triangle (ties, may be set or not);
             every other voxel must be empty.
     """
-    n = 1 << depth
     tri = np.asarray(tri, dtype=np.float64)
-    lo = np.clip(np.floor(tri.min(axis=1)).astype(np.int64) - 1, 0, n - 1)
-    hi = np.clip(np.floor(tri.max(axis=1)).astype(np.int64) + 1, 0, n - 1)
-    span = np.maximum(hi - lo + 1, 0)
-    counts = span.prod(axis=1)
-    owner = np.repeat(np.arange(tri.shape[0]), counts)
-    rank = np.arange(owner.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
-    sx, sy = span[owner, 0], span[owner, 1]
-    cells = lo[owner] + np.stack([rank % sx, (rank // sx) % sy, rank // (sx * sy)], axis=1)
+    owner, cells = candidate_cells(tri, 1 << depth)
     rel = tri[owner] - (cells + 0.5)[:, None, :]
     strict = _sat(rel, 0.5 - eps)
     loose = _sat(rel, 0.5 + eps)

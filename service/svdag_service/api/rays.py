@@ -26,7 +26,7 @@ import json
 import logging
 from collections.abc import Callable
 from dataclasses import replace
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
@@ -37,6 +37,7 @@ from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag_service.api.auth import Reader, rate_limited
 from svdag_service.api.bodies import timed_chunks
+from svdag_service.api.camera_query import Azimuth, Elevation, Fov, Framing, Height, Width
 from svdag_service.api.dags import _matches, _not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
 from svdag_service.api.fields import content_length, loose_query
@@ -467,17 +468,11 @@ async def get_render(
     services: ServicesDep,
     tracer: TracerDep,
     caller: Reader,
-    width: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_WIDTH,
-    height: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_HEIGHT,
-    azimuth: Annotated[
-        float, Query(description="degrees about the vertical (y) axis; 0 looks from +z")
-    ] = view.DEFAULT_AZIMUTH,
-    elevation: Annotated[
-        float, Query(ge=-90, le=90, description="degrees above the horizon")
-    ] = view.DEFAULT_ELEVATION,
-    fov: Annotated[
-        float, Query(gt=0, lt=180, description="vertical field of view, degrees")
-    ] = view.DEFAULT_FOV,
+    width: Width = view.DEFAULT_WIDTH,
+    height: Height = view.DEFAULT_HEIGHT,
+    azimuth: Azimuth = view.DEFAULT_AZIMUTH,
+    elevation: Elevation = view.DEFAULT_ELEVATION,
+    fov: Fov = view.DEFAULT_FOV,
     shadows: Annotated[bool, Query(description="hard shadows of a directional light")] = True,
     ao: Annotated[int, Query(ge=0, le=256, description="ambient-occlusion rays per pixel")] = 0,
     samples: Annotated[
@@ -489,10 +484,7 @@ async def get_render(
             "(fewer where the render would pass SVDAG_RENDER_MAX_RAYS), 1 above",
         ),
     ] = None,
-    framing: Annotated[
-        Literal["box", "grid"],
-        Query(description="what the camera frames: the set voxels' box, or the whole grid"),
-    ] = "box",
+    framing: Framing = "box",
 ) -> Response:
     wanted = _render_view(
         request,

@@ -8,15 +8,16 @@ device is needed: the set voxels' box is read from the stored payload.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Literal
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 
 from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag_service.api.auth import Reader
+from svdag_service.api.camera_query import Azimuth, Elevation, Fov, Framing, Height, Width
 from svdag_service.api.dags import _not_stored
 from svdag_service.api.deps import ServicesDep, TracerDep
 from svdag_service.api.fields import loose_query
@@ -84,19 +85,12 @@ async def get_camera(
     services: ServicesDep,
     tracer: TracerDep,
     caller: Reader,
-    width: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_WIDTH,
-    height: Annotated[int, Query(ge=1, le=4096, description="pixels")] = view.DEFAULT_HEIGHT,
-    azimuth: Annotated[float, Query(description="degrees about +y")] = view.DEFAULT_AZIMUTH,
-    elevation: Annotated[
-        float, Query(ge=-90, le=90, description="degrees above the horizon")
-    ] = view.DEFAULT_ELEVATION,
-    fov: Annotated[
-        float, Query(gt=0, lt=180, description="vertical field of view, degrees")
-    ] = view.DEFAULT_FOV,
-    framing: Annotated[
-        Literal["box", "grid"],
-        Query(description="what the camera frames: the set voxels' box, or the whole grid"),
-    ] = "box",
+    width: Width = view.DEFAULT_WIDTH,
+    height: Height = view.DEFAULT_HEIGHT,
+    azimuth: Azimuth = view.DEFAULT_AZIMUTH,
+    elevation: Elevation = view.DEFAULT_ELEVATION,
+    fov: Fov = view.DEFAULT_FOV,
+    framing: Framing = "box",
 ) -> CameraOut:
     loose = loose_query(request.query_params, ("width", "height"), ("azimuth", "elevation", "fov"))
     if loose is not None:
