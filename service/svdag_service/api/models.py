@@ -102,7 +102,9 @@ class DagStatsOut(BaseModel):
     options: dict[str, Any]
     stats: dict[str, Any] = Field(
         description="depth, resolution, triangles, voxels, levels, svo/dag nodes and bytes, "
-        "reduction, bits_per_voxel, timings (s), peak_rss_bytes, device"
+        "reduction, bits_per_voxel, timings (s), peak_rss_bytes, device; a colour build adds "
+        "colors (count, bytes, bits_per_voxel, max_error, encode_seconds, sample_seconds) "
+        "and warnings"
     )
     created_at: datetime | None
     started_at: datetime | None

@@ -179,7 +179,12 @@ def _build(request: BuildRequest, progress: ProgressSender) -> BuildResult | Fai
         data = Path(request.path).read_bytes()
         return build_mesh(
             data,
-            BuildOptions(depth=request.depth, bounds=request.bounds),
+            BuildOptions(
+                depth=request.depth,
+                bounds=request.bounds,
+                colors=request.colors,
+                color_error=request.color_error,
+            ),
             file_type=request.file_type,
             progress=progress,
         )
