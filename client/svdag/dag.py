@@ -63,7 +63,7 @@ def _decoded_words(file: fmt.SvdagFile) -> NDArray[np.uint32] | None:
     (in memory) and lay them out with :func:`svdag.format.to_payload`; every query then
     runs on those words. Version 1 and 2 files have only the plain layout.
     """
-    del file
+    fmt.require_plain(file.header)
     return None
 
 

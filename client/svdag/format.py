@@ -496,6 +496,21 @@ def _leaf_counts(words: NDArray[np.uint32], info: LevelInfo) -> NDArray[np.uint6
     return counts
 
 
+PLAIN_ENCODING = "svdag"
+"""The header's ``encoding`` of the payload layout of docs/format.md (also: no key)."""
+
+
+def require_plain(header: Mapping[str, Any]) -> None:
+    """Raise :class:`FormatError` for a payload in another encoding than the plain layout,
+    which every reader of node words here assumes (an SSVDAG file's payload is read by
+    :func:`svdag.ssvdag.decode_ssvdag` only)."""
+    encoding = header.get("encoding", PLAIN_ENCODING)
+    need(
+        encoding == PLAIN_ENCODING,
+        f"header 'encoding' {encoding!r} is not the plain layout this reader reads",
+    )
+
+
 def to_nodes(f: SvdagFile) -> DagNodes:
     """Validate the payload's node structure and return it as :class:`DagNodes`.
 
@@ -506,6 +521,7 @@ def to_nodes(f: SvdagFile) -> DagNodes:
     matches the header. Version 2: the stored subtree counts are the DAG's, and the
     colour stream is valid SVCC of one colour a voxel.
     """
+    require_plain(f.header)
     dag = _structure(f)
     if f.counts is not None:
         _counts_checked(f.counts, subtree_counts(dag))

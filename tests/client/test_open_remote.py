@@ -101,9 +101,6 @@ def test_by_url_and_errors(live: Service, client: Client, built: tuple[str, DAG]
         svdag.open_remote(f"{live.url}/jobs/x")
 
 
-@pytest.mark.xfail(
-    strict=True, reason="known bug (issue 17, open): open_remote does not see a v2 file's colours"
-)
 def test_colours(client: Client, colored: tuple[str, DAG]) -> None:
     dag_id, local = colored
     remote = svdag.open_remote(dag_id, client=client)

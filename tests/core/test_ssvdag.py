@@ -481,3 +481,20 @@ def test_threaded_keeps_the_order_and_a_bounded_window() -> None:
         out.append(value)
         assert len(running) <= len(out) + 4  # at most 2 x workers pending
     assert out == [i * i for i in range(100)]
+
+
+def test_plain_readers_refuse_an_ssvdag_file(tmp_path: Any) -> None:
+    """DAG, DAG.load and the tracer read the plain layout only: an SSVDAG payload read as
+    plain words would be nonsense, so they refuse it (ssvdag.decode_ssvdag reads it)."""
+    from svdag import DAG
+    from svdag_service.tracer.layout import load_dag
+
+    rng = np.random.default_rng(3)
+    voxels = np.unique(rng.integers(0, 32, size=(400, 3)), axis=0)
+    data = file_of(dag_from_voxels(voxels, 5))
+    path = tmp_path / "s.svdag"
+    path.write_bytes(data)
+    for read in (lambda: DAG(data), lambda: DAG.load(path), lambda: load_dag(data)):
+        with pytest.raises(FormatError, match="'encoding' 'ssvdag' is not the plain layout"):
+            read()
+    assert ssvdag.decode_ssvdag(data).voxel_count() == len(voxels)

@@ -29,7 +29,7 @@ from svdag_opencl.constants import LEAF_DEPTH, PACKED_INDEX_BITS, TRACE_MAX_DEPT
 from svdag_opencl.device import get_context
 
 from svdag.colors import ColorStream
-from svdag.format import SvdagFile, decode, popcount8, popcount64
+from svdag.format import SvdagFile, decode, popcount8, popcount64, require_plain
 from svdag.grid import Grid
 
 MAX_DEPTH = TRACE_MAX_DEPTH  # integer plane coordinates stay exact in float32 (2^24)
@@ -619,6 +619,7 @@ def load_dag(
     else:
         f = decode(source)  # verifies the payload CRC-32 against the header
         crc = int(f.header["payload_crc32"])
+    require_plain(f.header)  # the kernels read the plain layout only
     stream = colors if colors is not None else f.colors
     grid = Grid.from_header(f.header)
     if grid.depth > MAX_DEPTH:
