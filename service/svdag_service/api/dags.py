@@ -8,23 +8,23 @@ read, to say why (404 unknown, 409 not built yet, 422 failed).
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from starlette.types import Receive, Scope, Send
 
 from svdag_service.api.auth import Builder, Reader
-from svdag_service.api.deps import Services, ServicesDep
+from svdag_service.api.conditional import etag_matches, parse_range
+from svdag_service.api.dag_lookup import not_stored
+from svdag_service.api.deps import ServicesDep
 from svdag_service.api.fields import echo, loose_query
 from svdag_service.api.models import DagItem, DagList, DagStatsOut, JobLinks, iso
 from svdag_service.api.problems import Problem, problem_responses
-from svdag_service.jobs.models import JobStatus
 from svdag_service.jobs.state import BadCursor
 from svdag_service.operations import removal
-from svdag_service.storage.store import OpenDag, valid_id
+from svdag_service.storage.store import OpenDag
 
 router = APIRouter(tags=["dags"])
 
@@ -80,81 +80,6 @@ class MappedResponse(Response):
             self._on_close()
 
 
-def _matches(if_none_match: str, etag: str) -> bool:
-    """Weak comparison of an ``If-None-Match`` list with ``etag`` (RFC 9110 13.1.2)."""
-    if if_none_match.strip() == "*":
-        return True
-    opaque = etag.removeprefix("W/")
-    return any(tag.strip().removeprefix("W/") == opaque for tag in if_none_match.split(","))
-
-
-# RFC 9110 14.1.1: one int-range or suffix-range of ASCII digits (several ranges: ignored).
-_RANGE = re.compile(r"[Bb][Yy][Tt][Ee][Ss]=([0-9]{0,19})-([0-9]{0,19})")
-
-
-def parse_range(header: str, size: int) -> tuple[int, int] | Literal[False] | None:
-    """A single ``bytes=`` range as ``(first, last)`` inclusive.
-
-    Returns ``None`` for a header to ignore (not bytes, several ranges, malformed),
-    ``False`` when it cannot be satisfied.
-    """
-    match = _RANGE.fullmatch(header)
-    if match is None:
-        return None
-    first_text, last_text = match.group(1), match.group(2)
-    if first_text == "":
-        if last_text == "":
-            return None
-        suffix = int(last_text)
-        if suffix == 0:
-            return False
-        return max(0, size - suffix), size - 1
-    first = int(first_text)
-    if last_text and int(last_text) < first:
-        return None  # invalid: ignored (RFC 9110 14.1.1)
-    if first >= size:
-        return False
-    last = int(last_text) if last_text else size - 1
-    return first, min(last, size - 1)
-
-
-def _not_stored(services: Services, dag_id: str) -> Problem:
-    job = services.state.get(dag_id) if valid_id(dag_id) else None
-    if job is None:
-        return Problem(
-            404,
-            f"no DAG with id {echo(dag_id, 80)}; ids are the 64-hex-digit ids POST /build returns",
-        )
-    if job.status.active:
-        return Problem(
-            409,
-            f"the DAG is not built yet: job {dag_id} is {job.status} "
-            f"({job.stage}, {job.progress:.0%}); poll /jobs/{dag_id}",
-            title="Not built yet",
-            job_status=job.status,
-            progress=job.progress,
-            stage=job.stage,
-        )
-    if job.status == JobStatus.CANCELLED:
-        return Problem(
-            404,
-            f"job {dag_id} was cancelled before its DAG was built; upload the mesh again",
-            job_status="cancelled",
-        )
-    if job.status == JobStatus.FAILED:
-        return Problem(
-            422,
-            f"the build failed: {job.error}",
-            title="Build failed",
-            job_status="failed",
-            error=job.error,
-        )
-    return Problem(
-        404,
-        f"DAG {dag_id} is no longer stored (evicted by the store quota); upload the mesh again",
-    )
-
-
 _DAG_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {
         "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
@@ -189,7 +114,7 @@ async def get_dag(dag_id: str, request: Request, services: ServicesDep, caller: 
     cache = services.cache
     dag = cache.acquire(dag_id)
     if dag is None:
-        raise await run_in_threadpool(_not_stored, services, dag_id)
+        raise await run_in_threadpool(not_stored, services, dag_id)
     released = False
 
     def release() -> None:
@@ -218,7 +143,7 @@ def _answer(
         "Accept-Ranges": "bytes",
     }
     inm = request.headers.get("if-none-match")
-    if inm is not None and _matches(inm, stored.etag):
+    if inm is not None and etag_matches(inm, stored.etag):
         release()
         return Response(status_code=304, headers=headers)
     headers["Content-Type"] = "application/octet-stream"
@@ -255,7 +180,7 @@ def _answer(
 async def get_stats(dag_id: str, services: ServicesDep, caller: Reader) -> DagStatsOut:
     stored = services.cache.peek(dag_id)
     if stored is None:
-        raise await run_in_threadpool(_not_stored, services, dag_id)
+        raise await run_in_threadpool(not_stored, services, dag_id)
     meta = stored.meta
     return DagStatsOut(
         id=stored.id,

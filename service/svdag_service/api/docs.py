@@ -17,7 +17,7 @@ from fastapi import APIRouter, Request, Response
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
-from svdag_service.api.dags import _matches
+from svdag_service.api.conditional import etag_matches
 from svdag_service.api.fields import echo
 from svdag_service.api.problems import Problem
 
@@ -64,6 +64,6 @@ async def swagger_asset(request: Request, name: str) -> Response:
     body, etag = _asset(name)
     headers = {"ETag": etag, "Cache-Control": "public, max-age=86400"}
     inm = request.headers.get("if-none-match")
-    if inm is not None and _matches(inm, etag):
+    if inm is not None and etag_matches(inm, etag):
         return Response(status_code=304, headers=headers)
     return Response(body, media_type=media_type, headers=headers)

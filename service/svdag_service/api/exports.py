@@ -37,7 +37,8 @@ from svdag import DAG
 from svdag import export as exporters
 from svdag.format import read_header
 from svdag_service.api.auth import Reader
-from svdag_service.api.dags import _matches, _not_stored
+from svdag_service.api.conditional import etag_matches
+from svdag_service.api.dag_lookup import not_stored
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.problems import Problem, problem_responses
 from svdag_service.storage.store import OpenDag
@@ -233,12 +234,12 @@ async def get_export(
     cache = services.cache
     dag = cache.acquire(dag_id)
     if dag is None:
-        raise await anyio.to_thread.run_sync(_not_stored, services, dag_id)
+        raise await anyio.to_thread.run_sync(not_stored, services, dag_id)
     try:
         key = export_key(dag.stored.etag, format)
         headers = {"ETag": f'"{key}"', "Cache-Control": CACHE_CONTROL}
         inm = request.headers.get("if-none-match")
-        if inm is not None and _matches(inm, headers["ETag"]):
+        if inm is not None and etag_matches(inm, headers["ETag"]):
             return Response(status_code=304, headers=headers)
         f, hit = await _open_export(request, services, dag, format, key)
     finally:

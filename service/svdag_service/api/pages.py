@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request, Response
 
-from svdag_service.api.dags import _matches
+from svdag_service.api.conditional import etag_matches
 from svdag_service.api.fields import echo
 from svdag_service.api.problems import Problem
 from svdag_service.web import asset
@@ -38,7 +38,7 @@ def serve_file(request: Request, name: str) -> Response:
         raise Problem(404, f"no page file {echo(name)}")
     headers = {**PAGE_HEADERS, "ETag": found.etag}
     inm = request.headers.get("if-none-match")
-    if inm is not None and _matches(inm, found.etag):
+    if inm is not None and etag_matches(inm, found.etag):
         return Response(status_code=304, headers=headers)
     return Response(found.body, media_type=found.media_type, headers=headers)
 

@@ -38,7 +38,8 @@ from svdag.grid import Grid
 from svdag_service.api.auth import Reader, rate_limited
 from svdag_service.api.bodies import timed_chunks
 from svdag_service.api.camera_query import Azimuth, Elevation, Fov, Framing, Height, Width
-from svdag_service.api.dags import _matches, _not_stored
+from svdag_service.api.conditional import etag_matches
+from svdag_service.api.dag_lookup import not_stored
 from svdag_service.api.deps import Services, ServicesDep, TracerDep
 from svdag_service.api.fields import content_length, loose_query
 from svdag_service.api.problems import Problem, problem_responses
@@ -279,7 +280,7 @@ def json_answer(
 async def _acquire(services: Services, dag_id: str) -> OpenDag:
     dag = services.cache.acquire(dag_id)
     if dag is None:
-        raise await run_in_threadpool(_not_stored, services, dag_id)
+        raise await run_in_threadpool(not_stored, services, dag_id)
     return dag
 
 
@@ -499,7 +500,7 @@ async def get_render(
         key = render_key(dag.stored.etag, wanted.as_dict())
         headers = {"ETag": f'"{key}"', "Cache-Control": RENDER_CACHE_CONTROL}
         inm = request.headers.get("if-none-match")
-        if inm is not None and _matches(inm, headers["ETag"]):
+        if inm is not None and etag_matches(inm, headers["ETag"]):
             return Response(status_code=304, headers=headers)
         png = await run_in_threadpool(services.store.get_render, dag_id, key)
         headers[RENDER_HEADER] = "miss" if png is None else "hit"

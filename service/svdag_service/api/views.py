@@ -18,7 +18,7 @@ from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag_service.api.auth import Reader
 from svdag_service.api.camera_query import Azimuth, Elevation, Fov, Framing, Height, Width
-from svdag_service.api.dags import _not_stored
+from svdag_service.api.dag_lookup import not_stored
 from svdag_service.api.deps import ServicesDep, TracerDep
 from svdag_service.api.fields import loose_query
 from svdag_service.api.problems import Problem, problem_responses
@@ -104,7 +104,7 @@ async def get_camera(
         ) from None
     dag = services.cache.acquire(dag_id)
     if dag is None:
-        raise await run_in_threadpool(_not_stored, services, dag_id)
+        raise await run_in_threadpool(not_stored, services, dag_id)
     try:
         grid, box = await run_in_threadpool(_grid_and_box, tracer, dag)
     finally:
