@@ -14,7 +14,7 @@ x-svdag-env: &svdag-env
   SVDAG_QUEUE_URL: redis://redis:6379/0
   SVDAG_DATA: /data
   SVDAG_LOG_LEVEL: info
-  SVDAG_JOB_TIMEOUT: "1800"
+  SVDAG_JOB_TIMEOUT_BASE: "1800"
   SVDAG_LEASE_SECONDS: "30"
 
 services:

@@ -34,10 +34,27 @@ class Settings(BaseSettings):
         "under the data directory (one host); redis://[:password@]host:port/db (or rediss://, "
         "unix://) for a Redis server shared by API processes and workers on many hosts",
     )
-    job_timeout: float = Field(
+    job_timeout: float | None = Field(
+        default=None,
+        gt=0,
+        description="seconds any build may run, whatever its depth; unset: the limit "
+        "follows the depth (job_timeout_base, job_timeout_growth)",
+    )
+    job_timeout_base: float = Field(
         default=1800.0,
         gt=0,
-        description="seconds one build may run (a depth-17 build takes 10-15 minutes here)",
+        description="seconds a build of depth up to job_timeout_from_depth may run (a "
+        "depth-15 build takes 30-75 s on 2 cores)",
+    )
+    job_timeout_growth: float = Field(
+        default=3.0,
+        ge=1,
+        description="the limit's factor per depth above job_timeout_from_depth (the work "
+        "grows ~4x a depth; defaults: depth 16 1.5 h, 17 4.5 h, where a depth-17 build "
+        "took 10-23 minutes on 2 cores)",
+    )
+    job_timeout_from_depth: int = Field(
+        default=15, ge=2, le=21, description="the deepest build held to job_timeout_base"
     )
     lease_seconds: float = Field(
         default=30.0,
@@ -209,6 +226,20 @@ class Settings(BaseSettings):
                 f"{self.min_depth}..{self.max_depth}"
             )
         return self
+
+    def job_time_limit(self, depth: int) -> tuple[float, str]:
+        """Seconds a build of ``depth`` may run, and where that limit comes from."""
+        if self.job_timeout is not None:
+            return self.job_timeout, "SVDAG_JOB_TIMEOUT"
+        above = max(0, depth - self.job_timeout_from_depth)
+        limit = self.job_timeout_base * self.job_timeout_growth**above
+        if above == 0:
+            return limit, f"SVDAG_JOB_TIMEOUT_BASE, for depths up to {self.job_timeout_from_depth}"
+        return limit, (
+            f"depth {depth}: SVDAG_JOB_TIMEOUT_BASE {self.job_timeout_base:g} s x "
+            f"SVDAG_JOB_TIMEOUT_GROWTH {self.job_timeout_growth:g} per depth above "
+            f"{self.job_timeout_from_depth}"
+        )
 
     @property
     def jobs_db(self) -> Path:

@@ -105,6 +105,12 @@ def _limits(doc: dict[str, Any], settings: Settings) -> None:
         minimum=settings.min_depth, maximum=settings.max_depth, default=settings.default_depth
     )
     form["properties"]["mesh"]["maxLength"] = settings.max_upload_bytes
+    paths["/build"]["post"]["x-limits"] = {
+        "job_time_limit_seconds": {
+            str(d): settings.job_time_limit(d)[0]
+            for d in range(settings.min_depth, settings.max_depth + 1)
+        }
+    }
     rays = paths["/dag/{dag_id}/rays"]["post"]["requestBody"]["content"]
     for name in ("origins", "directions"):
         rays["application/json"]["schema"]["properties"][name]["maxItems"] = settings.max_json_rays

@@ -49,7 +49,8 @@ class _Watch:
 
     Attributes:
         tick, tick_seconds: renew the lease every ``tick_seconds``.
-        timeout: the build's time limit; ``deadline`` the monotonic time it ends at.
+        timeout: the build's time limit; ``deadline`` the monotonic time it ends at;
+            ``limit_reason`` the setting it comes from, for the failure message.
         next_tick: monotonic time of the next ``tick``.
         stage, progress: what the child last reported.
     """
@@ -61,6 +62,7 @@ class _Watch:
     next_tick: float
     stage: str = "load"
     progress: float = 0.0
+    limit_reason: str = "SVDAG_JOB_TIMEOUT"
 
 
 def _exit_text(code: int | None) -> str:
@@ -178,13 +180,19 @@ class Builder:
         self._proc = self._conn = self._lifeline = None
 
     def run(
-        self, request: BuildRequest, timeout: float, tick: Tick, tick_seconds: float
+        self,
+        request: BuildRequest,
+        timeout: float,
+        tick: Tick,
+        tick_seconds: float,
+        limit_reason: str = "SVDAG_JOB_TIMEOUT",
     ) -> Outcome:
         """Build ``request`` in the child (started first if it is not running).
 
         Args:
             request: the build.
-            timeout: seconds the build may take, counted once the child is ready.
+            timeout: seconds the build may take, counted once the child is ready;
+                ``limit_reason`` says where that limit comes from (in the failure message).
             tick: ``tick(stage, progress) -> bool`` called every ``tick_seconds``, while
                 a child starts too; returning ``False`` abandons the build (the lease
                 was lost).
@@ -195,7 +203,7 @@ class Builder:
         conn = self._conn
         conn.send(request)
         now = time.monotonic()
-        watch = _Watch(tick, tick_seconds, timeout, deadline=now + timeout, next_tick=now)
+        watch = _Watch(tick, tick_seconds, timeout, now + timeout, now, limit_reason=limit_reason)
         while True:
             outcome = self._on_clock(watch)
             if outcome is not None:
@@ -222,8 +230,8 @@ class Builder:
             self.stop()
             return Outcome(
                 "timeout",
-                f"the build took longer than the time limit of {watch.timeout:g} s "
-                "(SVDAG_JOB_TIMEOUT) and was stopped; try a smaller depth",
+                f"the build took longer than its time limit of {watch.timeout:g} s "
+                f"({watch.limit_reason}) and was stopped; try a smaller depth",
             )
         return None
 

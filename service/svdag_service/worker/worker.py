@@ -4,8 +4,9 @@ One worker process (``svdag worker``) runs a Huey consumer with one thread. For 
 message it claims the job (a lease in the job state), hands the build to its
 *builder*, a long-lived child process that has the OpenCL programs loaded
 (:mod:`~svdag_service.worker.process`, :mod:`~svdag_service.worker.child`), and renews
-the lease while the build runs. The child is what a time limit or a crash kills: on
-``SVDAG_JOB_TIMEOUT`` it is killed and the job fails with a message; if it dies (a
+the lease while the build runs. The child is what a time limit or a crash kills: at the
+build's time limit (:meth:`Settings.job_time_limit`, by depth) it is killed and the job
+fails with a message; if it dies (a
 signal, out of memory) the job fails with the signal's name; either way a fresh child
 is started and the next job goes on. If the worker process itself is killed, its child
 dies with it (``PR_SET_PDEATHSIG``), the lease runs out, and another worker's
@@ -229,7 +230,8 @@ class Worker:
             return self.state.heartbeat(lease, stage, progress, self.settings.lease_seconds)
 
         started = time.monotonic()
-        outcome = self.builder.run(request, self.settings.job_timeout, tick, self._tick_seconds)
+        limit, reason = self.settings.job_time_limit(request.depth)
+        outcome = self.builder.run(request, limit, tick, self._tick_seconds, reason)
         if outcome.kind == "done":
             failure = rays_failure(outcome.stats)
             if failure is not None:
