@@ -35,11 +35,13 @@ from numpy.typing import NDArray
 
 import svdag.format as fmt
 from svdag import _words as wq
+from svdag import ssvdag
 from svdag._reader import MAX_DENSE_RESOLUTION, ColoredHits, DagQueries, Hits
 from svdag._scan import scan
 from svdag.colors import ColorStream
 from svdag.exceptions import FormatError
 from svdag.grid import Grid
+from svdag.voxel_order import subtree_counts
 
 __all__ = ["DAG", "MAX_DENSE_RESOLUTION", "ColoredHits", "Grid", "Hits"]
 
@@ -55,16 +57,27 @@ def _layout(file: fmt.SvdagFile) -> wq.Layout:
     )
 
 
-def _decoded_words(file: fmt.SvdagFile) -> NDArray[np.uint32] | None:
-    """The plain payload words of a file stored in another encoding, or None for the
-    plain layout of docs/format.md (whose words are read in place).
+def _plain_file(file: fmt.SvdagFile) -> tuple[fmt.SvdagFile, fmt.DagNodes | None]:
+    """The file in the plain layout of docs/format.md, which every query reads: ``file``
+    itself (its words read in place) and None, or for an SSVDAG file a plain file decoded
+    in memory and its nodes.
 
-    The one place for a non-plain encoding: decode it into :class:`svdag.nodes.DagNodes`
-    (in memory) and lay them out with :func:`svdag.format.to_payload`; every query then
-    runs on those words. Version 1 and 2 files have only the plain layout.
+    An SSVDAG file is decoded (:func:`svdag.ssvdag.to_nodes`: all its checks, minimality
+    under mirrors included) into :class:`svdag.nodes.DagNodes` and laid out with
+    :func:`svdag.format.to_payload`; its colours' subtree counts are those of the plain
+    nodes (the colour stream's depth-first order does not depend on the encoding). The
+    returned file keeps the original header; its ``levels`` are the plain layout's.
     """
-    fmt.require_plain(file.header)
-    return None
+    if not ssvdag.is_ssvdag(file.header):
+        fmt.require_plain(file.header)
+        return file, None
+    nodes = ssvdag.to_nodes(file)
+    words, levels = fmt.to_payload(nodes)
+    plain = fmt.SvdagFile(header=file.header, words=words, levels=levels, colors=file.colors)
+    if file.counts is not None:
+        plain.counts = subtree_counts(nodes)
+    file.color_stream()
+    return plain, nodes
 
 
 class _Crc(threading.Thread):
@@ -101,26 +114,30 @@ class DAG(DagQueries):
         # bytes are immutable: kept as they are; anything else is copied once.
         raw = data if isinstance(data, bytes) else bytes(memoryview(data).cast("B"))
         file = fmt.decode(raw)
-        nodes = fmt.to_nodes(file)
-        if not fmt.is_minimal(nodes):
+        nodes = fmt.to_nodes(file) if not ssvdag.is_ssvdag(file.header) else None
+        if nodes is not None and not fmt.is_minimal(nodes):
             raise FormatError("the DAG is not minimal: one level holds two equal nodes")
         self._open(raw, file, nodes)
 
     def _open(
         self, data: bytes | memoryview, file: fmt.SvdagFile, nodes: fmt.DagNodes | None
     ) -> None:
-        """Set up a checked file: ``nodes`` when checks 30-31 (and 2.13) passed."""
+        """Set up a checked file: ``nodes`` when checks 30-31 (and 2.13) passed. An SSVDAG
+        file is decoded here, with all its checks (:func:`_plain_file`)."""
+        plain, decoded = _plain_file(file)
+        if decoded is not None:
+            nodes = decoded
         self._data = data
         self._file = file
+        self._plain = plain
         self._nodes = nodes
         self._validated = nodes is not None
         self._header = file.header
         self._levels = list(file.levels)
         self._grid = Grid.from_header(file.header)
-        self._lay = _layout(file)
-        words = _decoded_words(file)
-        self._src = wq.ArrayWords(file.words if words is None else words)
-        self._starts = scan(self._src, file.levels, file.depth)
+        self._lay = _layout(plain)
+        self._src = wq.ArrayWords(plain.words)
+        self._starts = scan(self._src, plain.levels, file.depth)
         self._compiled = True
         self._stats: dict[str, Any] | None = None
         self._stream: ColorStream | None = file.color_stream()
@@ -273,7 +290,8 @@ class DAG(DagQueries):
         ``bytes`` (the stream's length), ``bits_per_voxel`` (``8 bytes / count``),
         ``max_error`` (the bound every channel keeps, 0: lossless) and ``blocks``. Other
         members of the header's ``"stats"`` object, if the file has one (the builder's
-        ``triangles``), are kept.
+        ``triangles``), are kept. ``encoding`` is ``"svdag"`` or ``"ssvdag"``; an SSVDAG
+        file's stats count its stored nodes and add the plain DAG's (:meth:`_encoding_stats`).
         """
         if self._stats is None:
             nodes = self.nodes
@@ -296,6 +314,7 @@ class DAG(DagQueries):
                 "reduction": svo_total / dag_total if dag_total else 0.0,
                 "bits_per_voxel": 8.0 * self.nbytes / self.voxels if self.voxels else 0.0,
             }
+            computed.update(self._encoding_stats(nodes))
             written = self._file.header.get("stats")
             old = written if isinstance(written, dict) else {}
             if self._stream is not None:
@@ -306,6 +325,31 @@ class DAG(DagQueries):
                 }
             self._stats = {**old, **computed}
         return copy.deepcopy(self._stats)
+
+    def _encoding_stats(self, nodes: fmt.DagNodes) -> dict[str, Any]:
+        """``encoding``; for an SSVDAG file also the stored (mirror-minimal) node counts
+        as ``levels[].dag_nodes`` and ``dag_nodes``, the plain DAG's as ``svdag_nodes``,
+        ``svdag_bytes`` (the plain payload's ``4 W``), ``symmetry_ratio``
+        (``dag_bytes / svdag_bytes``) and ``reduction`` from the stored nodes
+        (docs/format.md, the ssvdag encoding's size accounting)."""
+        if not ssvdag.is_ssvdag(self._header):
+            return {"encoding": fmt.PLAIN_ENCODING}
+        plain_nodes = nodes.level_nodes()
+        stored = [lv.nodes for lv in self._levels]
+        svo = nodes.svo_level_nodes()
+        svdag_bytes = 4 * int(self._plain.words.shape[0])
+        return {
+            "encoding": ssvdag.ENCODING,
+            "levels": [
+                {"level": i, "svo_nodes": s, "dag_nodes": d, "svdag_nodes": p}
+                for i, (s, d, p) in enumerate(zip(svo, stored, plain_nodes, strict=True))
+            ],
+            "dag_nodes": sum(stored),
+            "svdag_nodes": sum(plain_nodes),
+            "svdag_bytes": svdag_bytes,
+            "symmetry_ratio": self.nbytes / svdag_bytes if svdag_bytes else 0.0,
+            "reduction": sum(svo) / sum(stored) if sum(stored) else 0.0,
+        }
 
     def _color_stats(self, stream: ColorStream) -> dict[str, Any]:
         size = len(self._file.colors or b"")
@@ -330,6 +374,6 @@ class DAG(DagQueries):
     def _color_tables(
         self,
     ) -> tuple[list[wq.LevelStarts], list[NDArray[np.unsignedinteger[Any]]]]:
-        counts = self._file.counts
+        counts = self._plain.counts
         assert counts is not None  # a file with colours has counts (docs/format.md)
         return self._starts, counts[:-1]
