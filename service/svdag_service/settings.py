@@ -84,6 +84,37 @@ class Settings(BaseSettings):
     max_archive_bytes: int = Field(
         default=1024 * MIB, gt=0, description="largest total uncompressed size of a .zip upload"
     )
+    max_grid_voxels: int = Field(
+        default=32 * MIB,
+        ge=1,
+        description="most set voxels of a voxel grid upload (.binvox, .vdb, an octree zip); "
+        "its side is at most 2^max_depth",
+    )
+    grid_reader_memory_bytes: int = Field(
+        default=4096 * MIB,
+        ge=256 * MIB,
+        description="address space of the process that reads a .vdb upload for its build "
+        "(OpenVDB's module; at upload it has check_upload_memory_bytes)",
+    )
+    export_max_bytes: int = Field(
+        default=2048 * MIB, gt=0, description="largest export GET /dag/{id}/export/{format} serves"
+    )
+    export_max_dag_bytes: int = Field(
+        default=1024 * MIB,
+        gt=0,
+        description="largest .svdag file exported by the API (the export loads it in the API "
+        "process); larger ones: download and run `svdag export`",
+    )
+    export_max_seconds: float = Field(
+        default=600.0, gt=0, description="longest a VDB export by the API may take"
+    )
+    export_binvox_max_resolution: int = Field(
+        default=1024,
+        ge=4,
+        le=1024,
+        description="largest grid side the API exports as binvox (dense; 1024: depth 10, "
+        "the most binvox export makes)",
+    )
     check_upload_max_bytes: int = Field(
         default=1 * MIB,
         ge=0,
