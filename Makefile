@@ -6,7 +6,8 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
 .PHONY: setup serve check test test-slow test-all test-docker lint typecheck format bench bench-trace \
-	bench-highres bench-service bench-scale bench-load bench-reader bench-viewer bench-export clean
+	bench-highres bench-service bench-scale bench-load bench-reader bench-viewer bench-export \
+	bench-colors clean
 
 setup: $(STAMP)
 
@@ -82,6 +83,15 @@ bench-trace: $(STAMP)
 .PHONY: bench-colors-codec
 bench-colors-codec: $(STAMP)
 	$(BIN)/python bench/bench_colors_codec.py
+
+# Issue 14's colour benchmark: build time with colours against without, bits/voxel at
+# E = 0, 4, 8 beside RGB8 and a palette, PSNR, rays/s with colours against without, on the
+# colour scenes at COLOR_DEPTHS (COLOR_SCENES= picks scenes; COLOR_BUDGET= bounds the seconds).
+COLOR_DEPTHS ?= 8 9 10 11 12 13
+COLOR_BUDGET ?= 3600
+bench-colors: $(STAMP)
+	$(BIN)/python bench/bench_colors.py --depths $(COLOR_DEPTHS) --budget $(COLOR_BUDGET) \
+	  $(if $(COLOR_SCENES),--scenes $(COLOR_SCENES))
 
 bench-scale: $(STAMP)
 	$(BIN)/python bench/bench_scale.py

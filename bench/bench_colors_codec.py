@@ -161,13 +161,13 @@ def scene_sets(depths: list[int]) -> Iterator[tuple[str, NDArray[np.uint8]]]:
 
 def palette_bits(rgb: NDArray[np.uint8]) -> float:
     """Bits a voxel of a palette: an index of ceil(log2(unique)) bits, 24 bits an entry."""
-    unique = len(np.unique(rgb, axis=0))
+    packed = rgb[:, 0].astype(np.int64) << 16 | rgb[:, 1].astype(np.int64) << 8 | rgb[:, 2]
+    unique = int(np.count_nonzero(np.bincount(packed, minlength=1 << 24)))
     return math.ceil(math.log2(max(unique, 2))) + 24 * unique / len(rgb)
 
 
-def psnr(decoded: NDArray[np.uint8], rgb: NDArray[np.uint8]) -> float:
-    """dB of the decoded colours against ``rgb`` over all channels (inf: equal)."""
-    mse = float(np.mean((decoded.astype(np.float64) - rgb) ** 2))
+def psnr_db(mse: float) -> float:
+    """The PSNR in dB of 8-bit channels of mean squared error ``mse`` (inf: none)."""
     return math.inf if mse == 0 else 10 * math.log10(255**2 / mse)
 
 
@@ -179,21 +179,39 @@ class Figures:
     cpu_rate: float  # voxels a CPU second
 
 
-def checked(rgb: NDArray[np.uint8], data: bytes, error: int) -> float:
-    """The PSNR of the stream ``data``, after checking every channel within ``error``."""
-    decoded = colors.decode(data)
-    worst = int(np.abs(decoded.astype(np.int16) - rgb.astype(np.int16)).max(initial=0))
+def checked(
+    rgb: NDArray[np.uint8], data: bytes, error: int, indices: NDArray[np.int64] | None = None
+) -> float:
+    """The PSNR of the stream ``data`` against the lossless colours ``rgb`` (n, 3), after
+    checking every channel within ``error``: of every voxel, or of the voxel ``indices``
+    only (sorted). Decoded a piece of :data:`PIECE` voxels at a time (memory stays small at
+    any depth)."""
+    stream = colors.ColorStream.parse(data)
+    assert stream.count == len(rgb), (stream.count, len(rgb))
+    where = np.arange(len(rgb), dtype=np.int64) if indices is None else indices
+    worst, squares = 0, 0.0
+    for lo in range(0, len(where), PIECE):
+        piece = where[lo : lo + PIECE]
+        diff = stream.colors_at(piece).astype(np.int16) - rgb[piece]
+        worst = max(worst, int(np.abs(diff).max(initial=0)))
+        squares += float(np.square(diff, dtype=np.float64).sum())
     assert worst <= error, (worst, error)
-    return psnr(decoded, rgb)
+    return psnr_db(squares / max(3 * len(where), 1))
 
 
-def builder_figures(rgb: NDArray[np.uint8], error: int) -> Figures:
+def builder_encode(rgb: NDArray[np.uint8], error: int) -> tuple[bytes, float, float]:
+    """The builder's stream of ``rgb`` (n, 3) at ``error``, given in pieces as a build
+    gives them, and the seconds it took: wall, and this process's CPU (all threads)."""
     encoder = ColorEncoder(error)
     wall, cpu = time.perf_counter(), time.process_time()
     for lo in range(0, len(rgb), PIECE):
         encoder.add(rgb[lo : lo + PIECE])
     data = encoder.finish()
-    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    return data, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def builder_figures(rgb: NDArray[np.uint8], error: int) -> Figures:
+    data, wall, cpu = builder_encode(rgb, error)
     quality = checked(rgb, data, error)
     return Figures(8 * len(data) / len(rgb), quality, len(rgb) / wall, len(rgb) / cpu)
 

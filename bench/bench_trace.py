@@ -27,6 +27,7 @@ import argparse
 import platform
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag import DAG
+from svdag.grid import Grid
 from svdag_service.builder.color_encode import ColorEncoder
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
@@ -49,6 +51,9 @@ MESHES = {
     "sponza": SHARED_MESHES / "sponza_decimated.obj",
 }
 CACHE = ROOT / "build" / "bench-trace"
+
+Rays = tuple[NDArray[np.floating[Any]], NDArray[np.floating[Any]]]
+"""(n, 3) origins and (n, 3) directions, grid coordinates."""
 
 
 def best_of(repeat: int, *fns: Callable[[], Any]) -> list[tuple[float, Any]]:
@@ -103,6 +108,76 @@ def colored(name: str, depth: int, error: int) -> tuple[bytes, bytes]:
     return data, path.read_bytes()
 
 
+def ray_cases(grid: Grid, size: int, random: int) -> list[tuple[str, Rays]]:
+    """The colour benchmark's rays in grid coordinates: ``size`` x ``size`` camera rays
+    (the render camera) and ``random`` random rays aimed at the grid, as
+    ``(kind, (origins, directions))``."""
+    return [
+        ("camera", render.camera_rays(grid, size, size, 30.0, 20.0, 40.0)),
+        ("random", grid.to_grid(*testrays.make_rays(grid, random, seed=1))),
+    ]
+
+
+@dataclass(frozen=True)
+class ColorRays:
+    """One ray set traced without and with colours, taking turns (:func:`color_rays`).
+
+    Attributes:
+        plain, color: the best turn's seconds of wall time, without and with colours.
+        slower: the median over the turns of (wall time with / without) - 1.
+        cpu_plain, cpu_color, cpu_slower: the same of this process's CPU time (all its
+            threads: steadier than the wall on a machine that others load).
+        hit: the fraction of the rays that hit.
+    """
+
+    plain: float
+    color: float
+    slower: float
+    cpu_plain: float
+    cpu_color: float
+    cpu_slower: float
+    hit: float
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[float, float, Any]:
+    """Seconds of wall and CPU time ``fn`` took, and its result."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.perf_counter() - wall, time.process_time() - cpu, out
+
+
+def color_rays(
+    dag: trace.DeviceDag,
+    origins: NDArray[np.floating[Any]],
+    directions: NDArray[np.floating[Any]],
+    repeat: int,
+) -> ColorRays:
+    """The same rays traced without and with colours, taking turns ``repeat`` times (each
+    warmed up first), the hit voxels checked alike."""
+    for with_colors in (False, True):  # warm up (and build) both
+        trace.trace_grid(dag, origins[:4096], directions[:4096], colors=with_colors)
+    turns = [
+        [
+            _timed(partial(trace.trace_grid, dag, origins, directions, colors=with_colors))
+            for with_colors in (False, True)
+        ]
+        for _ in range(repeat)
+    ]
+    (*_, plain), (*_, with_color) = turns[-1]
+    np.testing.assert_array_equal(plain.voxel, with_color.voxel)
+    wall = np.array([[p[0], c[0]] for p, c in turns])
+    cpu = np.maximum(np.array([[p[1], c[1]] for p, c in turns]), 1e-9)
+    return ColorRays(
+        plain=float(wall[:, 0].min()),
+        color=float(wall[:, 1].min()),
+        slower=float(np.median(wall[:, 1] / wall[:, 0])) - 1,
+        cpu_plain=float(cpu[:, 0].min()),
+        cpu_color=float(cpu[:, 1].min()),
+        cpu_slower=float(np.median(cpu[:, 1] / cpu[:, 0])) - 1,
+        hit=float(np.isfinite(plain.t).mean()),
+    )
+
+
 def bench_colors(args: argparse.Namespace) -> None:
     """Rays/s with colours against without, same DAG and rays (see the docstring)."""
     print(f"CPU: {cpu_name()}; colours at E = {args.color_error}")
@@ -114,32 +189,13 @@ def bench_colors(args: argparse.Namespace) -> None:
         for depth in args.depths:
             data, stream = colored(name, depth, args.color_error)
             dag = trace.load_dag(data, colors=stream)
-            grid = dag.grid
-            cases = [
-                ("camera", render.camera_rays(grid, args.size, args.size, 30.0, 20.0, 40.0)),
-                ("random", grid.to_grid(*testrays.make_rays(grid, args.random, seed=1))),
-            ]
-            for kind, (o, d) in cases:
-                for with_colors in (False, True):  # warm up (and build) both
-                    trace.trace_grid(dag, o[:4096], d[:4096], colors=with_colors)
-                rounds = [
-                    best_of(
-                        1,
-                        partial(trace.trace_grid, dag, o, d),
-                        partial(trace.trace_grid, dag, o, d, colors=True),
-                    )
-                    for _ in range(args.repeat)
-                ]
-                (_, plain), (_, with_color) = rounds[-1]
-                np.testing.assert_array_equal(plain.voxel, with_color.voxel)
-                t_plain = min(r[0][0] for r in rounds)
-                t_color = min(r[1][0] for r in rounds)
-                slower = float(np.median([r[1][0] / r[0][0] for r in rounds])) - 1
+            for kind, (o, d) in ray_cases(dag.grid, args.size, args.random):
+                r = color_rays(dag, o, d, args.repeat)
                 count = o.shape[0]
                 print(
-                    f"{name:8} {depth:>5} {kind:8} {count:>9} {np.isfinite(plain.t).mean():>6.3f} "
-                    f"{8 * len(stream) / max(dag.voxels, 1):>8.2f} {count / t_plain / 1e6:>13.2f} "
-                    f"{count / t_color / 1e6:>14.2f} {100 * slower:>6.1f}%",
+                    f"{name:8} {depth:>5} {kind:8} {count:>9} {r.hit:>6.3f} "
+                    f"{8 * len(stream) / max(dag.voxels, 1):>8.2f} {count / r.plain / 1e6:>13.2f} "
+                    f"{count / r.color / 1e6:>14.2f} {100 * r.slower:>6.1f}%",
                     flush=True,
                 )
 

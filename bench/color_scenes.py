@@ -10,6 +10,8 @@ Each returns ``(file bytes, file name)``, ready for ``build_mesh`` or ``POST /bu
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import trimesh
 from numpy.typing import NDArray
@@ -144,7 +146,7 @@ def vertex_colored_scan() -> tuple[bytes, str]:
     return bytes(data), "bunny_colored.ply"
 
 
-SCENES = {
+SCENES: dict[str, Callable[[], tuple[bytes, str]]] = {
     "textured_sphere": textured_sphere,
     "box_room": box_room,
     "vertex_colored_scan": vertex_colored_scan,
