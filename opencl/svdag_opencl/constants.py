@@ -25,6 +25,10 @@ TRACE_MAX_DEPTH = 24
 PACKED_INDEX_BITS = 24
 # Rays per vector of trace_rays_simd (int16 / float16 lanes).
 SIMD_LANES = 16
+# The SSVDAG tracer's device words (ssvdag.h, tracer/ssvdag_layout.py): a header of
+# TRACE_MAX_DEPTH level bases, the root's mirror and name, then from word
+# SSVDAG_TABLE_AT per level 2^13 (node, header) pairs, the short nodes' table.
+SSVDAG_TABLE_AT = 32
 
 # The render kernels' camera: CAMERA_FLOATS float32, grid coordinates; each name
 # the offset of its part: eye (3), forward (3, unit), right (3) and up (3) scaled to
@@ -63,6 +67,7 @@ KERNEL_DEFINES: dict[str, int] = {
     "TRACE_MAX_DEPTH": TRACE_MAX_DEPTH,
     "PACKED_INDEX_BITS": PACKED_INDEX_BITS,
     "SIMD_LANES": SIMD_LANES,
+    "SSVDAG_TABLE_AT": SSVDAG_TABLE_AT,
     "CAMERA_EYE": CAMERA_EYE,
     "CAMERA_FORWARD": CAMERA_FORWARD,
     "CAMERA_RIGHT": CAMERA_RIGHT,

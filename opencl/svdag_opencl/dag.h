@@ -31,7 +31,7 @@
 #endif
 #define NODE_INDEX(e) ((e) & ((1 << PACKED_INDEX_BITS) - 1))
 #define NODE_MASK(e) (((e) >> PACKED_INDEX_BITS) & 0xff)
-#ifdef TRACE_UNPACKED
+#if defined(TRACE_UNPACKED) || defined(TRACE_SSVDAG)  // (ssvdag.h: the mask apart)
 #define STACK_ENTRY(node, mask) (node)
 #else
 #define STACK_ENTRY(node, mask) ((node) | ((mask) << PACKED_INDEX_BITS))

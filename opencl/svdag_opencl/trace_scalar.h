@@ -79,7 +79,8 @@ typedef struct {
     float ix, iy, iz;  // 1 / d per axis (finite)
     int bx, by, bz;    // mirrored plane xm is the plane x = b + s xm of the file's frame:
     int sx, sy, sz;    //   b = N, s = -1 on mirrored axes (d < 0); b = 0, s = 1 elsewhere
-    int mirror;        // mirror bits (bit a set: axis a mirrored)
+    int mirror;        // mirror bits (bit a set: axis a mirrored); with -DTRACE_SSVDAG
+                       //   XOR the mirror the current node is seen under (ssvdag.h)
     float t_max;
     // The descent.
     float t;     // the ray's parameter at the current position
@@ -89,6 +90,9 @@ typedef struct {
     uint node;   // word index of the current interior node or leaf (also in a block)
     uint mask;   // child mask of an interior node, block mask of a leaf, voxel mask of a block
     uint stack[MAX_STACK_LEVELS];  // STACK_ENTRY of the node of each level above
+#ifdef TRACE_SSVDAG
+    uint stack_mask[MAX_STACK_LEVELS];  // SSVDAG_MASK_WORD(its mask, its mirror)
+#endif
     // The result.
     int vx, vy, vz;  // hit voxel
 } Trace;
@@ -141,8 +145,14 @@ static inline int trace_start(Trace *tr, global const uint *restrict words, cons
     tr->axis = t_enter >= 0.0f ? (ex == t_enter ? 0 : ey == t_enter ? 1 : 2) : -1;
     tr->level = 0;
     tr->px = tr->py = tr->pz = 0;
+#ifdef TRACE_SSVDAG
+    tr->mirror ^= (int)words[SSVDAG_ROOT_MIRROR];
+    tr->node = words[SSVDAG_ROOT];
+    tr->mask = ssvdag_root_mask(words, depth);
+#else
     tr->node = root_node(depth);
     tr->mask = root_mask(words, depth);
+#endif
     return (t <= t_max && t < t_leave) ? TRACE_GOING : TRACE_MISS;
 }
 
@@ -195,6 +205,13 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
             return TRACE_HIT;
         }
         tr->stack[level] = STACK_ENTRY(tr->node, mask);
+#ifdef TRACE_SSVDAG
+        tr->stack_mask[level] = SSVDAG_MASK_WORD(mask, (uint)tr->mirror);
+        if (level < leaf_level) {  // the child pointer, and the child's mirror
+            ssvdag_down(words, level, depth, tr->node, mask, child, &tr->node, &tr->mask,
+                        &tr->mirror);
+        } else
+#endif
         if (level < leaf_level) {  // to an interior node or a leaf: the child pointer
             const uint p =
                 words[tr->node + POINTERS_AT + __builtin_popcount(mask & ((1u << child) - 1u))];
@@ -240,7 +257,11 @@ static inline int trace_step(Trace *tr, global const uint *restrict words, const
         return TRACE_MISS;
     }
     const uint e = tr->stack[up];
-#ifdef TRACE_UNPACKED
+#ifdef TRACE_SSVDAG
+    tr->node = e;
+    tr->mask = SSVDAG_WORD_MASK(tr->stack_mask[up]);
+    tr->mirror = (int)SSVDAG_WORD_MIRROR(tr->stack_mask[up]);
+#elif defined(TRACE_UNPACKED)
     tr->node = e;
     tr->mask = up == leaf_level ? leaf_blocks(words[e], words[e + 1]) : words[e];
 #else

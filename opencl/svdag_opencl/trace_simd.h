@@ -30,6 +30,9 @@ typedef struct {
     // keeps them in vector registers across the loop, and the step spills more).
     int box[6];
     int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
+#ifdef TRACE_SSVDAG
+    int stack_mask[MAX_STACK_LEVELS * W];  // SSVDAG_MASK_WORD of each entry (ssvdag.h)
+#endif
 } Lanes;
 
 // No ray, box_lo .. box_hi.
@@ -62,6 +65,10 @@ typedef struct {
     int axis[QUEUE], ray[QUEUE];
     int level[QUEUE], px[QUEUE], py[QUEUE], pz[QUEUE], node[QUEUE], mask[QUEUE];
     int stack[START_LEVELS][QUEUE];
+#ifdef TRACE_SSVDAG
+    int mirror[QUEUE];  // the ray's mirror XOR its node's (ssvdag.h)
+    int stack_mask[START_LEVELS][QUEUE];
+#endif
     int head, tail;
 } Queue;
 
@@ -135,16 +142,26 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
                       t_out, voxel_out, axis_out);
     }
     // The first descents, while the child holding the ray at t0 is occupied.
+#ifdef TRACE_SSVDAG
+    intw mirror = ((mx & 1) | (my & 2) | (mz & 4)) ^ (int)words[SSVDAG_ROOT_MIRROR];
+    intw entries_mask[START_LEVELS];
+    intw node = (int)words[SSVDAG_ROOT];
+#else
     const intw mirror = (mx & 1) | (my & 2) | (mz & 4);
+    intw node = root_node(depth);
+#endif
     const intw bx = mx & (n + 1), by = my & (n + 1), bz = mz & (n + 1);
 #define PTQ(a, xm) ((to_float(((xm) ^ m##a) + b##a) - o##a) * i##a)  // Lanes' PT
-    intw level = 0, px = 0, py = 0, pz = 0, node = root_node(depth), mask = root;
+    intw level = 0, px = 0, py = 0, pz = 0, mask = root;
     intw entries[START_LEVELS];
     intw going = (intw)(enters) >> lane_id << 31 >> 31;  // -1 in the lanes of `enters`
     const int above_leaves = depth - LEAF_DEPTH - 1;  // levels of interior nodes below the root
     const int levels = above_leaves < START_LEVELS ? above_leaves : START_LEVELS;
     for (int l = 0; l < START_LEVELS; ++l) {
         entries[l] = STACK_ENTRY(node, mask);
+#ifdef TRACE_SSVDAG
+        entries_mask[l] = SSVDAG_MASK_WORD(mask, mirror);
+#endif
         if (l >= levels || !lane_bits(going)) {
             continue;
         }
@@ -153,9 +170,14 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
                    atz = PTQ(z, pz + edge) <= t0;
         const intw child = ((atx & 1) | (aty & 2) | (atz & 4)) ^ mirror;
         const intw down = going & (((mask >> child) & 1) != 0);
+#ifdef TRACE_SSVDAG
+        ssvdag_downw(words, down, (intw)(l), depth, node, mask, child, &node, &mask, &mirror);
+#else
         const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
         const intw w = gather_global(words, node + POINTERS_AT + rank, down, node);
-#ifdef TRACE_UNPACKED
+#endif
+#ifdef TRACE_SSVDAG
+#elif defined(TRACE_UNPACKED)
         mask = down ? gather_global(words, w, down, 0) : mask;
         node = down ? w : node;
 #else
@@ -169,7 +191,11 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
         going = down;
     }
 #undef PTQ
+#ifdef TRACE_SSVDAG
+    prefetch_lanes(words, node >> 1);  // (read by the lane's first step: interior nodes)
+#else
     prefetch_lanes(words, node);  // (read by the lane's first step)
+#endif
     const int at = q->tail;
     floatw f;
     intw i;
@@ -181,7 +207,13 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
     i = compress_i(mask, enters), STORE(q->mask + at, i);
     for (int l = 0; l < START_LEVELS; ++l) {
         i = compress_i(entries[l], enters), STORE(q->stack[l] + at, i);
+#ifdef TRACE_SSVDAG
+        i = compress_i(entries_mask[l], enters), STORE(q->stack_mask[l] + at, i);
+#endif
     }
+#ifdef TRACE_SSVDAG
+    i = compress_i(mirror, enters), STORE(q->mirror + at, i);
+#endif
     f = compress_f(ox, enters), STORE(q->ox + at, f);
     f = compress_f(oy, enters), STORE(q->oy + at, f);
     f = compress_f(oz, enters), STORE(q->oz + at, f);
@@ -219,7 +251,13 @@ static inline void queue_compact(Queue *q) {
     __builtin_memcpy(&i, q->mask + h, sizeof(i)), STORE(q->mask, i);
     for (int l = 0; l < START_LEVELS; ++l) {
         __builtin_memcpy(&i, q->stack[l] + h, sizeof(i)), STORE(q->stack[l], i);
+#ifdef TRACE_SSVDAG
+        __builtin_memcpy(&i, q->stack_mask[l] + h, sizeof(i)), STORE(q->stack_mask[l], i);
+#endif
     }
+#ifdef TRACE_SSVDAG
+    __builtin_memcpy(&i, q->mirror + h, sizeof(i)), STORE(q->mirror, i);
+#endif
     q->tail -= h;
     q->head = 0;
 }
@@ -271,7 +309,11 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end,
     g->mx = g->ix < 0.0f;
     g->my = g->iy < 0.0f;
     g->mz = g->iz < 0.0f;
+#ifdef TRACE_SSVDAG
+    g->mirror = expand_load_i(q->mirror + h, m, g->mirror);
+#else
     g->mirror = (g->mx & 1) | (g->my & 2) | (g->mz & 4);
+#endif
     g->bx = g->mx & (n + 1), g->by = g->my & (n + 1), g->bz = g->mz & (n + 1);
     g->level = expand_load_i(q->level + h, m, g->level);
     g->px = expand_load_i(q->px + h, m, g->px);
@@ -285,6 +327,11 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end,
         __builtin_memcpy(&row, g->stack + l * W, sizeof(row));
         row = expand_load_i(q->stack[l] + h, m, row);
         __builtin_memcpy(g->stack + l * W, &row, sizeof(row));
+#ifdef TRACE_SSVDAG
+        __builtin_memcpy(&row, g->stack_mask + l * W, sizeof(row));
+        row = expand_load_i(q->stack_mask[l] + h, m, row);
+        __builtin_memcpy(g->stack_mask + l * W, &row, sizeof(row));
+#endif
     }
     g->active |= take;
 }
@@ -333,7 +380,21 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     // Descents: push the node, then to an interior node or a leaf follow the child
     // pointer (the child's rank among the present children: popcount below it);
     // to a 2x2x2 block take its voxels from the leaf word holding it (its z half).
-    intw new_node = node, new_mask = mask;
+    intw new_node = node, new_mask = mask, new_mirror = mirror;
+#ifdef TRACE_SSVDAG
+    if (lane_bits(down)) {  // (as below: the pointer's decoding is ssvdag_downw's)
+        scatter_private(g->stack, lev * W + lane_id, down, node);
+        scatter_private(g->stack_mask, lev * W + lane_id, down, SSVDAG_MASK_WORD(mask, mirror));
+        const intw fetch = down & (lev < leaf_level);
+        const intw into_block = down & (lev == leaf_level);
+        ssvdag_downw(words, fetch, lev, depth, node, mask, child, &new_node, &new_mask,
+                     &new_mirror);
+        const intw w = gather_global(words, node + (child >> 2), into_block, 0);
+        // (an interior node's name is a halfword, a leaf's a word)
+        prefetch_lanes(words, lev + 1 < leaf_level ? new_node >> 1 : new_node);
+        new_mask = into_block ? block_voxelsw(w, child) : new_mask;
+    }
+#else
     if (lane_bits(down)) {
         scatter_private(g->stack, lev * W + lane_id, down, STACK_ENTRY(node, mask));
         const intw fetch = down & (lev < leaf_level);
@@ -354,6 +415,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
         prefetch_lanes(words, new_node);  // (the other lanes' nodes are cached)
         new_mask = into_block ? block_voxelsw(w, child) : new_mask;
     }
+#endif
     // No occupied child ahead: out of the node at t_exit, up to the deepest node
     // holding the next cell (as trace_step).
     const intw ahead = t < t_exit;
@@ -371,7 +433,13 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     const intw moved = ended & ~gone;
     const intw corner = -((intw)(2) << high);
     if (lane_bits(moved)) {
-#ifdef TRACE_UNPACKED
+#ifdef TRACE_SSVDAG
+        new_node = gather_private(g->stack, up * W + lane_id, moved, new_node);
+        const intw e = gather_private(g->stack_mask, up * W + lane_id, moved,
+                                      SSVDAG_MASK_WORD(new_mask, new_mirror));
+        new_mask = SSVDAG_WORD_MASK(e);
+        new_mirror = SSVDAG_WORD_MIRROR(e);
+#elif defined(TRACE_UNPACKED)
         new_node = gather_private(g->stack, up * W + lane_id, moved, new_node);
         const intw at_leaf = moved & (up == leaf_level);
         const intw w0 = gather_global(words, new_node, moved, new_mask);
@@ -386,6 +454,7 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     }
     g->node = new_node;
     g->mask = new_mask;
+    g->mirror = new_mirror;
     g->t = found ? tc : moved ? t_exit : t;
     g->axis = found ? axc : moved ? (sx ? (intw)(0) : sy ? (intw)(1) : (intw)(2)) : g->axis;
     g->level = down ? lev + 1 : moved ? up : lev;
@@ -434,7 +503,11 @@ kernel void trace_rays_simd(global const uint *restrict words, const int depth,
     }
     Colors colors;
     COLOR_INIT(colors);
+#ifdef TRACE_SSVDAG
+    const intw root = (intw)((int)ssvdag_root_mask(words, depth));
+#else
     const intw root = (intw)((int)root_mask(words, depth));
+#endif
     Lanes groups[GROUPS];
     for (int k = 0; k < GROUPS; ++k) {
         lanes_init(groups + k, box_lo, box_hi);

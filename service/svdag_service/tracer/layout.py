@@ -18,7 +18,7 @@ import mmap
 import threading
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +31,7 @@ from svdag_opencl.device import get_context
 from svdag.colors import ColorStream
 from svdag.format import SvdagFile, decode, popcount8, popcount64, require_plain
 from svdag.grid import Grid
+from svdag.ssvdag import is_ssvdag
 
 MAX_DEPTH = TRACE_MAX_DEPTH  # integer plane coordinates stay exact in float32 (2^24)
 CACHE_ENTRIES = 8
@@ -117,6 +118,8 @@ class DeviceDag:
         packed: whether ``words`` holds packed child pointers (else the kernels need
             :attr:`build_options`).
         colors: what the colour tracers read (``None``: the DAG has no colours).
+        program: the OpenCL program whose tracers read these words (``trace``; an
+            SSVDAG's: :mod:`svdag_service.tracer.ssvdag_layout`).
     """
 
     grid: Grid
@@ -126,6 +129,7 @@ class DeviceDag:
     box: Box
     packed: bool = True
     colors: DeviceColors | None = None
+    program: str = "trace"
 
     @property
     def depth(self) -> int:
@@ -619,7 +623,11 @@ def load_dag(
     else:
         f = decode(source)  # verifies the payload CRC-32 against the header
         crc = int(f.header["payload_crc32"])
-    require_plain(f.header)  # the kernels read the plain layout only
+    if is_ssvdag(f.header):
+        from svdag_service.tracer.ssvdag_layout import load_ssvdag  # (builds on this module)
+
+        return load_ssvdag(f, crc, colors=colors)
+    require_plain(f.header)  # the kernels of trace.cl read the plain layout only
     stream = colors if colors is not None else f.colors
     grid = Grid.from_header(f.header)
     if grid.depth > MAX_DEPTH:
@@ -673,6 +681,32 @@ def _upload(
     return _Entry(_device_words(dev, device_host), occupied_box(words, depth), colors)
 
 
+def cached_upload(
+    layout_id: int,
+    words: NDArray[np.uint32],
+    depth: int,
+    crc: int | None,
+    upload: Callable[[], tuple[Any, Box]],
+) -> tuple[Any, Box]:
+    """The device words and box of a payload in another layout (``layout_id``, above 1:
+    0 and 1 are this module's unpacked and packed), from the cache or ``upload()``.
+
+    Returns:
+        ``(buffer, box)``, as cached under the payload's content and ``layout_id``.
+    """
+    key = (id(get_context().context), layout_id, *_payload_key(words, depth, crc))
+    with _cache_lock:
+        entry = _cache.get(key)
+        if entry is not None:
+            _cache.move_to_end(key)
+        else:
+            buffer, box = upload()
+            entry = _Entry(buffer, box, None)
+            _cache[key] = entry
+            _evict()
+    return entry.words, entry.box
+
+
 def _device_words(dev: Any, host: NDArray[np.uint32]) -> Any:
     """A read-only device buffer holding ``host``.
 
@@ -690,6 +724,9 @@ def _device_words(dev: Any, host: NDArray[np.uint32]) -> Any:
     words = np.frombuffer(area, dtype=np.uint32, count=host.size, offset=start)
     words[:] = host
     return cl.Buffer(dev.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=words)
+
+
+device_buffer = _device_words  # (for the other layouts' uploads)
 
 
 def _evict() -> None:

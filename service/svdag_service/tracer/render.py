@@ -253,7 +253,7 @@ class _Passes:
     def __init__(self, d_dag: trace.DeviceDag, width: int, height: int, shadows: int, ao: int):
         self.d_dag = d_dag
         self.primary, self.secondary, self.shade, self.simd = (
-            trace.get_kernel(name, d_dag.build_options)
+            trace.get_kernel(name, d_dag.build_options, d_dag.program)
             for name in ("render_primary", "render_secondary", "render_shade", "trace_rays_simd")
         )
         self.camera_simd = self.simd

@@ -95,17 +95,18 @@ class Hits(NamedTuple):
 _kernels = threading.local()  # this thread's kernel objects, by (name, options)
 
 
-def get_kernel(name: str, options: tuple[str, ...] = ()) -> Any:
-    """The kernel ``name`` of ``trace.cl`` built with ``options``: one object per
-    thread (a kernel's arguments are state, so threads must not share it), kept for
-    the thread's next calls (creating one costs about half a millisecond)."""
-    cache: dict[tuple[str, tuple[str, ...]], Any] | None = getattr(_kernels, "cache", None)
+def get_kernel(name: str, options: tuple[str, ...] = (), program: str = "trace") -> Any:
+    """The kernel ``name`` of ``<program>.cl`` (a DAG's :attr:`DeviceDag.program`) built
+    with ``options``: one object per thread (a kernel's arguments are state, so threads
+    must not share it), kept for the thread's next calls (creating one costs about half
+    a millisecond)."""
+    cache: dict[tuple[str, tuple[str, ...], str], Any] | None = getattr(_kernels, "cache", None)
     if cache is None:
         cache = _kernels.cache = {}
-    kern = cache.get((name, options))
+    kern = cache.get((name, options, program))
     if kern is None:
-        kern = cl.Kernel(get_context().program("trace", options), name)
-        cache[(name, options)] = kern
+        kern = cl.Kernel(get_context().program(program, options), name)
+        cache[(name, options, program)] = kern
     return kern
 
 
@@ -188,7 +189,7 @@ def trace_grid(
     if n == 0:
         return hits
     name = "trace_rays_simd" if kernel == "simd" else "trace_rays"
-    k = get_kernel(name, (*build, *options))
+    k = get_kernel(name, (*build, *options), d_dag.program)
     for start in range(0, n, CHUNK_RAYS):
         _trace_chunk(k, kernel, d_dag, rays, hits, start, min(n, start + CHUNK_RAYS))
     get_context().queue.finish()

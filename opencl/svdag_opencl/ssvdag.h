@@ -1,0 +1,110 @@
+// The SSVDAG encoding as the tracers read it (trace_ssvdag.cl, -DTRACE_SSVDAG):
+// the payload of docs/format_ssvdag.md uploaded as it is, and a small table
+// (service/svdag_service/tracer/ssvdag_layout.py) that turns a pointer into the
+// place of its node.
+//
+// Payload. An interior level is a run of 16-bit halfwords; a node at halfword h
+// is its header (bits 0-7 the child mask, bits 8-15 the long flags: bit 8 + c set
+// when child c's pointer is 32 bits), then one pointer per present child in
+// increasing child index: short (1 halfword, t << 13 | n: the child's number n
+// among the first 8192 nodes of its level) or long (2 halfwords, low first,
+// t << 29 | x: the halfword x of its level where the child starts, or below the
+// leaf level the leaf's number x); t is the mirror to apply to the child. A leaf
+// is two words, the 64-bit mask, as in the plain layout.
+//
+// Device words (ssvdag_layout.py): the table first, then the payload, in one
+// buffer, so that the traversal's functions take the same `words` as the plain
+// ones. Node names are indices into that buffer: an interior node is the index
+// of its header among its halfwords, a leaf the index of its first word (both
+// below 2^31: ssvdag_layout.py checks). The table:
+//   word L < TRACE_MAX_DEPTH, SSVDAG_BASE(L): the name of level L's start (a
+//       halfword index for an interior level, a word index for the leaf level);
+//   word SSVDAG_ROOT_MIRROR, SSVDAG_ROOT: the root's mirror and name;
+//   from word SSVDAG_TABLE_AT, level L's short table: 2^13 pairs (name, mask) a
+//       level, pair n of level L at SSVDAG_PAIR(L, n): the first min(8192, nodes)
+//       nodes of each level below the root in node order (the mask an interior
+//       node's header, a leaf's block mask), so that a short pointer gives its
+//       node's name and mask in one step.
+#if defined(TRACE_UNPACKED)
+#error "an SSVDAG payload is uploaded as it is: no -DTRACE_UNPACKED"
+#endif
+#if defined(TRACE_COLORS)
+#error "the SSVDAG tracers do not return colours yet"
+#endif
+
+#ifndef SSVDAG_TABLE_AT
+#error "build with the -D options of svdag_opencl.constants"
+#endif
+#define SSVDAG_BASE(level) (level)
+#define SSVDAG_ROOT_MIRROR TRACE_MAX_DEPTH
+#define SSVDAG_ROOT (TRACE_MAX_DEPTH + 1)
+#define SSVDAG_SHORT_BITS 13  // a short pointer: mirror << 13 | node number
+#define SSVDAG_LONG_BITS 29   // a long one: mirror << 29 | halfword (or leaf number)
+#define SSVDAG_PAIR(level, n) (SSVDAG_TABLE_AT + 2 * (((level) << SSVDAG_SHORT_BITS) + (n)))
+
+// A stack entry's second word: the node's mask (its header, or a leaf's block
+// mask) and the mirror it is seen under.
+#define SSVDAG_MASK_WORD(mask, mirror) ((mask) | ((mirror) << 16))
+#define SSVDAG_WORD_MASK(e) ((e) & 0xffff)
+#define SSVDAG_WORD_MIRROR(e) (((e) >> 16) & 7)
+
+// The block mask of a leaf (dag.h's leaf_blocks, without the loop): in each z half
+// (one word) block (bx, by) holds the bits 2 bx + 8 by + {0, 1, 4, 5, 16, 17, 20,
+// 21}; OR-ing the word with itself shifted by 1 (x), 4 (y) and 16 (z) gathers each
+// block's 8 bits at its first, bits 0, 2, 8, 10.
+static inline uint ssvdag_half_blocks(uint w) {
+    uint u = w | (w >> 1);
+    u |= u >> 4;
+    u |= u >> 16;
+    return (u & 1) | ((u >> 1) & 2) | ((u >> 6) & 4) | ((u >> 7) & 8);
+}
+static inline uint ssvdag_leaf_blocks(uint lo, uint hi) {
+    return ssvdag_half_blocks(lo) | (ssvdag_half_blocks(hi) << 4);
+}
+
+// Halfword p of the payload (little-endian words: halfword 2 i is word i's low half).
+static inline uint ssvdag_half(global const uint *restrict words, uint p) {
+    return ((global const ushort *)words)[p];
+}
+
+// The root's mask: its header, or at depth 2 (the root a leaf) its block mask.
+static inline uint ssvdag_root_mask(global const uint *restrict words, const int depth) {
+    const uint r = words[SSVDAG_ROOT];
+    return depth == LEAF_DEPTH ? ssvdag_leaf_blocks(words[r], words[r + 1]) : ssvdag_half(words, r);
+}
+
+// The child in stored slot `slot` of the interior node `node` (of level
+// `level`, header `header`): its name, its mask, and the mirror it adds. Its
+// pointer follows the header after one halfword per present child before it and
+// one more per long one: popcount(header & (b | b << 8)), b the slots below.
+static inline void ssvdag_down(global const uint *restrict words, const int level,
+                               const int depth, const uint node, const uint header,
+                               const int slot, uint *child, uint *child_mask, int *mirror) {
+    const uint below = (1u << slot) - 1u;
+    const uint p = node + 1 + __builtin_popcount(header & (below | (below << 8)));
+    const uint lo = ssvdag_half(words, p);
+    const int next = level + 1;
+    uint number, t;
+    const int is_long = (header >> (8 + slot)) & 1;
+    if (is_long) {
+        const uint v = lo | (ssvdag_half(words, p + 1) << 16);
+        t = v >> SSVDAG_LONG_BITS;
+        number = v & ((1u << SSVDAG_LONG_BITS) - 1u);  // halfword in its level, or a leaf
+    } else {
+        t = lo >> SSVDAG_SHORT_BITS;
+        number = lo & ((1u << SSVDAG_SHORT_BITS) - 1u);  // node number
+    }
+    *mirror ^= (int)t;
+    if (!is_long) {  // the level's pair n: name and mask
+        *child = words[SSVDAG_PAIR(next, number)];
+        *child_mask = words[SSVDAG_PAIR(next, number) + 1];
+    } else if (next == depth - LEAF_DEPTH) {  // a leaf: two words
+        const uint w = words[SSVDAG_BASE(next)] + 2 * number;
+        *child = w;
+        *child_mask = ssvdag_leaf_blocks(words[w], words[w + 1]);
+    } else {
+        const uint h = words[SSVDAG_BASE(next)] + number;
+        *child = h;
+        *child_mask = ssvdag_half(words, h);
+    }
+}

@@ -1,0 +1,25 @@
+// Ray tracing through an SSVDAG (docs/format_ssvdag.md) as it is stored, without
+// decompressing it: the tracers of trace.cl (trace_rays, trace_rays_simd: same
+// arguments, same results bit for bit as on the plain DAG of the same voxels), built
+// with -DTRACE_SSVDAG, which reads the SSVDAG's nodes and carries the mirror each
+// node is seen under down the traversal's stack (ssvdag.h explains the math). The
+// DAG is the device words of service/svdag_service/tracer/ssvdag_layout.py: a small
+// table, then the payload as it is.
+//
+// The files, in the order they build on each other (trace.cl's, and):
+//   ssvdag.h        the device words, a descent through an SSVDAG pointer
+//   ssvdag_simd.h   the same, 16 lanes at a time
+// The render passes (render.h) are trace.cl's. No colours yet (ssvdag.h stops a
+// -DTRACE_COLORS build).
+
+#define TRACE_SSVDAG 1
+#include "common.h"
+#include "dag.h"
+#include "ssvdag.h"
+#include "colors.h"
+#include "trace_scalar.h"
+#include "render.h"
+#include "simd_lanes.h"
+#include "ssvdag_simd.h"
+#include "colors_simd.h"
+#include "trace_simd.h"

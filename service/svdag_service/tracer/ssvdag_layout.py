@@ -1,0 +1,235 @@
+"""The device layout of an SSVDAG file (``docs/format_ssvdag.md``), for ``trace_ssvdag.cl``.
+
+The payload goes to the device as it is, after a small table
+(``opencl/svdag_opencl/ssvdag.h``): ``TRACE_MAX_DEPTH`` level bases (where each level
+starts, in halfwords for an interior level, in words for the leaf level), the root's
+mirror and name, then per interior level a short table of ``2^13`` (name, header)
+pairs, the first ``min(8192, nodes)`` nodes of the level in node order (what a short
+pointer names). Names are indices into the device words: the table and the payload
+are one buffer. Everything the kernels rely on to stay inside the payload is checked
+first by :func:`svdag.ssvdag.read_symmetric` (pointers in range, nodes tiling their
+levels, masks and long flags), which also gives the symmetric DAG whose box of set
+voxels (:func:`symmetric_box`) the kernels trace within.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from svdag_opencl.constants import LEAF_DEPTH, SSVDAG_TABLE_AT, TRACE_MAX_DEPTH
+from svdag_opencl.device import get_context
+
+from svdag.format import SvdagFile
+from svdag.grid import Grid
+from svdag.nodes import popcount8
+from svdag.ssvdag import SHORT_BITS, SHORT_NODES, read_symmetric, short_starts
+from svdag.symmetric import SymmetricDag, mirror_leaves, mirror_masks
+from svdag_service.tracer.layout import Box, DeviceDag, cached_upload, device_buffer, leaf_blocks
+
+PROGRAM = "trace_ssvdag"
+"""The OpenCL program (``opencl/svdag_opencl/trace_ssvdag.cl``) that traces these words."""
+ROOT_MIRROR_AT = TRACE_MAX_DEPTH  # ssvdag.h's SSVDAG_ROOT_MIRROR
+ROOT_AT = TRACE_MAX_DEPTH + 1  # ssvdag.h's SSVDAG_ROOT
+LAYOUT_ID = 2  # this layout's in layout.py's device cache
+MAX_NAME = 1 << 31  # names (halfword indices) stay below this: the SIMD lanes are int
+
+
+@dataclass(frozen=True)
+class SsvdagDeviceDag(DeviceDag):
+    """A :class:`~svdag_service.tracer.layout.DeviceDag` whose words are an SSVDAG's
+    device layout (traced by :data:`PROGRAM`; no colours yet)."""
+
+    program: str = PROGRAM
+
+    @property
+    def build_options(self) -> tuple[str, ...]:
+        return ()
+
+    def color_options(self) -> tuple[str, ...]:
+        """Refused: the SSVDAG tracer does not return colours yet.
+
+        Raises:
+            ValueError: always.
+        """
+        raise ValueError("the SSVDAG tracer does not return colours yet")
+
+
+def table_words(depth: int) -> int:
+    """Words of the table before the payload: the header and ``2^13`` pairs for each
+    level (level 0's unused) of a DAG of ``depth``."""
+    return SSVDAG_TABLE_AT + 2 * ((depth - 1) << SHORT_BITS)
+
+
+def level_bases(f: SvdagFile, table: int) -> NDArray[np.int64]:
+    """(D - 1,) the device name of each level's start: ``2 (table + offset)`` (a
+    halfword) for an interior level, ``table + offset`` (a word) for the leaf level."""
+    offsets = np.array([info.offset for info in f.levels], dtype=np.int64) + table
+    bases = 2 * offsets
+    bases[-1] = offsets[-1]
+    return bases
+
+
+def short_pairs(f: SvdagFile, level: int, base: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The short table of a level below the root of a checked file: its first
+    ``min(8192, nodes)`` nodes' device names and masks (an interior node's header, a
+    leaf's block mask), ``(names, masks)``."""
+    info = f.levels[level]
+    part = np.ascontiguousarray(f.words[info.offset : info.offset + info.words], "<u4")
+    if level == f.depth - LEAF_DEPTH:  # the leaf level: two words a leaf
+        count = min(SHORT_NODES, info.nodes)
+        lo, hi = part[0 : 2 * count : 2], part[1 : 2 * count : 2]
+        return base + 2 * np.arange(count), leaf_blocks(lo, hi).astype(np.int64)
+    starts = short_starts(f, level)
+    headers = part.view("<u2")[starts].astype(np.int64)
+    return base + starts, headers
+
+
+def device_words(f: SvdagFile, root_mirror: int) -> NDArray[np.uint32]:
+    """The device words of a checked SSVDAG file: the table, then the payload.
+
+    Raises:
+        ValueError: the words would hold names of ``2^31`` or more.
+    """
+    table = table_words(f.depth)
+    total = table + int(f.words.shape[0])
+    if 2 * total >= MAX_NAME:
+        raise ValueError(f"{total} device words: an SSVDAG tracer's names need fewer than 2^30")
+    out = np.zeros(total, dtype=np.uint32)
+    bases = level_bases(f, table)
+    out[: bases.shape[0]] = bases
+    out[ROOT_MIRROR_AT] = root_mirror
+    out[ROOT_AT] = bases[0]
+    for level in range(1, f.depth - 1):
+        names, headers = short_pairs(f, level, int(bases[level]))
+        at = SSVDAG_TABLE_AT + 2 * (level << SHORT_BITS)
+        out[at : at + 2 * names.shape[0] : 2] = names
+        out[at + 1 : at + 2 * names.shape[0] : 2] = headers
+    out[table:] = f.words
+    return out
+
+
+def symmetric_box(sym: SymmetricDag) -> Box:
+    """The smallest box of voxels that holds every set voxel of a symmetric DAG
+    (as :func:`svdag_service.tracer.layout.occupied_box` of the plain DAG)."""
+    if sym.depth == LEAF_DEPTH:
+        has_voxels = bool(sym.leaves.size) and int(sym.leaves[0]) != 0
+    else:
+        has_voxels = int(sym.interior[0].masks[0]) != 0
+    if not has_voxels:
+        return (0, 0, 0), (0, 0, 0)
+    lo = tuple(_extreme(sym, a, upper=False) for a in range(3))
+    hi = tuple(_extreme(sym, a, upper=True) + 1 for a in range(3))
+    return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
+
+
+# Leaf bits (x + 4 y + 16 z) of the voxels at coordinate v (0..3) along each axis.
+_PLANES = tuple(
+    tuple(
+        sum(
+            1 << (x + 4 * y + 16 * z)
+            for x in range(4)
+            for y in range(4)
+            for z in range(4)
+            if (x, y, z)[a] == v
+        )
+        for v in range(4)
+    )
+    for a in range(3)
+)
+# Child indices c of each half along each axis: bit a of c is 0 (lower) or 1 (upper).
+_HALF = tuple(
+    tuple(sum(1 << c for c in range(8) if (c >> a) & 1 == u) for u in (0, 1)) for a in range(3)
+)
+
+
+def _extreme(sym: SymmetricDag, axis: int, *, upper: bool) -> int:
+    """The lowest (``upper``: highest) coordinate along ``axis`` of a set voxel of a
+    non-empty symmetric DAG: from the root down, keeping the (node, mirror) pairs that
+    hold it; a node seen under mirror ``M`` has world child ``c`` in stored slot ``c ^ M``."""
+    nodes = np.zeros(1, dtype=np.int64)
+    seen = np.full(1, sym.root_transform, dtype=np.int64)
+    coord = 0
+    for level, lvl in enumerate(sym.interior):
+        world = mirror_masks(lvl.masks[nodes], seen).astype(np.int64)
+        near, far = _HALF[axis][int(upper)], _HALF[axis][1 - int(upper)]
+        side = near if np.any(world & near) else far
+        coord += (1 << (sym.depth - 1 - level)) if side == _HALF[axis][1] else 0
+        nodes, seen = _children(lvl.masks, lvl.first_child(), lvl, nodes, seen, world & side)
+    return coord + _leaf_extreme(sym.leaves, nodes, seen, axis, upper=upper)
+
+
+def _children(
+    masks: NDArray[np.uint8],
+    first: NDArray[np.int64],
+    lvl: Any,
+    nodes: NDArray[np.int64],
+    seen: NDArray[np.int64],
+    wanted: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The distinct (child, mirror) pairs of the world children ``wanted`` (a world
+    child mask per pair) of the pairs ``(nodes, seen)``."""
+    owner, child = np.nonzero((wanted[:, None] >> np.arange(8)) & 1)
+    slot = child ^ seen[owner]
+    node = nodes[owner]
+    below = (masks[node].astype(np.int64) & ((1 << slot) - 1)).astype(np.uint8)
+    at = first[node] + popcount8(below).astype(np.int64)
+    pairs = np.unique(lvl.children[at].astype(np.int64) * 8 + (seen[owner] ^ lvl.transforms[at]))
+    return pairs >> 3, pairs & 7
+
+
+def _leaf_extreme(
+    leaves: NDArray[np.uint64],
+    nodes: NDArray[np.int64],
+    seen: NDArray[np.int64],
+    axis: int,
+    *,
+    upper: bool,
+) -> int:
+    """The extreme coordinate along ``axis`` inside the leaves ``nodes`` seen under ``seen``."""
+    world = np.zeros(nodes.shape[0], dtype=np.uint64)
+    for m in range(8):
+        pick = seen == m
+        world[pick] = mirror_leaves(leaves[nodes[pick]], m)
+    union = int(np.bitwise_or.reduce(world)) if world.size else 0
+    for v in (3, 2, 1, 0) if upper else (0, 1, 2, 3):
+        if union & _PLANES[axis][v]:
+            return v
+    raise AssertionError("a non-empty node with no set voxel")
+
+
+def load_ssvdag(f: SvdagFile, crc: int | None, *, colors: bytes | None = None) -> SsvdagDeviceDag:
+    """The DAG of a decoded SSVDAG file on the device, checked, uploaded unless cached.
+
+    Args:
+        f: the decoded file (:func:`svdag.format.decode`: header and crc checked).
+        crc: its payload's CRC-32 when known (the cache key), else computed.
+        colors: refused (the SSVDAG tracer has no colours yet).
+
+    Raises:
+        FormatError: the payload breaks ``docs/format_ssvdag.md`` (the reader's checks).
+        ValueError: colours asked for, or the depth or the size is beyond the tracer.
+    """
+    if colors is not None or f.colors is not None:
+        raise ValueError("the SSVDAG tracer does not return colours yet")
+    grid = Grid.from_header(f.header)
+    if grid.depth > TRACE_MAX_DEPTH:
+        raise ValueError(f"depth {grid.depth} is above the tracer's limit of {TRACE_MAX_DEPTH}")
+    dev = get_context()
+    words = np.ascontiguousarray(f.words, dtype=np.uint32)
+
+    def upload() -> tuple[Any, Box]:
+        sym = read_symmetric(f, check_minimal=False)  # (the kernels' bounds)
+        host = device_words(f, sym.root_transform)
+        return device_buffer(dev, host), symmetric_box(sym)
+
+    buffer, box = cached_upload(LAYOUT_ID, words, grid.depth, crc, upload)
+    return SsvdagDeviceDag(
+        grid=grid,
+        words=buffer,
+        payload_words=int(words.shape[0]),
+        voxels=int(f.header["voxels"]),
+        box=box,
+    )
