@@ -11,7 +11,7 @@ the problem. Vectorized over each level; the only loops run over levels, slices 
 doubling steps of :func:`_walk`.
 
 May import: numpy, :mod:`svdag.format`, :mod:`svdag.nodes`, :mod:`svdag.symmetric`,
-:mod:`svdag._checks`, :mod:`svdag.exceptions`.
+:mod:`svdag._checks`, :mod:`svdag.voxel_order`, :mod:`svdag.exceptions`.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from svdag import format as fmt
 from svdag._checks import int_field, is_int, need
 from svdag.nodes import DagNodes, popcount8
 from svdag.symmetric import COSET_MIN, SymmetricDag, SymmetricLevel, analyse, to_plain
+from svdag.voxel_order import subtree_counts
 
 __all__ = [
     "ENCODING",
@@ -343,12 +344,33 @@ def to_nodes(f: fmt.SvdagFile, *, check_minimal: bool = True) -> DagNodes:
         check_minimal: also check that no level stores two nodes equal up to a mirror.
 
     Raises:
-        FormatError: the payload is invalid, not minimal, or holds another voxel count.
+        FormatError: the payload is invalid, not minimal, or holds another voxel count;
+            with colours, the stored subtree counts are not the stored nodes' or the
+            colour stream is not valid SVCC of one colour a voxel.
     """
-    plain = to_plain(read_symmetric(f, check_minimal=check_minimal))
+    sym = read_symmetric(f, check_minimal=check_minimal)
+    plain = to_plain(sym)
     voxels, claimed = plain.voxel_count(), f.header["voxels"]
     need(voxels == claimed, f"the DAG holds {voxels} voxels, the header says {claimed}")
+    if f.counts is not None:
+        _counts_checked(
+            f.counts, subtree_counts(DagNodes(sym.depth, list(sym.interior), sym.leaves))
+        )
+    f.color_stream()
     return plain
+
+
+def _counts_checked(
+    stored: list[NDArray[np.unsignedinteger[Any]]], truth: list[NDArray[np.uint64]]
+) -> None:
+    """Check S19: a colour file's stored subtree counts are those of its stored nodes."""
+    for level, (mine, real) in enumerate(zip(stored, truth, strict=True)):
+        need(mine.shape == real.shape, f"counts: level {level} holds {mine.size} counts")
+        bad = np.flatnonzero(mine != real)
+        need(
+            bad.size == 0,
+            f"counts: level {level} node {int(bad[:1].sum())} holds the wrong voxel count",
+        )
 
 
 def decode_ssvdag(data: bytes | bytearray | memoryview, *, check_minimal: bool = True) -> DagNodes:

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from svdag import DAG, FormatError
+from svdag import DAG, FormatError, colors, ssvdag
 from svdag import format as svdag_format
 from svdag.nodes import DagNodes
+from svdag.voxel_order import depth_first_key
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.builder.ssvdag_encode import encode_ssvdag
 from svdag_service.builder.symmetry import reduce_symmetric
@@ -122,3 +123,53 @@ def test_a_hostile_ssvdag_file_is_a_format_error(tmp_path: Path) -> None:
     f = svdag_format.decode(data)
     with pytest.raises(FormatError, match="not the plain layout"):
         svdag_format.to_nodes(f)
+
+
+def colored_pair(rng: np.random.Generator, depth: int) -> tuple[DAG, bytes, np.ndarray]:
+    """A plain DAG with colours, the SSVDAG file of the same voxels and colours, and the
+    voxels in depth-first order."""
+    dense = random_grid(rng, depth, 0.4)
+    dense |= dense[:, ::-1, :]  # mirror images share stored nodes, not colours
+    voxels = np.argwhere(dense)
+    ordered = voxels[np.argsort(depth_first_key(voxels, depth), kind="stable")]
+    rgb = rng.integers(0, 256, size=(len(ordered), 3), dtype=np.uint8)
+    stream = colors.encode(rgb, 0)
+    nodes = dag_from_voxels(voxels, depth)
+    plain = DAG.from_nodes(nodes, origin=ORIGIN, voxel_size=SIZE, colors=stream)
+    sym = encode_ssvdag(
+        reduce_symmetric(nodes),
+        voxels=nodes.voxel_count(),
+        origin=ORIGIN,
+        voxel_size=SIZE,
+        colors=stream,
+    )
+    return plain, sym, ordered
+
+
+def test_colours_through_an_ssvdag_file_are_the_plain_files(tmp_path: Path) -> None:
+    rng = np.random.default_rng(17)
+    plain, data, ordered = colored_pair(rng, 5)
+    path = tmp_path / "c.svdag"
+    path.write_bytes(data)
+    for sym in (DAG(data), DAG.load(path)):
+        assert sym.has_colors
+        assert sym.color_stream == plain.color_stream
+        assert np.array_equal(sym.colors(ordered), plain.colors(ordered))
+        origins, directions = rays(rng, plain, 300)
+        t0, v0, c0 = plain.raycast(origins, directions, colors=True)
+        t1, v1, c1 = sym.raycast(origins, directions, colors=True)
+        assert np.array_equal(v1, v0)
+        assert np.array_equal(t1, t0)
+        assert np.array_equal(c1, c0)
+        assert sym.stats["colors"]["count"] == len(ordered)
+        assert_same_answers(plain, sym, rng)
+
+
+def test_an_ssvdag_file_whose_counts_are_wrong_is_refused() -> None:
+    rng = np.random.default_rng(19)
+    _, data, _ = colored_pair(rng, 5)
+    f = svdag_format.decode(data)
+    assert f.counts is not None
+    f.counts[1] = f.counts[1] + np.uint64(1)
+    with pytest.raises(FormatError, match="counts: level 1"):
+        ssvdag.to_nodes(f)

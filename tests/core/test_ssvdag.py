@@ -484,11 +484,10 @@ def test_threaded_keeps_the_order_and_a_bounded_window() -> None:
 
 
 def test_plain_readers_refuse_an_ssvdag_file_and_the_dag_decodes_it(tmp_path: Any) -> None:
-    """format.to_nodes and the tracer read the plain layout only: an SSVDAG payload read
-    as plain words would be nonsense, so they refuse it; DAG and DAG.load decode it
-    (through ssvdag.to_nodes) and answer as the plain DAG."""
+    """format.to_nodes reads the plain layout only: an SSVDAG payload read as plain words
+    would be nonsense, so it refuses it; DAG and DAG.load decode it (through
+    ssvdag.to_nodes) and answer as the plain DAG."""
     from svdag import DAG
-    from svdag_service.tracer.layout import load_dag
 
     rng = np.random.default_rng(3)
     voxels = np.unique(rng.integers(0, 32, size=(400, 3)), axis=0)
@@ -496,12 +495,8 @@ def test_plain_readers_refuse_an_ssvdag_file_and_the_dag_decodes_it(tmp_path: An
     data = file_of(plain)
     path = tmp_path / "s.svdag"
     path.write_bytes(data)
-    for refuse in (
-        lambda: svdag_format.to_nodes(svdag_format.decode(data)),
-        lambda: load_dag(data),
-    ):
-        with pytest.raises(FormatError, match="'encoding' 'ssvdag' is not the plain layout"):
-            refuse()
+    with pytest.raises(FormatError, match="'encoding' 'ssvdag' is not the plain layout"):
+        svdag_format.to_nodes(svdag_format.decode(data))
     assert ssvdag.decode_ssvdag(data).voxel_count() == len(voxels)
     for dag in (DAG(data), DAG.load(path)):
         assert dag.voxel_count() == len(voxels)

@@ -25,10 +25,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag import format as svdag_format
+from svdag import sections
 from svdag.grid import Grid
 from svdag.nodes import DagNodes, popcount8
 from svdag.ssvdag import ENCODING, MAX_LONG, SHORT_BITS, SHORT_NODES
 from svdag.symmetric import SymmetricDag, SymmetricLevel
+from svdag.voxel_order import subtree_counts
 from svdag_service.builder.symmetry import reduce_symmetric, threaded
 
 __all__ = [
@@ -248,6 +250,7 @@ def encode_ssvdag(
     origin: tuple[float, float, float],
     voxel_size: float,
     extra: Mapping[str, Any] | None = None,
+    colors: bytes | None = None,
 ) -> bytes:
     """The bytes of an SSVDAG ``.svdag`` file (version 2, ``"encoding": "ssvdag"``).
 
@@ -257,9 +260,12 @@ def encode_ssvdag(
         origin: mesh coordinates of the grid's minimum corner.
         voxel_size: edge of one voxel, in mesh units.
         extra: more header keys (``"stats"``, ``"builder"``, ...), JSON-able.
+        colors: the SVCC colour stream of the voxels in the grid's depth-first order
+            (as for a plain file: :func:`svdag.colors.encode`), or None.
 
     Raises:
-        ValueError: a grid float64 cannot resolve, or an ``extra`` key the file uses.
+        ValueError: a grid float64 cannot resolve, an ``extra`` key the file uses, or
+            ``colors`` is not an SVCC stream of ``voxels`` colours.
         OverflowError: the DAG is beyond the encoding's addresses (:func:`to_payload`).
     """
     problem = svdag_format.grid_problem(origin, voxel_size, sym.depth)
@@ -268,7 +274,7 @@ def encode_ssvdag(
     ordered = order_for_file(sym)
     words, infos = to_payload(ordered)
     grid = Grid(origin=origin, voxel_size=voxel_size, depth=sym.depth)
-    return _file(ordered, words, infos, voxels=voxels, grid=grid, extra=extra)
+    return _file(ordered, words, infos, voxels=voxels, grid=grid, extra=extra, colors=colors)
 
 
 def _file(
@@ -279,8 +285,11 @@ def _file(
     voxels: int,
     grid: Grid,
     extra: Mapping[str, Any] | None,
+    colors: bytes | None = None,
 ) -> bytes:
-    """The file of a DAG in the file's order and its payload (:func:`to_payload`)."""
+    """The file of a DAG in the file's order and its payload (:func:`to_payload`); with
+    ``colors``, the sections of a plain version 2 file with colours: the stored nodes'
+    subtree counts (a mirror moves voxels, not their number) and the colour stream."""
     n_words = int(words.shape[0])
     # One copy of the payload: crc and join read the words' buffer in place.
     payload = np.ascontiguousarray(words, dtype="<u4").view(np.uint8).data
@@ -301,13 +310,18 @@ def _file(
         "encoding": ENCODING,
         ENCODING: {"root_mirror": int(ordered.root_transform)},
     }
+    tail = b""
+    if colors is not None:
+        counts = subtree_counts(DagNodes(ordered.depth, list(ordered.interior), ordered.leaves))
+        keys, tail = sections.write(counts, colors, int(voxels), 4 * n_words)
+        header.update(keys)
     for key, value in (extra or {}).items():
-        if key in header:
+        if key in header or key in sections.KEYS:
             raise ValueError(f"header key {key!r} is reserved")
         header[key] = value
     text = json.dumps(header, separators=(",", ":"), allow_nan=False).encode("utf-8")
     text += b" " * (-len(text) % 8)
-    return b"".join((svdag_format.MAGIC, struct.pack("<Q", len(text)), text, payload))
+    return b"".join((svdag_format.MAGIC, struct.pack("<Q", len(text)), text, payload, tail))
 
 
 def symmetric_stats(
@@ -346,7 +360,7 @@ def symmetric_stats(
 
 
 def symmetric_file(
-    dag: DagNodes, grid: Grid, extra: Mapping[str, Any]
+    dag: DagNodes, grid: Grid, extra: Mapping[str, Any], colors: bytes | None = None
 ) -> tuple[dict[str, Any], bytes]:
     """The builder's hook: the SSVDAG file of a plain DAG and its statistics.
 
@@ -356,6 +370,7 @@ def symmetric_file(
         extra: the header keys a plain file would get, with ``"stats"`` the plain DAG's
             ``dag_counts``; the file gets them with ``"stats"`` replaced by
             :func:`symmetric_stats`.
+        colors: the build's colour stream (the voxels in depth-first order), or None.
 
     Returns:
         the statistics written into the header, and the file's bytes.
@@ -364,5 +379,6 @@ def symmetric_file(
     words, infos = to_payload(ordered)
     stats = symmetric_stats(extra["stats"], dag, ordered, 4 * int(words.shape[0]))
     header_keys = {**extra, "stats": stats}
-    data = _file(ordered, words, infos, voxels=int(stats["voxels"]), grid=grid, extra=header_keys)
+    voxels = int(stats["voxels"])
+    data = _file(ordered, words, infos, voxels=voxels, grid=grid, extra=header_keys, colors=colors)
     return stats, data
