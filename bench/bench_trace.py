@@ -17,13 +17,21 @@ machine). The colours are a procedural texture of the voxel's position (smooth
 gradients, stripes and a checker of 8-voxel cells), encoded at ``--color-error`` by
 the builder's encoder (``ColorEncoder``); the streams are cached beside the builds.
 
+``--ssvdag``: the SSVDAG tracer (``trace_ssvdag.cl``) on the SSVDAG of each build
+(``svdag_service.builder.ssvdag_encode.symmetric_file``, cached beside the builds)
+against the plain tracer on the plain DAG, the same rays taking turns, hits checked
+equal; default depths 10 to 13. Figures as ``--colors``' (best turns' rays/s, median
+slowdowns of wall and CPU time), with the payload bytes of both.
+
     .venv/bin/python bench/bench_trace.py [--meshes bunny sponza] [--depths 10 12]
     .venv/bin/python bench/bench_trace.py --colors [--depths 10 11 12 13]
+    .venv/bin/python bench/bench_trace.py --ssvdag [--depths 10 11 12 13]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -36,10 +44,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag import DAG
+from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag_service.builder.color_encode import ColorEncoder
 from svdag_service.builder.mesh import load_triangles
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
+from svdag_service.builder.ssvdag_encode import symmetric_file
 from svdag_service.tracer import render, testrays
 from svdag_service.tracer import tracing as trace
 
@@ -178,6 +188,72 @@ def color_rays(
     )
 
 
+def ssvdag_of(name: str, depth: int) -> tuple[bytes, bytes]:
+    """The build of a mesh and the SSVDAG file of the same voxels (cached)."""
+    data = built(name, depth)
+    path = CACHE / f"{name}-{depth}.ssvdag.svdag"
+    if not path.exists():
+        f = svdag_format.decode(data)
+        grid = Grid.from_header(f.header)
+        _, ssvdag = symmetric_file(svdag_format.to_nodes(f), grid, {"stats": f.header["stats"]})
+        path.write_bytes(ssvdag)
+    return data, path.read_bytes()
+
+
+def pair_rays(
+    dags: tuple[trace.DeviceDag, trace.DeviceDag],
+    origins: NDArray[np.floating[Any]],
+    directions: NDArray[np.floating[Any]],
+    repeat: int,
+) -> ColorRays:
+    """The same rays through two DAGs of the same voxels, taking turns ``repeat`` times
+    (each warmed up first), their hits checked equal; :class:`ColorRays`' figures with
+    ``plain`` the first DAG's and ``color`` the second's."""
+    for dag in dags:
+        trace.trace_grid(dag, origins[:4096], directions[:4096])
+    turns = [
+        [_timed(partial(trace.trace_grid, dag, origins, directions)) for dag in dags]
+        for _ in range(repeat)
+    ]
+    (*_, first), (*_, second) = turns[-1]
+    np.testing.assert_array_equal(first.t, second.t)
+    np.testing.assert_array_equal(first.voxel, second.voxel)
+    wall = np.array([[a[0], b[0]] for a, b in turns])
+    cpu = np.maximum(np.array([[a[1], b[1]] for a, b in turns]), 1e-9)
+    return ColorRays(
+        plain=float(wall[:, 0].min()),
+        color=float(wall[:, 1].min()),
+        slower=float(np.median(wall[:, 1] / wall[:, 0])) - 1,
+        cpu_plain=float(cpu[:, 0].min()),
+        cpu_color=float(cpu[:, 1].min()),
+        cpu_slower=float(np.median(cpu[:, 1] / cpu[:, 0])) - 1,
+        hit=float(np.isfinite(first.t).mean()),
+    )
+
+
+def bench_ssvdag(args: argparse.Namespace) -> None:
+    """Rays/s of the SSVDAG tracer against the plain one, same voxels and rays."""
+    print(f"CPU: {cpu_name()}; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(
+        f"{'mesh':8} {'depth':>5} {'rays':8} {'count':>9} {'hit':>6} {'ss/plain bytes':>14} "
+        f"{'plain Mrays/s':>13} {'ssvdag Mrays/s':>14} {'slower':>7} {'cpu slower':>10}"
+    )
+    for name in args.meshes:
+        for depth in args.depths:
+            data, ssvdag = ssvdag_of(name, depth)
+            dags = trace.load_dag(data), trace.load_dag(ssvdag)
+            ratio = dags[1].payload_words / max(dags[0].payload_words, 1)
+            for kind, (o, d) in ray_cases(dags[0].grid, args.size, args.random):
+                r = pair_rays(dags, o, d, args.repeat)
+                count = o.shape[0]
+                print(
+                    f"{name:8} {depth:>5} {kind:8} {count:>9} {r.hit:>6.3f} {ratio:>14.3f} "
+                    f"{count / r.plain / 1e6:>13.2f} {count / r.color / 1e6:>14.2f} "
+                    f"{100 * r.slower:>6.1f}% {100 * r.cpu_slower:>9.1f}%",
+                    flush=True,
+                )
+
+
 def bench_colors(args: argparse.Namespace) -> None:
     """Rays/s with colours against without, same DAG and rays (see the docstring)."""
     print(f"CPU: {cpu_name()}; colours at E = {args.color_error}")
@@ -209,7 +285,12 @@ def main() -> None:
     parser.add_argument("--random", type=int, default=1_000_000, help="random rays")
     parser.add_argument("--colors", action="store_true", help="with colours against without")
     parser.add_argument("--color-error", type=int, default=4, help="the stream's E")
+    parser.add_argument("--ssvdag", action="store_true", help="SSVDAG tracer against plain")
     args = parser.parse_args()
+    if args.ssvdag:
+        args.depths = args.depths or [10, 11, 12, 13]
+        bench_ssvdag(args)
+        return
     if args.colors:
         args.depths = args.depths or [10, 11, 12, 13]
         bench_colors(args)
