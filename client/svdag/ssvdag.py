@@ -1,4 +1,4 @@
-"""The SSVDAG encoding of a ``.svdag`` file: read and check it (``docs/format_ssvdag.md``).
+"""The SSVDAG encoding of a ``.svdag`` file: read and check it (docs/format.md, ssvdag).
 
 An SSVDAG file is a version 2 file whose header says ``"encoding": "ssvdag"``: its
 payload stores a DAG minimal under the 8 mirrors (:mod:`svdag.symmetric`), each level as
@@ -292,7 +292,7 @@ def read_symmetric(f: fmt.SvdagFile, *, check_minimal: bool = True) -> Symmetric
         check_minimal: also check that no level stores two nodes equal up to a mirror.
 
     Raises:
-        FormatError: the SSVDAG keys or the payload break ``docs/format_ssvdag.md``.
+        FormatError: the SSVDAG keys or the payload break docs/format.md, "The ssvdag encoding".
     """
     root = _root_mirror(f.header)
     need(f.levels[0].nodes == 1, f"level 0 holds {f.levels[0].nodes} nodes, not 1 (the root)")

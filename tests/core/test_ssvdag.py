@@ -1,4 +1,4 @@
-"""The SSVDAG encoding (docs/format_ssvdag.md): writer, reader, hostile files."""
+"""The SSVDAG encoding (docs/format.md, "The ssvdag encoding"): writer, reader, hostile files."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The SSVDAG encoding of a symmetric DAG: its payload and its ``.svdag`` file (version 2).
 
-The layout is ``docs/format_ssvdag.md``'s (the reader is :mod:`svdag.ssvdag`): each
+The layout is docs/format.md's "The ssvdag encoding" (the reader is :mod:`svdag.ssvdag`): each
 level's nodes ordered by how often the level above points to them (ties by first use
 from the root), interior nodes as a 16-bit header (child mask, long-pointer flags) and one
 16-bit pointer (3 mirror bits, 13-bit node number) per child among the first 8192 nodes of
