@@ -17,10 +17,11 @@ from svdag_service.api.auth import Builder, Caller, rate_limited
 from svdag_service.api.build_form import FORM_PROPERTIES, OPTION_FIELDS, parse_color_options
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.fields import echo, parse_float, parse_int
+from svdag_service.api.grid_uploads import DEPTH_TEXT, GRID_TYPES, grid_depth, upload_type
 from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses, storage_problem
-from svdag_service.api.upload import receive_upload
-from svdag_service.builder.mesh import SUPPORTED_TYPES, MeshError, detect_type
+from svdag_service.api.upload import Upload, receive_upload
+from svdag_service.builder.mesh import UPLOAD_TYPES, MeshError, detect_type
 from svdag_service.builder.mesh_check import CheckerUnavailable, CheckRequest, check_upload
 from svdag_service.builder.mesh_errors import MeshReaderMissing, MeshTooLarge
 from svdag_service.jobs.models import Job, JobStatus
@@ -49,13 +50,18 @@ _FORM_SCHEMA: dict[str, Any] = {
                             "type": "string",
                             "format": "binary",
                             "description": "the mesh file: "
-                            + ", ".join(SUPPORTED_TYPES)
-                            + " (glTF self-contained); its name's extension sets the type",
+                            + ", ".join(UPLOAD_TYPES)
+                            + " (glTF self-contained; zip: an OBJ with its MTL and images, "
+                            "or an ooc_svo_builder octree, NAME.octree and NAME.octreenodes "
+                            "[and NAME.octreedata], told apart by its entries); binvox, vdb "
+                            "and an octree zip are voxel grids: their set (VDB: active) "
+                            "voxels are the DAG's, placed by the grid's own transform; its "
+                            "name's extension sets the type",
                         },
                         "depth": {
                             "type": "integer",
                             "default": 10,
-                            "description": "the grid is 2^depth voxels on a side",
+                            "description": DEPTH_TEXT,
                         },
                         "bounds": {
                             "type": "string",
@@ -89,6 +95,11 @@ def parse_depth(text: str | None, services: Services) -> int:
     s = services.settings
     if text is None or text == "":
         return s.default_depth
+    return _checked_depth(text, services)
+
+
+def _checked_depth(text: str, services: Services) -> int:
+    s = services.settings
     depth = parse_int(text)
     if depth is None:
         raise Problem(422, f"depth must be a decimal integer, not {echo(text)}")
@@ -163,6 +174,53 @@ def _check_free_space(settings: Settings) -> None:
         )
 
 
+def _file_type(upload: Upload) -> str:
+    """The upload's type by its name or bytes; 422 without a file, an empty one or an
+    unknown type."""
+    if upload.path is None:
+        raise Problem(422, "the form has no file field named 'mesh'")
+    if upload.size == 0:
+        raise Problem(422, "the mesh file is empty")
+    try:
+        return detect_type(upload.head, upload.filename)
+    except MeshError as exc:
+        raise Problem(422, str(exc)) from None
+
+
+async def _checked_upload(
+    upload: Upload, services: Services, caller: Caller, extra: dict[str, Any]
+) -> tuple[str, int, list[float] | None]:
+    """The upload's type, depth and bounds, the form and the file checked (Problems)."""
+    settings = services.settings
+    text = upload.fields.get("depth")
+    given = None if text in (None, "") else _checked_depth(str(text), services)
+    depth = settings.default_depth if given is None else given
+    if given is not None:
+        _check_key_depth(caller, given)
+    bounds = parse_bounds(upload.fields.get("bounds"), depth)
+    file_type = _file_type(upload)
+    assert upload.path is not None
+    file_type = await upload_type(file_type, upload.path)
+    if file_type in GRID_TYPES:
+        depth = await grid_depth(
+            file_type, upload.path, upload.size, given, upload.fields, extra, services
+        )
+        _check_key_depth(caller, depth)
+        return file_type, depth, None
+    _check_key_depth(caller, depth)
+    if upload.size <= settings.check_upload_max_bytes:
+        await anyio.to_thread.run_sync(
+            _check_mesh,
+            str(upload.path),
+            file_type,
+            depth,
+            bounds,
+            settings,
+            limiter=services.check_limiter,
+        )
+    return file_type, depth, bounds
+
+
 @router.post(
     "/build",
     status_code=202,
@@ -170,6 +228,9 @@ def _check_free_space(settings: Settings) -> None:
     summary="Upload a mesh to build its DAG",
     description="Multipart form: `mesh` (file), `depth` (int), `bounds` ('x,y,z,side'), "
     "`colors` (bool) and `color_error` (int 0..255). "
+    "The file may also be a voxel grid: `.binvox`, `.vdb` (the grid named `density`, else "
+    "the first; its active voxels) or a `.zip` of an ooc_svo_builder octree; it is built "
+    "voxel for voxel at its own depth (or a larger `depth` given), without bounds or colours. "
     "The id is the content address of mesh, options and builder version: a new one is "
     "queued (202, Location: /jobs/{id}); one already built answers 200 with no new work; "
     "one queued or running answers 202 with the same id.",
@@ -190,10 +251,13 @@ def _check_free_space(settings: Settings) -> None:
             "(SVDAG_BODY_MAX_SECONDS)",
             e507="The data directory is full or below SVDAG_MIN_FREE_BYTES",
             e413="Mesh larger than SVDAG_MAX_UPLOAD_BYTES, or declaring more triangles than "
-            "SVDAG_MAX_MESH_TRIANGLES, or needing too much memory or time to parse",
+            "SVDAG_MAX_MESH_TRIANGLES, or needing too much memory or time to parse; a voxel "
+            "grid with more set voxels than SVDAG_MAX_GRID_VOXELS, wider than 2^SVDAG_MAX_DEPTH, "
+            "or an octree zip above SVDAG_MAX_ARCHIVE_BYTES uncompressed",
             e415="Not multipart/form-data",
             e422="Bad depth, bounds, colors or color_error, unsupported type, unparseable mesh or "
-            "no triangles",
+            "no triangles; a malformed voxel grid, a depth too small for it, or bounds or "
+            "colors with one",
             e429="Too many builds a minute (SVDAG_RATE_BUILD) or too many jobs of this key at "
             "once; Retry-After says when",
             e503="The queue cannot be reached",
@@ -211,27 +275,7 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
     try:
         _refuse_unknown_fields(upload.fields)
         extra = parse_color_options(upload.fields)
-        depth = parse_depth(upload.fields.get("depth"), services)
-        _check_key_depth(caller, depth)
-        bounds = parse_bounds(upload.fields.get("bounds"), depth)
-        if upload.path is None:
-            raise Problem(422, "the form has no file field named 'mesh'")
-        if upload.size == 0:
-            raise Problem(422, "the mesh file is empty")
-        try:
-            file_type = detect_type(upload.head, upload.filename)
-        except MeshError as exc:
-            raise Problem(422, str(exc)) from None
-        if upload.size <= settings.check_upload_max_bytes:
-            await anyio.to_thread.run_sync(
-                _check_mesh,
-                str(upload.path),
-                file_type,
-                depth,
-                bounds,
-                settings,
-                limiter=services.check_limiter,
-            )
+        file_type, depth, bounds = await _checked_upload(upload, services, caller, extra)
         options_json = canonical_options(depth, bounds, file_type, extra)
         job = Job(
             id=build_id(upload.sha256, options_json),

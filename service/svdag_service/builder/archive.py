@@ -23,7 +23,14 @@ from typing import Any
 from svdag_service.builder.mesh_errors import MeshError, MeshTooLarge
 from svdag_service.settings import Settings
 
-__all__ = ["Archive", "ArchiveLimits", "ArchiveResolver", "read_archive"]
+__all__ = [
+    "Archive",
+    "ArchiveLimits",
+    "ArchiveResolver",
+    "entry_names",
+    "read_archive",
+    "read_files",
+]
 
 _CHUNK = 1 << 16
 _MIB = 1 << 20
@@ -134,6 +141,16 @@ def read_archive(
         MeshError: not a zip, an unsafe or duplicate entry name, a symlink or encrypted
             entry, a corrupt entry, or no (or more than one) ``.obj`` file.
     """
+    files = read_files(data, limits)
+    chosen = _choose_obj(files, obj_name)
+    result = Archive(chosen, files)
+    result.warnings.extend(_missing_references(result))
+    return result
+
+
+def read_files(data: bytes, limits: ArchiveLimits | None = None) -> dict[str, bytes]:
+    """Every file of a ``.zip`` by normalized name, read within ``limits`` (by default
+    :class:`ArchiveLimits`'s); raises as :func:`read_archive` does, but for the OBJ."""
     limits = limits or ArchiveLimits()
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
@@ -141,11 +158,19 @@ def read_archive(
         raise MeshError(f"the upload is not a readable zip archive ({exc})") from None
     with archive:
         entries = _checked_entries(archive, len(data), limits)
-        files = _read_entries(archive, entries, len(data), limits)
-    chosen = _choose_obj(files, obj_name)
-    result = Archive(chosen, files)
-    result.warnings.extend(_missing_references(result))
-    return result
+        return _read_entries(archive, entries, len(data), limits)
+
+
+def entry_names(archive: zipfile.ZipFile, limits: ArchiveLimits | None = None) -> list[str]:
+    """The normalized names of an archive's files (its entries counted against ``limits``
+    first; nothing is decompressed)."""
+    limits = limits or ArchiveLimits()
+    infos = archive.infolist()
+    if len(infos) > limits.max_entries:
+        raise MeshTooLarge(
+            f"the archive holds {len(infos)} entries; at most {limits.max_entries} are accepted"
+        )
+    return [name for info in infos if (name := _entry_name(info)) is not None]
 
 
 def _checked_entries(

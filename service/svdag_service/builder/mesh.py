@@ -35,7 +35,9 @@ if TYPE_CHECKING:
     from svdag_service.builder.archive import Archive
 
 __all__ = [
+    "GRID_FILE_TYPES",
     "SUPPORTED_TYPES",
+    "UPLOAD_TYPES",
     "LoadedMesh",
     "MeshError",
     "MeshTooLarge",
@@ -45,6 +47,11 @@ __all__ = [
 ]
 
 SUPPORTED_TYPES = ("obj", "ply", "stl", "off", "glb", "gltf", "zip")
+"""Mesh types (``zip``: an OBJ with its MTL and images, or an ooc_svo_builder octree)."""
+GRID_FILE_TYPES = ("binvox", "vdb")
+"""Voxel grid files (:mod:`~svdag_service.builder.grid_inputs`); a ``.zip`` may be one too."""
+UPLOAD_TYPES = SUPPORTED_TYPES + GRID_FILE_TYPES
+_VDB_MAGIC = b" BDV\0\0\0\0"
 
 
 @dataclass
@@ -120,7 +127,9 @@ class _NoFiles:
 
 
 def detect_type(data: bytes, filename: str | None = None) -> str:
-    """The mesh type of ``data``: from the file name's extension, else sniffed from the bytes.
+    """The type of ``data`` (one of :data:`UPLOAD_TYPES`): from the file name's extension,
+    else sniffed from the bytes. A ``zip`` may hold an octree, told by its entries
+    (:func:`~svdag_service.builder.grid_inputs.zip_holds_octree`).
 
     Raises:
         MeshError: the extension is not a supported one, or the bytes match no type.
@@ -133,7 +142,7 @@ def detect_type(data: bytes, filename: str | None = None) -> str:
     if sniffed is None:
         raise MeshError(
             "cannot tell the mesh type from its bytes; name the file with one of "
-            + ", ".join("." + t for t in SUPPORTED_TYPES)
+            + ", ".join("." + t for t in UPLOAD_TYPES)
         )
     return sniffed
 
@@ -143,18 +152,28 @@ def _type_of_name(filename: str) -> str | None:
     suffix = Path(filename).suffix.lower().lstrip(".")
     if not suffix:
         return None
-    if suffix not in SUPPORTED_TYPES:
+    if suffix in ("octree", "octreenodes", "octreedata"):
+        raise MeshError(
+            f"{filename!r} is one file of an ooc_svo_builder octree: upload its .octree, "
+            ".octreenodes (and .octreedata) together in one .zip"
+        )
+    if suffix not in UPLOAD_TYPES:
         raise MeshError(
             f"unsupported mesh type {suffix!r} (from {filename!r}); "
-            f"supported: {', '.join(SUPPORTED_TYPES)}"
+            f"supported: {', '.join(UPLOAD_TYPES)}"
         )
     return suffix
 
 
 def _sniff_header(data: bytes, head: bytes) -> str | None:
-    """GLB, zip, PLY, OFF or glTF by the first bytes (``head``: the first 512 of ``data``)."""
+    """GLB, binvox, VDB, zip, PLY, OFF or glTF by the first bytes (``head``: the first 512
+    of ``data``)."""
     if head[:4] == b"glTF":
         return "glb"
+    if head[:7] == b"#binvox":
+        return "binvox"
+    if head[:8] == _VDB_MAGIC:
+        return "vdb"
     if head[:4] in (b"PK\x03\x04", b"PK\x05\x06"):
         return "zip"
     text = head.lstrip()

@@ -27,6 +27,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import IO, Any
 
 from svdag_service.builder.mesh import MeshError
@@ -52,24 +53,30 @@ class MeshSummary:
     """What the checker found in a mesh that passed.
 
     Attributes:
-        triangles: the triangle count, every instance counted.
+        triangles: the triangle count, every instance counted (0 for a voxel grid).
         low: mesh coordinates of the bounding box's minimum corner.
         high: mesh coordinates of its maximum corner.
+        depth: a voxel grid's own depth (None for a mesh).
+        voxels: a voxel grid's set voxels, where known (None for a mesh).
     """
 
     triangles: int
     low: tuple[float, float, float]
     high: tuple[float, float, float]
+    depth: int | None = None
+    voxels: int | None = None
 
 
 @dataclass(frozen=True)
 class CheckRequest:
-    """One upload to check: the file, its type and the build's depth and bounds."""
+    """One upload to check: the file, its type and the build's depth and bounds; for a
+    voxel grid, ``full`` false reads its headers alone (a large file)."""
 
     path: str
     file_type: str
     depth: int
     bounds: list[float] | None = None
+    full: bool = True
 
 
 def check_upload(request: CheckRequest, settings: Settings) -> MeshSummary:
@@ -248,10 +255,13 @@ def _summary_of(reply: dict[str, Any]) -> MeshSummary:
     if error is not None:
         raise MeshError(reply["message"])
     low, high = reply["low"], reply["high"]
+    depth, voxels = reply.get("depth"), reply.get("voxels")
     return MeshSummary(
         triangles=int(reply["triangles"]),
         low=(float(low[0]), float(low[1]), float(low[2])),
         high=(float(high[0]), float(high[1]), float(high[2])),
+        depth=None if depth is None else int(depth),
+        voxels=None if voxels is None else int(voxels),
     )
 
 
@@ -260,9 +270,12 @@ def _summary_of(reply: dict[str, Any]) -> MeshSummary:
 
 def _check_one(request: dict[str, Any]) -> dict[str, Any]:
     """Parse one upload; its summary or ``{"error": ..., "message": ...}``."""
+    from svdag_service.builder.grid_inputs import GRID_TYPES
     from svdag_service.builder.mesh import load_triangles
     from svdag_service.builder.pipeline import grid_for
 
+    if request["file_type"] in GRID_TYPES:
+        return _check_grid(request)
     with open(request["path"], "rb") as f:
         data = f.read()
     triangles = load_triangles(data, request["file_type"])
@@ -274,6 +287,26 @@ def _check_one(request: dict[str, Any]) -> dict[str, Any]:
         "triangles": int(triangles.shape[0]),
         "low": points.min(axis=0).tolist(),
         "high": points.max(axis=0).tolist(),
+    }
+
+
+def _check_grid(request: dict[str, Any]) -> dict[str, Any]:
+    """A voxel grid's depth and voxels: every voxel read (``full``) or its headers alone."""
+    from svdag_service.builder.grid_inputs import GridLimits, inspect_grid, load_grid
+
+    limits = GridLimits.from_settings(Settings(), checking=True)
+    path, kind = Path(request["path"]), request["file_type"]
+    if not request.get("full", True):
+        summary = inspect_grid(path, kind, limits)
+        return {"triangles": 0, "low": [0.0] * 3, "high": [0.0] * 3, **summary.__dict__}
+    grid = load_grid(path, kind, limits)
+    side = grid.voxel_size * (1 << grid.summary.depth)
+    return {
+        "triangles": 0,
+        "low": list(grid.origin),
+        "high": [c + side for c in grid.origin],
+        "depth": grid.summary.depth,
+        "voxels": grid.summary.voxels,
     }
 
 
@@ -304,6 +337,7 @@ def serve(memory_bytes: int, requests: IO[bytes], replies: IO[bytes]) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
     import trimesh  # noqa: F401
 
+    import svdag_service.builder.grid_inputs
     import svdag_service.builder.mesh
     import svdag_service.builder.pipeline  # noqa: F401
 

@@ -48,20 +48,25 @@ def read_header(path: Path) -> OctreeHeader:
         text = path.read_text(encoding="ascii")
     except (OSError, UnicodeDecodeError) as exc:
         raise FormatError(f"cannot read octree header {str(path)!r}: {exc}") from None
+    return parse_header(text, path.name)
+
+
+def parse_header(text: str, name: str) -> OctreeHeader:
+    """Parse the text of the ``.octree`` header ``name``; :class:`FormatError` when malformed."""
     lines = [line.strip() for line in text.splitlines() if line.strip()]
     if not lines or not lines[0].startswith("#octreeheader"):
-        raise FormatError(f"{path.name}: not an ooc_svo_builder header (no '#octreeheader')")
+        raise FormatError(f"{name}: not an ooc_svo_builder header (no '#octreeheader')")
     if lines[0].split()[1:] != ["1"]:
-        raise FormatError(f"{path.name}: unsupported octree header version {lines[0]!r}")
-    fields = _header_fields(path.name, lines[1:])
+        raise FormatError(f"{name}: unsupported octree header version {lines[0]!r}")
+    fields = _header_fields(name, lines[1:])
     for key in ("gridlength", "n_nodes", "n_data"):
         if key not in fields:
-            raise FormatError(f"{path.name}: header lacks {key!r}")
+            raise FormatError(f"{name}: header lacks {key!r}")
     grid = fields["gridlength"]
     if grid < 4 or grid & (grid - 1):
-        raise FormatError(f"{path.name}: gridlength {grid} is not a power of two >= 4")
+        raise FormatError(f"{name}: gridlength {grid} is not a power of two >= 4")
     if fields["n_nodes"] < 1:
-        raise FormatError(f"{path.name}: n_nodes is {fields['n_nodes']}")
+        raise FormatError(f"{name}: n_nodes is {fields['n_nodes']}")
     return OctreeHeader(gridlength=grid, n_nodes=fields["n_nodes"], n_data=fields["n_data"])
 
 
@@ -98,9 +103,19 @@ def read_octree(path: str | Path) -> tuple[OctreeHeader, NDArray[np.int64]]:
         raw = nodes_path.read_bytes()
     except OSError as exc:
         raise FormatError(f"cannot read {nodes_path.name}: {exc.strerror or exc}") from None
+    return header, octree_voxels(header, raw, nodes_path.name)
+
+
+def octree_voxels(header: OctreeHeader, raw: bytes, nodes_name: str) -> NDArray[np.int64]:
+    """The set voxels of the node records ``raw`` (the ``.octreenodes`` file ``nodes_name``):
+    (n, 3) int64, sorted by Morton code; :class:`FormatError` as for :func:`read_octree`.
+
+    Every record is the child of one node at most, so the walk holds at most ``n_nodes``
+    entries whatever the records say (shared children would multiply them level by level).
+    """
     if len(raw) != header.n_nodes * RECORD.itemsize:
         raise FormatError(
-            f"{nodes_path.name} is {len(raw)} bytes; {header.n_nodes} nodes need "
+            f"{nodes_name} is {len(raw)} bytes; {header.n_nodes} nodes need "
             f"{header.n_nodes * RECORD.itemsize}"
         )
     records = np.frombuffer(raw, dtype=RECORD)
@@ -108,31 +123,35 @@ def read_octree(path: str | Path) -> tuple[OctreeHeader, NDArray[np.int64]]:
     base = records["base"].astype(np.int64)
     offsets = records["offsets"].astype(np.int64)
     if records["base"].max(initial=0) >= np.uint64(1 << 62):
-        raise FormatError(f"{nodes_path.name}: a children base is out of range")
+        raise FormatError(f"{nodes_name}: a children base is out of range")
 
     level = np.array([n - 1], dtype=np.int64)
     codes = np.zeros(1, dtype=np.uint64)
+    seen = 1
     for _ in range(header.depth):
         offs = offsets[level]
         present = offs >= 0
         if np.any(offs < -1):
-            raise FormatError(f"{nodes_path.name}: a child offset is below -1")
+            raise FormatError(f"{nodes_name}: a child offset is below -1")
         parent, child = np.nonzero(present)
+        seen += parent.size
+        if seen > n:
+            raise FormatError(f"{nodes_name}: records are the children of more than one node")
         index = base[level[parent]] + offs[parent, child]
         if index.size and (index.min() < 0 or index.max() >= n):
-            raise FormatError(f"{nodes_path.name}: a child index is outside the {n} records")
+            raise FormatError(f"{nodes_name}: a child index is outside the {n} records")
         if index.size and np.any(index >= level[parent]):
             # ooc_svo_builder writes children before parents; anything else could cycle.
-            raise FormatError(f"{nodes_path.name}: a child record does not precede its parent")
+            raise FormatError(f"{nodes_name}: a child record does not precede its parent")
         codes = (codes[parent] << np.uint64(3)) | child.astype(np.uint64)
         level = index
         if level.size == 0:
             break
     if level.size and np.any(offsets[level] >= 0):
         raise FormatError(
-            f"{nodes_path.name}: nodes continue below {header.gridlength}^3 voxels "
+            f"{nodes_name}: nodes continue below {header.gridlength}^3 voxels "
             "(the tree is deeper than its gridlength)"
         )
     occupied = records["data"][level] != 0 if level.size else np.zeros(0, dtype=bool)
     codes = np.sort(codes[occupied])
-    return header, morton.decode(codes) if codes.size else np.zeros((0, 3), np.int64)
+    return morton.decode(codes) if codes.size else np.zeros((0, 3), np.int64)

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag_service import BUILDER_VERSION
+from svdag_service.builder.grid_inputs import GRID_TYPES
 from svdag_service.builder.materials import Material, MeshColors
 from svdag_service.builder.mesh import MeshError, load_mesh
 from svdag_service.builder.reduce import DagReducer
@@ -231,7 +232,10 @@ def build_mesh(
 
     Args:
         source: a path or the file's bytes (see :func:`svdag_service.builder.mesh.load_mesh`;
-            a ``.zip`` of an OBJ with its MTL and textures too).
+            a ``.zip`` of an OBJ with its MTL and textures too); with ``file_type`` one of
+            :data:`~svdag_service.builder.grid_inputs.GRID_TYPES`, a voxel grid, built at
+            ``options.depth`` (at least the grid's own) by
+            :func:`~svdag_service.builder.grid_inputs.build_grid`.
         options: depth, bounds, brick size, colours.
         file_type: the mesh type when it cannot be told from ``source``.
         progress: called with (stage, fraction of the build done).
@@ -243,6 +247,8 @@ def build_mesh(
         ValueError: bad options.
     """
     options.validate()
+    if file_type in GRID_TYPES:
+        return _build_grid(source, options, file_type, progress)
     import trimesh  # noqa: F401  (importing it is start-up, not loading)
     from svdag_opencl.device import get_context
 
@@ -266,6 +272,17 @@ def build_mesh(
     timings["load"] = loaded - start
     timings["total"] = time.perf_counter() - start
     return result
+
+
+def _build_grid(
+    source: str | Path | bytes, options: BuildOptions, kind: str, progress: Progress | None
+) -> BuildResult:
+    """A grid input's build: no bounds, no colours, the grid's voxels at ``options.depth``."""
+    from svdag_service.builder.grid_inputs import build_grid
+
+    if options.bounds is not None or options.colors:
+        raise ValueError(f"a {kind} voxel grid is built without bounds or colours")
+    return build_grid(source, kind, options.depth, progress=progress)
 
 
 @dataclass

@@ -34,15 +34,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "build",
         help="voxelize a mesh and write its minimal sparse voxel DAG",
         description="Voxelize a triangle mesh (OBJ, PLY, STL, OFF, GLB, glTF) conservatively "
-        "on OpenCL and write its minimal sparse voxel DAG as a .svdag file.",
+        "on OpenCL and write its minimal sparse voxel DAG as a .svdag file. MESH may also be "
+        "a voxel grid (.binvox, .vdb, or a .zip of an ooc_svo_builder octree): its set "
+        "voxels are reduced as they are, at the grid's own depth and placement.",
     )
     build.add_argument("mesh", type=Path, metavar="MESH")
     build.add_argument(
         "-d",
         "--depth",
         type=int,
-        default=DEFAULT_DEPTH,
-        help=f"grid of 2^DEPTH voxels a side (default {DEFAULT_DEPTH}, at least {MIN_DEPTH})",
+        default=None,
+        help=f"grid of 2^DEPTH voxels a side (default {DEFAULT_DEPTH}, at least {MIN_DEPTH}; "
+        "a voxel grid: its own, and a DEPTH given must hold it)",
     )
     build.add_argument(
         "-o", "--output", type=Path, metavar="OUT.svdag", help="default: MESH's name + .svdag"
@@ -146,13 +149,31 @@ def _finish(output: Path, stats_path: Path | None, stats: dict[str, Any]) -> int
     return 0
 
 
+def _grid_kind(path: Path) -> str | None:
+    """The voxel grid type of the file at ``path`` (by its name, a zip by its entries), or
+    None for a mesh."""
+    from svdag_service.builder.grid_inputs import GRID_TYPES, zip_holds_octree
+
+    suffix = path.suffix.lower().lstrip(".")
+    if suffix == "zip":
+        return "octree" if zip_holds_octree(path) else None
+    return suffix if suffix in GRID_TYPES else None
+
+
 def run_build(args: argparse.Namespace) -> int:
-    """``svdag build``: voxelize and reduce a mesh file; exit status 0, or 2 (bad input)."""
-    configure(Settings().opencl_platform)
+    """``svdag build``: voxelize and reduce a mesh file (or reduce a voxel grid); exit
+    status 0, or 2 (bad input)."""
     mesh: Path = args.mesh
     output: Path = args.output or Path(mesh.stem + ".svdag")
+    try:
+        kind = _grid_kind(mesh)
+    except MeshError as exc:
+        return fail(f"{mesh}: {exc}")
+    if kind is not None:
+        return _run_grid_build(args, kind, output)
+    configure(Settings().opencl_platform)
     options = BuildOptions(
-        depth=args.depth,
+        depth=DEFAULT_DEPTH if args.depth is None else args.depth,
         bounds=tuple(args.bounds) if args.bounds else None,
         brick_depth=args.brick_depth,
         colors=args.colors,
@@ -183,6 +204,24 @@ def run_build(args: argparse.Namespace) -> int:
     stats["timings"]["write"] += elapsed
     stats["timings"]["total"] += elapsed
     return _finish(output, args.stats, stats)
+
+
+def _run_grid_build(args: argparse.Namespace, kind: str, output: Path) -> int:
+    """``svdag build GRID``: the minimal DAG of a voxel grid file."""
+    from svdag_service.builder.grid_inputs import build_grid
+
+    if args.bounds or args.colors or args.color_error:
+        return fail(f"{args.mesh}: a {kind} voxel grid is built without --bounds or --colors")
+    if problem := _check_outputs(output, args.stats):
+        return fail(problem)
+    try:
+        result = build_grid(args.mesh, kind, args.depth)
+    except MeshError as exc:
+        return fail(f"{args.mesh}: {exc}")
+    except OSError as exc:
+        return fail(f"cannot read {str(args.mesh)!r}: {exc.strerror or exc}")
+    _write(output, result.data)
+    return _finish(output, args.stats, result.stats)
 
 
 def run_reduce(args: argparse.Namespace) -> int:

@@ -154,12 +154,13 @@ def build_reply(
     """Build one request in the builder child, sending its progress on ``conn``.
 
     Returns:
-        The built DAG (``stats["rays"]`` when test rays were asked for), or why it failed.
+        The built DAG (``stats["rays"]`` when test rays were asked for and it was built
+        from triangles, not a voxel grid), or why it failed.
     """
     progress = ProgressSender(conn, BUILD_SHARE if request.test_rays > 0 else 1.0)
     result = _build(request, progress)
-    if isinstance(result, Failed) or request.test_rays <= 0:
-        return result
+    if isinstance(result, Failed) or request.test_rays <= 0 or result.triangles is None:
+        return result  # a voxel grid has no triangles to check rays against
     try:
         rays = _trace_test_rays(result, request.test_rays, request.test_ray_sample, progress)
     except MemoryError:
@@ -189,13 +190,19 @@ def _build(request: BuildRequest, progress: ProgressSender) -> BuildResult | Fai
             progress=progress,
         )
     except MeshError as exc:
-        return Failed(f"the mesh cannot be built: {exc}")
+        return Failed(f"the {_input_name(request)} cannot be built: {exc}")
     except MemoryError:
         return Failed("the build ran out of memory; try a smaller depth")
     except ValueError as exc:
         return Failed(f"bad build options: {exc}")
     except Exception as exc:
         return Failed(f"the build failed: {type(exc).__name__}: {exc}")
+
+
+def _input_name(request: BuildRequest) -> str:
+    from svdag_service.builder.grid_inputs import GRID_TYPES
+
+    return f"{request.file_type} voxel grid" if request.file_type in GRID_TYPES else "mesh"
 
 
 def _trace_test_rays(
