@@ -1,12 +1,20 @@
-"""The optional compiled ray walk: :func:`svdag._rays.cast` ray by ray with numba.
+"""The optional compiled queries: ``DAG.raycast``'s walk and ``DAG.contains``' descent,
+compiled with numba and run in parallel over the queries.
 
-Used by ``DAG.raycast`` when numba is installed (``pip install 'svdag[fast]'``) and the
+Used by a local ``DAG`` when numba is installed (``pip install 'svdag[fast]'``) and the
 environment variable ``SVDAG_NO_NUMBA`` is not set; the client works the same without
-it, with the numpy walk. Both run the same steps with the same float64 operations in
-the same order (the numpy walk's :func:`svdag._rays.leave_cube`, one ray at a time), so
-they give the same answers; the compiled walk also keeps each ray's path from the
-root and, moving to the next voxel, re-descends only below the deepest node the two
-voxels share, which gives the same cube as a descent from the root.
+it, with numpy (:func:`svdag._rays.entries`, :func:`svdag._rays.cast`,
+:func:`svdag._words.locate`). Both give the same answers, bit for bit: the compiled
+code runs the numpy code's float64 operations in the same order, one ray at a time.
+
+The ray walk is a stack-based hierarchical DDA: each ray keeps its path from the root
+(the stack, one node word a level); it descends, from the deepest node it still
+shares with the previous voxel, to the largest empty cube (an absent child of the
+node's mask, or an empty 2x2x2 block or voxel of a leaf) or to the set voxel at its
+current voxel; an empty cube is left through its exit face (ray/box slabs, as
+:func:`svdag._rays.leave_cube`), and the ray pops to the deepest node that holds the
+voxel beyond (the highest bit in which the two voxels differ), whose word is on the
+stack. Rays are handed out in blocks of :data:`BLOCK` to numba's threads.
 
 It reads the payload words as they are, without bounds checks: only for a payload that
 passed the structure checks (:func:`svdag._scan.scan`).
@@ -25,10 +33,13 @@ from numpy.typing import NDArray
 
 from svdag._words import SUBBLOCK as _SUB
 
-__all__ = ["available", "scan_level", "walk"]
+__all__ = ["BLOCK", "available", "cast", "locate", "scan_level"]
 
 MASK_BITS, TILING, EMPTY, POINTER = 1, 2, 4, 8
 """The failure flags of :func:`scan_level` (checks 20, 21, 23 and 24)."""
+
+BLOCK = 2048
+"""Queries a numba thread takes at a time (each block allocates its stack once)."""
 
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 
@@ -54,68 +65,128 @@ def _descend(words: Any, depth: int, path: Any, start: int, x: int, y: int, z: i
     return (1 if leaf & _SUB[sub] == 0 else 0), depth - 2
 
 
-def _leave(o: Any, d: Any, t: float, v: Any, ls: int, w: Any) -> float:
-    """:func:`svdag._rays.leave_cube` of one ray: fills ``w``, returns the new ``t``."""
+def _slab(o: float, d: float, n: float) -> Any:
+    """One axis of :func:`svdag._rays.entries`: the ray's (t_lo, t_hi) for the slab
+    ``0 <= x < n`` (grid coordinates)."""
+    if d > 0:
+        return -o / d, (n - o) / d
+    if d < 0:
+        return (n - o) / d, -o / d
+    return (-np.inf if 0 <= o < n else np.inf), np.inf
+
+
+def _start(o: Any, d: Any, n: float, t_max: float) -> Any:
+    """:func:`svdag._rays.entries` of one ray (grid coordinates ``o``, ``d``: (3,)):
+    ``(t, x, y, z)``, its entry and the voxel entered; ``t`` inf when it does not
+    enter within ``t_max``."""
+    lo0, hi0 = _slab(o[0], d[0], n)
+    lo1, hi1 = _slab(o[1], d[1], n)
+    lo2, hi2 = _slab(o[2], d[2], n)
+    t = max(max(max(lo0, lo1), lo2), 0.0)
+    finite = np.isfinite(o[0]) and np.isfinite(o[1]) and np.isfinite(o[2])
+    finite = finite and np.isfinite(d[0]) and np.isfinite(d[1]) and np.isfinite(d[2])
+    if not (finite and t < min(min(hi0, hi1), hi2) and t <= t_max):
+        return np.inf, -1, -1, -1
+    return t, _cell(o[0], d[0], t, n), _cell(o[1], d[1], t, n), _cell(o[2], d[2], t, n)
+
+
+def _cell(o: float, d: float, t: float, n: float) -> Any:
+    """The voxel coordinate of ``o + t d`` on one axis, clipped into the grid."""
+    p = o if d == 0 else o + t * d
+    return np.int64(min(max(np.floor(p), 0.0), n - 1))
+
+
+def _face(o: float, d: float, v: int, ls: int) -> float:
+    """The t of the exit face of the cube of side ``2^ls`` holding ``v`` on one axis."""
+    lo = (v >> ls) << ls
+    if d > 0:
+        return (lo + (1 << ls) - o) / d
+    if d < 0:
+        return (lo - o) / d
+    return np.inf
+
+
+def _beyond(o: float, d: float, v: int, ls: int, t: float, exits: bool) -> Any:
+    """The voxel past the cube on one axis (:func:`svdag._rays.leave_cube`): out
+    through the face where ``exits``, else where the ray is at ``t``, inside the cube
+    and never back along the ray."""
     side = 1 << ls
-    best = np.inf
-    axis = 0
-    for a in range(3):
-        lo = (v[a] >> ls) << ls
-        if d[a] > 0:
-            face = (lo + side - o[a]) / d[a]
-        elif d[a] < 0:
-            face = (lo - o[a]) / d[a]
-        else:
-            face = np.inf
-        if a == 0 or face < best:
-            best, axis = face, a
-    for a in range(3):
-        lo = (v[a] >> ls) << ls
-        p = o[a] if d[a] == 0 else o[a] + best * d[a]
-        q = np.int64(min(max(np.floor(p), lo), lo + side - 1))
-        if d[a] > 0:
-            q = max(q, v[a])
-        elif d[a] < 0:
-            q = min(q, v[a])
-        else:
-            q = v[a]
-        w[a] = q
-    lo = (v[axis] >> ls) << ls
-    w[axis] = lo - 1 if d[axis] < 0 else lo + side
-    return max(t, best)
+    lo = (v >> ls) << ls
+    if exits:
+        return lo - 1 if d < 0 else lo + side
+    p = o if d == 0 else o + t * d
+    q = np.int64(min(max(np.floor(p), float(lo)), float(lo + side - 1)))
+    if d > 0:
+        return max(q, v)
+    if d < 0:
+        return min(q, v)
+    return v
 
 
-def _shared(depth: int, deepest: int, v: Any, w: Any) -> int:
-    """The deepest level whose node holds both voxels and lies on the walked path."""
-    diff = (v[0] ^ w[0]) | (v[1] ^ w[1]) | (v[2] ^ w[2])
+def _pop(depth: int, deepest: int, diff: int) -> int:
+    """The deepest level whose node holds two voxels whose coordinates differ in the
+    bits ``diff`` and lies on the walked path (down to level ``deepest``)."""
+    if diff == 0:
+        return deepest
     high = 0
     while diff > 1:
         diff >>= 1
         high += 1
-    return min(deepest, max(0, depth - 1 - high - 1)) if diff else deepest
+    return min(deepest, max(0, depth - 1 - high - 1))
 
 
-def _walk(words: Any, depth: int, o: Any, d: Any, t0: Any, v0: Any, t_max: float, res: int,
+def _trace(words: Any, depth: int, path: Any, o: Any, d: Any, t: float, x: int, y: int,
+           z: int, t_max: float) -> Any:  # fmt: skip
+    """One ray from voxel (x, y, z), entered at ``t``: ``(t, x, y, z)``, the hit voxel
+    and its entry; ``t`` inf for a miss."""
+    res = 1 << depth
+    start = 0
+    while True:
+        ls, deepest = _descend(words, depth, path, start, x, y, z)
+        if ls < 0:
+            return t, x, y, z
+        f0, f1, f2 = _face(o[0], d[0], x, ls), _face(o[1], d[1], y, ls), _face(o[2], d[2], z, ls)
+        axis = 0 if f0 <= f1 and f0 <= f2 else (1 if f1 <= f2 else 2)
+        best = min(min(f0, f1), f2)
+        wx = _beyond(o[0], d[0], x, ls, best, axis == 0)
+        wy = _beyond(o[1], d[1], y, ls, best, axis == 1)
+        wz = _beyond(o[2], d[2], z, ls, best, axis == 2)
+        t = max(t, best)
+        if not (np.isfinite(t) and t <= t_max):
+            return np.inf, x, y, z
+        if not (0 <= wx < res and 0 <= wy < res and 0 <= wz < res):
+            return np.inf, x, y, z
+        start = _pop(depth, deepest, (x ^ wx) | (y ^ wy) | (z ^ wz))
+        x, y, z = wx, wy, wz
+
+
+def _cast(words: Any, depth: int, om: Any, dm: Any, origin: Any, size: float, t_max: float,
           t_out: Any, v_out: Any) -> None:  # fmt: skip
-    for r in _prange(o.shape[0]):
+    """Every ray (mesh coordinates ``om``, ``dm``: (m, 3)) into ``t_out``, ``v_out``."""
+    m = om.shape[0]
+    n = float(1 << depth)
+    for b in _prange((m + BLOCK - 1) // BLOCK):
         path = np.zeros(depth, dtype=np.int64)
-        v = v0[r].copy()
-        w = np.empty(3, dtype=np.int64)
-        t = t0[r]
-        start = 0
-        while True:
-            ls, deepest = _descend(words, depth, path, start, v[0], v[1], v[2])
-            if ls < 0:
+        o, d = np.empty(3), np.empty(3)
+        for r in range(b * BLOCK, min(m, (b + 1) * BLOCK)):
+            for a in range(3):
+                o[a] = (om[r, a] - origin[a]) / size
+                d[a] = dm[r, a] / size
+            t, x, y, z = _start(o, d, n, t_max)
+            if t < np.inf:
+                t, x, y, z = _trace(words, depth, path, o, d, t, x, y, z, t_max)
+            if t < np.inf:
                 t_out[r] = t
-                v_out[r, :] = v
-                break
-            t = _leave(o[r], d[r], t, v, ls, w)
-            if not (np.isfinite(t) and t <= t_max):
-                break
-            if not (0 <= w[0] < res and 0 <= w[1] < res and 0 <= w[2] < res):
-                break
-            start = _shared(depth, deepest, v, w)
-            v[:] = w
+                v_out[r, 0], v_out[r, 1], v_out[r, 2] = x, y, z
+
+
+def _locate(words: Any, depth: int, v: Any, out: Any) -> None:
+    """:func:`svdag._words.locate` of every voxel of ``v`` ((m, 3)) into ``out``."""
+    m = v.shape[0]
+    for b in _prange((m + BLOCK - 1) // BLOCK):
+        path = np.zeros(depth, dtype=np.int64)
+        for r in range(b * BLOCK, min(m, (b + 1) * BLOCK)):
+            out[r] = _descend(words, depth, path, 0, v[r, 0], v[r, 1], v[r, 2])[0]
 
 
 def _scan(words: Any, off: int, n: int, bits: Any, next_off: int, next_n: int,
@@ -146,7 +217,7 @@ def _scan(words: Any, off: int, n: int, bits: Any, next_off: int, next_n: int,
 
 
 def _load() -> Any:
-    """The compiled walk, or None without numba (or with ``SVDAG_NO_NUMBA`` set)."""
+    """The compiled entry points, or None without numba (or with ``SVDAG_NO_NUMBA``)."""
     global _prange
     if os.environ.get("SVDAG_NO_NUMBA"):
         return None
@@ -157,9 +228,11 @@ def _load() -> Any:
     _prange = numba.prange
     jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     glb = globals()
-    for name in ("_descend", "_leave", "_shared", "_scan"):
+    helpers = ("_descend", "_slab", "_start", "_cell", "_face", "_beyond", "_pop", "_trace")
+    for name in (*helpers, "_scan"):
         glb[name] = jit(glb[name])
-    return numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)(_walk)
+    par = numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+    return {"cast": par(_cast), "locate": par(_locate)}
 
 
 _prange: Any = range
@@ -168,7 +241,7 @@ _tried = False
 
 
 def available() -> bool:
-    """Whether the compiled walk can be used (numba importable, not switched off)."""
+    """Whether the compiled code can be used (numba importable, not switched off)."""
     global _compiled, _tried
     if not _tried:
         _compiled, _tried = _load(), True
@@ -199,22 +272,48 @@ def scan_level(
     return int(fail), int(carry), int(root)
 
 
-def walk(
+def cast(
     words: NDArray[np.uint32],
     depth: int,
-    o: NDArray[np.float64],
-    d: NDArray[np.float64],
-    t: NDArray[np.float64],
-    v: NDArray[np.int64],
+    origins: NDArray[np.float64],
+    directions: NDArray[np.float64],
+    origin: NDArray[np.float64],
+    voxel_size: float,
     t_max: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """The first set voxel of each ray from its entry (``svdag._rays.Entries``' o, d,
-    t, v: (m, 3), (m, 3), (m,), (m, 3)): (m,) t, ``inf`` for a miss, and (m, 3) voxels,
-    -1 for a miss."""
+    """The first set voxel along each ray: :func:`svdag._rays.entries` and
+    :func:`svdag._rays.cast` in one compiled pass.
+
+    Args:
+        words: the payload.
+        depth: the grid's depth.
+        origins, directions: (m, 3) float64, the rays in mesh coordinates.
+        origin: (3,) float64, the grid's origin (mesh coordinates).
+        voxel_size: the voxel's edge in mesh units.
+        t_max: hits farther than this are misses.
+
+    Returns:
+        (m,) float64 entry parameter of the hit voxel, ``inf`` for a miss, and (m, 3)
+        int64 hit voxels, -1 for a miss.
+    """
     assert available()
-    m = o.shape[0]
+    m = origins.shape[0]
     t_out = np.full(m, np.inf)
     v_out = np.full((m, 3), -1, dtype=np.int64)
     if m:
-        _compiled(words, depth, o, d, t, v, float(t_max), 1 << depth, t_out, v_out)
+        _compiled["cast"](
+            words, depth, origins, directions, origin, float(voxel_size), float(t_max),
+            t_out, v_out,
+        )  # fmt: skip
     return t_out, v_out
+
+
+def locate(words: NDArray[np.uint32], depth: int, v: NDArray[np.int64]) -> NDArray[np.int64]:
+    """:func:`svdag._words.locate`, compiled and parallel: (m,) int64, -1 where voxel
+    ``v[i]`` ((m, 3) int64, each in the grid) is set, else the log2 side of the
+    largest empty cube holding it."""
+    assert available()
+    out = np.empty(v.shape[0], dtype=np.int64)
+    if v.shape[0]:
+        _compiled["locate"](words, depth, np.ascontiguousarray(v), out)
+    return out

@@ -3,8 +3,8 @@
 Each step descends every pending ray from the root to the largest empty cube (or set
 voxel) holding its current voxel (a ``locate`` function: :func:`svdag._words.locate`
 on the payload), then moves it, by ray/box slabs, past that cube. :mod:`svdag._fast`
-runs the same steps ray by ray, compiled, with the same floating-point operations in
-the same order, so both give the same answers.
+runs the same steps (the entries too) ray by ray, compiled, with the same
+floating-point operations in the same order, so both give the same answers.
 
 May import: numpy, :mod:`svdag.grid`.
 """
@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from svdag.grid import Grid
 
-__all__ = ["Entries", "Hits", "as_points", "cast", "entries"]
+__all__ = ["Entries", "Hits", "as_points", "cast", "entries", "flat_rays"]
 
 Hits = tuple[NDArray[np.float64], NDArray[np.int64]]
 Locate = Callable[[NDArray[np.int64]], NDArray[np.int64]]
@@ -55,17 +55,27 @@ def as_points(a: ArrayLike, name: str) -> NDArray[np.float64]:
     return arr
 
 
+def flat_rays(
+    origins: ArrayLike, directions: ArrayLike
+) -> tuple[tuple[int, ...], NDArray[np.float64], NDArray[np.float64]]:
+    """Origins and directions broadcast against each other: the rays' leading shape
+    and both as contiguous (n, 3) float64 (mesh coordinates)."""
+    o_mesh, d_mesh = np.broadcast_arrays(
+        as_points(origins, "origins"), as_points(directions, "directions")
+    )
+    o = np.ascontiguousarray(o_mesh.reshape(-1, 3))
+    d = np.ascontiguousarray(d_mesh.reshape(-1, 3))
+    return o_mesh.shape[:-1], o, d
+
+
 def entries(
     grid: Grid, resolution: int, origins: ArrayLike, directions: ArrayLike, t_max: float
 ) -> Entries:
     """Rays (mesh coordinates, broadcast against each other) in grid coordinates, and
     those that enter the grid ``[0, resolution)^3`` within ``t_max``."""
-    o_mesh, d_mesh = np.broadcast_arrays(
-        as_points(origins, "origins"), as_points(directions, "directions")
-    )
-    shape = o_mesh.shape[:-1]
-    o = grid.to_voxel(o_mesh.reshape(-1, 3))
-    d = d_mesh.reshape(-1, 3) / grid.voxel_size
+    shape, o_mesh, d_mesh = flat_rays(origins, directions)
+    o = grid.to_voxel(o_mesh)
+    d = d_mesh / grid.voxel_size
     n = float(resolution)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inside = (o >= 0) & (o < n)

@@ -71,7 +71,7 @@ class DagQueries:
 
     Subclasses set, in their constructor: ``_src`` (the words), ``_lay`` (the levels),
     ``_header``, ``_levels``, ``_grid``, ``_stream`` (the parsed colour stream or None),
-    ``_compiled`` (whether the words are a scanned array the compiled ray walk may read)
+    ``_compiled`` (whether the words are a scanned array the compiled code may read)
     and implement :meth:`_color_tables`.
     """
 
@@ -145,7 +145,11 @@ class DagQueries:
         inside = np.all((flat >= 0) & (flat < n), axis=1)
         result = np.zeros(flat.shape[0], dtype=bool)
         v = np.floor(flat[inside]).astype(np.int64)
-        result[inside] = self._locate(v) < 0
+        if self._compiled and _fast.available():
+            assert isinstance(self._src, wq.ArrayWords)
+            result[inside] = _fast.locate(self._src.array, self.depth, v) < 0
+        else:
+            result[inside] = self._locate(v) < 0
         return result.reshape(p.shape[:-1])
 
     # ------------------------------------------------------------------ rays
@@ -224,16 +228,16 @@ class DagQueries:
     ) -> Hits:
         """:meth:`raycast` without colours; ``compiled``: force the walk (None: the
         compiled one where it can run)."""
-        e = _rays.entries(self._grid, self.resolution, origins, directions, t_max)
         use = self._compiled and _fast.available() if compiled is None else compiled
         if not use:
+            e = _rays.entries(self._grid, self.resolution, origins, directions, t_max)
             return _rays.cast(self._locate, self.resolution, e, t_max)
         assert isinstance(self._src, wq.ArrayWords)
-        t, v = _fast.walk(self._src.array, self.depth, e.o, e.d, e.t, e.v, t_max)
-        t_out = np.full(e.n, np.inf)
-        v_out = np.full((e.n, 3), -1, dtype=np.int64)
-        t_out[e.idx], v_out[e.idx] = t, v
-        return t_out.reshape(e.shape), v_out.reshape(*e.shape, 3)
+        shape, o, d = _rays.flat_rays(origins, directions)
+        origin = np.asarray(self._grid.origin, dtype=np.float64)
+        g = self._grid.voxel_size
+        t, v = _fast.cast(self._src.array, self.depth, o, d, origin, g, t_max)
+        return t.reshape(shape), v.reshape(*shape, 3)
 
     # ------------------------------------------------------------------ enumeration
 
