@@ -669,13 +669,17 @@ __kernel void encode_chunks(__global const uchar *rgb, uint count, int error, ui
     __global uint *rec = records + (long)c * RECORD_WORDS;
     __global uint *wts = weights + (long)c * WEIGHT_WORDS;
     Scratch s = scratch_of(scratch + (long)c * SCRATCH_BYTES);
-    prefix_sums(own, n, s.sums);
-    flat_reach(own, n, error, &s);
-    for (int bits = 1; bits <= MAX_LERP_BITS; ++bits)
-        if (modes >> bits & 1) chain(own, n, bits, error, &s);
-    shortest_path(n, modes, &s);
     ChunkOut o = {{0, 0, 0}, {0, 0, 0}, 0, 0};
-    emit_path(&o, own, n, error, &s, rec, wts);
+    flat_reach(own, n, error, &s);
+    // One one-colour block over the chunk costs RECORD_BITS, less than any other path:
+    // the shortest path would be that block, so the chains are not needed.
+    if (s.reach[0] < n || !emit_flat(&o, own, 0, n, error, rec)) {
+        prefix_sums(own, n, s.sums);
+        for (int bits = 1; bits <= MAX_LERP_BITS; ++bits)
+            if (modes >> bits & 1) chain(own, n, bits, error, &s);
+        shortest_path(n, modes, &s);
+        emit_path(&o, own, n, error, &s, rec, wts);
+    }
     flush_bits(&o.records, rec);
     flush_bits(&o.weights, wts);
     sizes[2 * c] = (uint)o.blocks;

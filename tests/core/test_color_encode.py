@@ -121,6 +121,25 @@ def test_same_bytes_whatever_the_pieces(device: Device, error: int) -> None:
     assert small.finish() == whole
 
 
+@pytest.mark.parametrize("error", [0, 4])
+def test_one_colour_batches_as_the_kernel_writes_them(device: Device, error: int) -> None:
+    """A batch of one colour is written on the host, one in a batch with other colours by
+    the kernel: the same bytes (and the one-colour chunks one block each)."""
+    flat = np.full((3 * CHUNK, 3), (200, 17, 93), dtype=np.uint8)
+    rgb = np.concatenate([flat, textured(CHUNK + 77), flat[: CHUNK + 5]])
+    host = ColorEncoder(error, device=device, batch_chunks=1)  # batches 0-2, 5: one colour
+    host.add(rgb)
+    kernel = ColorEncoder(error, device=device, batch_chunks=8)  # one batch: all mixed
+    kernel.add(rgb)
+    data = host.finish()
+    assert data == kernel.finish()
+    assert_within(rgb, data, error)
+    stream = colors.ColorStream.parse(data)
+    per_chunk = np.bincount(stream.starts // CHUNK)
+    assert list(per_chunk[[0, 1, 2, 5]]) == [1, 1, 1, 1]
+    assert per_chunk[3] > 1
+
+
 @pytest.mark.parametrize(("kind", "error"), [("smooth", 4), ("textured", 4), ("textured", 8)])
 def test_no_bigger_than_the_reference_encoder(device: Device, kind: str, error: int) -> None:
     """svdag.colors.encode's greedy blocks: the kernel's are at most 3 % larger (they are

@@ -153,9 +153,12 @@ class ColorEncoder:
         return data
 
     def _encode_pending(self) -> None:
-        if self._kernel is None:
-            self._kernel = _ChunkKernel(self._device, len(self._pending) // CHUNK)
-        out = self._kernel.run(self._pending[: self._held], self._error)
+        rgb = self._pending[: self._held]
+        out = _uniform_batch(rgb)
+        if out is None:
+            if self._kernel is None:
+                self._kernel = _ChunkKernel(self._device, len(self._pending) // CHUNK)
+            out = self._kernel.run(rgb, self._error)
         self._records.append(out.records, out.blocks * RECORD_BITS)
         self._weights.append(out.weights, out.weight_bits)
         self._blocks.append(np.stack([out.blocks, out.weight_bits], axis=1))
@@ -228,6 +231,24 @@ class _BatchOut:
     ) -> None:
         self.records, self.weights = records, weights
         self.blocks, self.weight_bits = blocks, weight_bits
+
+
+def _uniform_batch(rgb: NDArray[np.uint8]) -> _BatchOut | None:
+    """The rows of a batch of one colour ((n, 3) uint8, n > 0), made here: each chunk one
+    one-colour block (what the kernel gives: the cheapest cut); None if the colours differ."""
+    if not (rgb == rgb[0]).all():
+        return None
+    chunks = -(-len(rgb) // CHUNK)
+    colour = int(rgb[0, 0]) | int(rgb[0, 1]) << 8 | int(rgb[0, 2]) << 16
+    # start 0 (k bits), weight offset 0 (k + 5), mode 0 (4), then e0 and e1 (24 bits each)
+    record = (colour | colour << 24) << (2 * CHUNK_LOG2 + 9)
+    words = [(record >> (32 * i)) & 0xFFFFFFFF for i in range((RECORD_BITS + 31) // 32)]
+    return _BatchOut(
+        np.tile(np.array(words, dtype=np.uint32), (chunks, 1)),
+        np.zeros((chunks, 1), dtype=np.uint32),
+        np.ones(chunks, dtype=np.int64),
+        np.zeros(chunks, dtype=np.int64),
+    )
 
 
 class _ChunkKernel:
