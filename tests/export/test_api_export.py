@@ -185,3 +185,39 @@ def test_store_keeps_exports_with_their_dag(tmp_path: Path, random_dags: dict[st
     part = store.tmp_dir / "late"
     part.write_bytes(b"y")
     assert store.put_export(dag_id, "1" * 16, "vdb", part) is None  # no DAG, no export
+
+
+def test_export_limits_are_settings_declared_in_openapi(
+    tmp_path: Path, random_dags: dict[str, DAG]
+) -> None:
+    """SVDAG_EXPORT_* change what the API refuses, and the OpenAPI document says so."""
+    data = tmp_path / "data"
+    env = {
+        "SVDAG_EXPORT_MAX_BYTES": "100",
+        "SVDAG_EXPORT_MAX_DAG_BYTES": "5000000",
+        "SVDAG_EXPORT_MAX_SECONDS": "12.5",
+        "SVDAG_EXPORT_BINVOX_MAX_RESOLUTION": "16",
+    }
+    svc = Service(data, env)
+    try:
+        svc.start_api()
+        doc = svc.http.get("/openapi.json").json()
+        op = doc["paths"]["/dag/{dag_id}/export/{format}"]["get"]
+        assert op["x-limits"] == {
+            "max_bytes": 100,
+            "max_dag_bytes": 5000000,
+            "binvox_max_resolution": 16,
+            "vdb_max_seconds": 12.5,
+        }
+        assert op["responses"]["200"]["headers"]["Content-Length"]["schema"]["maximum"] == 100
+        store = DagStore(data / "dags", data / "tmp")
+        d5 = stored_id(store, random_dags["d5"])
+        binvox = svc.http.get(f"/dag/{d5}/export/binvox")
+        assert binvox.status_code == 422
+        assert "SVDAG_EXPORT_BINVOX_MAX_RESOLUTION" in binvox.text
+        d3 = stored_id(store, random_dags["d3"])
+        hashdag = svc.http.get(f"/dag/{d3}/export/hashdag")
+        assert hashdag.status_code == 422
+        assert "SVDAG_EXPORT_MAX_BYTES" in hashdag.text
+    finally:
+        svc.close()

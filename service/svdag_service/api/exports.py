@@ -11,10 +11,11 @@ toward the store quota and go with the DAG. A miss is made in a worker thread (o
 export at a time per API process), into a file under the store's scratch directory,
 then moved into the cache; every answer streams the cached file from disk.
 
-Bounded before anything is spent: the DAG file (:data:`EXPORT_MAX_DAG_BYTES`), binvox's
-grid (1024^3, dense) and the export's size (:data:`EXPORT_MAX_BYTES`, estimated from
-the DAG, then held while writing) are refused with 422; a VDB export also has
-:data:`EXPORT_MAX_SECONDS`.
+Bounded before anything is spent: the DAG file (``SVDAG_EXPORT_MAX_DAG_BYTES``), binvox's
+grid (``SVDAG_EXPORT_BINVOX_MAX_RESOLUTION``, at most 1024^3: dense) and the export's
+size (``SVDAG_EXPORT_MAX_BYTES``, estimated from the DAG, then held while writing) are
+refused with 422; a VDB export also has ``SVDAG_EXPORT_MAX_SECONDS``. The OpenAPI
+document declares the values (``x-limits``, :mod:`~svdag_service.api.openapi`).
 """
 
 from __future__ import annotations
@@ -41,17 +42,12 @@ from svdag_service.api.conditional import etag_matches
 from svdag_service.api.dag_lookup import not_stored
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.problems import Problem, problem_responses
+from svdag_service.settings import Settings
 from svdag_service.storage.store import OpenDag
 
 router = APIRouter(tags=["exports"])
 
 EXPORT_VERSION = 1
-EXPORT_MAX_BYTES = 2 * 1024**3
-"""The largest export served (bytes)."""
-EXPORT_MAX_DAG_BYTES = 1024**3
-"""The largest ``.svdag`` file exported (an export loads the DAG in the API process)."""
-EXPORT_MAX_SECONDS = 600.0
-"""The longest a VDB export may take."""
 EXPORT_CACHE_PER_DAG = 8
 EXPORT_HEADER = "X-Export-Cache"
 CACHE_CONTROL = "public, max-age=31536000, immutable"
@@ -73,28 +69,30 @@ def export_key(etag: str, fmt: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
-def _refuse_early(dag: OpenDag, fmt: str) -> None:
+def _refuse_early(dag: OpenDag, fmt: str, settings: Settings) -> None:
     """422 for what the file's size and header already tell."""
-    if dag.stored.size > EXPORT_MAX_DAG_BYTES:
+    if dag.stored.size > settings.export_max_dag_bytes:
         raise Problem(
             422,
             f"the DAG file is {dag.stored.size} bytes; exports are made of DAGs up to "
-            f"{EXPORT_MAX_DAG_BYTES} bytes (download the .svdag and export it with "
-            "`svdag export`)",
+            f"{settings.export_max_dag_bytes} bytes (SVDAG_EXPORT_MAX_DAG_BYTES; download "
+            "the .svdag and export it with `svdag export`)",
             title="Export too large",
         )
     header = read_header(dag.view[: 16 + int.from_bytes(dag.view[8:16], "little")])[0]
     depth = int(header["depth"])
-    if fmt == "binvox" and (1 << depth) > exporters.MAX_RESOLUTION:
+    most = min(settings.export_binvox_max_resolution, exporters.MAX_RESOLUTION)
+    if fmt == "binvox" and (1 << depth) > most:
         raise Problem(
             422,
             f"binvox is dense: a {1 << depth}^3 grid (depth {depth}) is above the largest "
-            f"it exports, {exporters.MAX_RESOLUTION}^3 (depth 10); export vdb or hashdag",
+            f"it exports, {most}^3 (SVDAG_EXPORT_BINVOX_MAX_RESOLUTION); export vdb or "
+            "hashdag",
             title="Export too large",
         )
 
 
-def _loaded(dag: OpenDag, fmt: str) -> DAG:
+def _loaded(dag: OpenDag, fmt: str, settings: Settings) -> DAG:
     """The DAG; 404 for a colours file of a DAG without colours (it has none), 422 for an
     export that would pass the size limit."""
     loaded = DAG(dag.view)
@@ -105,24 +103,26 @@ def _loaded(dag: OpenDag, fmt: str) -> DAG:
             title="No colours",
         )
     size = exporters.estimate_bytes(loaded, fmt)
-    if size > EXPORT_MAX_BYTES:
+    limit = settings.export_max_bytes
+    if size > limit:
         raise Problem(
             422,
             f"this {fmt} export would be about {size} bytes, above the limit of "
-            f"{EXPORT_MAX_BYTES} bytes",
+            f"{limit} bytes (SVDAG_EXPORT_MAX_BYTES)",
             title="Export too large",
             estimated_bytes=size,
-            limit=EXPORT_MAX_BYTES,
+            limit=limit,
         )
     return loaded
 
 
-def _write(loaded: DAG, fmt: str, target: Path) -> None:
+def _write(loaded: DAG, fmt: str, target: Path, settings: Settings) -> None:
+    limit = settings.export_max_bytes
     try:
         if fmt == "vdb":
-            exporters.export_vdb(loaded, target, limit=EXPORT_MAX_BYTES, timeout=EXPORT_MAX_SECONDS)
+            exporters.export_vdb(loaded, target, limit=limit, timeout=settings.export_max_seconds)
         else:
-            exporters.export(loaded, fmt, target, limit=EXPORT_MAX_BYTES)
+            exporters.export(loaded, fmt, target, limit=limit)
     except exporters.MissingDependency as exc:
         raise Problem(
             503, f"this service cannot export {fmt}: {exc}", title="Missing program"
@@ -135,12 +135,13 @@ def _write(loaded: DAG, fmt: str, target: Path) -> None:
 
 def _make(services: Services, dag: OpenDag, fmt: str, key: str) -> Path:
     """Export the DAG into the store's cache (a worker thread); the cached file."""
-    _refuse_early(dag, fmt)
-    loaded = _loaded(dag, fmt)
+    settings = services.settings
+    _refuse_early(dag, fmt, settings)
+    loaded = _loaded(dag, fmt, settings)
     store = services.store
     part = store.tmp_dir / f"export-{key}-{uuid.uuid4().hex}.part"
     try:
-        _write(loaded, fmt, part)
+        _write(loaded, fmt, part, settings)
         path = store.put_export(dag.stored.id, key, SUFFIX[fmt], part, keep=EXPORT_CACHE_PER_DAG)
     finally:
         part.unlink(missing_ok=True)
@@ -149,6 +150,19 @@ def _make(services: Services, dag: OpenDag, fmt: str, key: str) -> Path:
     if store.max_bytes > 0:
         store.enforce_quota(protect={dag.stored.id}, on_evict=services.state.delete)
     return path
+
+
+def export_limits(settings: Settings) -> dict[str, Any]:
+    """The export limits of ``settings`` as the OpenAPI document's ``x-limits`` declares
+    them (:mod:`~svdag_service.api.openapi`)."""
+    return {
+        "max_bytes": settings.export_max_bytes,
+        "max_dag_bytes": settings.export_max_dag_bytes,
+        "binvox_max_resolution": min(
+            settings.export_binvox_max_resolution, exporters.MAX_RESOLUTION
+        ),
+        "vdb_max_seconds": settings.export_max_seconds,
+    }
 
 
 def _limiter(request: Request) -> anyio.CapacityLimiter:
@@ -184,8 +198,8 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {
         "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
         "description": "The exported file (docs/export.md), streamed; the X-Export-Cache "
-        f"header says hit or miss. At most {EXPORT_MAX_BYTES} bytes.",
-        "headers": {"Content-Length": {"schema": {"type": "integer", "maximum": EXPORT_MAX_BYTES}}},
+        "header says hit or miss. At most SVDAG_EXPORT_MAX_BYTES (x-limits.max_bytes).",
+        "headers": {"Content-Length": {"schema": {"type": "integer"}}},
     },
     304: {"description": "Not modified: If-None-Match matched the ETag"},
     **problem_responses(
@@ -196,8 +210,9 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
         e404="No such DAG (or evicted), or hashdag-colors of a DAG without colours",
         e409="Not built yet; the body has the job's status",
         e422="Unknown format, the build failed, binvox above "
-        f"1024^3, the DAG above {EXPORT_MAX_DAG_BYTES} bytes or the export above "
-        f"{EXPORT_MAX_BYTES} bytes",
+        "SVDAG_EXPORT_BINVOX_MAX_RESOLUTION^3 (at most 1024^3), the DAG above "
+        "SVDAG_EXPORT_MAX_DAG_BYTES or the export above SVDAG_EXPORT_MAX_BYTES (the values: "
+        "x-limits)",
         e503="A program the export needs is missing here (vdb: python3-openvdb), or the "
         "export failed or took too long",
     ),
@@ -209,14 +224,7 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
     summary="A DAG as an OpenVDB, HashDAG or binvox file",
     response_class=Response,
     responses=_EXPORT_RESPONSES,
-    openapi_extra={
-        "x-limits": {
-            "max_bytes": EXPORT_MAX_BYTES,
-            "max_dag_bytes": EXPORT_MAX_DAG_BYTES,
-            "binvox_max_resolution": exporters.MAX_RESOLUTION,
-            "vdb_max_seconds": EXPORT_MAX_SECONDS,
-        }
-    },
+    openapi_extra={"x-limits": {}},  # the settings' values: svdag_service.api.openapi
 )
 async def get_export(
     dag_id: str,

@@ -19,6 +19,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from svdag_service.api.exports import export_limits
 from svdag_service.api.problems import PROBLEM_TYPE, ProblemDetails
 from svdag_service.settings import Settings
 
@@ -111,6 +112,11 @@ def _limits(doc: dict[str, Any], settings: Settings) -> None:
             for d in range(settings.min_depth, settings.max_depth + 1)
         }
     }
+    paths["/build"]["post"]["x-limits"]["max_grid_voxels"] = settings.max_grid_voxels
+    export = paths["/dag/{dag_id}/export/{format}"]["get"]
+    export["x-limits"] = export_limits(settings)
+    length = export["responses"]["200"]["headers"]["Content-Length"]["schema"]
+    length["maximum"] = settings.export_max_bytes
     rays = paths["/dag/{dag_id}/rays"]["post"]["requestBody"]["content"]
     for name in ("origins", "directions"):
         rays["application/json"]["schema"]["properties"][name]["maxItems"] = settings.max_json_rays
