@@ -16,13 +16,14 @@ For each scene and depth:
 - *bits*: bits per voxel of the whole colour stream (header and tables included) of the
   builder's encoder (the Dolonius/HashDAG-style block encoder) on the build's lossless
   colours at ``E`` = ``--errors``, beside a plain RGB8 array (24) and a palette
-  (``ceil(log2(unique))`` bits a voxel plus 24 an entry); the encoder's seconds (wall and
-  CPU); PSNR in dB of the stored colours against the lossless ones, every channel of up to
+  (``ceil(log2(unique))`` bits a voxel plus 24 an entry); the encoder's seconds, wall and
+  CPU (at ``--build-error``: the colour build's own stream and ``encode_seconds``); PSNR
+  in dB of the stored colours against the lossless ones over every channel of
   ``--psnr-voxels`` voxels (all of them, or a uniform sample), each checked within ``E``.
 - *rays*: ``--size`` squared camera rays and ``--random`` random rays traced without and
-  with the colour returned (``bench_trace.color_rays``: the turns alternate, rays/s the
-  best turn, "slower" the median over the turns) on the DAG with its stream at each of
-  ``--ray-errors``.
+  with the colour returned (``bench_trace.color_rays``: the turns alternate; rays/s of the
+  best turn, of wall and of CPU time; "slower": the median over the turns) on the DAG
+  with its stream at each of ``--ray-errors``.
 
 A table per scene, then a summary against the issue's goals: colours add at most 50 % to
 the build's time; at most 2 bits a voxel at ``E = 8`` on the textured meshes; rays with
@@ -32,12 +33,13 @@ colours at most 15 % slower. ``--budget`` seconds bound the run: a depth whose e
     .venv/bin/python bench/bench_colors.py [--scenes textured_sphere box_room ...]
         [--depths 8 9 10 11 12 13 | --quick] [--errors 0 4 8] [--build-error 0]
         [--ray-errors 0 8] [--size 512] [--random 500000] [--repeat 3]
-        [--psnr-voxels 4000000] [--budget 3600]
+        [--psnr-voxels 1000000] [--budget 3600]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -107,7 +109,11 @@ class Coded:
     cpu: float
 
 
-def coded(rgb: NDArray[np.uint8], error: int, sample: NDArray[np.int64] | None) -> Coded:
+Sample = NDArray[np.int64] | None
+"""Sorted voxel indices the stored colours are checked on (None: every voxel)."""
+
+
+def coded(rgb: NDArray[np.uint8], error: int, sample: Sample) -> Coded:
     """The builder's encoder on the lossless colours ``rgb`` (n, 3) at ``error``, checked
     on the voxels ``sample`` (None: all)."""
     stream, wall, cpu = codec.builder_encode(rgb, error)
@@ -169,13 +175,13 @@ def measure(data: bytes, kind: str, depth: int, args: argparse.Namespace) -> Dep
     assert len(rgb) == plain.result.stats["voxels"], (len(rgb), plain.result.stats["voxels"])
     progress(f"  colour build {colour.wall:.1f} s wall, {colour.cpu:.1f} s CPU; {len(rgb)} voxels")
     figures = Depth(depth, len(rgb), plain, colour, codec.palette_bits(rgb))
-    sample = None
-    if len(rgb) > args.psnr_voxels:
-        pick = np.random.default_rng(depth).choice(len(rgb), args.psnr_voxels, replace=False)
-        sample = np.sort(pick).astype(np.int64)
+    sample = _sample(len(rgb), args.psnr_voxels, depth)
     for error in sorted({*args.errors, *args.ray_errors}):
-        figures.coded[error] = coded(rgb, error, sample)
-        c = figures.coded[error]
+        if error == args.build_error and colour.result.colors is not None:
+            c = _built(colour, rgb, error, sample)
+        else:
+            c = coded(rgb, error, sample)
+        figures.coded[error] = c
         progress(
             f"  E={error}: {c.bits:.2f} bits/voxel, encoded in {c.wall:.1f} s ({c.cpu:.1f} CPU)"
         )
@@ -185,6 +191,26 @@ def measure(data: bytes, kind: str, depth: int, args: argparse.Namespace) -> Dep
     return figures
 
 
+def _sample(count: int, most: int, seed: int) -> NDArray[np.int64] | None:
+    """Sorted distinct voxel indices, about ``most`` of ``0 .. count - 1`` uniformly (None:
+    ``count <= most``, every voxel)."""
+    if count <= most:
+        return None
+    picks = np.random.default_rng(seed).integers(0, count, most, dtype=np.int64)
+    out: NDArray[np.int64] = np.unique(picks)
+    return out
+
+
+def _built(colour: Build, rgb: NDArray[np.uint8], error: int, sample: Sample) -> Coded:
+    """The colour build's own stream (at ``error``) as :class:`Coded`: the encoder's
+    seconds are the build's ``encode_seconds`` (wall; its CPU share is not known: nan)."""
+    stream = colour.result.colors
+    assert stream is not None
+    quality = codec.checked(rgb, stream, error, sample)
+    bits = 8 * len(stream) / max(len(rgb), 1)
+    return Coded(stream, bits, quality, colour.timing("encode"), math.nan)
+
+
 def warm_up(data: bytes, kind: str) -> None:
     """A small build of the scene without and with colours (the kernels compiled)."""
     for colors in (False, True):
@@ -192,6 +218,10 @@ def warm_up(data: bytes, kind: str) -> None:
 
 
 # --- the tables -------------------------------------------------------------------------
+
+
+def _seconds(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.1f}"
 
 
 def _pct(share: float) -> str:
@@ -221,7 +251,7 @@ def print_bits(rows: list[Depth], errors: list[int]) -> None:
     for r in rows:
         cells = "".join(
             f" | {r.coded[e].bits:>9.2f} {r.coded[e].psnr:>8.2f} {r.coded[e].wall:>9.2f} "
-            f"{r.coded[e].cpu:>4.1f}"
+            f"{_seconds(r.coded[e].cpu):>4}"
             for e in errors
         )
         print(f"         {r.depth:>5} {24:>5.2f} {r.palette:>7.2f}{cells}")
@@ -342,7 +372,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--size", type=int, default=None, help="camera image side (512)")
     parser.add_argument("--random", type=int, default=None, help="random rays (500000)")
     parser.add_argument("--repeat", type=int, default=3, help="turns of the rays")
-    parser.add_argument("--psnr-voxels", type=int, default=4_000_000)
+    parser.add_argument(
+        "--psnr-voxels", type=int, default=1_000_000, help="voxels the PSNR is taken on"
+    )
     parser.add_argument("--budget", type=float, default=3600.0, help="seconds for the run")
     args = parser.parse_args(argv)
     args.scenes = args.scenes or list(color_scenes.SCENES)
