@@ -5,11 +5,11 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup serve check test test-slow test-all test-docker lint typecheck format bench bench-trace \
+.PHONY: setup openvdb serve check test test-slow test-all test-docker lint typecheck format bench bench-trace \
 	bench-highres bench-service bench-scale bench-load bench-reader bench-viewer bench-export \
 	bench-colors clean
 
-setup: $(STAMP)
+setup: $(STAMP) openvdb
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV) || { \
@@ -18,6 +18,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	@touch $(STAMP)
+
+# OpenVDB's Python module for the VDB export and .vdb uploads: Debian's python3-openvdb,
+# built for Debian's /usr/bin/python3 (svdag runs it there in a helper process); installed
+# with apt-get when missing, as python3-venv is above (it needs root; without it, say so).
+openvdb:
+	@/usr/bin/python3 -c "import pyopenvdb" 2>/dev/null || { \
+	  echo "installing Debian's python3-openvdb"; apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-openvdb; } || \
+	  echo "make: python3-openvdb is not installed (apt-get failed): VDB export and .vdb uploads are off" >&2
 
 serve: $(STAMP)
 	$(BIN)/svdag serve
@@ -110,11 +119,8 @@ bench-load: $(STAMP)
 	$(BIN)/python bench/bench_load.py --clients $(CLIENTS) --seconds $(LOAD_SECONDS)
 
 # Export time and size of the bunny at depths 10, 13 and 15 per format, beside OpenVDB's
-# own level-set conversion (needs Debian's python3-openvdb: installed when missing).
-bench-export: $(STAMP)
-	@/usr/bin/python3 -c "import pyopenvdb" 2>/dev/null || { \
-	  echo "installing Debian's python3-openvdb"; apt-get update -qq && \
-	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-openvdb; }
+# own level-set conversion (needs Debian's python3-openvdb: `make openvdb`).
+bench-export: $(STAMP) openvdb
 	$(BIN)/python bench/bench_export.py
 
 # DAG.load's time and memory per depth (READER_FILES=...; READER_OLD=a checkout of the old

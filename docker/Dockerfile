@@ -59,12 +59,17 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 # PoCL compiles each kernel with the clang inside its wheel, then links it with the
 # system's linker against libc and libgcc: binutils, libc6-dev and libgcc-12-dev, and no
-# compiler. Their headers and manuals are left out.
+# compiler. The VDB export (GET /dag/{id}/export/vdb) and .vdb uploads need OpenVDB's
+# Python module: Debian's python3-openvdb, built for Debian's /usr/bin/python3 (which it
+# brings) and run there in a helper process, the one svdag.export looks for after its
+# own. Headers and manuals are left out.
 RUN printf 'path-exclude=%s\n' '/usr/include/*' '/usr/lib/gcc/*/include/*' \
         '/usr/share/doc/*' '/usr/share/man/*' '/usr/share/info/*' \
         > /etc/dpkg/dpkg.cfg.d/svdag-no-headers \
     && apt-get update \
     && apt-get install --yes --no-install-recommends binutils libc6-dev libgcc-12-dev \
+        python3-openvdb \
+    && /usr/bin/python3 -c "import pyopenvdb" \
     && rm -rf /var/lib/apt/lists/* /var/cache/apt/* /var/log/apt /var/log/dpkg.log
 
 # A non-root user owns the data directory and the caches of compiled kernels (PoCL's
