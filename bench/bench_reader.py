@@ -42,7 +42,9 @@ from svdag import DAG
 try:
     from svdag import _fast
     _fast.available()
-    DAG.load(sys.argv[2]).contains(np.zeros((1, 3)))  # warm the compiled code's cache
+    warm = DAG.load(sys.argv[2])  # load the compiled code from numba's cache
+    g = warm.grid
+    warm.contains([np.asarray(g.origin) + g.voxel_size * warm.resolution / 2])
 except ImportError:
     pass
 base = status("RssAnon:")
@@ -58,9 +60,10 @@ if n:
     g = dag.grid
     unit = np.random.default_rng(0).random((n, 3))
     pts = np.asarray(g.origin) + g.voxel_size * dag.resolution * unit
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     hits = int(dag.contains(pts).sum())
-    out.update(contains_s=time.perf_counter() - t0, contains_hits=hits,
+    out.update(contains_s=time.perf_counter() - t0, contains_cpu_s=time.process_time() - c0,
+               contains_hits=hits,
                anon_after_contains=status("RssAnon:") - base)
 print(json.dumps(out))
 """
@@ -79,16 +82,23 @@ f = (c - eye) / np.linalg.norm(c - eye); r = np.cross(f, [0, 1, 0]); r /= np.lin
 up = np.cross(r, f); t = np.tan(np.radians(30))
 d = f + t * (x.reshape(-1, 1) * r + y.reshape(-1, 1) * up)
 out = {"rays": int(d.shape[0]), "compiled": _fast.available()}
+# numpy: every 10th ray of the picture (the first rows all miss); each walk timed 3 times
+# (the first run also maps the pages it reads), the best and the first reported
 for name, compiled in (("compiled", True), ("numpy", False)):
     if compiled and not _fast.available():
         continue
-    k = d.shape[0] if compiled else min(d.shape[0], 100000)
+    rays = d if compiled else d[::10]
+    k = rays.shape[0]
     dag._raycast(eye, d[:1000], np.inf, compiled=compiled)
-    t0 = time.perf_counter(); c0 = time.process_time()
-    tt, vv = dag._raycast(eye, d[:k], np.inf, compiled=compiled)
-    dt = time.perf_counter() - t0
-    out[name] = {"rays": k, "s": dt, "cpu_s": time.process_time() - c0,
-                 "mrays_s": k / dt / 1e6, "hits": int(np.isfinite(tt).sum())}
+    runs = []
+    for _ in range(3):
+        t0 = time.perf_counter(); c0 = time.process_time()
+        tt, vv = dag._raycast(eye, rays, np.inf, compiled=compiled)
+        runs.append((time.perf_counter() - t0, time.process_time() - c0))
+    dt, cpu = min(runs)
+    out[name] = {"rays": k, "s": dt, "cpu_s": cpu, "mrays_s": k / dt / 1e6,
+                 "mrays_per_cpu_s": k / cpu / 1e6, "first_s": runs[0][0],
+                 "hits": int(np.isfinite(tt).sum())}
 print(json.dumps(out))
 """
 
@@ -129,7 +139,8 @@ def loads(files: list[Path], old: Path | None, contains: int) -> None:
                 f"({r['cpu_s']:.2f}) | {mb(r['hwm'])} | {mb(r['anon_peak'])} |"
             )
             if "contains_s" in r:
-                print(f"|  | | {contains:,} contains: {r['contains_s']:.2f} s, anon after "
+                print(f"|  | | {contains:,} contains: {r['contains_s']:.2f} s "
+                      f"({r['contains_cpu_s']:.2f} cpu s), anon after "
                       f"{mb(r['anon_after_contains'])} | | | |")  # fmt: skip
 
 
