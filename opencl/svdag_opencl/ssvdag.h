@@ -20,6 +20,9 @@
 //   word L < TRACE_MAX_DEPTH, SSVDAG_BASE(L): the name of level L's start (a
 //       halfword index for an interior level, a word index for the leaf level);
 //   word SSVDAG_ROOT_MIRROR, SSVDAG_ROOT: the root's mirror and name;
+//   word SSVDAG_MASKS: the halfword index, in the words, of the child headers
+//       less the payload's first halfword name: the child header of pointer
+//       halfword p is halfword words[SSVDAG_MASKS] + p (ssvdag_child_mask);
 //   from word SSVDAG_TABLE_AT, level L's short table: 2^13 pairs (name, mask) a
 //       level, pair n of level L at SSVDAG_PAIR(L, n): the first min(8192, nodes)
 //       nodes of each level below the root in node order (the mask an interior
@@ -38,6 +41,7 @@
 #define SSVDAG_BASE(level) (level)
 #define SSVDAG_ROOT_MIRROR TRACE_MAX_DEPTH
 #define SSVDAG_ROOT (TRACE_MAX_DEPTH + 1)
+#define SSVDAG_MASKS (TRACE_MAX_DEPTH + 2)
 #define SSVDAG_SHORT_BITS 13  // a short pointer: mirror << 13 | node number
 #define SSVDAG_LONG_BITS 29   // a long one: mirror << 29 | halfword (or leaf number)
 #define SSVDAG_PAIR(level, n) (SSVDAG_TABLE_AT + 2 * (((level) << SSVDAG_SHORT_BITS) + (n)))
@@ -67,16 +71,26 @@ static inline uint ssvdag_half(global const uint *restrict words, uint p) {
     return ((global const ushort *)words)[p];
 }
 
-// The root's mask: its header, or at depth 2 (the root a leaf) its block mask.
+// The root's mask: its child mask, or at depth 2 (the root a leaf) its block mask.
 static inline uint ssvdag_root_mask(global const uint *restrict words, const int depth) {
     const uint r = words[SSVDAG_ROOT];
     return depth == LEAF_DEPTH ? ssvdag_leaf_blocks(words[r], words[r + 1]) : ssvdag_half(words, r);
 }
 
-// The child in stored slot `slot` of the interior node `node` (of level
-// `level`, header `header`): its name, its mask, and the mirror it adds. Its
-// pointer follows the header after one halfword per present child before it and
-// one more per long one: popcount(header & (b | b << 8)), b the slots below.
+// The mask of the child a pointer points to (an interior child's header, a leaf's
+// block mask, in its stored frame), the child headers' halfword of the pointer's
+// first halfword p: halfword words[SSVDAG_MASKS] + p.
+static inline uint ssvdag_child_mask(global const uint *restrict words, uint p) {
+    return ssvdag_half(words, words[SSVDAG_MASKS] + p);
+}
+
+// The child in stored slot `slot` of the interior node `node` of level `level`
+// (header `header`): its name, its mask, and the mirror it adds. The pointer
+// follows the header after one halfword per present child before it and one more
+// per long one: popcount(header & (b | b << 8)), b the slots below. The child's
+// mask (its header) is the pointer's child header, so that the child itself is
+// read only when the ray goes on into it (as the plain tracer's packed pointers
+// carry their child's mask).
 static inline void ssvdag_down(global const uint *restrict words, const int level,
                                const int depth, const uint node, const uint header,
                                const int slot, uint *child, uint *child_mask, int *mirror) {
@@ -95,16 +109,12 @@ static inline void ssvdag_down(global const uint *restrict words, const int leve
         number = lo & ((1u << SSVDAG_SHORT_BITS) - 1u);  // node number
     }
     *mirror ^= (int)t;
-    if (!is_long) {  // the level's pair n: name and mask
+    *child_mask = ssvdag_child_mask(words, p);
+    if (next == depth - LEAF_DEPTH) {  // a leaf: two words
+        *child = words[SSVDAG_BASE(next)] + 2 * number;
+    } else if (is_long) {
+        *child = words[SSVDAG_BASE(next)] + number;
+    } else {  // the level's pair n
         *child = words[SSVDAG_PAIR(next, number)];
-        *child_mask = words[SSVDAG_PAIR(next, number) + 1];
-    } else if (next == depth - LEAF_DEPTH) {  // a leaf: two words
-        const uint w = words[SSVDAG_BASE(next)] + 2 * number;
-        *child = w;
-        *child_mask = ssvdag_leaf_blocks(words[w], words[w + 1]);
-    } else {
-        const uint h = words[SSVDAG_BASE(next)] + number;
-        *child = h;
-        *child_mask = ssvdag_half(words, h);
     }
 }

@@ -1,6 +1,94 @@
 // ssvdag.h's descent, lane by lane, for trace_rays_simd (trace_simd.h with
 // -DTRACE_SSVDAG): every load a masked gather of the lanes that descend.
 
+// Pairs of words: lane l of the lanes of m reads base[index_l] and base[index_l + 1]
+// into *lo and *hi (the other lanes keep theirs). Each lane's two words are one
+// 64-bit load: with AVX-512 two 8-lane qword gathers, which load as many elements
+// as one 16-lane word gather. Likewise to and from the private stacks, whose
+// entries are (node, mask word) pairs of ints: p[2 index_l], p[2 index_l + 1].
+#if SIMD_AVX512
+typedef long v8l __attribute__((vector_size(64)));
+typedef int v8i __attribute__((vector_size(32)));
+#define LOW8(v) __builtin_shufflevector((v16i)(v), (v16i)(v), 0, 1, 2, 3, 4, 5, 6, 7)
+#define HIGH8(v) __builtin_shufflevector((v16i)(v), (v16i)(v), 8, 9, 10, 11, 12, 13, 14, 15)
+// (a_l, b_l) pairs of lanes 0-7 and of lanes 8-15, as qwords (low word first).
+#define PAIRS_LOW(a, b) \
+    (v8l) __builtin_shufflevector((v16i)(a), (v16i)(b), 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, \
+                                  21, 6, 22, 7, 23)
+#define PAIRS_HIGH(a, b) \
+    (v8l) __builtin_shufflevector((v16i)(a), (v16i)(b), 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, \
+                                  13, 29, 14, 30, 15, 31)
+static inline void unpair(v8l x, v8l y, intw *lo, intw *hi) {
+    *lo = as_int16(__builtin_shufflevector((v16i)x, (v16i)y, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18,
+                                           20, 22, 24, 26, 28, 30));
+    *hi = as_int16(__builtin_shufflevector((v16i)x, (v16i)y, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19,
+                                           21, 23, 25, 27, 29, 31));
+}
+static inline void gather_pairs(global const uint *restrict base, intw index, intw m, intw *lo,
+                                intw *hi) {
+    const uint bits = lane_bits(m);
+    const v8l x = __builtin_ia32_gathersiv8di(PAIRS_LOW(*lo, *hi), base, LOW8(index),
+                                              (uchar)bits, 4);
+    const v8l y = __builtin_ia32_gathersiv8di(PAIRS_HIGH(*lo, *hi), base, HIGH8(index),
+                                              (uchar)(bits >> 8), 4);
+    unpair(x, y, lo, hi);
+}
+static inline void scatter_pairs(int *base, intw index, intw m, intw lo, intw hi) {
+    const uint bits = lane_bits(m);
+    __builtin_ia32_scattersiv8di(base, (uchar)bits, LOW8(index), PAIRS_LOW(lo, hi), 8);
+    __builtin_ia32_scattersiv8di(base, (uchar)(bits >> 8), HIGH8(index), PAIRS_HIGH(lo, hi), 8);
+}
+static inline void gather_private_pairs(const int *base, intw index, intw m, intw *lo,
+                                        intw *hi) {
+    const uint bits = lane_bits(m);
+    const v8l x = __builtin_ia32_gathersiv8di(PAIRS_LOW(*lo, *hi), base, LOW8(index),
+                                              (uchar)bits, 8);
+    const v8l y = __builtin_ia32_gathersiv8di(PAIRS_HIGH(*lo, *hi), base, HIGH8(index),
+                                              (uchar)(bits >> 8), 8);
+    unpair(x, y, lo, hi);
+}
+#undef LOW8
+#undef HIGH8
+#undef PAIRS_LOW
+#undef PAIRS_HIGH
+#else
+static inline void gather_pairs(global const uint *restrict base, intw index, intw m, intw *lo,
+                                intw *hi) {
+    *lo = gather_global(base, index, m, *lo);
+    *hi = gather_global(base, index + 1, m, *hi);
+}
+static inline void scatter_pairs(int *base, intw index, intw m, intw lo, intw hi) {
+    scatter_private(base, 2 * index, m, lo);
+    scatter_private(base, 2 * index + 1, m, hi);
+}
+static inline void gather_private_pairs(const int *base, intw index, intw m, intw *lo,
+                                        intw *hi) {
+    *lo = gather_private(base, 2 * index, m, *lo);
+    *hi = gather_private(base, 2 * index + 1, m, *hi);
+}
+#endif
+
+// A row of the private stack (a level's W (node, mask word) pairs, 2 W ints at row)
+// takes the queue's entries in the lanes of m, as expand_load_i: nodes from
+// q_nodes, mask words from q_masks.
+static inline void ssvdag_refill_row(int *row, const int *q_nodes, const int *q_masks, uint m) {
+    intw a, b;
+    __builtin_memcpy(&a, row, sizeof(a));
+    __builtin_memcpy(&b, row + W, sizeof(b));
+    intw nodes = __builtin_shufflevector(a, b, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24,
+                                         26, 28, 30);
+    intw masks = __builtin_shufflevector(a, b, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25,
+                                         27, 29, 31);
+    nodes = expand_load_i(q_nodes, m, nodes);
+    masks = expand_load_i(q_masks, m, masks);
+    a = __builtin_shufflevector(nodes, masks, 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22,
+                                7, 23);
+    b = __builtin_shufflevector(nodes, masks, 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14,
+                                30, 15, 31);
+    __builtin_memcpy(row, &a, sizeof(a));
+    __builtin_memcpy(row + W, &b, sizeof(b));
+}
+
 // Halfwords p of the device words in the lanes of m (the others 0): the low or
 // the high half of word p >> 1.
 static inline intw ssvdag_halfw(global const uint *restrict words, intw p, intw m) {
@@ -8,53 +96,45 @@ static inline intw ssvdag_halfw(global const uint *restrict words, intw p, intw 
     return (w >> ((p & 1) << 4)) & 0xffff;
 }
 
-// The block masks of leaves (ssvdag_leaf_blocks); the shifts of signed lanes are
-// masked where their sign bits would come in.
-static inline intw ssvdag_half_blocksw(intw w) {
-    intw u = w | ((w >> 1) & 0x7fffffff);
-    u |= u >> 4;
-    u |= (u >> 16) & 0xffff;
-    return (u & 1) | ((u >> 1) & 2) | ((u >> 6) & 4) | ((u >> 7) & 8);
-}
-
 // ssvdag_down in the lanes of m: the child in stored slot `slot` of the interior
 // node `node` (level `level`, header `header`) becomes *child, *child_mask, and
-// its pointer's mirror is XORed into *mirror; the other lanes keep theirs. A short
-// pointer takes its child's name and mask from the level's pairs; a long one's
-// child is at the level's base plus its value (a leaf: plus twice its number), its
-// mask read there. Loads only for the lanes that need them, none when no lane does.
+// its pointer's mirror is XORed into *mirror; the other lanes keep theirs. Loads:
+// the pointer (two words: a long one may straddle them) beside the pointer's child
+// header, then the name (needed by the child's own descent only): a short pointer's to an interior node from the level's
+// pairs, the others the level's base plus the pointer's value (a leaf: plus twice
+// its number). The lanes of `block` (descending into a leaf's 2x2x2 block) read the
+// word at block_at into *block_word with the pointer's load.
 static inline void ssvdag_downw(global const uint *restrict words, const intw m,
                                 const intw level, const int depth, const intw node,
                                 const intw header, const intw slot, intw *child,
-                                intw *child_mask, intw *mirror) {
+                                intw *child_mask, intw *mirror, const intw block,
+                                const intw block_at, intw *block_word) {
     const intw below = ((intw)(1) << slot) - 1;
     const intw p = node + 1 + popcount16w(header & (below | (below << 8)));
-    const intw lo = ssvdag_halfw(words, p, m);
+    intw w0 = 0, w1 = 0;
+    gather_pairs(words, m ? p >> 1 : block_at, m | block, &w0, &w1);
+    *block_word = w0;
+    const intw child_header = ssvdag_halfw(words, (int)words[SSVDAG_MASKS] + p, m);
+    const intw odd = (p & 1) != 0;  // (a vector ?: selects by each lane's sign bit)
+    const intw v = odd ? ((w0 >> 16) & 0xffff) | (w1 << 16) : w0;  // (a long value)
+    const intw lo = v & 0xffff;
     const intw is_long = m & (((header >> (slot + 8)) & 1) != 0);
     const intw next = level + 1;
-    const intw pair = m & ~is_long;
-    intw name = *child, mask = *child_mask;
-    intw t = lo >> SSVDAG_SHORT_BITS;
+    const intw to_leaf = m & (next == depth - LEAF_DEPTH);
+    const intw pair = m & ~is_long & ~to_leaf;
+    const intw based = m & (is_long | to_leaf);
+    const intw number =
+        is_long ? v & ((1 << SSVDAG_LONG_BITS) - 1) : lo & ((1 << SSVDAG_SHORT_BITS) - 1);
+    intw name = *child;
     if (lane_bits(pair)) {
-        const intw at = SSVDAG_PAIR(next, lo & ((1 << SSVDAG_SHORT_BITS) - 1));
-        name = gather_global(words, at, pair, name);
-        mask = gather_global(words, at + 1, pair, mask);
+        name = gather_global(words, SSVDAG_PAIR(next, number), pair, name);
     }
-    if (lane_bits(is_long)) {
-        const intw v = lo | (ssvdag_halfw(words, p + 1, is_long) << 16);
-        const intw number = v & ((1 << SSVDAG_LONG_BITS) - 1);
-        t = is_long ? (v >> SSVDAG_LONG_BITS) & 7 : t;
-        const intw to_leaf = is_long & (next == depth - LEAF_DEPTH);
-        const intw inner = is_long & ~to_leaf;
-        const intw base = gather_global(words, SSVDAG_BASE(next), is_long, 0);
-        const intw at = to_leaf ? base + 2 * number : base + number;
-        const intw w0 = gather_global(words, at, to_leaf, 0);
-        const intw w1 = gather_global(words, at + 1, to_leaf, 0);
-        const intw blocks = ssvdag_half_blocksw(w0) | (ssvdag_half_blocksw(w1) << 4);
-        mask = to_leaf ? blocks : inner ? ssvdag_halfw(words, at, inner) : mask;
-        name = is_long ? at : name;
+    if (lane_bits(based)) {
+        const intw base = gather_global(words, SSVDAG_BASE(next), based, 0);
+        name = based ? base + (to_leaf ? 2 * number : number) : name;
     }
+    const intw t = is_long ? (v >> SSVDAG_LONG_BITS) & 7 : lo >> SSVDAG_SHORT_BITS;
     *child = name;
-    *child_mask = mask;
+    *child_mask = m ? child_header : *child_mask;
     *mirror = m ? *mirror ^ t : *mirror;
 }

@@ -29,9 +29,13 @@ typedef struct {
     // box_lo, box_hi: read by each refill from here (as kernel arguments the compiler
     // keeps them in vector registers across the loop, and the step spills more).
     int box[6];
-    int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
 #ifdef TRACE_SSVDAG
-    int stack_mask[MAX_STACK_LEVELS * W];  // SSVDAG_MASK_WORD of each entry (ssvdag.h)
+    // Lane l's entry of level L at 2 (L * W + l): its node, then SSVDAG_MASK_WORD
+    // (ssvdag.h); rows L < START_LEVELS are refilled as node rows (stack) and mask
+    // rows (stack_mask) from the queue.
+    int stack[2 * MAX_STACK_LEVELS * W];
+#else
+    int stack[MAX_STACK_LEVELS * W];  // lane l's entry of level L at L * W + l
 #endif
 } Lanes;
 
@@ -171,7 +175,9 @@ __attribute__((noinline)) static int queue_rays(Queue *q, const int next, const 
         const intw child = ((atx & 1) | (aty & 2) | (atz & 4)) ^ mirror;
         const intw down = going & (((mask >> child) & 1) != 0);
 #ifdef TRACE_SSVDAG
-        ssvdag_downw(words, down, (intw)(l), depth, node, mask, child, &node, &mask, &mirror);
+        intw unused;
+        ssvdag_downw(words, down, (intw)(l), depth, node, mask, child, &node, &mask, &mirror,
+                     (intw)(0), (intw)(0), &unused);
 #else
         const intw rank = popcount16w(mask & (((intw)(1) << child) - 1));
         const intw w = gather_global(words, node + POINTERS_AT + rank, down, node);
@@ -324,17 +330,40 @@ static inline void lanes_refill(Lanes *g, Queue *q, int *next, const int end,
     // (A lane's rows from its own level down are its descents' to write.)
     for (int l = 0; l < START_LEVELS; ++l) {
         intw row;
+#ifdef TRACE_SSVDAG
+        ssvdag_refill_row(g->stack + 2 * l * W, q->stack[l] + h, q->stack_mask[l] + h, m);
+        (void)row;
+#else
         __builtin_memcpy(&row, g->stack + l * W, sizeof(row));
         row = expand_load_i(q->stack[l] + h, m, row);
         __builtin_memcpy(g->stack + l * W, &row, sizeof(row));
-#ifdef TRACE_SSVDAG
-        __builtin_memcpy(&row, g->stack_mask + l * W, sizeof(row));
-        row = expand_load_i(q->stack_mask[l] + h, m, row);
-        __builtin_memcpy(g->stack_mask + l * W, &row, sizeof(row));
 #endif
     }
     g->active |= take;
 }
+
+#ifdef TRACE_SSVDAG
+// lanes_step's descents in the lanes of `down` into their stored child `child`
+// (as the plain ones below, the pointer's decoding ssvdag_downw's): push the node,
+// then follow the pointer, or into a 2x2x2 block take its voxels. Not inlined:
+// the step then keeps its own vectors in registers (bunny 11, random rays: -25 %).
+__attribute__((noinline)) static void ssvdag_descend(Lanes *g, global const uint *restrict words,
+                                                     const int depth, const intw down,
+                                                     const intw child, intw *new_node,
+                                                     intw *new_mask, intw *new_mirror) {
+    const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    const int leaf_level = depth - LEAF_DEPTH;
+    const intw lev = g->level, node = g->node, mask = g->mask, mirror = g->mirror;
+    scatter_pairs(g->stack, lev * W + lane_id, down, node, SSVDAG_MASK_WORD(mask, mirror));
+    const intw fetch = down & (lev < leaf_level);
+    const intw into_block = down & (lev == leaf_level);
+    intw w;
+    ssvdag_downw(words, fetch, lev, depth, node, mask, child, new_node, new_mask, new_mirror,
+                 into_block, node + (child >> 2), &w);
+    prefetch_lanes(words, *new_node >> 1);  // (a leaf's: harmless)
+    *new_mask = into_block ? block_voxelsw(w, child) : *new_mask;
+}
+#endif
 
 // One step of every active lane (trace_step).
 static inline void lanes_step(Lanes *g, global const uint *restrict words, const int depth,
@@ -382,17 +411,8 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     // to a 2x2x2 block take its voxels from the leaf word holding it (its z half).
     intw new_node = node, new_mask = mask, new_mirror = mirror;
 #ifdef TRACE_SSVDAG
-    if (lane_bits(down)) {  // (as below: the pointer's decoding is ssvdag_downw's)
-        scatter_private(g->stack, lev * W + lane_id, down, node);
-        scatter_private(g->stack_mask, lev * W + lane_id, down, SSVDAG_MASK_WORD(mask, mirror));
-        const intw fetch = down & (lev < leaf_level);
-        const intw into_block = down & (lev == leaf_level);
-        ssvdag_downw(words, fetch, lev, depth, node, mask, child, &new_node, &new_mask,
-                     &new_mirror);
-        const intw w = gather_global(words, node + (child >> 2), into_block, 0);
-        // (an interior node's name is a halfword, a leaf's a word)
-        prefetch_lanes(words, lev + 1 < leaf_level ? new_node >> 1 : new_node);
-        new_mask = into_block ? block_voxelsw(w, child) : new_mask;
+    if (lane_bits(down)) {
+        ssvdag_descend(g, words, depth, down, child, &new_node, &new_mask, &new_mirror);
     }
 #else
     if (lane_bits(down)) {
@@ -434,9 +454,8 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     const intw corner = -((intw)(2) << high);
     if (lane_bits(moved)) {
 #ifdef TRACE_SSVDAG
-        new_node = gather_private(g->stack, up * W + lane_id, moved, new_node);
-        const intw e = gather_private(g->stack_mask, up * W + lane_id, moved,
-                                      SSVDAG_MASK_WORD(new_mask, new_mirror));
+        intw e = SSVDAG_MASK_WORD(new_mask, new_mirror);
+        gather_private_pairs(g->stack, up * W + lane_id, moved, &new_node, &e);
         new_mask = SSVDAG_WORD_MASK(e);
         new_mirror = SSVDAG_WORD_MIRROR(e);
 #elif defined(TRACE_UNPACKED)

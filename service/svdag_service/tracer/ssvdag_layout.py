@@ -26,14 +26,16 @@ from svdag.format import SvdagFile
 from svdag.grid import Grid
 from svdag.nodes import popcount8
 from svdag.ssvdag import SHORT_BITS, SHORT_NODES, read_symmetric, short_starts
-from svdag.symmetric import SymmetricDag, mirror_leaves, mirror_masks
+from svdag.symmetric import SymmetricDag, SymmetricLevel, mirror_leaves, mirror_masks
 from svdag_service.tracer.layout import Box, DeviceDag, cached_upload, device_buffer, leaf_blocks
 
 PROGRAM = "trace_ssvdag"
 """The OpenCL program (``opencl/svdag_opencl/trace_ssvdag.cl``) that traces these words."""
 ROOT_MIRROR_AT = TRACE_MAX_DEPTH  # ssvdag.h's SSVDAG_ROOT_MIRROR
 ROOT_AT = TRACE_MAX_DEPTH + 1  # ssvdag.h's SSVDAG_ROOT
+MASKS_AT = TRACE_MAX_DEPTH + 2  # ssvdag.h's SSVDAG_MASKS
 LAYOUT_ID = 2  # this layout's in layout.py's device cache
+TAIL_WORDS = 2  # zeros after the payload: the SIMD tracer reads words in pairs
 MAX_NAME = 1 << 31  # names (halfword indices) stay below this: the SIMD lanes are int
 
 
@@ -87,17 +89,71 @@ def short_pairs(f: SvdagFile, level: int, base: int) -> tuple[NDArray[np.int64],
     return base + starts, headers
 
 
-def device_words(f: SvdagFile, root_mirror: int) -> NDArray[np.uint32]:
-    """The device words of a checked SSVDAG file: the table, then the payload.
+def pointer_starts(lvl: SymmetricLevel) -> NDArray[np.int64]:
+    """The halfword, in its level, where each node of an interior level starts."""
+    sizes = (
+        1
+        + popcount8(lvl.masks).astype(np.int64)
+        + np.bincount(
+            np.repeat(np.arange(lvl.nodes), popcount8(lvl.masks).astype(np.int64)),
+            weights=lvl.children >= SHORT_NODES,
+            minlength=lvl.nodes,
+        ).astype(np.int64)
+    )
+    starts: NDArray[np.int64] = np.cumsum(sizes) - sizes
+    return starts
+
+
+def pointer_halfwords(lvl: SymmetricLevel) -> NDArray[np.int64]:
+    """The halfword, in its level, of each pointer of an interior level in file order
+    (node-major, child order): each node is its header, then a halfword per short
+    pointer and two per long one (long exactly when the child's number is 8192 or more)."""
+    counts = popcount8(lvl.masks).astype(np.int64)
+    k = int(lvl.children.shape[0])
+    owner = np.repeat(np.arange(lvl.nodes), counts)
+    items = owner + np.arange(k) + 1  # (headers before a pointer: its node's and those above)
+    sizes = np.ones(lvl.nodes + k, dtype=np.int64)
+    sizes[items] = 1 + (lvl.children >= SHORT_NODES)
+    starts = np.cumsum(sizes) - sizes
+    at: NDArray[np.int64] = starts[items]
+    return at
+
+
+def child_headers(f: SvdagFile, sym: SymmetricDag) -> NDArray[np.uint16]:
+    """The child headers (ssvdag.h): per halfword of the payload's interior levels, for
+    a pointer's first halfword the stored mask of its child (an interior node's
+    header, a leaf's block mask); 0 elsewhere."""
+    out = np.zeros(2 * f.levels[-1].offset, dtype=np.uint16)
+    halves = np.ascontiguousarray(f.words, dtype="<u4").view("<u2")
+    for level, lvl in enumerate(sym.interior):
+        if level + 1 < len(sym.interior):
+            below = f.levels[level + 1].offset * 2 + pointer_starts(sym.interior[level + 1])
+            child_masks = halves[below][lvl.children]
+        else:
+            leaves = sym.leaves[lvl.children]
+            lo = (leaves & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+            child_masks = leaf_blocks(lo, (leaves >> np.uint64(32)).astype(np.uint32))
+        out[2 * f.levels[level].offset + pointer_halfwords(lvl)] = child_masks
+    return out
+
+
+def device_words(f: SvdagFile, sym: SymmetricDag) -> NDArray[np.uint32]:
+    """The device words of a checked SSVDAG file (its symmetric DAG ``sym``, in file
+    order): the table, the payload, two zeros, the mask bytes.
 
     Raises:
         ValueError: the words would hold names of ``2^31`` or more.
     """
     table = table_words(f.depth)
-    total = table + int(f.words.shape[0])
-    if 2 * total >= MAX_NAME:
-        raise ValueError(f"{total} device words: an SSVDAG tracer's names need fewer than 2^30")
+    masks = child_headers(f, sym)
+    first = table + int(f.words.shape[0]) + TAIL_WORDS  # (the child headers' first word)
+    total = first + -(-masks.shape[0] // 2) + 1
+    if 4 * total >= MAX_NAME:
+        raise ValueError(f"{total} device words: the SSVDAG tracer needs fewer than 2^29")
     out = np.zeros(total, dtype=np.uint32)
+    out.view("<u2")[2 * first : 2 * first + masks.shape[0]] = masks
+    out[MASKS_AT] = 2 * first - 2 * table  # (the payload's first halfword is name 2 table)
+    root_mirror = sym.root_transform
     bases = level_bases(f, table)
     out[: bases.shape[0]] = bases
     out[ROOT_MIRROR_AT] = root_mirror
@@ -107,7 +163,7 @@ def device_words(f: SvdagFile, root_mirror: int) -> NDArray[np.uint32]:
         at = SSVDAG_TABLE_AT + 2 * (level << SHORT_BITS)
         out[at : at + 2 * names.shape[0] : 2] = names
         out[at + 1 : at + 2 * names.shape[0] : 2] = headers
-    out[table:] = f.words
+    out[table : first - TAIL_WORDS] = f.words
     return out
 
 
@@ -222,7 +278,7 @@ def load_ssvdag(f: SvdagFile, crc: int | None, *, colors: bytes | None = None) -
 
     def upload() -> tuple[Any, Box]:
         sym = read_symmetric(f, check_minimal=False)  # (the kernels' bounds)
-        host = device_words(f, sym.root_transform)
+        host = device_words(f, sym)
         return device_buffer(dev, host), symmetric_box(sym)
 
     buffer, box = cached_upload(LAYOUT_ID, words, grid.depth, crc, upload)
