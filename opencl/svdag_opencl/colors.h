@@ -23,8 +23,8 @@
 //   prefix64   a ulong per slot, for the top `wide_levels` levels (their slots are the
 //              lowest word indices: levels are stored root first);
 //   svcc       the SVCC stream (client/svdag/colors.py) as little-endian uint
-//              words, then two zero words (a field read takes two), then its group
-//              table (below).
+//              words, then two zero words (a field read takes two), then its block
+//              table (a narrow stream's) or its group table (below).
 //
 // The index walk is a descent from the root along the hit voxel's path: the nodes
 // the traversal has just visited, mostly still in the caches.
@@ -87,18 +87,30 @@ static inline ulong voxel_index(global const uint *restrict words,
 // e0 and e1: 3 x 8), then the bit-packed weights. Bit p of the stream is bit p & 31
 // of word p >> 5.
 //
-// After the stream's words and two zero words, the host adds a *group table*
+// After a wide stream's words and two zero words, the host adds a *group table*
 // (layout.py's group_table): for every group of 2^H voxels (H = min(k,
 // SVCC_GROUP_LOG2); groups never cross a chunk) a word lo | hi << 16, the blocks
 // lo .. hi - 1 that hold its voxels, counted from its chunk's first block: the
 // binary search over the chunk's records becomes one over a block or two.
+//
+// A narrow stream (fewer than 2^32 voxels and bits: Svcc.narrow) has the *block
+// table* there instead (layout.py's block_table), built at load time:
+//   groups   for every group g of 2^H voxels (H = SVCC_GROUP_LOG2), and one more, the
+//            block that holds voxel min(g 2^H, n - 1): voxel v's block is one of
+//            groups[g] .. groups[g + 1], g = v >> H;
+//   records  from the next multiple of 4 words, a uint4 (16 bytes) per block and a
+//            zero one after the last: x its first voxel, y the stream bit of its
+//            first weight, z e0 | bits << 24 (bits: weight bits a voxel, 24 for a raw
+//            block), w e1.
+// A colour is then a record read and a field read, the records' fields ready to use.
 
 typedef struct {
     uint k;             // chunk_log2: 2^k voxels a chunk
-    uint group_log2;    // H
+    uint group_log2;    // H (the group table of a wide stream)
     uint record_bits;   // R
     ulong count;        // n
-    ulong groups_at;    // word of the group table
+    ulong groups_at;    // word of the group table (narrow: of the block table's groups)
+    ulong records_at;   // word of the block table's records (narrow only)
     ulong chunks;       // C
     ulong base_at;      // word of weight_base[0] (first_block[0] is word 8)
     ulong records_bit;  // bit of block record 0
@@ -132,17 +144,60 @@ static inline Svcc svcc_open(global const uint *restrict s) {
     const ulong end = h.weights_bit + svcc_u64(s, 6);  // (the header's W: weight bits)
     h.groups_at = (end + 31) / 32 + 2;
     h.narrow = count < (1ul << 32) && end < (1ul << 32) - 64;
+    const ulong groups = (count + (1ul << SVCC_GROUP_LOG2) - 1) >> SVCC_GROUP_LOG2;
+    h.records_at = (h.groups_at + groups + 1 + 3) & ~3ul;  // (narrow: the block table's)
     return h;
 }
 
 
 
-// Colour of voxel v (< n): r | g << 8 | b << 16. Its block: the last of its chunk's
-// whose start <= v's place in the chunk (a binary search over its group's blocks);
-// then its weight, and colors.py's exact integer lerp per channel,
+// The colour of voxel v of the block of record r (r.x <= v < the next block's first):
+// its weight, and colors.py's exact integer lerp per channel,
 //   D = 2^b - 1,  c = (e0 (D - w) + e1 w + (D - 1) / 2) / D  (b >= 1),  e0 (b = 0),
-// or the raw 24-bit colour.
+// or the raw 24-bit colour (b = 24).
+static inline uint block_color(global const uint *restrict s, const uint4 r, const uint v) {
+    const uint bits = r.z >> 24, e0 = r.z & 0xffffffu;
+    if (bits == 0) {
+        return e0;
+    }
+    const uint w = svcc_bits(s, r.y + (v - r.x) * bits, bits);
+    if (bits == 24) {
+        return w;
+    }
+    const uint d = (1u << bits) - 1u, bias = (d - 1u) >> 1;
+    uint rgb = 0;
+    for (int ch = 0; ch < 24; ch += 8) {
+        const uint a = (e0 >> ch) & 0xff, b = (r.w >> ch) & 0xff;
+        rgb |= ((a * (d - w) + b * w + bias) / d) << ch;
+    }
+    return rgb;
+}
+
+// Colour of voxel v (< n) of a narrow stream, from its block table: the last of its
+// group's blocks whose first voxel is <= v (a binary search over a block or two).
+static inline uint svcc_color_narrow(global const uint *restrict s, const Svcc *h,
+                                     const uint v) {
+    global const uint *groups = s + h->groups_at;
+    global const uint4 *records = (global const uint4 *)(s + h->records_at);
+    const uint g = v >> SVCC_GROUP_LOG2;
+    uint lo = groups[g], hi = groups[g + 1] + 1;
+    while (hi - lo > 1) {
+        const uint mid = (lo + hi) >> 1;
+        const int before = records[mid].x <= v;
+        lo = before ? mid : lo;
+        hi = before ? hi : mid;
+    }
+    return block_color(s, records[lo], v);
+}
+
+// Colour of voxel v (< n): r | g << 8 | b << 16 (a narrow stream's: svcc_color_narrow).
+// Its block: the last of its chunk's whose start <= v's place in the chunk (a binary
+// search over its group's blocks); then its weight, and the lerp of block_color, or
+// the raw 24-bit colour.
 static inline uint svcc_color(global const uint *restrict s, const Svcc *h, const ulong v) {
+    if (h->narrow) {
+        return svcc_color_narrow(s, h, (uint)v);
+    }
     const uint k = h->k, R = h->record_bits;
     const ulong chunk = v >> k, g = v >> h->group_log2;
     const uint place = (uint)(v - (chunk << k));
@@ -205,6 +260,15 @@ typedef struct {
     int count;
 } DecodeQueue;
 
+// W hits on their way through the SIMD tracer's decode (colors_simd.h): n of them
+// (0: none), their rays, and what the last stage found (f0 .. f2).
+#define COLOR_STAGES 3
+typedef struct {
+    int n;
+    int ray[SIMD_LANES];
+    uint f0[SIMD_LANES], f1[SIMD_LANES], f2[SIMD_LANES];
+} ColorBatch;
+
 typedef struct {
 #ifdef TRACE_COLORS
     global const uint *prefixes;
@@ -213,6 +277,8 @@ typedef struct {
     global uchar *out;
     Svcc h;
     DecodeQueue queue;
+    ColorBatch batch[COLOR_STAGES];
+    int turn;
 #endif
     int wide_levels;
 } Colors;
@@ -228,6 +294,10 @@ static inline void colors_init(Colors *c, global const uint *restrict prefixes,
     c->out = out;
     c->h = svcc_open(svcc);
     c->queue.count = 0;
+    c->turn = 0;
+    for (int k = 0; k < COLOR_STAGES; ++k) {
+        c->batch[k].n = 0;
+    }
 }
 
 // Writes the colour of ray i's hit voxel (vx, vy, vz).

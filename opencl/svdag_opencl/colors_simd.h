@@ -10,10 +10,10 @@
 //     voxels before it from a table of the top levels (layout.py's top_table, after
 //     the prefixes' header), then one gather per level for the pointers and one
 //     for the prefixes;
-//   * and their decodes: one gather each for the chunk's first block, the group's
-//     blocks and the chunk's weight base, one pair per step of the binary search
-//     (rarely more than one), four words for the block's record, one pair for the
-//     weight.
+//   * and their decodes from the block table (colors.h): a pair for the group's
+//     blocks, one gather per step of the binary search (rarely more than one), four
+//     words for the block's record, a pair for the weight; each of these a batch of
+//     W hits after the last (colors_turn), its lines asked for by the last.
 // For streams of fewer than 2^32 voxels and bits (Svcc.narrow: uint lanes); the
 // others take colors.h's lane-by-lane write_color.
 
@@ -99,14 +99,13 @@ static inline uintw svcc_bits_w(global const uint *restrict s, const uintw p, co
     return ((a >> sh) | ((b << 1) << (31 - sh))) & mask;
 }
 
-// The field at bit q (< 96) of the 128 bits w0 | w1 << 32 | w2 << 64 | w3 << 96, `mask`
-// wide (mask = 2^width - 1, width <= 32).
-static inline uintw record_field(const uintw w0, const uintw w1, const uintw w2, const uintw w3,
-                                 const uintw q, const uint mask) {
-    const uintw i = q >> 5, sh = q & 31;
-    const uintw a = i == 0u ? w0 : i == 1u ? w1 : w2;
-    const uintw b = i == 0u ? w1 : i == 1u ? w2 : w3;
-    return ((a >> sh) | ((b << 1) << (31 - sh))) & mask;
+// Asks the cache for base[index] of the lanes `bits`.
+static inline void prefetch_some(global const uint *base, const intw index, uint bits) {
+    lanes_i u;
+    u.v = index;
+    for (; bits; bits &= bits - 1) {
+        __builtin_prefetch((const void *)(size_t)(base + u.s[__builtin_ctz(bits)]));
+    }
 }
 
 // floor(num / d), num < 2^24, 1 <= d < 2^24: a float quotient, corrected by one.
@@ -118,41 +117,48 @@ static inline uintw divide_w(const uintw num, const uintw d) {
     return as_uint16(r);
 }
 
-// The colours of voxels v of a narrow stream in the lanes m (r | g << 8 | b << 16):
-// svcc_color of colors.h, every lane at once.
-static inline uintw svcc_color_w(global const uint *restrict s, const Svcc *h, const uintw v,
-                                 const intw m) {
-    const uint k = h->k, R = h->record_bits, H = h->group_log2;
-    const uintw chunk = v >> k, g = v >> H;
-    const uintw place = v - (chunk << k);
-    const uintw first = as_uint16(gather_global(s, as_int16(8 + 2 * chunk), m, 0));
-    const uintw group = as_uint16(gather_global(s, (int)h->groups_at + as_int16(g), m, 0));
-    const uintw base = as_uint16(gather_global(s, as_int16((uint)h->base_at + 2 * chunk), m, 0));
-    uintw lo = first + (group & 0xffff), hi = first + (group >> 16);
-    const uint records = (uint)h->records_bit;
+// --- the lane decoder of a narrow stream, in stages (colors.h's block table) -----------
+// Each stage's loads depend on the previous stage's: run back to back, each waits for
+// its cache misses. The tracer runs them a batch of W hits apart instead (colors_turn):
+// a stage asks for the lines of the next (prefetches) and the next runs on them a
+// batch later, when they are there.
+
+// Stage 1: the blocks lo .. hi - 1 of voxel v's group (v's block is one of them).
+static inline void group_blocks_w(global const uint *restrict s, const Svcc *h, const uintw v,
+                                  const intw m, uintw *lo, uintw *hi) {
+    const intw g = (int)h->groups_at + as_int16(v >> SVCC_GROUP_LOG2);
+    *lo = as_uint16(gather_global(s, g, m, 0));
+    *hi = as_uint16(gather_global(s, g + 1, m, 0)) + 1;
+}
+
+// Stage 2: v's block (the last of lo .. hi - 1 whose first voxel is <= v), then from
+// its record the bit of v's weight (at), e0 | bits << 24 and e1.
+static inline void block_record_w(global const uint *restrict s, const Svcc *h, const uintw v,
+                                  uintw lo, uintw hi, const intw m, uintw *at, uintw *e0b,
+                                  uintw *e1) {
+    const int records = (int)h->records_at;
     for (intw going = m & (hi - lo > 1u); lane_bits(going); going &= hi - lo > 1u) {
         const uintw mid = (lo + hi) >> 1;
-        const intw before = svcc_bits_w(s, records + mid * R, (1u << k) - 1u, going) <= place;
+        const uintw first = as_uint16(gather_global(s, records + 4 * as_int16(mid), going, 0));
+        const intw before = first <= v;
         lo = going & before ? mid : lo;
         hi = going & ~before ? mid : hi;
     }
-    // The record: its R <= 81 bits lie in 4 words from bit r & ~31.
-    const uintw r = records + lo * R, sh = r & 31;
-    const intw word = as_int16(r >> 5);
-    const uintw w0 = as_uint16(gather_global(s, word, m, 0));
-    const uintw w1 = as_uint16(gather_global(s, word + 1, m, 0));
-    const uintw w2 = as_uint16(gather_global(s, word + 2, m, 0));
-    const uintw w3 = as_uint16(gather_global(s, word + 3, m, 0));
-    const uintw head = record_field(w0, w1, w2, w3, sh, (1u << (2 * k + 5)) - 1u);  // start | offset << k
-    const uintw mode_e0 = record_field(w0, w1, w2, w3, sh + (2 * k + 5), 0x0fffffffu);
-    const uintw e1 = record_field(w0, w1, w2, w3, sh + (2 * k + 33), 0xffffffu);
-    const uintw mode = mode_e0 & 15, e0 = mode_e0 >> 4;
-    const intw raw = mode == SVCC_RAW_MODE;
-    const uintw bits = raw ? (uintw)(24) : mode;
-    const uintw at = (uint)h->weights_bit + base + (head >> k) +
-                     (place - (head & ((1u << k) - 1u))) * bits;
+    const intw r = records + 4 * as_int16(lo);
+    const uintw first = as_uint16(gather_global(s, r, m, 0));
+    const uintw bit = as_uint16(gather_global(s, r + 1, m, 0));
+    *e0b = as_uint16(gather_global(s, r + 2, m, 0));
+    *e1 = as_uint16(gather_global(s, r + 3, m, 0));
+    *at = bit + (v - first) * (*e0b >> 24);
+}
+
+// Stage 3: the colours r | g << 8 | b << 16 (block_color of colors.h, every lane at once).
+static inline uintw block_color_w(global const uint *restrict s, const uintw at, const uintw e0b,
+                                  const uintw e1, const intw m) {
+    const uintw bits = e0b >> 24, e0 = e0b & 0xffffffu;
     const uintw ones = ((uintw)(1) << bits) - 1;
     const uintw w = svcc_bits_w(s, at, ones, m & (bits > 0u));
+    const intw raw = bits == 24u;
     const intw lerp = ~raw & (bits > 0u);
     const uintw d = lerp ? ones : (uintw)(1), bias = (d - 1) >> 1, wl = lerp ? w : 0;
     uintw rgb = 0;
@@ -163,31 +169,118 @@ static inline uintw svcc_color_w(global const uint *restrict s, const Svcc *h, c
     return raw ? w : bits == 0u ? e0 : rgb;
 }
 
-// The colours of the queue's first n <= W hits, written out.
-__attribute__((noinline)) static void decode_queued(Colors *c, global const uint *restrict words,
-                                                    const int depth, const int n) {
+// The colours of voxels v of a narrow stream in the lanes m: the stages back to back.
+static inline uintw svcc_color_w(global const uint *restrict s, const Svcc *h, const uintw v,
+                                 const intw m) {
+    uintw lo, hi, at, e0b, e1;
+    group_blocks_w(s, h, v, m, &lo, &hi);
+    block_record_w(s, h, v, lo, hi, m, &at, &e0b, &e1);
+    return block_color_w(s, at, e0b, e1, m);
+}
+
+// --- the tracer's pipeline -------------------------------------------------------------
+
+#define BATCH_LOAD(field) (__builtin_memcpy(&u, b->field, sizeof(u)), u)
+#define BATCH_STORE(field, value) (u = (value), __builtin_memcpy(b->field, &u, sizeof(u)))
+
+// The queue's first n hits enter batch b: their index walks; the lines of their
+// groups asked for.
+static inline void stage_walk(Colors *c, ColorBatch *b, global const uint *restrict words,
+                              const int depth, const int n) {
     const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    DecodeQueue *q = &c->queue;
-    lanes_i r, x, y, z, rgb;
-    __builtin_memcpy(&r.v, q->ray, sizeof(r.v));
+    const DecodeQueue *q = &c->queue;
+    lanes_i x, y, z;
     __builtin_memcpy(&x.v, q->vx, sizeof(x.v));
     __builtin_memcpy(&y.v, q->vy, sizeof(y.v));
     __builtin_memcpy(&z.v, q->vz, sizeof(z.v));
-    if (c->h.narrow) {
-        const intw m = lane_id < n;
-        const uintw index = index_walk_w(words, c->prefixes, depth, m, x.v, y.v, z.v);
-        rgb.v = as_int16(svcc_color_w(c->svcc, &c->h, index, m));
-        for (int l = 0; l < n; ++l) {
-            const int i = r.s[l];
-            c->out[3 * i] = (uchar)rgb.s[l];
-            c->out[3 * i + 1] = (uchar)(rgb.s[l] >> 8);
-            c->out[3 * i + 2] = (uchar)(rgb.s[l] >> 16);
-        }
-    } else {
-        for (int l = 0; l < n; ++l) {
-            write_color(c, words, depth, r.s[l], x.s[l], y.s[l], z.s[l]);
-        }
+    __builtin_memcpy(b->ray, q->ray, sizeof(b->ray));
+    const intw m = lane_id < n;
+    const uintw v = index_walk_w(words, c->prefixes, depth, m, x.v, y.v, z.v);
+    uintw u;
+    BATCH_STORE(f0, v);
+    b->n = n;
+    const intw g = (int)c->h.groups_at + as_int16(v >> SVCC_GROUP_LOG2);
+    const uint lanes = lane_bits(m);
+    prefetch_some(c->svcc, g, lanes);
+    prefetch_some(c->svcc, g + 1, lanes & lane_bits(((g + 1) & 15) == 0));
+}
+
+// Batch b's groups read (stage 1); the lines of their first two records asked for.
+static inline void stage_groups(Colors *c, ColorBatch *b, const intw m) {
+    uintw u, lo, hi;
+    const uintw v = BATCH_LOAD(f0);
+    group_blocks_w(c->svcc, &c->h, v, m, &lo, &hi);
+    BATCH_STORE(f1, lo);
+    BATCH_STORE(f2, hi);
+    const intw r = (int)c->h.records_at + 4 * as_int16(lo);
+    const uint lanes = lane_bits(m);
+    prefetch_some(c->svcc, r, lanes);
+    prefetch_some(c->svcc, r + 4, lanes & lane_bits((hi - lo > 1u) & ((r & 15) == 12)));
+}
+
+// Batch b's records read (stage 2); the lines of their weights asked for.
+static inline void stage_records(Colors *c, ColorBatch *b, const intw m) {
+    uintw u, at, e0b, e1;
+    const uintw v = BATCH_LOAD(f0), lo = BATCH_LOAD(f1), hi = BATCH_LOAD(f2);
+    block_record_w(c->svcc, &c->h, v, lo, hi, m, &at, &e0b, &e1);
+    BATCH_STORE(f0, at);
+    BATCH_STORE(f1, e0b);
+    BATCH_STORE(f2, e1);
+    const intw word = as_int16(at >> 5);
+    const uint weighted = lane_bits(m & (e0b >= (1u << 24)));
+    prefetch_some(c->svcc, word, weighted);
+    prefetch_some(c->svcc, word + 1, weighted & lane_bits(((word + 1) & 15) == 0));
+}
+
+// Batch b's colours (stage 3), written out.
+static inline void stage_colors(Colors *c, ColorBatch *b, const intw m) {
+    uintw u;
+    const uintw at = BATCH_LOAD(f0), e0b = BATCH_LOAD(f1), e1 = BATCH_LOAD(f2);
+    lanes_i rgb;
+    rgb.v = as_int16(block_color_w(c->svcc, at, e0b, e1, m));
+    for (int l = 0; l < b->n; ++l) {
+        const int i = b->ray[l];
+        c->out[3 * i] = (uchar)rgb.s[l];
+        c->out[3 * i + 1] = (uchar)(rgb.s[l] >> 8);
+        c->out[3 * i + 2] = (uchar)(rgb.s[l] >> 16);
     }
+}
+#undef BATCH_LOAD
+#undef BATCH_STORE
+
+// One turn of the pipeline: every batch in it takes its next stage (the oldest first:
+// its lines had the longest to come), and the queue's first n hits (n <= W; 0: none)
+// enter it. A narrow stream's; the others' hits get write_color, lane by lane.
+__attribute__((noinline)) static void colors_turn(Colors *c, global const uint *restrict words,
+                                                  const int depth, const int n) {
+    if (!c->h.narrow) {
+        const DecodeQueue *q = &c->queue;
+        for (int l = 0; l < n; ++l) {
+            write_color(c, words, depth, q->ray[l], q->vx[l], q->vy[l], q->vz[l]);
+        }
+        return;
+    }
+    const intw lane_id = (intw)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    // Batch turn + k (k < COLOR_STAGES) has taken COLOR_STAGES - k stages.
+    const int t = c->turn;
+    ColorBatch *b = c->batch + t;
+    if (b->n) {
+        stage_colors(c, b, lane_id < b->n);
+    }
+    b = c->batch + (t + 1) % COLOR_STAGES;
+    if (b->n) {
+        stage_records(c, b, lane_id < b->n);
+    }
+    b = c->batch + (t + 2) % COLOR_STAGES;
+    if (b->n) {
+        stage_groups(c, b, lane_id < b->n);
+    }
+    b = c->batch + t;
+    b->n = 0;
+    if (n) {
+        stage_walk(c, b, words, depth, n);
+    }
+    c->turn = (t + 1) % COLOR_STAGES;
 }
 
 #define QUEUE_STORE(field, v, m) \
@@ -196,7 +289,7 @@ __attribute__((noinline)) static void decode_queued(Colors *c, global const uint
     (__builtin_memcpy(&tmp, q->field + W, sizeof(tmp)), __builtin_memcpy(q->field, &tmp, sizeof(tmp)))
 
 // The hits in the lanes `hit` (rays ray, voxels vx, vy, vz) join the queue; W of them
-// are decoded as soon as there are.
+// enter the pipeline as soon as there are.
 static inline void lanes_colors(Colors *c, global const uint *restrict words, const int depth,
                                 const intw hit, const intw ray, const intw vx, const intw vy,
                                 const intw vz) {
@@ -209,7 +302,7 @@ static inline void lanes_colors(Colors *c, global const uint *restrict words, co
     QUEUE_STORE(vz, vz, hits);
     q->count += __builtin_popcount(hits);
     if (q->count >= W) {
-        decode_queued(c, words, depth, W);
+        colors_turn(c, words, depth, W);
         q->count -= W;
         QUEUE_SHIFT(ray);
         QUEUE_SHIFT(vx);
@@ -264,11 +357,13 @@ kernel void decode_colors_w(global const uint *restrict svcc, global const ulong
     }
 }
 
-// The colours of the hits still queued (at the end of a work-item's rays).
+// The colours of the hits still queued or in the pipeline (at the end of a
+// work-item's rays).
 static inline void flush_colors(Colors *c, global const uint *restrict words, const int depth) {
-    if (c->queue.count > 0) {
-        decode_queued(c, words, depth, c->queue.count);
-        c->queue.count = 0;
+    colors_turn(c, words, depth, c->queue.count);
+    c->queue.count = 0;
+    for (int k = 0; k < COLOR_STAGES; ++k) {
+        colors_turn(c, words, depth, 0);
     }
 }
 #endif

@@ -320,6 +320,42 @@ def test_device_decode_of_encoder_streams() -> None:
             np.testing.assert_array_equal(decode_on_device(stream, index, kernel, options), want)
 
 
+def test_block_table_layout_and_size() -> None:
+    """A narrow stream's block table (colors.h): per group of 2^GROUP_LOG2 voxels the block
+    of its first voxel, then 16 bytes a block (and one), each record the parsed block's
+    fields; table_bytes reports it (16 bytes a block, 4 bytes a group, 32 bytes more at
+    most)."""
+    rng = np.random.default_rng(4)
+    stream = random_stream(rng, 20_000, 0, chunk_log2=7)
+    parsed = colors.ColorStream.parse(stream)
+    assert layout.is_narrow(parsed, stream)
+    at = -(-len(stream) // 4) + 2
+    table = layout.block_table(parsed, stream, at)
+    groups = -(-parsed.count // (1 << layout.GROUP_LOG2))
+    records_at = -(-(at + groups + 1) // 4) * 4 - at
+    assert table.size == records_at + 4 * (parsed.blocks + 1)
+    first = np.minimum(np.arange(groups + 1) << layout.GROUP_LOG2, parsed.count - 1)
+    holds = table[: groups + 1].astype(np.int64)
+    assert (parsed.starts[holds] <= first).all()
+    assert (np.append(parsed.starts, parsed.count)[holds + 1] > first).all()
+    records = table[records_at:].reshape(-1, 4).astype(np.int64)
+    np.testing.assert_array_equal(records[:-1, 0], parsed.starts)
+    bits = np.where(parsed.modes == colors.RAW_MODE, 24, parsed.modes)
+    np.testing.assert_array_equal(records[:-1, 2] >> 24, bits)
+    e0 = parsed.endpoints[:, 0] @ np.array([1, 256, 65536])
+    np.testing.assert_array_equal(records[:-1, 2] & 0xFFFFFF, e0)
+    np.testing.assert_array_equal(records[:-1, 3], parsed.endpoints[:, 1] @ [1, 256, 65536])
+    assert not records[-1].any()
+    scene = make_scene(6, 2000, seed=3)
+    other = random_stream(rng, len(scene.voxels))
+    dag = trace.load_dag(scene.data, colors=other)
+    assert dag.colors is not None
+    groups = -(-len(scene.voxels) // (1 << layout.GROUP_LOG2))
+    blocks = colors.ColorStream.parse(other).blocks
+    padding = dag.colors.table_bytes - 4 * (groups + 1) - 16 * (blocks + 1)
+    assert 0 <= padding < 16
+
+
 # --- tracing with colours ------------------------------------------------------------------
 
 

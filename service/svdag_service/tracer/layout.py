@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from svdag_opencl.constants import LEAF_DEPTH, PACKED_INDEX_BITS, TRACE_MAX_DEPTH
 from svdag_opencl.device import get_context
 
-from svdag.colors import ColorStream
+from svdag.colors import RAW_BITS, RAW_MODE, ColorStream, record_bits
 from svdag.format import SvdagFile, decode, popcount8, popcount64, require_plain
 from svdag.grid import Grid
 from svdag.ssvdag import is_ssvdag
@@ -89,6 +89,8 @@ class DeviceColors:
             uint32 words and two zero words.
         count: voxels (colours) of the stream.
         max_error: the stream's ``E``.
+        table_bytes: of those words, the bytes of the table built at load time after
+            the stream (:func:`block_table` or :func:`group_table`).
     """
 
     prefixes: Any  # pyopencl.Buffer
@@ -97,6 +99,7 @@ class DeviceColors:
     stream: Any
     count: int
     max_error: int
+    table_bytes: int = 0
 
     @property
     def nbytes(self) -> int:
@@ -515,7 +518,8 @@ def level_prefixes(
 
 def device_stream(dev: Any, stream: bytes, parsed: ColorStream | None = None) -> Any:
     """A colour stream on the device: its bytes as little-endian uint32 words (the last
-    one zero-padded), two zero words, and its :func:`group_table`.
+    one zero-padded), two zero words, and its :func:`block_table` (a narrow stream's:
+    :func:`is_narrow`) or its :func:`group_table`.
 
     Args:
         dev: the :class:`svdag_opencl.device.Device`.
@@ -525,15 +529,68 @@ def device_stream(dev: Any, stream: bytes, parsed: ColorStream | None = None) ->
     Raises:
         FormatError: the stream is not a valid SVCC stream.
     """
+    return _device_words(dev, stream_words(stream, parsed))
+
+
+def stream_words(stream: bytes, parsed: ColorStream | None = None) -> NDArray[np.uint32]:
+    """The words of :func:`device_stream` on the host."""
     checked = ColorStream.parse(stream) if parsed is None else parsed
-    table = group_table(checked)
-    padded = bytes(stream) + bytes(8 + -len(stream) % 4) + table.tobytes()
+    at = -(-len(stream) // 4) + 2  # the table's first word
+    narrow = is_narrow(checked, stream)
+    table = block_table(checked, stream, at) if narrow else group_table(checked)
+    padded = bytes(stream) + bytes(8 + -len(stream) % 4) + table.astype("<u4").tobytes()
     padded += bytes(-len(padded) % 4)
-    return _device_words(dev, np.frombuffer(padded, dtype="<u4").astype(np.uint32))
+    return np.frombuffer(padded, dtype="<u4").astype(np.uint32)
+
+
+def _weight_bits(stream: ColorStream, data: bytes) -> tuple[int, int]:
+    """The bit of a stream's weight section and the bit after its last weight (colors.h's
+    ``Svcc.weights_bit`` and ``end``)."""
+    chunks = -(-stream.count // (1 << stream.chunk_log2))
+    records_byte = 32 + 8 * (2 * chunks + 1)
+    weights_bit = 8 * (records_byte + -(-stream.blocks * record_bits(stream.chunk_log2) // 8))
+    return weights_bit, weights_bit + int.from_bytes(bytes(data[24:32]), "little")
+
+
+def is_narrow(stream: ColorStream, data: bytes) -> bool:
+    """Whether the kernels read a stream (``data``, parsed: ``stream``) with uint indices and
+    bits, from its :func:`block_table` (colors.h's ``Svcc.narrow``): fewer than ``2^32``
+    voxels and ``2^32 - 64`` bits."""
+    return stream.count < 1 << 32 and _weight_bits(stream, data)[1] < (1 << 32) - 64
+
+
+def block_table(stream: ColorStream, data: bytes, at: int) -> NDArray[np.uint32]:
+    """The block table of a narrow stream (colors.h), for word ``at`` of the device words:
+    per group of ``2^GROUP_LOG2`` voxels (and one more) the block holding its first voxel
+    (``min(g 2^GROUP_LOG2, n - 1)``), zero words up to a multiple of 4 (from word 0),
+    then a record of 4 words per block and a zero one: its first voxel, the device bit of
+    its first weight, ``e0 | bits << 24`` (bits a weight; 24 for raw), ``e1``.
+
+    Memory: 16 bytes a block (its record in the stream takes ``2k + 57`` bits, 81 at
+    ``k = 12``), 4 bytes per ``2^GROUP_LOG2`` voxels, 32 bytes more at most.
+
+    Returns:
+        (groups + 1 + padding + 4 (m + 1),) uint32.
+    """
+    weights_bit, _ = _weight_bits(stream, data)
+    n, m = stream.count, stream.blocks
+    groups = -(-n // (1 << GROUP_LOG2))
+    first = np.minimum(np.arange(groups + 1, dtype=np.int64) << GROUP_LOG2, max(n - 1, 0))
+    block = np.maximum(np.searchsorted(stream.starts, first, side="right") - 1, 0)
+    bits = np.where(stream.modes == RAW_MODE, RAW_BITS, stream.modes).astype(np.uint64)
+    e = stream.endpoints.astype(np.uint64)
+    rgb = e[:, :, 0] | e[:, :, 1] << np.uint64(8) | e[:, :, 2] << np.uint64(16)  # (m, 2)
+    records = np.zeros((m + 1, 4), dtype=np.uint32)
+    records[:m, 0] = stream.starts
+    records[:m, 1] = weights_bit + stream.weight_offsets
+    records[:m, 2] = rgb[:, 0] | bits << np.uint64(24)
+    records[:m, 3] = rgb[:, 1]
+    pad = np.zeros(-(at + groups + 1) % 4, dtype=np.uint32)
+    return np.concatenate([block.astype(np.uint32), pad, records.reshape(-1)])
 
 
 def group_table(stream: ColorStream) -> NDArray[np.uint32]:
-    """The decoders' group table of a colour stream (colors.h): for each group of
+    """The decoders' group table of a wide colour stream (colors.h): for each group of
     ``2^H`` voxels, ``H = min(k, GROUP_LOG2)``, ``lo | hi << 16``: its voxels lie in the
     blocks ``lo .. hi - 1`` counted from the first block of its chunk.
 
@@ -572,13 +629,15 @@ def device_colors(
         raise ValueError(
             f"the colour stream holds {checked.count} colours; the DAG has {total} voxels"
         )
+    host = stream_words(stream, checked)
     return DeviceColors(
         prefixes=p32,
         prefix64=p64,
         wide_levels=wide,
-        stream=device_stream(dev, stream, checked),
+        stream=_device_words(dev, host),
         count=checked.count,
         max_error=checked.max_error,
+        table_bytes=int(host.nbytes) - 4 * (-(-len(stream) // 4) + 2),
     )
 
 
