@@ -16,6 +16,7 @@ from collections.abc import Sequence
 # (module, the subcommands it registers)
 COMMAND_MODULES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("svdag_service.cli.build", ("build", "reduce")),
+    ("svdag_service.cli.convert", ("convert",)),
     ("svdag_service.cli.serve", ("serve", "worker")),
     ("svdag_service.cli.keys", ("keys",)),
     ("svdag.cli_client", ("submit", "get")),

@@ -218,7 +218,10 @@ def test_openapi_declares_every_code(service: Service) -> None:
             if code.startswith(("4", "5")):
                 assert PROBLEM in resp["content"], (path, code)
     form = paths["/build"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
-    assert set(form["properties"]) == {"mesh", "depth", "bounds", "colors", "color_error"}
+    assert set(form["properties"]) == {
+        "mesh", "depth", "bounds", "colors", "color_error", "encoding",
+    }  # fmt: skip
+    assert form["properties"]["encoding"]["enum"] == ["svdag", "ssvdag"]
     rays = paths["/dag/{dag_id}/rays"]["post"]
     assert set(rays["requestBody"]["content"]) == {"application/x-npy", "application/json"}
     assert set(rays["responses"]["200"]["content"]) == {"application/x-npy", "application/json"}

@@ -16,7 +16,10 @@ from svdag_service.api.problems import Problem
 MAX_COLOR_ERROR = 255
 """``color_error`` is a per-channel bound on 8-bit colours: 0 (lossless) .. 255."""
 
-OPTION_FIELDS = ("colors", "color_error")
+ENCODINGS = ("svdag", "ssvdag")
+"""``encoding``: the plain layout (the default) or the SSVDAG encoding (docs/format.md)."""
+
+OPTION_FIELDS = ("colors", "color_error", "encoding")
 """The form fields this module reads."""
 
 FORM_PROPERTIES: dict[str, Any] = {
@@ -34,6 +37,14 @@ FORM_PROPERTIES: dict[str, Any] = {
         "description": "with colors=true: every channel of every stored colour is within "
         "this of the sampled 8-bit colour (0: lossless)",
     },
+    "encoding": {
+        "type": "string",
+        "enum": list(ENCODINGS),
+        "default": "svdag",
+        "description": "the file's payload: svdag, the plain DAG; ssvdag, the DAG minimal "
+        "under the 8 mirrors of the cube with 16/32-bit pointers (about half the bytes; "
+        "format version 2, docs/format.md 'The ssvdag encoding'); combines with colors",
+    },
 }
 
 _TRUE = ("true", "1", "yes", "on")
@@ -50,6 +61,26 @@ def parse_flag(name: str, text: str | None) -> bool:
     if value in _FALSE:
         return False
     raise Problem(422, f"{name} must be true or false, not {echo(text)}")
+
+
+def parse_build_options(fields: Mapping[str, str]) -> dict[str, Any]:
+    """The canonical options of the form's fields beyond depth and bounds: colours
+    (:func:`parse_color_options`) and encoding (:func:`parse_encoding`)."""
+    return {**parse_color_options(fields), **parse_encoding(fields)}
+
+
+def parse_encoding(fields: Mapping[str, str]) -> dict[str, Any]:
+    """``{"encoding": "ssvdag"}`` for the SSVDAG encoding; ``{}`` for the plain one (absent,
+    empty or ``svdag``: the content address of a plain build is unchanged)."""
+    text = fields.get("encoding")
+    value = "" if text is None else text.strip().lower()
+    if value in ("", ENCODINGS[0]):
+        return {}
+    if value not in ENCODINGS:
+        raise Problem(
+            422, f"encoding must be one of {', '.join(ENCODINGS)}, not {echo(text or '')}"
+        )
+    return {"encoding": value}
 
 
 def parse_color_options(fields: Mapping[str, str]) -> dict[str, Any]:

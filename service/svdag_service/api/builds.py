@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse
 
 from svdag import format as svdag_format
 from svdag_service.api.auth import Builder, Caller, rate_limited
-from svdag_service.api.build_form import FORM_PROPERTIES, OPTION_FIELDS, parse_color_options
+from svdag_service.api.build_form import FORM_PROPERTIES, OPTION_FIELDS, parse_build_options
 from svdag_service.api.deps import Services, ServicesDep
 from svdag_service.api.fields import echo, parse_float, parse_int
 from svdag_service.api.grid_uploads import DEPTH_TEXT, GRID_TYPES, grid_depth, upload_type
@@ -227,7 +227,8 @@ async def _checked_upload(
     response_model=JobOut,
     summary="Upload a mesh to build its DAG",
     description="Multipart form: `mesh` (file), `depth` (int), `bounds` ('x,y,z,side'), "
-    "`colors` (bool) and `color_error` (int 0..255). "
+    "`colors` (bool), `color_error` (int 0..255) and `encoding` (svdag, or ssvdag: the DAG "
+    "minimal under mirrors, about half the bytes). "
     "The file may also be a voxel grid: `.binvox`, `.vdb` (the grid named `density`, else "
     "the first; its active voxels) or a `.zip` of an ooc_svo_builder octree; it is built "
     "voxel for voxel at its own depth (or a larger `depth` given), without bounds or colours. "
@@ -255,9 +256,9 @@ async def _checked_upload(
             "grid with more set voxels than SVDAG_MAX_GRID_VOXELS, wider than 2^SVDAG_MAX_DEPTH, "
             "or an octree zip above SVDAG_MAX_ARCHIVE_BYTES uncompressed",
             e415="Not multipart/form-data",
-            e422="Bad depth, bounds, colors or color_error, unsupported type, unparseable mesh or "
-            "no triangles; a malformed voxel grid, a depth too small for it, or bounds or "
-            "colors with one",
+            e422="Bad depth, bounds, colors, color_error or encoding, unsupported type, "
+            "unparseable mesh or no triangles; a malformed voxel grid, a depth too small for "
+            "it, or bounds or colors with one",
             e429="Too many builds a minute (SVDAG_RATE_BUILD) or too many jobs of this key at "
             "once; Retry-After says when",
             e503="The queue cannot be reached",
@@ -274,7 +275,7 @@ async def submit_build(request: Request, services: ServicesDep, caller: Builder)
     upload = await receive_upload(request, settings)
     try:
         _refuse_unknown_fields(upload.fields)
-        extra = parse_color_options(upload.fields)
+        extra = parse_build_options(upload.fields)
         file_type, depth, bounds = await _checked_upload(upload, services, caller, extra)
         options_json = canonical_options(depth, bounds, file_type, extra)
         job = Job(

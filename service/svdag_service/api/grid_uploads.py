@@ -49,7 +49,7 @@ async def upload_type(file_type: str, path: Path) -> str:
 def _refuse_mesh_options(kind: str, fields: Mapping[str, str], extra: dict[str, Any]) -> None:
     if fields.get("bounds") not in (None, ""):
         raise Problem(422, f"bounds apply to meshes; a {kind} grid places its own voxels")
-    if extra:
+    if extra.get("colors"):
         raise Problem(422, f"colors apply to meshes; a {kind} grid has no colours to keep")
 
 

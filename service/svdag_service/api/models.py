@@ -40,6 +40,10 @@ class BuildOptionsOut(BaseModel):
     color_error: int = Field(
         default=0, ge=0, le=255, description="per-channel error bound of the stored colours"
     )
+    encoding: Literal["svdag", "ssvdag"] = Field(
+        default="svdag",
+        description="the file's payload: svdag (plain DAG) or ssvdag (minimal under mirrors)",
+    )
 
 
 class JobOut(BaseModel):
@@ -83,6 +87,7 @@ class JobOut(BaseModel):
                 type=str(job.options.get("type", "")),
                 colors=bool(job.options.get("colors", False)),
                 color_error=int(job.options.get("color_error", 0)),
+                encoding="ssvdag" if job.options.get("encoding") == "ssvdag" else "svdag",
             ),
             filename=job.filename,
             mesh_bytes=job.mesh_bytes,
@@ -102,7 +107,10 @@ class DagStatsOut(BaseModel):
     options: dict[str, Any]
     stats: dict[str, Any] = Field(
         description="depth, resolution, triangles, voxels, levels, svo/dag nodes and bytes, "
-        "reduction, bits_per_voxel, timings (s), peak_rss_bytes, device; a colour build adds "
+        "reduction, bits_per_voxel, encoding (svdag or ssvdag), timings (s), peak_rss_bytes, "
+        "device; an ssvdag build adds svdag_nodes, svdag_bytes (the plain DAG's) and "
+        "symmetry_ratio (dag_bytes / svdag_bytes), levels[].svdag_nodes, and its dag_nodes "
+        "and dag_bytes are the stored (mirror-minimal) DAG's; a colour build adds "
         "colors (count, bytes, bits_per_voxel, max_error, encode_seconds, sample_seconds) "
         "and warnings"
     )

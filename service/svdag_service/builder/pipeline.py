@@ -42,6 +42,8 @@ if TYPE_CHECKING:
 
 MIN_DEPTH = 2
 DEFAULT_DEPTH = 10
+ENCODINGS = ("svdag", "ssvdag")
+"""The file's encodings: the plain layout (the default) and the SSVDAG one (docs/format.md)."""
 
 
 def default_brick_depth(depth: int) -> int:
@@ -130,6 +132,9 @@ class BuildOptions:
             version 2 file with the colour stream.
         color_error: with ``colors``, the most any channel of a stored colour may differ
             from the sampled one (0..255; 0: lossless).
+        encoding: the file's payload: ``"svdag"`` (the plain DAG) or ``"ssvdag"`` (the DAG
+            minimal under the 8 mirrors, :mod:`~svdag_service.builder.ssvdag_encode`);
+            both carry colours alike.
     """
 
     depth: int = DEFAULT_DEPTH
@@ -137,6 +142,7 @@ class BuildOptions:
     brick_depth: int | None = None
     colors: bool = False
     color_error: int = 0
+    encoding: str = ENCODINGS[0]
 
     def validate(self, max_depth: int | None = None) -> None:
         """Raise :class:`ValueError` naming the bad option."""
@@ -152,6 +158,10 @@ class BuildOptions:
         if self.brick_depth is not None and not 2 <= self.brick_depth <= 12:
             raise ValueError(f"brick depth must be in 2..12, not {self.brick_depth}")
         self._validate_colors()
+        if self.encoding not in ENCODINGS:
+            raise ValueError(
+                f"encoding must be one of {', '.join(ENCODINGS)}, not {self.encoding!r}"
+            )
 
     def _validate_colors(self) -> None:
         if not isinstance(self.colors, bool):
@@ -282,7 +292,27 @@ def _build_grid(
 
     if options.bounds is not None or options.colors:
         raise ValueError(f"a {kind} voxel grid is built without bounds or colours")
-    return build_grid(source, kind, options.depth, progress=progress)
+    result = build_grid(source, kind, options.depth, progress=progress)
+    if options.encoding == ENCODINGS[0]:
+        return result
+    return reencode(result, options.encoding)
+
+
+def reencode(result: BuildResult, encoding: str) -> BuildResult:
+    """A plain build's result written in another encoding (the same header keys but the
+    statistics, which become the new file's; the timings and the rest kept)."""
+    t0 = time.perf_counter()
+    plain = svdag_format.decode(result.data)
+    dag = svdag_format.to_nodes(plain)
+    extra = {k: v for k, v in plain.header.items() if k in ("builder", "source")}
+    triangles = plain.header.get("stats", {}).get("triangles")
+    counts, data = encode_dag(
+        dag, Grid.from_header(plain.header), triangles=triangles, encoding=encoding, extra=extra
+    )
+    stats = {**result.stats, **counts}
+    stats["timings"]["write"] += time.perf_counter() - t0
+    stats["timings"]["total"] += time.perf_counter() - t0
+    return BuildResult(data=data, stats=stats, triangles=result.triangles)
 
 
 @dataclass
@@ -349,12 +379,21 @@ def build_triangles(
     t0 = time.perf_counter()
     _report(progress, "reduce", _STAGE_END["voxelize"])
     dag = _ascend(reducer, bricks, grid.depth - brick_depth)
+    del reducer  # its tables were handed over and freed by finalize: the DAG alone is left
     t_reduce = bricks.reduce_seconds + time.perf_counter() - t0
 
     t0 = time.perf_counter()
     _report(progress, "write", _STAGE_END["reduce"])
     stream = _finish_colors(colouring, dag.voxel_count())
-    counts, data = _encode(dag, grid, triangles.shape[0], stream)
+    counts, data = encode_dag(
+        dag,
+        grid,
+        triangles=triangles.shape[0],
+        colors=stream,
+        encoding=options.encoding,
+        extra={"builder": BUILDER_VERSION},
+    )
+    del dag
     t_write = time.perf_counter() - t0
     _report(progress, "write", _STAGE_END["write"])
     stats = dict(counts)
@@ -530,19 +569,39 @@ def _ascend(reducer: DagReducer, bricks: _Bricks, brick_level: int) -> svdag_for
     return reducer.finalize(int(root[0]))
 
 
-def _encode(
-    dag: svdag_format.DagNodes, grid: Grid, triangles: int, colors: bytes | None = None
+def encode_dag(
+    dag: svdag_format.DagNodes,
+    grid: Grid,
+    *,
+    triangles: int | None,
+    colors: bytes | None = None,
+    encoding: str = ENCODINGS[0],
+    extra: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], bytes]:
-    """The DAG's counts (:func:`dag_counts`) and its ``.svdag`` file (version 2 with the
-    colour stream ``colors``, version 1 without)."""
+    """The statistics and the ``.svdag`` file of a DAG in an encoding.
+
+    ``"svdag"``: the plain file (version 2 with the colour stream ``colors``, version 1
+    without), statistics :func:`dag_counts` with ``encoding``. ``"ssvdag"``: the SSVDAG
+    file (:func:`~svdag_service.builder.ssvdag_encode.symmetric_file`, colours too), whose
+    statistics add ``svdag_bytes`` (the plain file's payload) and ``symmetry_ratio``.
+
+    Args:
+        dag: the plain minimal DAG in canonical order.
+        triangles: the mesh's triangle count, or None (not a mesh's DAG).
+        extra: more header keys (``"builder"``); ``"stats"`` is the statistics.
+    """
     voxels = dag.voxel_count()
     counts = dag_counts(dag, voxels=voxels, triangles=triangles, grid=grid.to_json())
+    if encoding == "ssvdag":
+        from svdag_service.builder.ssvdag_encode import symmetric_file
+
+        return symmetric_file(dag, grid, {**(extra or {}), "stats": counts}, colors)
     data = svdag_format.encode(
         dag,
         voxels=voxels,
         origin=grid.origin,
         voxel_size=grid.voxel_size,
-        extra={"builder": BUILDER_VERSION, "stats": counts},
+        extra={**(extra or {}), "stats": counts},
         colors=colors,
     )
     return counts, data
@@ -581,6 +640,7 @@ def dag_counts(
             "dag_bytes": dag_bytes,
             "reduction": svo_total / dag_total if dag_total else 0.0,
             "bits_per_voxel": 8.0 * dag_bytes / voxels if voxels else 0.0,
+            "encoding": ENCODINGS[0],
         }
     )
     return stats

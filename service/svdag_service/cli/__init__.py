@@ -1,4 +1,5 @@
-"""The service's commands of ``svdag``: ``build``, ``reduce``, ``serve``, ``worker``.
+"""The service's commands of ``svdag``: ``build``, ``reduce``, ``convert``, ``serve``,
+``worker``.
 
 May import anything of the service: it is the top of the import graph.
 """

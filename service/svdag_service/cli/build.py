@@ -17,12 +17,14 @@ from svdag.exceptions import FormatError
 from svdag_service.builder.mesh import MeshError
 from svdag_service.builder.pipeline import (
     DEFAULT_DEPTH,
+    ENCODINGS,
     MIN_DEPTH,
     BuildOptions,
     Progress,
     build_mesh,
     dag_counts,
     peak_rss_bytes,
+    reencode,
 )
 from svdag_service.fileio import write_atomic
 from svdag_service.settings import Settings
@@ -78,6 +80,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="E",
         help="with --colors, the most any channel of a stored colour may differ from the "
         "sampled one (0..255, default 0: lossless)",
+    )
+    build.add_argument(
+        "--encoding",
+        choices=ENCODINGS,
+        default=ENCODINGS[0],
+        help="svdag: the plain DAG (default); ssvdag: the DAG minimal under the 8 mirrors "
+        "of the cube, about half the bytes (docs/format.md, 'The ssvdag encoding')",
     )
     build.set_defaults(func=run_build)
 
@@ -178,6 +187,7 @@ def run_build(args: argparse.Namespace) -> int:
         brick_depth=args.brick_depth,
         colors=args.colors,
         color_error=args.color_error,
+        encoding=args.encoding,
     )
     try:
         options.validate()
@@ -220,6 +230,8 @@ def _run_grid_build(args: argparse.Namespace, kind: str, output: Path) -> int:
         return fail(f"{args.mesh}: {exc}")
     except OSError as exc:
         return fail(f"cannot read {str(args.mesh)!r}: {exc.strerror or exc}")
+    if args.encoding != ENCODINGS[0]:
+        result = reencode(result, args.encoding)
     _write(output, result.data)
     return _finish(output, args.stats, result.stats)
 

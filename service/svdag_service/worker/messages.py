@@ -26,6 +26,7 @@ class BuildRequest:
         test_ray_sample: how many of them are checked against the mesh (``stats["rays"]``).
         colors: keep the mesh's colours (a version 2 file).
         color_error: with ``colors``, the per-channel error bound of the stored colours.
+        encoding: the file's encoding, ``svdag`` (plain) or ``ssvdag``.
     """
 
     path: str
@@ -36,6 +37,7 @@ class BuildRequest:
     test_ray_sample: int = 0
     colors: bool = False
     color_error: int = 0
+    encoding: str = "svdag"
 
 
 @dataclass(frozen=True)

@@ -218,6 +218,7 @@ class Worker:
             test_ray_sample=self.settings.test_ray_sample,
             colors=bool(job.options.get("colors", False)),
             color_error=int(job.options.get("color_error", 0)),
+            encoding=str(job.options.get("encoding", "svdag")),
         )
 
     def _run_build(self, request: BuildRequest, lease: Lease) -> Outcome:
