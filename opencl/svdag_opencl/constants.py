@@ -26,8 +26,8 @@ PACKED_INDEX_BITS = 24
 # Rays per vector of trace_rays_simd (int16 / float16 lanes).
 SIMD_LANES = 16
 # The SSVDAG tracer's device words (ssvdag.h, tracer/ssvdag_layout.py): a header of
-# TRACE_MAX_DEPTH level bases, the root's mirror and name, then from word
-# SSVDAG_TABLE_AT per level 2^13 (node, header) pairs, the short nodes' table.
+# TRACE_MAX_DEPTH level bases, the root's mirror and name, the child headers' place,
+# then from word SSVDAG_TABLE_AT per interior level 2^13 names, the short nodes'.
 SSVDAG_TABLE_AT = 32
 
 # The render kernels' camera: CAMERA_FLOATS float32, grid coordinates; each name

@@ -12,22 +12,25 @@
 // leaf level the leaf's number x); t is the mirror to apply to the child. A leaf
 // is two words, the 64-bit mask, as in the plain layout.
 //
-// Device words (ssvdag_layout.py): the table first, then the payload, in one
-// buffer, so that the traversal's functions take the same `words` as the plain
-// ones. Node names are indices into that buffer: an interior node is the index
-// of its header among its halfwords, a leaf the index of its first word (both
-// below 2^31: ssvdag_layout.py checks). The table:
+// Device words (ssvdag_layout.py): a table, the payload, two zero words, then the
+// child headers, in one buffer, so that the traversal's functions take the same
+// `words` as the plain ones. Node names are indices into that buffer: an interior
+// node is the index of its header among its halfwords, a leaf the index of its
+// first word (both below 2^30: ssvdag_layout.py checks). The child headers hold,
+// for the first halfword of each pointer, its child's mask as stored (an interior
+// child's header, a leaf's block mask): a descent reads its child's mask beside
+// the pointer, and the child only when the ray goes on into it, as the plain
+// tracer's packed pointers carry their child's mask (dag.h). The table:
 //   word L < TRACE_MAX_DEPTH, SSVDAG_BASE(L): the name of level L's start (a
 //       halfword index for an interior level, a word index for the leaf level);
 //   word SSVDAG_ROOT_MIRROR, SSVDAG_ROOT: the root's mirror and name;
 //   word SSVDAG_MASKS: the halfword index, in the words, of the child headers
 //       less the payload's first halfword name: the child header of pointer
 //       halfword p is halfword words[SSVDAG_MASKS] + p (ssvdag_child_mask);
-//   from word SSVDAG_TABLE_AT, level L's short table: 2^13 pairs (name, mask) a
-//       level, pair n of level L at SSVDAG_PAIR(L, n): the first min(8192, nodes)
-//       nodes of each level below the root in node order (the mask an interior
-//       node's header, a leaf's block mask), so that a short pointer gives its
-//       node's name and mask in one step.
+//   from word SSVDAG_TABLE_AT, each interior level's short table: 2^13 words a
+//       level, SSVDAG_SHORT_NAME(L, n) the name of node n of level L, for the
+//       first min(8192, nodes) nodes (the targets of short pointers). A leaf's
+//       name is its level's base plus twice its number, short or long.
 #if defined(TRACE_UNPACKED)
 #error "an SSVDAG payload is uploaded as it is: no -DTRACE_UNPACKED"
 #endif
@@ -44,7 +47,7 @@
 #define SSVDAG_MASKS (TRACE_MAX_DEPTH + 2)
 #define SSVDAG_SHORT_BITS 13  // a short pointer: mirror << 13 | node number
 #define SSVDAG_LONG_BITS 29   // a long one: mirror << 29 | halfword (or leaf number)
-#define SSVDAG_PAIR(level, n) (SSVDAG_TABLE_AT + 2 * (((level) << SSVDAG_SHORT_BITS) + (n)))
+#define SSVDAG_SHORT_NAME(level, n) (SSVDAG_TABLE_AT + ((level) << SSVDAG_SHORT_BITS) + (n))
 
 // A stack entry's second word: the node's mask (its header, or a leaf's block
 // mask) and the mirror it is seen under.
@@ -114,7 +117,7 @@ static inline void ssvdag_down(global const uint *restrict words, const int leve
         *child = words[SSVDAG_BASE(next)] + 2 * number;
     } else if (is_long) {
         *child = words[SSVDAG_BASE(next)] + number;
-    } else {  // the level's pair n
-        *child = words[SSVDAG_PAIR(next, number)];
+    } else {  // the level's short node n
+        *child = words[SSVDAG_SHORT_NAME(next, number)];
     }
 }

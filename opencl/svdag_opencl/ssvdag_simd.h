@@ -121,13 +121,13 @@ static inline void ssvdag_downw(global const uint *restrict words, const intw m,
     const intw is_long = m & (((header >> (slot + 8)) & 1) != 0);
     const intw next = level + 1;
     const intw to_leaf = m & (next == depth - LEAF_DEPTH);
-    const intw pair = m & ~is_long & ~to_leaf;
+    const intw pair = m & ~is_long & ~to_leaf;  // (names from the short table)
     const intw based = m & (is_long | to_leaf);
     const intw number =
         is_long ? v & ((1 << SSVDAG_LONG_BITS) - 1) : lo & ((1 << SSVDAG_SHORT_BITS) - 1);
     intw name = *child;
     if (lane_bits(pair)) {
-        name = gather_global(words, SSVDAG_PAIR(next, number), pair, name);
+        name = gather_global(words, SSVDAG_SHORT_NAME(next, number), pair, name);
     }
     if (lane_bits(based)) {
         const intw base = gather_global(words, SSVDAG_BASE(next), based, 0);

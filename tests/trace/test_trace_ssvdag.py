@@ -3,9 +3,12 @@ it is, answers bit for bit the plain tracer's on the plain DAG of the same voxel
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from svdag_opencl.device import kernel_source
 
 from svdag import FormatError
 from svdag import format as svdag_format
@@ -191,3 +194,10 @@ def test_a_hostile_file_is_refused_before_the_kernels() -> None:
     with pytest.raises(FormatError, match="short pointer"):
         trace.load_dag(rebuild(header, levels))
     assert trace.cached_payloads() == 0
+
+
+def test_the_program_resolves_to_one_text() -> None:
+    source = kernel_source("trace_ssvdag")
+    assert not re.search(r'^\s*#\s*include\s*"', source, re.MULTILINE)
+    assert "#define TRACE_SSVDAG" in source
+    assert "kernel void trace_rays_simd" in source

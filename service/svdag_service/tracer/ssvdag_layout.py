@@ -1,12 +1,14 @@
 """The device layout of an SSVDAG file (``docs/format_ssvdag.md``), for ``trace_ssvdag.cl``.
 
-The payload goes to the device as it is, after a small table
-(``opencl/svdag_opencl/ssvdag.h``): ``TRACE_MAX_DEPTH`` level bases (where each level
-starts, in halfwords for an interior level, in words for the leaf level), the root's
-mirror and name, then per interior level a short table of ``2^13`` (name, header)
-pairs, the first ``min(8192, nodes)`` nodes of the level in node order (what a short
-pointer names). Names are indices into the device words: the table and the payload
-are one buffer. Everything the kernels rely on to stay inside the payload is checked
+The payload goes to the device as it is (``opencl/svdag_opencl/ssvdag.h``), after a
+small table: ``TRACE_MAX_DEPTH`` level bases (where each level starts, in halfwords
+for an interior level, in words for the leaf level), the root's mirror and name, the
+place of the child headers, then per interior level a short table of ``2^13`` names,
+the first ``min(8192, nodes)`` nodes of the level in node order (what a short pointer
+names). After the payload, the child headers (:func:`child_headers`): for each
+pointer its child's mask, so that a descent need not wait for the child's own words.
+Names are indices into the device words: table, payload and child headers are one
+buffer. Everything the kernels rely on to stay inside the payload is checked
 first by :func:`svdag.ssvdag.read_symmetric` (pointers in range, nodes tiling their
 levels, masks and long flags), which also gives the symmetric DAG whose box of set
 voxels (:func:`symmetric_box`) the kernels trace within.
@@ -60,9 +62,9 @@ class SsvdagDeviceDag(DeviceDag):
 
 
 def table_words(depth: int) -> int:
-    """Words of the table before the payload: the header and ``2^13`` pairs for each
-    level (level 0's unused) of a DAG of ``depth``."""
-    return SSVDAG_TABLE_AT + 2 * ((depth - 1) << SHORT_BITS)
+    """Words of the table before the payload: the header and ``2^13`` names for each
+    interior level (level 0's unused) of a DAG of ``depth``."""
+    return SSVDAG_TABLE_AT + (max(depth - LEAF_DEPTH, 0) << SHORT_BITS)
 
 
 def level_bases(f: SvdagFile, table: int) -> NDArray[np.int64]:
@@ -74,19 +76,18 @@ def level_bases(f: SvdagFile, table: int) -> NDArray[np.int64]:
     return bases
 
 
-def short_pairs(f: SvdagFile, level: int, base: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """The short table of a level below the root of a checked file: its first
-    ``min(8192, nodes)`` nodes' device names and masks (an interior node's header, a
-    leaf's block mask), ``(names, masks)``."""
-    info = f.levels[level]
-    part = np.ascontiguousarray(f.words[info.offset : info.offset + info.words], "<u4")
-    if level == f.depth - LEAF_DEPTH:  # the leaf level: two words a leaf
-        count = min(SHORT_NODES, info.nodes)
-        lo, hi = part[0 : 2 * count : 2], part[1 : 2 * count : 2]
-        return base + 2 * np.arange(count), leaf_blocks(lo, hi).astype(np.int64)
-    starts = short_starts(f, level)
-    headers = part.view("<u2")[starts].astype(np.int64)
-    return base + starts, headers
+def fill_table(out: NDArray[np.uint32], f: SvdagFile, sym: SymmetricDag, table: int) -> None:
+    """The table's words (of a checked file and its symmetric DAG) into ``out``: level
+    bases, root mirror and name, and each interior level's short table (the device
+    names of its first ``min(8192, nodes)`` nodes)."""
+    bases = level_bases(f, table)
+    out[: bases.shape[0]] = bases
+    out[ROOT_MIRROR_AT] = sym.root_transform
+    out[ROOT_AT] = bases[0]
+    for level in range(1, f.depth - LEAF_DEPTH):
+        names = bases[level] + short_starts(f, level)
+        at = SSVDAG_TABLE_AT + (level << SHORT_BITS)
+        out[at : at + names.shape[0]] = names
 
 
 def pointer_starts(lvl: SymmetricLevel) -> NDArray[np.int64]:
@@ -139,7 +140,7 @@ def child_headers(f: SvdagFile, sym: SymmetricDag) -> NDArray[np.uint16]:
 
 def device_words(f: SvdagFile, sym: SymmetricDag) -> NDArray[np.uint32]:
     """The device words of a checked SSVDAG file (its symmetric DAG ``sym``, in file
-    order): the table, the payload, two zeros, the mask bytes.
+    order): the table, the payload, two zeros, the child headers.
 
     Raises:
         ValueError: the words would hold names of ``2^31`` or more.
@@ -153,16 +154,7 @@ def device_words(f: SvdagFile, sym: SymmetricDag) -> NDArray[np.uint32]:
     out = np.zeros(total, dtype=np.uint32)
     out.view("<u2")[2 * first : 2 * first + masks.shape[0]] = masks
     out[MASKS_AT] = 2 * first - 2 * table  # (the payload's first halfword is name 2 table)
-    root_mirror = sym.root_transform
-    bases = level_bases(f, table)
-    out[: bases.shape[0]] = bases
-    out[ROOT_MIRROR_AT] = root_mirror
-    out[ROOT_AT] = bases[0]
-    for level in range(1, f.depth - 1):
-        names, headers = short_pairs(f, level, int(bases[level]))
-        at = SSVDAG_TABLE_AT + 2 * (level << SHORT_BITS)
-        out[at : at + 2 * names.shape[0] : 2] = names
-        out[at + 1 : at + 2 * names.shape[0] : 2] = headers
+    fill_table(out, f, sym, table)
     out[table : first - TAIL_WORDS] = f.words
     return out
 
