@@ -409,8 +409,9 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     // Descents: push the node, then to an interior node or a leaf follow the child
     // pointer (the child's rank among the present children: popcount below it);
     // to a 2x2x2 block take its voxels from the leaf word holding it (its z half).
-    intw new_node = node, new_mask = mask, new_mirror = mirror;
+    intw new_node = node, new_mask = mask;
 #ifdef TRACE_SSVDAG
+    intw new_mirror = mirror;
     if (lane_bits(down)) {
         ssvdag_descend(g, words, depth, down, child, &new_node, &new_mask, &new_mirror);
     }
@@ -473,7 +474,9 @@ static inline void lanes_step(Lanes *g, global const uint *restrict words, const
     }
     g->node = new_node;
     g->mask = new_mask;
-    g->mirror = new_mirror;
+#ifdef TRACE_SSVDAG
+    g->mirror = new_mirror;  // (the plain tracer's is the ray's)
+#endif
     g->t = found ? tc : moved ? t_exit : t;
     g->axis = found ? axc : moved ? (sx ? (intw)(0) : sy ? (intw)(1) : (intw)(2)) : g->axis;
     g->level = down ? lev + 1 : moved ? up : lev;
