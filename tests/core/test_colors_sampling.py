@@ -386,6 +386,19 @@ def test_triangles_alone_build_with_the_default_colour() -> None:
     assert np.all(red.voxel_colors == (255, 0, 0))
 
 
+def test_mtllib_lines_found_as_line_by_line() -> None:
+    """The OBJ's MTL names: the rest of each line whose first word is ``mtllib`` (found
+    without splitting every vertex and face line), for every kind of line end."""
+    from svdag_service.builder.material_sources import _arguments
+
+    text = (
+        "mtllib a.mtl\nv 1 2 3\n  mtllib   b c.mtl  \r\nxmtllib q\nmtllib\nmtllib\tx\x0b"
+        "mtllib y\rmtllib z\r\nfoo mtllib bar\n\u2028mtllib u\nv mtllib\nmtllib last\n"
+    ).encode() + b"\xff mtllib w\n"
+    assert _arguments(text, "mtllib") == ["a.mtl", "b c.mtl", "x", "y", "z", "u", "last"]
+    assert _arguments(b"v 1 2 3\n" * 1000, "mtllib") == []
+
+
 def test_cli_builds_a_zip_with_colours(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """``svdag build model.zip --colors --color-error E``: a version 2 file, the colour
     statistics, the archive's warnings on stderr and in the statistics."""

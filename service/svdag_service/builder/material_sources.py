@@ -26,6 +26,7 @@ import dataclasses
 import json
 import math
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -276,11 +277,23 @@ def _mtl_materials(obj: bytes, resolver: Any, budget: TextureBudget) -> dict[str
 def _arguments(text: bytes, keyword: str) -> list[str]:
     """The rest of each line of ``text`` that starts with ``keyword``."""
     out: list[str] = []
-    for line in text.decode("utf-8", errors="replace").splitlines():
-        words = line.strip().split(maxsplit=1)
-        if len(words) == 2 and words[0] == keyword:
-            out.append(words[1].strip())
+    for piece in _pieces_holding(text.decode("utf-8", errors="replace"), keyword):
+        for line in piece.splitlines():
+            words = line.strip().split(maxsplit=1)
+            if len(words) == 2 and words[0] == keyword:
+                out.append(words[1].strip())
     return out
+
+
+def _pieces_holding(text: str, word: str) -> Iterator[str]:
+    """The pieces of ``text`` between newlines that hold ``word``, in order (where an OBJ
+    names its MTL files: its vertex and face lines, most of it, are not split)."""
+    at = text.find(word)
+    while at >= 0:
+        end = text.find("\n", at)
+        end = len(text) if end < 0 else end
+        yield text[text.rfind("\n", 0, at) + 1 : end]
+        at = text.find(word, end)
 
 
 def _parse_mtl(text: bytes, resolver: Any, budget: TextureBudget) -> dict[str, SourceMaterial]:
