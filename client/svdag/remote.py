@@ -175,6 +175,7 @@ class RemoteDAG(DagQueries):
             if want <= self._size:
                 head = head + self._fetch(len(head), want)
         header, levels, start = fmt.decode_head(head, self._size)
+        fmt.require_plain(header)  # pages of words are read in place: the plain layout only
         self._header, self._levels, self._start = header, levels, start
         self._grid = Grid.from_header(header)
         self._lay = wq.Layout(
@@ -290,7 +291,8 @@ def open_remote(
         max_pages: pages the cache keeps.
 
     Raises:
-        FormatError: the stored file's header is not valid.
+        FormatError: the stored file's header is not valid, or it is not in the plain
+            layout (an SSVDAG file: download it and read it with DAG.load).
         NotFound: no such DAG; APIError: the server's other errors.
     """
     owns = False
