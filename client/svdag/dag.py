@@ -153,7 +153,10 @@ class DAG(DagQueries):
         load run the checks linear in the file (docs/format.md, checks 1-29 and 2.1-2.12,
         2.14-2.15), in chunks; checks 30, 2.13 and 31 run on :meth:`validate` (or with
         ``validate=True``), or when :attr:`nodes` or :attr:`stats` first build the
-        nodes. Bytes are checked whole at once (all checks), as ``DAG(bytes)``.
+        nodes. Bytes are checked whole at once (all checks), as ``DAG(bytes)``. An
+        SSVDAG file (``"encoding": "ssvdag"``) is decoded whole at load, path or bytes,
+        with all its checks, into the plain DAG's nodes and words in memory (about
+        35 bytes a plain node and its plain payload).
 
         Args:
             source: a file path, or the file's bytes.
