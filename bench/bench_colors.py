@@ -224,6 +224,10 @@ def _seconds(value: float) -> str:
     return "-" if math.isnan(value) else f"{value:.1f}"
 
 
+def _bits(value: float) -> str:
+    return f"{value:.2f}"
+
+
 def _pct(share: float) -> str:
     return f"{100 * share:+.1f}%"
 
@@ -291,38 +295,77 @@ Point = tuple[str, int, float]
 """(scene, depth, figure)."""
 
 
-def _verdict(title: str, points: list[Point], goal: float, show: Callable[[float], str]) -> None:
+def _verdict(points: list[Point], goal: float, show: Callable[[float], str]) -> str:
+    """Whether every point meets ``goal`` (at most), and the worst."""
     if not points:
-        print(f"  {title}: not measured")
-        return
-    misses = [p for p in points if p[2] > goal]
+        return "not measured"
+    misses = sum(p[2] > goal for p in points)
     worst = max(points, key=lambda p: p[2])
-    every = ", ".join(f"{s} d{d} {show(v)}" for s, d, v in points)
-    state = "met" if not misses else f"MISSED at {len(misses)} of {len(points)}"
-    print(f"  {title}: {state}; worst {show(worst[2])} ({worst[0]} d{worst[1]})\n    {every}")
+    state = "met" if not misses else f"MISSED at {misses} of {len(points)}"
+    return f"{state} (worst {show(worst[2])}, {worst[0]} d{worst[1]})"
 
 
-def print_summary(results: dict[str, list[Depth]]) -> None:
-    print("\nSummary against the goals of issue 14")
+def _cell(value: float, goal: float, show: Callable[[float], str]) -> str:
+    """A figure, marked ``!`` when it misses ``goal``."""
+    return show(value) + ("!" if value > goal else " ")
+
+
+def _slower(r: Depth, kind: str, error: int) -> float:
+    found = [x.figures.cpu_slower for x in r.rays if x.kind == kind and x.error == error]
+    return found[0] if found else math.nan
+
+
+def summary_table(rows: list[tuple[str, Depth]], ray_errors: list[int]) -> None:
+    """A row a scene and depth: what colours add to the build, bits at E=8, and how much
+    slower the rays are (CPU time) at each ray ``E``; ``!``: the goal missed."""
+    rays = "".join(f" {kind} E={e:<2}" for kind in ("camera", "random") for e in ray_errors)
+    print(
+        f"  {'scene':20} {'depth':>5} {'+build wall':>11} {'+build CPU':>11} {'E=8 bits':>9}{rays}"
+    )
+    for n, r in rows:
+        bits = r.coded[GOAL_ERROR].bits if GOAL_ERROR in r.coded else math.nan
+        goal_bits = GOAL_BITS if n in TEXTURED else math.inf
+        cells = "".join(
+            f" {_cell(_slower(r, kind, e), GOAL_RAYS, _pct):>{len(kind) + 5}}"
+            for kind in ("camera", "random")
+            for e in ray_errors
+        )
+        print(
+            f"  {n:20} {r.depth:>5} {_cell(r.overhead('wall'), GOAL_BUILD, _pct):>11} "
+            f"{_cell(r.overhead('cpu'), GOAL_BUILD, _pct):>11} "
+            f"{_cell(bits, goal_bits, _bits):>9}{cells}"
+        )
+
+
+def print_summary(results: dict[str, list[Depth]], args: argparse.Namespace) -> None:
+    print(
+        f"\nSummary against the goals of issue 14 (colour builds at E={args.build_error}; "
+        "rays: how much slower with colours, CPU time; !: the goal missed)"
+    )
     rows = [(name, r) for name, scene in results.items() for r in scene]
-    for which in ("wall", "cpu"):
-        points = [(n, r.depth, r.overhead(which)) for n, r in rows]
-        _verdict(f"colours add <= 50 % build time ({which})", points, GOAL_BUILD, _pct)
+    summary_table(rows, args.ray_errors)
+    build = [
+        f"{which} {_verdict([(n, r.depth, r.overhead(which)) for n, r in rows], GOAL_BUILD, _pct)}"
+        for which in ("wall", "cpu")
+    ]
+    print(f"  colours add <= 50 % build time: {'; '.join(build)}")
     bits = [
         (n, r.depth, r.coded[GOAL_ERROR].bits)
         for n, r in rows
         if n in TEXTURED and GOAL_ERROR in r.coded
     ]
-    _verdict("<= 2 bits/voxel at E=8, textured meshes", bits, GOAL_BITS, lambda v: f"{v:.2f}")
+    print(f"  <= 2 bits/voxel at E=8 on the textured meshes: {_verdict(bits, GOAL_BITS, _bits)}")
     for kind in ("camera", "random"):
-        for clock, slower in (("wall", "slower"), ("cpu", "cpu_slower")):
+        verdicts = []
+        for clock, slower in (("wall", "slower"), ("CPU", "cpu_slower")):
             points = [
                 (f"{n} E={x.error}", r.depth, float(getattr(x.figures, slower)))
                 for n, r in rows
                 for x in r.rays
                 if x.kind == kind
             ]
-            _verdict(f"<= 15 % slower {kind} rays ({clock})", points, GOAL_RAYS, _pct)
+            verdicts.append(f"{clock} {_verdict(points, GOAL_RAYS, _pct)}")
+        print(f"  <= 15 % slower {kind} rays: {'; '.join(verdicts)}")
 
 
 # --- the run ----------------------------------------------------------------------------
@@ -395,7 +438,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[Depth]]:
         deadline = start + args.budget * (i + 1) / len(args.scenes)
         results[name] = run_scene(name, deadline, args)
         print_scene(name, results[name], args)
-    print_summary(results)
+    print_summary(results, args)
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"\n{time.perf_counter() - start:.0f} s in all; load average at the end {load}")
     return results
