@@ -1,11 +1,10 @@
 // ssvdag.h's descent, lane by lane, for trace_rays_simd (trace_simd.h with
 // -DTRACE_SSVDAG): every load a masked gather of the lanes that descend.
 
-// Pairs of words: lane l of the lanes of m reads base[index_l] and base[index_l + 1]
-// into *lo and *hi (the other lanes keep theirs). Each lane's two words are one
-// 64-bit load: with AVX-512 two 8-lane qword gathers, which load as many elements
-// as one 16-lane word gather. Likewise to and from the private stacks, whose
-// entries are (node, mask word) pairs of ints: p[2 index_l], p[2 index_l + 1].
+// The private stack's entries are (node, mask word) pairs of ints, lane l's of
+// row index_l at p[2 index_l], p[2 index_l + 1]: a push or a pop of the lanes of
+// m writes or reads both as one 64-bit access, with AVX-512 two 8-lane qword
+// scatters or gathers (as many elements as one 16-lane word scatter or gather).
 #if SIMD_AVX512
 typedef long v8l __attribute__((vector_size(64)));
 typedef int v8i __attribute__((vector_size(32)));
@@ -23,15 +22,6 @@ static inline void unpair(v8l x, v8l y, intw *lo, intw *hi) {
                                            20, 22, 24, 26, 28, 30));
     *hi = as_int16(__builtin_shufflevector((v16i)x, (v16i)y, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19,
                                            21, 23, 25, 27, 29, 31));
-}
-static inline void gather_pairs(global const uint *restrict base, intw index, intw m, intw *lo,
-                                intw *hi) {
-    const uint bits = lane_bits(m);
-    const v8l x = __builtin_ia32_gathersiv8di(PAIRS_LOW(*lo, *hi), base, LOW8(index),
-                                              (uchar)bits, 4);
-    const v8l y = __builtin_ia32_gathersiv8di(PAIRS_HIGH(*lo, *hi), base, HIGH8(index),
-                                              (uchar)(bits >> 8), 4);
-    unpair(x, y, lo, hi);
 }
 static inline void scatter_pairs(int *base, intw index, intw m, intw lo, intw hi) {
     const uint bits = lane_bits(m);
@@ -52,11 +42,6 @@ static inline void gather_private_pairs(const int *base, intw index, intw m, int
 #undef PAIRS_LOW
 #undef PAIRS_HIGH
 #else
-static inline void gather_pairs(global const uint *restrict base, intw index, intw m, intw *lo,
-                                intw *hi) {
-    *lo = gather_global(base, index, m, *lo);
-    *hi = gather_global(base, index + 1, m, *hi);
-}
 static inline void scatter_pairs(int *base, intw index, intw m, intw lo, intw hi) {
     scatter_private(base, 2 * index, m, lo);
     scatter_private(base, 2 * index + 1, m, hi);
@@ -99,11 +84,12 @@ static inline intw ssvdag_halfw(global const uint *restrict words, intw p, intw 
 // ssvdag_down in the lanes of m: the child in stored slot `slot` of the interior
 // node `node` (level `level`, header `header`) becomes *child, *child_mask, and
 // its pointer's mirror is XORed into *mirror; the other lanes keep theirs. Loads:
-// the pointer (two words: a long one may straddle them) beside the pointer's child
-// header, then the name (needed by the child's own descent only): a short pointer's to an interior node from the level's
-// pairs, the others the level's base plus the pointer's value (a leaf: plus twice
-// its number). The lanes of `block` (descending into a leaf's 2x2x2 block) read the
-// word at block_at into *block_word with the pointer's load.
+// the pointer's word (and the next, for a long pointer that straddles two) beside
+// the pointer's child header, then the child's name (which only the child's own
+// descent needs): a short pointer's to an interior node from the level's short
+// table, a long one's the level's base plus its value, a leaf's the leaf level's
+// base plus twice its number. The lanes of `block` (descending into a leaf's 2x2x2
+// block) read the word at block_at into *block_word with the pointer's load.
 static inline void ssvdag_downw(global const uint *restrict words, const intw m,
                                 const intw level, const int depth, const intw node,
                                 const intw header, const intw slot, intw *child,
@@ -111,18 +97,19 @@ static inline void ssvdag_downw(global const uint *restrict words, const intw m,
                                 const intw block_at, intw *block_word) {
     const intw below = ((intw)(1) << slot) - 1;
     const intw p = node + 1 + popcount16w(header & (below | (below << 8)));
-    intw w0 = 0, w1 = 0;
-    gather_pairs(words, m ? p >> 1 : block_at, m | block, &w0, &w1);
+    const intw w0 = gather_global(words, m ? p >> 1 : block_at, m | block, 0);
     *block_word = w0;
     const intw child_header = ssvdag_halfw(words, (int)words[SSVDAG_MASKS] + p, m);
     const intw odd = (p & 1) != 0;  // (a vector ?: selects by each lane's sign bit)
+    const intw is_long = m & (((header >> (slot + 8)) & 1) != 0);
+    const intw straddles = is_long & odd;  // (its high half in the next word)
+    const intw w1 = lane_bits(straddles) ? gather_global(words, (p >> 1) + 1, straddles, 0) : 0;
     const intw v = odd ? ((w0 >> 16) & 0xffff) | (w1 << 16) : w0;  // (a long value)
     const intw lo = v & 0xffff;
-    const intw is_long = m & (((header >> (slot + 8)) & 1) != 0);
     const intw next = level + 1;
     const intw to_leaf = m & (next == depth - LEAF_DEPTH);
     const intw pair = m & ~is_long & ~to_leaf;  // (names from the short table)
-    const intw based = m & (is_long | to_leaf);
+    const intw based = is_long & ~to_leaf;  // (a leaf's base is the leaf level's)
     const intw number =
         is_long ? v & ((1 << SSVDAG_LONG_BITS) - 1) : lo & ((1 << SSVDAG_SHORT_BITS) - 1);
     intw name = *child;
@@ -131,8 +118,10 @@ static inline void ssvdag_downw(global const uint *restrict words, const intw m,
     }
     if (lane_bits(based)) {
         const intw base = gather_global(words, SSVDAG_BASE(next), based, 0);
-        name = based ? base + (to_leaf ? 2 * number : number) : name;
+        name = based ? base + number : name;
     }
+    const int leaves = (int)words[SSVDAG_BASE(depth - LEAF_DEPTH)];
+    name = to_leaf ? leaves + 2 * number : name;
     const intw t = is_long ? (v >> SSVDAG_LONG_BITS) & 7 : lo >> SSVDAG_SHORT_BITS;
     *child = name;
     *child_mask = m ? child_header : *child_mask;

@@ -201,3 +201,15 @@ def test_the_program_resolves_to_one_text() -> None:
     assert not re.search(r'^\s*#\s*include\s*"', source, re.MULTILINE)
     assert "#define TRACE_SSVDAG" in source
     assert "kernel void trace_rays_simd" in source
+
+
+def test_the_portable_lanes_agree() -> None:
+    """-DTRACE_NO_GATHER (the lane operations of machines without AVX-512) on long pointers."""
+    rng = np.random.default_rng(6)
+    plain, ssvdag = both_files(rng.integers(0, 256, (300_000, 3)), 8)
+    o, d = mixed_rays(rng, 20_000, 256)
+    a = trace.trace_grid(plain, o, d)
+    b = trace.trace_grid(ssvdag, o, d, options=("-DTRACE_NO_GATHER",))
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.voxel, b.voxel)
+    np.testing.assert_array_equal(a.axis, b.axis)
