@@ -1,4 +1,5 @@
-"""``svdag export IN.svdag --to vdb|hashdag|binvox -o OUT``: a DAG as another program's file.
+"""``svdag export IN.svdag --to vdb|hashdag|binvox -o OUT``: a DAG as another program's file
+(``--to vdb --level-set``: an OpenVDB level set of its voxels' surface).
 
 Writes OUT whole or not at all (``docs/export.md`` describes each format). ``hashdag``
 writes ``*.basic_dag.dag.bin`` and, for a DAG with colours, the
@@ -18,7 +19,7 @@ from pathlib import Path
 from svdag.dag import DAG
 from svdag.exceptions import SvdagError
 from svdag.export import ExportError, export_binvox, export_hashdag, export_hashdag_colors
-from svdag.export.vdb import export_vdb
+from svdag.export.vdb import HALF_WIDTH, export_vdb
 
 TARGETS = ("vdb", "hashdag", "binvox")
 HASHDAG_DAG = ".basic_dag.dag.bin"
@@ -43,6 +44,20 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="the file to write (default: IN with the format's suffix; for hashdag, a name "
         f"not ending in {HASHDAG_DAG} gets it appended)",
     )
+    parser.add_argument(
+        "--level-set",
+        action="store_true",
+        help="with --to vdb: a FloatGrid narrow band level set of the voxels' surface (grid "
+        "'surface') instead of the BoolGrid",
+    )
+    parser.add_argument(
+        "--half-width",
+        type=float,
+        default=HALF_WIDTH,
+        metavar="VOXELS",
+        help="with --level-set: the band, voxels each side of the surface "
+        f"(default {HALF_WIDTH:g})",
+    )
     parser.add_argument("-q", "--quiet", action="store_true", help="no summary line")
     parser.set_defaults(func=run_export)
 
@@ -62,10 +77,11 @@ def _output(args: argparse.Namespace) -> Path:
     return source.with_name(source.name.removesuffix(".svdag") + _SUFFIX[args.to])
 
 
-def _write(dag: DAG, target: str, out: Path) -> list[Path]:
+def _write(dag: DAG, args: argparse.Namespace, out: Path) -> list[Path]:
     """Export; the files written."""
+    target = args.to
     if target == "vdb":
-        export_vdb(dag, out)
+        export_vdb(dag, out, level_set=args.level_set, half_width=args.half_width)
     elif target == "binvox":
         export_binvox(dag, out)
     else:
@@ -85,10 +101,16 @@ def run_export(args: argparse.Namespace) -> int:
     except (SvdagError, OSError) as exc:
         print(f"svdag: {args.input}: {exc}", file=sys.stderr)
         return 2
+    if (args.level_set or args.half_width != HALF_WIDTH) and args.to != "vdb":
+        print("svdag: --level-set and --half-width need --to vdb", file=sys.stderr)
+        return 2
+    if not args.half_width > 0:
+        print(f"svdag: --half-width must be positive, not {args.half_width:g}", file=sys.stderr)
+        return 2
     out = _output(args)
     start = time.perf_counter()
     try:
-        written = _write(dag, args.to, out)
+        written = _write(dag, args, out)
     except (ExportError, OSError) as exc:
         print(f"svdag: {exc}", file=sys.stderr)
         return 1

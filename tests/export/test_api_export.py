@@ -110,6 +110,29 @@ def test_vdb(
     assert {g["name"] for g in found["info"]} == {"density", "color"}
 
 
+def test_vdb_levelset(
+    openvdb_python: str,
+    service: Service,
+    ids: dict[str, str],
+    random_dags: dict[str, DAG],
+    tmp_path: Path,
+) -> None:
+    """vdb-levelset: one FloatGrid level set, negative exactly at the DAG's set voxels."""
+    got = service.http.get(f"/dag/{ids['d5']}/export/vdb-levelset", timeout=600)
+    assert got.status_code == 200, got.text
+    assert got.headers["content-disposition"].endswith('.surface.vdb"')
+    out = tmp_path / "got.vdb"
+    out.write_bytes(got.content)
+    found = read_vdb(openvdb_python, out, tmp_path)
+    (grid,) = found["info"]
+    assert (grid["name"], grid["class"]) == ("surface", "level set")
+    dense = random_dags["d5"].to_dense()
+    voxels, values = found["surface"], found["surface_values"]
+    inside = np.all((voxels >= 0) & (voxels < dense.shape[0]), axis=1)
+    assert np.all(values[~inside] > 0)
+    np.testing.assert_array_equal(values[inside] < 0, dense[tuple(voxels[inside].T)])
+
+
 @pytest.mark.parametrize(
     ("name", "fmt", "status", "words"),
     [
@@ -133,7 +156,7 @@ def test_openapi_declares_the_formats_and_limits(service: Service) -> None:
     doc = service.http.get("/openapi.json").json()
     op = doc["paths"]["/dag/{dag_id}/export/{format}"]["get"]
     fmt = next(p for p in op["parameters"] if p["name"] == "format")
-    assert fmt["schema"]["enum"] == ["vdb", "hashdag", "hashdag-colors", "binvox"]
+    assert fmt["schema"]["enum"] == ["vdb", "vdb-levelset", "hashdag", "hashdag-colors", "binvox"]
     assert op["x-limits"]["binvox_max_resolution"] == 1024
     assert op["x-limits"]["max_bytes"] > 0
     length = op["responses"]["200"]["headers"]["Content-Length"]["schema"]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import io
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -11,8 +13,16 @@ import pytest
 
 from svdag import DAG
 from svdag.export import MissingDependency, export_vdb, find_openvdb_python
-from svdag.export.vdb import GRID_NAME, PYTHON_ENV
-from tests.export.conftest import ORIGIN, SIZE, assert_same_voxels, paint, read_vdb
+from svdag.export.vdb import GRID_NAME, HALF_WIDTH, LEVEL_SET_NAME, PYTHON_ENV
+from tests.export.conftest import (
+    ORIGIN,
+    SIZE,
+    assert_same_voxels,
+    dag_of,
+    paint,
+    random_dense,
+    read_vdb,
+)
 
 
 def check(found: dict[str, object], dag: DAG) -> None:
@@ -94,3 +104,105 @@ def test_without_the_module_the_message_names_the_package(
     with pytest.raises(MissingDependency, match=r"python3-openvdb .*apt-get install"):
         export_vdb(random_dags["d3"], tmp_path / "x.vdb")
     assert list(tmp_path.iterdir()) == []
+
+
+PAD = 4  # voxels around the grid the band may reach: more than HALF_WIDTH
+
+
+def _beside(solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The solid voxels with an empty face neighbour, and the empty ones with a solid one
+    (``solid``'s border is empty: the rolls' wrap-around adds nothing)."""
+    near_empty = np.zeros_like(solid)
+    near_solid = np.zeros_like(solid)
+    for axis in range(3):
+        for step in (1, -1):
+            rolled = np.roll(solid, step, axis=axis)
+            near_empty |= ~rolled
+            near_solid |= rolled
+    return solid & near_empty, ~solid & near_solid
+
+
+def _shapes() -> dict[str, np.ndarray]:
+    """A ball joined to a box, a box with an enclosed cavity, random voxels, the full grid,
+    nothing."""
+    i, j, k = np.indices((32, 32, 32))
+    ball = (i - 12) ** 2 + (j - 14) ** 2 + (k - 13) ** 2 <= 81
+    box = (i >= 18) & (i < 30) & (j >= 3) & (j < 9) & (k >= 5) & (k < 27)
+    hollow = np.zeros((32, 32, 32), dtype=bool)
+    hollow[4:20, 6:22, 8:24] = True
+    hollow[9:15, 11:17, 13:19] = False
+    return {
+        "ball-and-box": ball | box,
+        "hollow": hollow,
+        "random": random_dense(5, 5, 0.4),
+        "full": np.ones((16, 16, 16), dtype=bool),
+        "empty": np.zeros((16, 16, 16), dtype=bool),
+    }
+
+
+@pytest.mark.parametrize("name", ["ball-and-box", "hollow", "random", "full", "empty"])
+def test_a_level_set_has_the_voxels_surface(openvdb_python: str, name: str, tmp_path: Path) -> None:
+    """A FloatGrid level set of the DAG's transform: negative exactly at the set voxels;
+    active within HALF_WIDTH voxels of the boundary; half a voxel from it beside every
+    face (-s/2 in, +s/2 out), and the exact distance to the nearest box elsewhere."""
+    dense = _shapes()[name]
+    dag = dag_of(dense)
+    out = tmp_path / f"{name}.vdb"
+    export_vdb(dag, out, level_set=True)
+    found = read_vdb(openvdb_python, out, tmp_path)
+    (grid,) = found["info"]
+    s = dag.grid.voxel_size
+    assert (grid["name"], grid["type"], grid["class"]) == (LEVEL_SET_NAME, "float", "level set")
+    assert grid["background"] == pytest.approx(HALF_WIDTH * s)
+    assert grid["voxel_size"] == pytest.approx([s] * 3, rel=1e-12)
+    assert grid["index_origin"] == pytest.approx([o + s / 2 for o in dag.grid.origin], abs=1e-12)
+    voxels = found[LEVEL_SET_NAME].reshape(-1, 3)
+    values = found[f"{LEVEL_SET_NAME}_values"].reshape(-1)
+    solid = np.pad(dense, PAD)
+    inside_pad = np.all((voxels >= -PAD) & (voxels < dag.resolution + PAD), axis=1)
+    assert inside_pad.all(), "the band reaches further than HALF_WIDTH voxels"
+    np.testing.assert_array_equal(values < 0, solid[tuple((voxels + PAD).T)])
+    assert np.all(np.abs(values) < HALF_WIDTH * s)
+    index = {tuple(v): i for i, v in enumerate(voxels.tolist())}
+    for band, sign in zip(_beside(solid), (-1, 1), strict=True):
+        rows = [index.get(tuple(v), -1) for v in (np.argwhere(band) - PAD).tolist()]
+        if rows:
+            assert min(rows) >= 0, "a voxel beside the surface is not in the band"
+            np.testing.assert_allclose(values[rows], sign * s / 2, rtol=1e-5)
+    if voxels.shape[0]:
+        pick = np.random.default_rng(0).choice(voxels.shape[0], 200)
+        for row in pick.tolist():
+            assert values[row] == pytest.approx(_distance(solid, voxels[row] + PAD) * s, rel=1e-5)
+
+
+def _distance(solid: np.ndarray, voxel: np.ndarray) -> float:
+    """The signed distance from ``voxel``'s centre to the boundary of ``solid``'s boxes,
+    voxel sizes, by brute force."""
+    other = np.argwhere(solid != solid[tuple(voxel)])
+    gaps = np.maximum(np.abs(other - voxel) - 0.5, 0.0)
+    d = float(np.sqrt((gaps**2).sum(axis=1)).min())
+    return -d if solid[tuple(voxel)] else d
+
+
+def test_the_level_set_cli(
+    openvdb_python: str, random_dags: dict[str, DAG], tmp_path: Path
+) -> None:
+    source = tmp_path / "d5.svdag"
+    source.write_bytes(random_dags["d5"].to_bytes())
+    out = tmp_path / "d5.vdb"
+    done = subprocess.run(
+        [sys.executable, "-m", "svdag.cli", "export", str(source), "--to", "vdb",
+         "--level-set", "--half-width", "2", "-o", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    (grid,) = read_vdb(openvdb_python, out, tmp_path)["info"]
+    assert grid["class"] == "level set"
+    assert grid["background"] == pytest.approx(2 * random_dags["d5"].grid.voxel_size)
+    wrong = subprocess.run(
+        [sys.executable, "-m", "svdag.cli", "export", str(source), "--to", "binvox",
+         "--level-set"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert wrong.returncode == 2
+    assert "--level-set" in wrong.stderr

@@ -4,8 +4,8 @@ Run by the tests with the Python that has the module (Debian's ``/usr/bin/python
 ``python3-openvdb``): ``python3 vdb_dump.py IN.vdb OUT_DIR`` writes ``OUT_DIR/info.json``
 (per grid: name, type, voxel size, index (0, 0, 0) in world coordinates, metadata,
 active voxel count) and, per grid, ``OUT_DIR/{name}.npy``: its active voxels, int64
-(n, 3), tiles expanded voxel by voxel, and for a vector grid ``{name}_values.npy``,
-float32 (n, 3), their values in the same order.
+(n, 3), tiles expanded voxel by voxel, and for a vector or float grid
+``{name}_values.npy``, float32 (n, 3) or (n,), their values in the same order.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def main(source: str, target: str) -> None:
     for grid in grids:
         coords, values = active(grid)
         np.save(out / f"{grid.name}.npy", coords)
-        if values.ndim == 2:
+        if values.ndim == 2 or grid.valueTypeName == "float":
             np.save(out / f"{grid.name}_values.npy", values.astype(np.float32))
         meta = {
             k: v if isinstance(v, int | float | str) else list(v) for k, v in grid.metadata.items()
@@ -60,6 +60,8 @@ def main(source: str, target: str) -> None:
             {
                 "name": grid.name,
                 "type": grid.valueTypeName,
+                "class": str(grid.gridClass),
+                "background": grid.background if grid.valueTypeName == "float" else None,
                 "voxel_size": list(grid.transform.voxelSize()),
                 "index_origin": list(grid.transform.indexToWorld((0, 0, 0))),
                 "active": grid.activeVoxelCount(),

@@ -7,7 +7,9 @@ definition and bounded to 1024^3). ``docs/export.md`` describes each file and ho
 svdag's voxels, child order and leaf bits map onto it.
 
 - :func:`export_vdb` (``.vdb``): a ``BoolGrid`` and, with colours, a ``Vec3SGrid``
-  ``color``, made by OpenVDB's Python module (Debian's ``python3-openvdb``);
+  ``color``, made by OpenVDB's Python module (Debian's ``python3-openvdb``); format
+  ``vdb-levelset``: ``export_vdb(..., level_set=True)``, a ``FloatGrid`` narrow band
+  level set of the voxels' surface;
 - :func:`export_hashdag` (``.basic_dag.dag.bin``) and :func:`export_hashdag_colors`
   (``.basic_dag.uncompressed_colors.bin``): HashDAG's basic DAG and its colours;
 - :func:`export_binvox` (``.binvox``).
@@ -17,6 +19,7 @@ May import: numpy and :mod:`svdag`'s modules (never the :mod:`svdag` package its
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Literal
 
@@ -29,7 +32,12 @@ from svdag.export.hashdag import (
     hashdag_bytes,
     hashdag_colors_bytes,
 )
-from svdag.export.vdb import export_vdb, find_openvdb_python, vdb_bytes_estimate
+from svdag.export.vdb import (
+    export_vdb,
+    find_openvdb_python,
+    level_set_bytes_estimate,
+    vdb_bytes_estimate,
+)
 
 __all__ = [
     "EXPORTERS",
@@ -49,17 +57,19 @@ __all__ = [
     "find_openvdb_python",
 ]
 
-Format = Literal["vdb", "hashdag", "hashdag-colors", "binvox"]
-FORMATS: tuple[Format, ...] = ("vdb", "hashdag", "hashdag-colors", "binvox")
+Format = Literal["vdb", "vdb-levelset", "hashdag", "hashdag-colors", "binvox"]
+FORMATS: tuple[Format, ...] = ("vdb", "vdb-levelset", "hashdag", "hashdag-colors", "binvox")
 
 EXPORTERS: dict[str, Callable[..., None]] = {
     "vdb": export_vdb,
+    "vdb-levelset": functools.partial(export_vdb, level_set=True),
     "hashdag": export_hashdag,
     "hashdag-colors": export_hashdag_colors,
     "binvox": export_binvox,
 }
 _SIZES: dict[str, Callable[[DAG], int]] = {
     "vdb": vdb_bytes_estimate,
+    "vdb-levelset": level_set_bytes_estimate,
     "hashdag": hashdag_bytes,
     "hashdag-colors": hashdag_colors_bytes,
     "binvox": binvox_bytes_bound,
@@ -68,7 +78,7 @@ _SIZES: dict[str, Callable[[DAG], int]] = {
 
 def estimate_bytes(dag: DAG, fmt: str) -> int:
     """The size of ``fmt``'s export of ``dag``: exact for HashDAG, an upper bound for binvox,
-    an estimate for VDB (computed from the DAG, before any export)."""
+    an estimate for VDB and its level set (computed from the DAG, before any export)."""
     return _SIZES[fmt](dag)
 
 

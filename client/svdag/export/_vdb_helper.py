@@ -14,6 +14,10 @@ and a little-endian u64 length followed by that many bytes:
 - ``B``: blocks of 8^3 voxels, int32 (m, 3) minimum voxels, then uint64 (m, 8) the
   masks of their eight 4^3 leaves (leaf ``dx + 2 dy + 4 dz``, bit ``x + 4 y + 16 z``);
 - ``C``: the same, then uint8 (m, 8, 64, 3) the sRGB colour of each voxel;
+- ``F`` (with ``level_set``, the half-width in voxels, in the header, instead of the
+  others): u64 ``m``, int32 (m, 3) minimum voxels of 8^3 blocks and float32
+  (m, 8, 8, 8) their values indexed [x][y][z], the background (``level_set`` voxel
+  sizes) where inactive: a ``FloatGrid`` level set, its inactive signs flood-filled;
 - ``E``: the end: the grids are written to OUT.vdb, one JSON line of counts goes to
   stdout, and the script exits 0.
 """
@@ -125,10 +129,31 @@ def make_grid(kind: Any, name: str, transform: Any) -> Any:
     return grid
 
 
+def level_set(header: dict[str, Any], stream: BinaryIO, transform: Any) -> Any:
+    """The level set of the ``F`` records' blocks."""
+    background = float(header["level_set"]) * float(header["voxel_size"])
+    grid = make_grid(lambda: vdb.FloatGrid(background), header["name"], transform)
+    grid.gridClass = vdb.GridClass.LEVEL_SET
+    while True:
+        tag = read_exact(stream, 1)
+        (length,) = struct.unpack("<Q", read_exact(stream, 8))
+        payload = read_exact(stream, length)
+        if tag == b"E":
+            break
+        (m,) = struct.unpack_from("<Q", payload)
+        origins = np.frombuffer(payload, "<i4", 3 * m, 8).reshape(m, 3).astype(np.int64)
+        values = np.frombuffer(payload, "<f4", m * 512, 8 + 12 * m).reshape(m, 8, 8, 8)
+        copy_blocks(grid, origins, values)
+    grid.signedFloodFill()
+    return grid
+
+
 def build(header: dict[str, Any], stream: BinaryIO) -> tuple[Any, Any]:
     matrix = [[header["voxel_size"] if i == j else 0.0 for j in range(4)] for i in range(3)]
     matrix.append([*header["translation"], 1.0])
     transform = vdb.createLinearTransform(matrix)
+    if header.get("level_set"):
+        return level_set(header, stream, transform), None
     voxels = make_grid(vdb.BoolGrid, header["name"], transform)
     colors = make_grid(vdb.Vec3SGrid, "color", transform) if header["colors"] else None
     while True:

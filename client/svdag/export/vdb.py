@@ -1,4 +1,5 @@
-"""OpenVDB (``.vdb``): a ``BoolGrid`` of the voxels, and a ``Vec3SGrid`` ``color``.
+"""OpenVDB (``.vdb``): a ``BoolGrid`` of the voxels, and a ``Vec3SGrid`` ``color``; or,
+with ``level_set``, a ``FloatGrid`` narrow band level set of their surface.
 
 The grids are made by OpenVDB's own Python module, sparsely: every full subtree of 8^3
 voxels or more is one tile (``fill``), every other non-empty 8^3 block one leaf node
@@ -7,6 +8,13 @@ index ``(i, j, k)`` (a VDB voxel's centre) at the centre of svdag's voxel ``(i, 
 voxel size ``s``, translation ``origin + s / 2``, so Blender, Houdini and ``vdb_print``
 show it at the mesh's place and scale. With colours, ``color`` holds each voxel's 8-bit
 sRGB colour divided by 255 (not linearized), active exactly on the set voxels.
+
+The level set (``export_vdb(..., level_set=True)``, grid ``surface``, class level set):
+the exact signed distance in mesh units from each voxel's centre to the boundary of the
+set voxels' boxes, negative inside, active where it is under ``half_width`` voxel sizes
+(:mod:`svdag.export.levelset`, computed sparsely, block by block), the background
+``half_width`` voxel sizes, the inactive values' signs set by OpenVDB's
+``signedFloodFill``; the same transform. Colours are not part of it.
 
 Debian's ``python3-openvdb`` is built for Debian's ``/usr/bin/python3`` and numpy, not
 for this interpreter, so the grids are built in a child process of the Python that has
@@ -30,6 +38,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -47,10 +56,21 @@ from svdag.export._output import (
 )
 from svdag.export.walk import Piece, leaf_prefix, walk
 
-__all__ = ["GRID_NAME", "export_vdb", "find_openvdb_python", "vdb_bytes_estimate"]
+__all__ = [
+    "GRID_NAME",
+    "LEVEL_SET_NAME",
+    "export_vdb",
+    "find_openvdb_python",
+    "level_set_bytes_estimate",
+    "vdb_bytes_estimate",
+]
 
 GRID_NAME = "density"
 """The voxels' grid (Blender shows a volume's ``density`` grid by default)."""
+LEVEL_SET_NAME = "surface"
+"""The level set's grid."""
+HALF_WIDTH = 3.0
+"""The level set's band: voxels each side of the surface (OpenVDB's default)."""
 PYTHON_ENV = "SVDAG_OPENVDB_PYTHON"
 HELPER = Path(__file__).with_name("_vdb_helper.py")
 _CANDIDATES = (sys.executable, "/usr/bin/python3")
@@ -97,6 +117,14 @@ def vdb_bytes_estimate(dag: DAG) -> int:
     if getattr(dag, "has_colors", False):
         size += 12 * dag.voxels + 100 * blocks
     return size
+
+
+def level_set_bytes_estimate(dag: DAG, half_width: float = HALF_WIDTH) -> int:
+    """About the size of a level set export: some 1 KiB per voxel of band width for each
+    non-empty 8^3 block (a float leaf is 2 KiB; an estimate)."""
+    levels = dag.nodes.svo_level_nodes()
+    blocks = levels[-2] if len(levels) >= 2 else 1
+    return 4096 + int(1024 * max(half_width, 1.0)) * blocks
 
 
 def _record(tag: bytes, *parts: NDArray[Any]) -> bytes:
@@ -157,14 +185,28 @@ def _records(dag: DAG) -> Iterator[bytes]:
     yield _record(b"E")
 
 
-def _header(dag: DAG, name: str) -> bytes:
+def _band_records(dag: DAG, half_width: float) -> Iterator[bytes]:
+    """The helper's input of a level set: the band's blocks, the end."""
+    from svdag.export.levelset import band_blocks
+
+    size = float(dag.grid.voxel_size)
+    background = np.float32(half_width * size)
+    for origins, values, band in band_blocks(dag, half_width):
+        world = np.where(band, values * np.float32(size), background).astype("<f4")
+        head = np.frombuffer(struct.pack("<Q", origins.shape[0]), np.uint8)
+        yield _record(b"F", head, origins.astype("<i4"), world)
+    yield _record(b"E")
+
+
+def _header(dag: DAG, name: str, half_width: float | None = None) -> bytes:
     grid = dag.grid
     s = float(grid.voxel_size)
     header = {
         "name": name,
         "voxel_size": s,
         "translation": [float(c) + 0.5 * s for c in grid.origin],
-        "colors": bool(getattr(dag, "has_colors", False)),
+        "level_set": half_width,
+        "colors": half_width is None and bool(getattr(dag, "has_colors", False)),
         "metadata": {
             "svdag_depth": dag.depth,
             "svdag_voxels": dag.voxels,
@@ -174,7 +216,20 @@ def _header(dag: DAG, name: str) -> bytes:
     return json.dumps(header).encode() + b"\n"
 
 
-def _run_helper(dag: DAG, path: Path, name: str, timeout: float | None) -> dict[str, Any]:
+@dataclass(frozen=True)
+class _Job:
+    """What the helper makes: the grid's name and, for a level set, its half-width."""
+
+    name: str
+    half_width: float | None = None
+
+    def records(self, dag: DAG) -> Iterator[bytes]:
+        if self.half_width is None:
+            return _records(dag)
+        return _band_records(dag, self.half_width)
+
+
+def _run_helper(dag: DAG, path: Path, job: _Job, timeout: float | None) -> dict[str, Any]:
     """Build ``path`` in the helper; its counts."""
     python = find_openvdb_python()
     with tempfile.TemporaryFile() as errors, tempfile.TemporaryFile() as answer:
@@ -185,7 +240,7 @@ def _run_helper(dag: DAG, path: Path, name: str, timeout: float | None) -> dict[
             stderr=errors,
         )
         try:
-            _feed(proc, dag, name)
+            _feed(proc, dag, job)
             proc.wait(timeout)
         except subprocess.TimeoutExpired:
             proc.kill()
@@ -202,12 +257,12 @@ def _run_helper(dag: DAG, path: Path, name: str, timeout: float | None) -> dict[
         return counts
 
 
-def _feed(proc: subprocess.Popen[bytes], dag: DAG, name: str) -> None:
+def _feed(proc: subprocess.Popen[bytes], dag: DAG, job: _Job) -> None:
     pipe: IO[bytes] | None = proc.stdin
     assert pipe is not None
     try:
-        pipe.write(_header(dag, name))
-        for record in _records(dag):
+        pipe.write(_header(dag, job.name, job.half_width))
+        for record in job.records(dag):
             pipe.write(record)
     except BrokenPipeError:
         pass  # the helper died: its exit status and stderr say why
@@ -222,33 +277,48 @@ def _tail(f: IO[bytes]) -> str:
     return text[-2000:] or "no message"
 
 
+def _job(name: str | None, limit: int | None, level_set: bool, half_width: float) -> _Job:
+    if not level_set:
+        return _Job(name or GRID_NAME)
+    if not half_width > 0:
+        raise ValueError(f"the level set's half-width must be positive, not {half_width!r}")
+    return _Job(name or LEVEL_SET_NAME, half_width)
+
+
 def export_vdb(
     dag: DAG,
     out: Output,
     *,
-    name: str = GRID_NAME,
+    name: str | None = None,
     limit: int | None = None,
     timeout: float | None = None,
+    level_set: bool = False,
+    half_width: float = HALF_WIDTH,
 ) -> None:
     """Write ``dag`` as an OpenVDB file (module docstring).
 
     Args:
         dag: the DAG.
         out: a path or a binary file.
-        name: the voxels' grid name.
+        name: the grid's name (default :data:`GRID_NAME`, a level set's
+            :data:`LEVEL_SET_NAME`).
         limit: most bytes of the file.
         timeout: seconds the helper may take (None: no limit).
+        level_set: write a ``FloatGrid`` level set of the voxels' surface instead.
+        half_width: the level set's band, voxels each side of the surface (> 0).
 
     Raises:
         MissingDependency: no Python here imports OpenVDB's module.
         ExportError: the helper failed or took too long.
         ExportTooLarge: the file is larger than ``limit``.
+        ValueError: ``half_width`` is not positive.
     """
+    job = _job(name, limit, level_set, half_width)
     if isinstance(out, str | os.PathLike):
         target = Path(out)
         tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp.vdb")
         try:
-            _run_helper(dag, tmp, name, timeout)
+            _run_helper(dag, tmp, job, timeout)
             size = tmp.stat().st_size
             if limit is not None and size > limit:
                 raise ExportTooLarge(f"the VDB file is {size} bytes, above the limit of {limit}")
@@ -258,7 +328,7 @@ def export_vdb(
         return
     with tempfile.TemporaryDirectory(prefix="svdag-vdb-") as folder:
         path = Path(folder) / "out.vdb"
-        _run_helper(dag, path, name, timeout)
+        _run_helper(dag, path, job, timeout)
         with open_output(out, limit) as sink, open(path, "rb") as f:
             while chunk := f.read(1 << 22):
                 sink.write(chunk)

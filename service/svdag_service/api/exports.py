@@ -1,6 +1,7 @@
 """``GET /dag/{id}/export/{format}``: a stored DAG as another program's file.
 
-Formats (:mod:`svdag.export`, ``docs/export.md``): ``vdb`` (OpenVDB), ``hashdag`` and
+Formats (:mod:`svdag.export`, ``docs/export.md``): ``vdb`` (OpenVDB), ``vdb-levelset``
+(an OpenVDB level set of the voxels' surface), ``hashdag`` and
 ``hashdag-colors`` (HashDAG's basic DAG and its uncompressed colours), ``binvox``. An
 id that is not stored answers like ``GET /dag/{id}``: 404 unknown, 409 not built yet,
 422 failed.
@@ -53,9 +54,10 @@ EXPORT_HEADER = "X-Export-Cache"
 CACHE_CONTROL = "public, max-age=31536000, immutable"
 CHUNK = 1 << 20
 
-ExportFormat = Literal["vdb", "hashdag", "hashdag-colors", "binvox"]
+ExportFormat = Literal["vdb", "vdb-levelset", "hashdag", "hashdag-colors", "binvox"]
 SUFFIX: dict[str, str] = {
     "vdb": "vdb",
+    "vdb-levelset": "surface.vdb",
     "hashdag": "basic_dag.dag.bin",
     "hashdag-colors": "basic_dag.uncompressed_colors.bin",
     "binvox": "binvox",
@@ -119,8 +121,14 @@ def _loaded(dag: OpenDag, fmt: str, settings: Settings) -> DAG:
 def _write(loaded: DAG, fmt: str, target: Path, settings: Settings) -> None:
     limit = settings.export_max_bytes
     try:
-        if fmt == "vdb":
-            exporters.export_vdb(loaded, target, limit=limit, timeout=settings.export_max_seconds)
+        if fmt in ("vdb", "vdb-levelset"):
+            exporters.export_vdb(
+                loaded,
+                target,
+                limit=limit,
+                timeout=settings.export_max_seconds,
+                level_set=fmt == "vdb-levelset",
+            )
         else:
             exporters.export(loaded, fmt, target, limit=limit)
     except exporters.MissingDependency as exc:
@@ -213,7 +221,8 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
         "SVDAG_EXPORT_BINVOX_MAX_RESOLUTION^3 (at most 1024^3), the DAG above "
         "SVDAG_EXPORT_MAX_DAG_BYTES or the export above SVDAG_EXPORT_MAX_BYTES (the values: "
         "x-limits)",
-        e503="A program the export needs is missing here (vdb: python3-openvdb), or the "
+        e503="A program the export needs is missing here (vdb, vdb-levelset: "
+        "python3-openvdb), or the "
         "export failed or took too long",
     ),
 }
@@ -231,8 +240,11 @@ async def get_export(
     format: Annotated[
         ExportFormat,
         PathParam(
-            description="vdb (.vdb), hashdag (.basic_dag.dag.bin), hashdag-colors "
-            "(.basic_dag.uncompressed_colors.bin) or binvox (.binvox, up to 1024^3)"
+            description="vdb (.vdb: a BoolGrid of the voxels, with colours a Vec3SGrid), "
+            "vdb-levelset (.surface.vdb: a FloatGrid narrow band level set of the voxels' "
+            "surface, grid 'surface', half-width 3 voxels), hashdag (.basic_dag.dag.bin), "
+            "hashdag-colors (.basic_dag.uncompressed_colors.bin) or binvox (.binvox, up to "
+            "1024^3)"
         ),
     ],
     request: Request,
