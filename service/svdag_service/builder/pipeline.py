@@ -581,8 +581,9 @@ def encode_dag(
     """The statistics and the ``.svdag`` file of a DAG in an encoding.
 
     ``"svdag"``: the plain file (version 2 with the colour stream ``colors``, version 1
-    without), statistics :func:`dag_counts` with ``encoding``. ``"ssvdag"``: the SSVDAG
-    file (:func:`~svdag_service.builder.ssvdag_encode.symmetric_file`, colours too), whose
+    without; its header's stats are :func:`dag_counts`), statistics those and
+    ``encoding``. ``"ssvdag"``: the SSVDAG file
+    (:func:`~svdag_service.builder.ssvdag_encode.symmetric_file`, colours too), whose
     statistics add ``svdag_bytes`` (the plain file's payload) and ``symmetry_ratio``.
 
     Args:
@@ -604,7 +605,9 @@ def encode_dag(
         extra={**(extra or {}), "stats": counts},
         colors=colors,
     )
-    return counts, data
+    # The file's stats stay those of before encodings existed (a plain build's bytes
+    # are unchanged); the statistics served say the encoding.
+    return {**counts, "encoding": ENCODINGS[0]}, data
 
 
 def dag_counts(
@@ -640,7 +643,6 @@ def dag_counts(
             "dag_bytes": dag_bytes,
             "reduction": svo_total / dag_total if dag_total else 0.0,
             "bits_per_voxel": 8.0 * dag_bytes / voxels if voxels else 0.0,
-            "encoding": ENCODINGS[0],
         }
     )
     return stats
