@@ -110,6 +110,7 @@ class AsyncClient:
         progress: bool = ...,
         colors: bool = ...,
         color_error: int = ...,
+        encoding: str = ...,
     ) -> DAG: ...
 
     @overload
@@ -124,6 +125,7 @@ class AsyncClient:
         progress: bool = ...,
         colors: bool = ...,
         color_error: int = ...,
+        encoding: str = ...,
     ) -> AsyncJob: ...
 
     async def build(
@@ -137,9 +139,12 @@ class AsyncClient:
         progress: bool = False,
         colors: bool = False,
         color_error: int = 0,
+        encoding: str = "svdag",
     ) -> DAG | AsyncJob:
         """Upload a mesh and build its DAG (see :meth:`Client.build`)."""
-        choices = BuildChoices(depth, bounds, colors=colors, color_error=color_error)
+        choices = BuildChoices(
+            depth, bounds, colors=colors, color_error=color_error, encoding=encoding
+        )
         if wait:
             return await self._run(self._flows.build(mesh, choices, timeout, progress))
         return AsyncJob(self, await self._run(self._flows.submit(mesh, choices)))

@@ -63,12 +63,15 @@ class BuildChoices:
         bounds: ``(x, y, z, side)`` of the grid cube in mesh units; ``None``: fitted.
         colors: keep the mesh's colours.
         color_error: with ``colors``, the per-channel error bound (0: lossless).
+        encoding: the file's encoding, ``"svdag"`` (plain) or ``"ssvdag"`` (minimal
+            under mirrors, about half the bytes).
     """
 
     depth: int = 10
     bounds: Sequence[float] | None = None
     colors: bool = False
     color_error: int = 0
+    encoding: str = "svdag"
 
     def form(self) -> dict[str, str]:
         """The form fields; options at their defaults are left out."""
@@ -83,6 +86,10 @@ class BuildChoices:
             form["color_error"] = str(operator.index(self.color_error))
         elif self.color_error:
             raise ValueError("color_error needs colors=True")
+        if self.encoding not in ("svdag", "ssvdag"):
+            raise ValueError(f"encoding must be 'svdag' or 'ssvdag', not {self.encoding!r}")
+        if self.encoding != "svdag":
+            form["encoding"] = self.encoding
         return form
 
 

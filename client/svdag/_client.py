@@ -115,6 +115,7 @@ class Client:
         progress: bool = ...,
         colors: bool = ...,
         color_error: int = ...,
+        encoding: str = ...,
     ) -> DAG: ...
 
     @overload
@@ -129,6 +130,7 @@ class Client:
         progress: bool = ...,
         colors: bool = ...,
         color_error: int = ...,
+        encoding: str = ...,
     ) -> Job: ...
 
     def build(
@@ -142,6 +144,7 @@ class Client:
         progress: bool = False,
         colors: bool = False,
         color_error: int = 0,
+        encoding: str = "svdag",
     ) -> DAG | Job:
         """Upload a mesh and build its DAG.
 
@@ -159,13 +162,17 @@ class Client:
                 the DAG then has :attr:`DAG.has_colors`.
             color_error: with ``colors``, every channel of every stored colour is within
                 this of the sampled 8-bit colour (0..255; 0: lossless).
+            encoding: ``"svdag"``, the plain DAG, or ``"ssvdag"``, the DAG minimal under
+                the 8 mirrors (about half the bytes; :class:`DAG` reads both alike).
 
         Raises:
             BuildFailed: the build failed (``detail`` is the job's message).
             BuildTimeout: the build did not end within ``timeout`` (it keeps running on the server).
             APIError: the server refused the upload (bad depth, bounds or mesh: 422).
         """
-        choices = BuildChoices(depth, bounds, colors=colors, color_error=color_error)
+        choices = BuildChoices(
+            depth, bounds, colors=colors, color_error=color_error, encoding=encoding
+        )
         if wait:
             return self._run(self._flows.build(mesh, choices, timeout, progress))
         return Job(self, self._run(self._flows.submit(mesh, choices)))

@@ -71,6 +71,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="with --colors: per-channel error bound of the stored colours, 0..255 (default 0)",
     )
     submit.add_argument(
+        "--encoding",
+        choices=("svdag", "ssvdag"),
+        default="svdag",
+        help="svdag: the plain DAG (default); ssvdag: minimal under mirrors, about half the bytes",
+    )
+    submit.add_argument(
         "-o", "--output", metavar="OUT.svdag", type=Path, help="where to save (default: MESH.svdag)"
     )
     submit.add_argument(
@@ -137,6 +143,7 @@ def run_submit(args: argparse.Namespace) -> int:
                 wait=False,
                 colors=args.colors,
                 color_error=args.color_error,
+                encoding=args.encoding,
             )
             if args.no_wait:
                 print(job.id)

@@ -116,6 +116,7 @@ def test_signatures() -> None:
         "progress",
         "colors",
         "color_error",
+        "encoding",
     ]
     assert (build["depth"].default, build["bounds"].default) == (10, None)
     assert (build["wait"].default, build["timeout"].default, build["progress"].default) == (
@@ -172,3 +173,7 @@ def test_build_choices_form() -> None:
     }
     with pytest.raises(ValueError, match="color_error needs colors"):
         BuildChoices(9, color_error=4).form()
+    assert BuildChoices(9, encoding="svdag").form() == {"depth": "9"}
+    assert BuildChoices(9, encoding="ssvdag").form() == {"depth": "9", "encoding": "ssvdag"}
+    with pytest.raises(ValueError, match="encoding must be"):
+        BuildChoices(9, encoding="zip").form()

@@ -10,6 +10,7 @@ import pytest
 import svdag
 from svdag import DAG, FormatError
 from tests.live_service import Service
+from tests.paths import MESHES
 
 from .conftest import mesh_bytes
 from .test_colors_flow import _red_and_blue_ply
@@ -67,6 +68,10 @@ def test_an_ssvdag_build_through_the_service(service: Service) -> None:
         svdag.open_remote(f"{service.url}/dag/{sym['id']}")  # it reads words in place
     with svdag.Client(service.url, cache_dir=False) as client:
         assert np.array_equal(client.dag(sym["id"]).to_dense(), flat.to_dense())
+        job = client.build(MESHES / "suzanne.obj", depth=6, encoding="ssvdag", wait=False)
+        assert job.id == sym["id"]  # the same form as the upload's
+        built = client.build(MESHES / "suzanne.obj", depth=5, encoding="ssvdag", timeout=600)
+        assert built.header["encoding"] == "ssvdag"
 
 
 def test_an_ssvdag_colour_build_through_the_service(service: Service) -> None:
