@@ -190,7 +190,9 @@ def test_a_build_cancelled_as_it_ends_leaves_no_dag(
         assert cancelled is not None
         assert cancelled.changed
 
-    def built(request: BuildRequest, timeout: float, tick: Tick, tick_seconds: float) -> Outcome:
+    def built(
+        request: BuildRequest, timeout: float, tick: Tick, tick_seconds: float, reason: str
+    ) -> Outcome:
         if when == "before its store":
             cancel()
         return Outcome("done", data=dag)
