@@ -51,20 +51,35 @@ def _piece_blocks(dag: DAG, piece: Piece) -> NDArray[np.int64]:
             local[:, axis] = at
             local[:, (axis + 1) % 3], local[:, (axis + 2) % 3] = square[:, 0], square[:, 1]
             faces.append(local)
-    local_keys = np.unique(np.concatenate(faces), axis=0)
+    local_keys = _unpacked(np.unique(_packed(np.concatenate(faces))))
     out: NDArray[np.int64] = ((piece.origin >> 3)[:, None, :] + local_keys[None]).reshape(-1, 3)
     return out
 
 
 def _candidate_blocks(dag: DAG) -> NDArray[np.int64]:
     """(m, 3) block keys that may hold band voxels, sorted, each once."""
-    keys = [_piece_blocks(dag, piece) for piece in walk(dag.nodes, tiles_from=3)]
+    keys = [_packed(_piece_blocks(dag, piece)) for piece in walk(dag.nodes, tiles_from=3)]
     if not keys:
         return np.zeros((0, 3), dtype=np.int64)
-    near = np.unique(np.concatenate(keys), axis=0)
-    out: NDArray[np.int64] = np.unique(
-        (near[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3), axis=0
-    )
+    near = _unpacked(np.unique(np.concatenate(keys)))
+    around = (near[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3)
+    return _unpacked(np.unique(_packed(around)))
+
+
+_SHIFT = np.int64(1 << 20)  # a block key plus one, per axis: -1 .. 2^18 fits 20 bits
+
+
+def _packed(keys: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(n,) one int64 per (n, 3) block key (sorting them sorts by x, y, z)."""
+    k = keys + 1
+    out: NDArray[np.int64] = (k[:, 0] * _SHIFT + k[:, 1]) * _SHIFT + k[:, 2]
+    return out
+
+
+def _unpacked(packed: NDArray[np.int64]) -> NDArray[np.int64]:
+    rest, z = np.divmod(packed, _SHIFT)
+    x, y = np.divmod(rest, _SHIFT)
+    out: NDArray[np.int64] = np.stack([x, y, z], axis=1) - 1
     return out
 
 
@@ -129,7 +144,13 @@ def band_blocks(
     keys = _candidate_blocks(dag)
     for start in range(0, keys.shape[0], _BATCH):
         batch = keys[start : start + _BATCH]
-        distance, inside = _distances(_windows(dag, batch, margin), margin, offsets)
+        windows = _windows(dag, batch, margin)
+        flat = windows.reshape(windows.shape[0], -1)
+        mixed = flat.any(axis=1) & ~flat.all(axis=1)  # a uniform window holds no band voxel
+        if not mixed.any():
+            continue
+        batch, windows = batch[mixed], windows[mixed]
+        distance, inside = _distances(windows, margin, offsets)
         band = distance < half_width
         keep = band.reshape(band.shape[0], -1).any(axis=1)
         if not keep.any():
