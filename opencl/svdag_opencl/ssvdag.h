@@ -1,5 +1,5 @@
 // The SSVDAG encoding as the tracers read it (trace_ssvdag.cl, -DTRACE_SSVDAG):
-// the payload of docs/format_ssvdag.md uploaded as it is, and a small table
+// the payload of docs/format.md, "The ssvdag encoding" uploaded as it is, and a small table
 // (service/svdag_service/tracer/ssvdag_layout.py) that turns a pointer into the
 // place of its node.
 //

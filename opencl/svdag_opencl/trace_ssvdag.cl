@@ -1,4 +1,4 @@
-// Ray tracing through an SSVDAG (docs/format_ssvdag.md) as it is stored, without
+// Ray tracing through an SSVDAG (docs/format.md, "The ssvdag encoding") as stored, without
 // decompressing it: the tracers of trace.cl (trace_rays, trace_rays_simd: same
 // arguments, same results bit for bit as on the plain DAG of the same voxels), built
 // with -DTRACE_SSVDAG, which reads the SSVDAG's nodes and carries the mirror each

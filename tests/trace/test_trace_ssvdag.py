@@ -125,7 +125,7 @@ def test_long_pointers() -> None:
     [
         (2, []),
         (2, [(1, 2, 3)]),
-        (3, [(1, 2, 3), (1, 6, 7)]),  # docs/format_ssvdag.md's examples
+        (3, [(1, 2, 3), (1, 6, 7)]),  # docs/format.md's ssvdag examples
         (3, [(0, 0, 0), (7, 0, 0)]),
         (4, []),
         (5, [(31, 31, 31)]),

@@ -1,4 +1,5 @@
-"""The device layout of an SSVDAG file (``docs/format_ssvdag.md``), for ``trace_ssvdag.cl``.
+"""The device layout of an SSVDAG file (docs/format.md, "The ssvdag encoding") for
+``trace_ssvdag.cl``.
 
 The payload goes to the device as it is (``opencl/svdag_opencl/ssvdag.h``), after a
 small table: ``TRACE_MAX_DEPTH`` level bases (where each level starts, in halfwords
@@ -257,7 +258,8 @@ def load_ssvdag(f: SvdagFile, crc: int | None, *, colors: bytes | None = None) -
         colors: refused (the SSVDAG tracer has no colours yet).
 
     Raises:
-        FormatError: the payload breaks ``docs/format_ssvdag.md`` (the reader's checks).
+        FormatError: the payload breaks docs/format.md's ssvdag encoding (the reader's
+            checks).
         ValueError: colours asked for, or the depth or the size is beyond the tracer.
     """
     if colors is not None or f.colors is not None:
