@@ -175,8 +175,14 @@ def color_rays(
     ]
     (*_, plain), (*_, with_color) = turns[-1]
     np.testing.assert_array_equal(plain.voxel, with_color.voxel)
-    wall = np.array([[p[0], c[0]] for p, c in turns])
-    cpu = np.maximum(np.array([[p[1], c[1]] for p, c in turns]), 1e-9)
+    return _turn_figures(turns, hit=float(np.isfinite(plain.t).mean()))
+
+
+def _turn_figures(turns: list[list[Any]], hit: float) -> ColorRays:
+    """:class:`ColorRays` of turns of two timed runs ``[(wall, cpu, result), ...]``: the
+    best times of each side and the median ratio of the second's to the first's."""
+    wall = np.array([[a[0], b[0]] for a, b in turns])
+    cpu = np.maximum(np.array([[a[1], b[1]] for a, b in turns]), 1e-9)
     return ColorRays(
         plain=float(wall[:, 0].min()),
         color=float(wall[:, 1].min()),
@@ -184,7 +190,7 @@ def color_rays(
         cpu_plain=float(cpu[:, 0].min()),
         cpu_color=float(cpu[:, 1].min()),
         cpu_slower=float(np.median(cpu[:, 1] / cpu[:, 0])) - 1,
-        hit=float(np.isfinite(plain.t).mean()),
+        hit=hit,
     )
 
 
@@ -218,17 +224,7 @@ def pair_rays(
     (*_, first), (*_, second) = turns[-1]
     np.testing.assert_array_equal(first.t, second.t)
     np.testing.assert_array_equal(first.voxel, second.voxel)
-    wall = np.array([[a[0], b[0]] for a, b in turns])
-    cpu = np.maximum(np.array([[a[1], b[1]] for a, b in turns]), 1e-9)
-    return ColorRays(
-        plain=float(wall[:, 0].min()),
-        color=float(wall[:, 1].min()),
-        slower=float(np.median(wall[:, 1] / wall[:, 0])) - 1,
-        cpu_plain=float(cpu[:, 0].min()),
-        cpu_color=float(cpu[:, 1].min()),
-        cpu_slower=float(np.median(cpu[:, 1] / cpu[:, 0])) - 1,
-        hit=float(np.isfinite(first.t).mean()),
-    )
+    return _turn_figures(turns, hit=float(np.isfinite(first.t).mean()))
 
 
 def bench_ssvdag(args: argparse.Namespace) -> None:

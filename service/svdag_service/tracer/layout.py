@@ -42,12 +42,12 @@ UNPACKED_OPTIONS = ("-DTRACE_UNPACKED",)
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 # Child masks of the lower and the upper half of a node along each axis (child
 # index bit a set: the upper half along a).
-_HALVES = tuple(
+HALVES = tuple(
     tuple(sum(1 << c for c in range(8) if (c >> a) & 1 == upper) for upper in (0, 1))
     for a in range(3)
 )
 # Leaf mask bits (x + 4 y + 16 z) of the voxels at coordinate v (0..3) along each axis.
-_LEAF_PLANES = tuple(
+LEAF_PLANES = tuple(
     tuple(
         sum(
             1 << (x + 4 * y + 16 * z)
@@ -256,9 +256,9 @@ def _extreme(words: NDArray[np.uint32], depth: int, axis: int, *, upper: bool) -
     coord = 0
     for level in range(depth - LEAF_DEPTH):
         masks = words[nodes].astype(np.int64) & 0xFF
-        near, far = _HALVES[axis][int(upper)], _HALVES[axis][1 - int(upper)]
+        near, far = HALVES[axis][int(upper)], HALVES[axis][1 - int(upper)]
         side = near if np.any(masks & near) else far
-        if side == _HALVES[axis][1]:
+        if side == HALVES[axis][1]:
             coord += 1 << (depth - 1 - level)
         targets = []
         for c in range(8):
@@ -269,7 +269,7 @@ def _extreme(words: NDArray[np.uint32], depth: int, axis: int, *, upper: bool) -
         nodes = np.unique(np.concatenate(targets))
     leaves = words[nodes].astype(np.uint64) | (words[nodes + 1].astype(np.uint64) << np.uint64(32))
     for v in (3, 2, 1, 0) if upper else (0, 1, 2, 3):
-        if np.any(leaves & np.uint64(_LEAF_PLANES[axis][v])):
+        if np.any(leaves & np.uint64(LEAF_PLANES[axis][v])):
             return coord + v
     raise AssertionError("a non-empty node with no set voxel")
 

@@ -30,7 +30,15 @@ from svdag.grid import Grid
 from svdag.nodes import popcount8
 from svdag.ssvdag import SHORT_BITS, SHORT_NODES, read_symmetric, short_starts
 from svdag.symmetric import SymmetricDag, SymmetricLevel, mirror_leaves, mirror_masks
-from svdag_service.tracer.layout import Box, DeviceDag, cached_upload, device_buffer, leaf_blocks
+from svdag_service.tracer.layout import (
+    HALVES,
+    LEAF_PLANES,
+    Box,
+    DeviceDag,
+    cached_upload,
+    device_buffer,
+    leaf_blocks,
+)
 
 PROGRAM = "trace_ssvdag"
 """The OpenCL program (``opencl/svdag_opencl/trace_ssvdag.cl``) that traces these words."""
@@ -174,26 +182,6 @@ def symmetric_box(sym: SymmetricDag) -> Box:
     return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
 
 
-# Leaf bits (x + 4 y + 16 z) of the voxels at coordinate v (0..3) along each axis.
-_PLANES = tuple(
-    tuple(
-        sum(
-            1 << (x + 4 * y + 16 * z)
-            for x in range(4)
-            for y in range(4)
-            for z in range(4)
-            if (x, y, z)[a] == v
-        )
-        for v in range(4)
-    )
-    for a in range(3)
-)
-# Child indices c of each half along each axis: bit a of c is 0 (lower) or 1 (upper).
-_HALF = tuple(
-    tuple(sum(1 << c for c in range(8) if (c >> a) & 1 == u) for u in (0, 1)) for a in range(3)
-)
-
-
 def _extreme(sym: SymmetricDag, axis: int, *, upper: bool) -> int:
     """The lowest (``upper``: highest) coordinate along ``axis`` of a set voxel of a
     non-empty symmetric DAG: from the root down, keeping the (node, mirror) pairs that
@@ -203,9 +191,9 @@ def _extreme(sym: SymmetricDag, axis: int, *, upper: bool) -> int:
     coord = 0
     for level, lvl in enumerate(sym.interior):
         world = mirror_masks(lvl.masks[nodes], seen).astype(np.int64)
-        near, far = _HALF[axis][int(upper)], _HALF[axis][1 - int(upper)]
+        near, far = HALVES[axis][int(upper)], HALVES[axis][1 - int(upper)]
         side = near if np.any(world & near) else far
-        coord += (1 << (sym.depth - 1 - level)) if side == _HALF[axis][1] else 0
+        coord += (1 << (sym.depth - 1 - level)) if side == HALVES[axis][1] else 0
         nodes, seen = _children(lvl.masks, lvl.first_child(), lvl, nodes, seen, world & side)
     return coord + _leaf_extreme(sym.leaves, nodes, seen, axis, upper=upper)
 
@@ -244,7 +232,7 @@ def _leaf_extreme(
         world[pick] = mirror_leaves(leaves[nodes[pick]], m)
     union = int(np.bitwise_or.reduce(world)) if world.size else 0
     for v in (3, 2, 1, 0) if upper else (0, 1, 2, 3):
-        if union & _PLANES[axis][v]:
+        if union & LEAF_PLANES[axis][v]:
             return v
     raise AssertionError("a non-empty node with no set voxel")
 
