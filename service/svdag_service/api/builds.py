@@ -21,9 +21,9 @@ from svdag_service.api.grid_uploads import DEPTH_TEXT, GRID_TYPES, grid_depth, u
 from svdag_service.api.models import JobOut
 from svdag_service.api.problems import Problem, problem_responses, storage_problem
 from svdag_service.api.upload import Upload, receive_upload
+from svdag_service.api.upload_check import checked_upload
 from svdag_service.builder.mesh import UPLOAD_TYPES, MeshError, detect_type
-from svdag_service.builder.mesh_check import CheckerUnavailable, CheckRequest, check_upload
-from svdag_service.builder.mesh_errors import MeshReaderMissing, MeshTooLarge
+from svdag_service.builder.mesh_check import CheckRequest
 from svdag_service.jobs.models import Job, JobStatus
 from svdag_service.jobs.state import STATE_ERRORS
 from svdag_service.operations.submission import (
@@ -147,16 +147,7 @@ def _check_mesh(
 ) -> None:
     """Parse the upload where limits hold (a checker process): a Problem if it is unusable
     (422), too large (413), or cannot be checked (503, 500)."""
-    try:
-        check_upload(CheckRequest(path, file_type, depth, bounds), settings)
-    except MeshTooLarge as exc:
-        raise Problem(413, str(exc), title="Mesh too large") from None
-    except MeshReaderMissing as exc:
-        raise Problem(500, str(exc), title="Mesh reader unavailable") from None
-    except MeshError as exc:
-        raise Problem(422, str(exc), title="Unusable mesh") from None
-    except CheckerUnavailable as exc:
-        raise Problem(503, str(exc), title="Mesh check unavailable") from None
+    checked_upload(CheckRequest(path, file_type, depth, bounds), settings, "Mesh")
 
 
 def _check_free_space(settings: Settings) -> None:

@@ -19,10 +19,11 @@ import anyio
 
 from svdag_service.api.deps import Services
 from svdag_service.api.problems import Problem
+from svdag_service.api.upload_check import checked_upload
 from svdag_service.builder.grid_inputs import GRID_TYPES, zip_holds_octree
 from svdag_service.builder.mesh import MeshError
-from svdag_service.builder.mesh_check import CheckerUnavailable, CheckRequest, check_upload
-from svdag_service.builder.mesh_errors import MeshReaderMissing, MeshTooLarge
+from svdag_service.builder.mesh_check import CheckRequest
+from svdag_service.builder.mesh_errors import MeshTooLarge
 
 __all__ = ["DEPTH_TEXT", "GRID_TYPES", "grid_depth", "upload_type"]
 
@@ -55,16 +56,7 @@ def _refuse_mesh_options(kind: str, fields: Mapping[str, str], extra: dict[str, 
 
 def _check(request: CheckRequest, services: Services) -> int:
     """The grid's own depth, from the checker; Problems for what is wrong."""
-    try:
-        summary = check_upload(request, services.settings)
-    except MeshTooLarge as exc:
-        raise Problem(413, str(exc), title="Voxel grid too large") from None
-    except MeshReaderMissing as exc:
-        raise Problem(500, str(exc), title="Voxel grid reader unavailable") from None
-    except MeshError as exc:
-        raise Problem(422, str(exc), title="Unusable voxel grid") from None
-    except CheckerUnavailable as exc:
-        raise Problem(503, str(exc), title="Upload check unavailable") from None
+    summary = checked_upload(request, services.settings, "Voxel grid")
     if summary.depth is None:
         raise Problem(503, "the upload check gave no depth for the grid")
     return summary.depth
