@@ -423,3 +423,53 @@ def test_serve_on_a_reachable_host(tmp_path: Path, mode: str) -> None:
         assert httpx.get(f"{base}/dags", timeout=10).status_code == expected
     finally:
         _stop(proc)
+
+
+def test_a_dag_slow_to_store_keeps_its_lease(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Storing a large DAG (its check, hash and sync) can outlast a lease: the worker renews
+    the lease meanwhile, so that its own maintenance does not queue the job again."""
+    settings = Settings(data=tmp_path / "data", lease_seconds=2.0)
+    worker = Worker(settings)
+    job = Job(id="d" * 64, status=JobStatus.QUEUED, options={"depth": 2, "type": "obj"})
+    worker.state.create(job)
+    (settings.uploads_dir / job.id).write_bytes(mesh_bytes("suzanne.obj"))
+    dag = svdag_format.encode(
+        dag_from_voxels(np.zeros((1, 3), np.int64), 2),
+        voxels=1,
+        origin=(0.0, 0.0, 0.0),
+        voxel_size=1.0,
+    )
+    renewals: list[str] = []
+    heartbeat = worker.state.heartbeat
+
+    def counted(*args: Any) -> bool:
+        renewals.append(args[1])
+        return heartbeat(*args)
+
+    put = worker.store.put
+
+    def slow_put(dag_id: str, data: bytes, meta: dict[str, Any]) -> StoredDag:
+        before = len(renewals)
+        deadline = time.monotonic() + 60
+        while len(renewals) <= before + 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(renewals) > before + 2, "the lease was not renewed while the DAG was stored"
+        worker.maintain_once(time.time() + 0.5 * settings.lease_seconds)
+        return put(dag_id, data, meta)
+
+    def built(
+        request: BuildRequest, timeout: float, tick: Tick, tick_seconds: float, reason: str
+    ) -> Outcome:
+        return Outcome("done", data=dag)
+
+    monkeypatch.setattr(worker.state, "heartbeat", counted)
+    monkeypatch.setattr(worker.builder, "alive", lambda: True)  # no child: nothing to build
+    monkeypatch.setattr(worker.builder, "run", built)
+    monkeypatch.setattr(worker.store, "put", slow_put)
+    worker.handle(job.id)
+    after = worker.state.get(job.id)
+    assert after is not None
+    assert after.status == JobStatus.DONE, after
+    assert worker.store.has(job.id)

@@ -10,6 +10,7 @@ refused: the job's lease is gone). The child is killed on ``crashed``, ``timeout
 
 from __future__ import annotations
 
+import functools
 import logging
 import multiprocessing
 import multiprocessing.connection
@@ -23,6 +24,7 @@ from typing import Any, Literal, TypeAlias
 
 from svdag_service.worker.child import builder_main
 from svdag_service.worker.constants import CHILD_JOIN_SECONDS
+from svdag_service.worker.keepalive import lease_kept
 from svdag_service.worker.messages import BuildRequest, Done, Failed, FromChild, Progress, Ready
 
 log = logging.getLogger("svdag.worker")
@@ -259,11 +261,15 @@ class Builder:
             watch.stage, watch.progress = message.stage, message.fraction
             return None
         if isinstance(message, Done):
+            renew = functools.partial(watch.tick, "send", 1.0)
             try:
-                data = conn.recv_bytes()  # the DAG follows its stats
+                with lease_kept(renew, watch.tick_seconds) as kept:
+                    data = conn.recv_bytes()  # the DAG follows its stats
             except (EOFError, OSError):
                 self.stop()
                 return Outcome("crashed", "the build process died while sending the DAG")
+            if kept.lost:
+                return Outcome("lost", LOST_MESSAGE)
             return Outcome("done", data=data, stats=message.stats)
         if isinstance(message, Failed):
             return Outcome("error", message.message)

@@ -17,6 +17,7 @@ maintenance thread puts the job back in the queue
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import socket
@@ -42,6 +43,7 @@ from svdag_service.worker.constants import (
     maintenance_seconds,
     stale_after,
 )
+from svdag_service.worker.keepalive import lease_kept
 from svdag_service.worker.messages import BuildRequest
 from svdag_service.worker.process import Builder, Outcome
 
@@ -254,8 +256,15 @@ class Worker:
             "started_at": time.time() if job.started_at is None else job.started_at,
             "finished_at": time.time(),
         }
+        renew = functools.partial(
+            self.state.heartbeat, lease, "store", 1.0, self.settings.lease_seconds
+        )
         try:
-            stored = self.store.put(job.id, outcome.data, meta)
+            with lease_kept(renew, self._tick_seconds) as kept:
+                stored = self.store.put(job.id, outcome.data, meta)
+                self.store.enforce_quota(
+                    protect={job.id} | self.state.running_ids(), on_evict=self.state.delete
+                )
         except FormatError as exc:
             self._fail(job.id, f"the builder produced an invalid .svdag file: {exc}", lease)
             return
@@ -263,10 +272,7 @@ class Worker:
             log.error("job %s: the DAG could not be stored: %s", job.id, exc)
             self._fail(job.id, _store_failure(exc, len(outcome.data)), lease)
             return
-        self.store.enforce_quota(
-            protect={job.id} | self.state.running_ids(), on_evict=self.state.delete
-        )
-        if not self.state.complete(lease, stored.size, stored.etag):
+        if kept.lost or not self.state.complete(lease, stored.size, stored.etag):
             self._lost(
                 job.id, "built, but its lease was taken over; left to the other worker", True
             )
