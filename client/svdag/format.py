@@ -225,8 +225,9 @@ def encode(
         raise ValueError(problem)
     words, infos = to_payload(dag)
     n_words = int(words.shape[0])
-    payload = words.astype("<u4", copy=False).tobytes()
-    del words  # a deep DAG's payload is gigabytes: hold at most two copies at once
+    # A deep DAG's payload is gigabytes: it is copied once, into the file's bytes.
+    payload = memoryview(np.ascontiguousarray(words, dtype="<u4")).cast("B")
+    del words
     header: dict[str, Any] = {
         "format": "svdag",
         "version": VERSION,

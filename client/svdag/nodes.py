@@ -30,6 +30,11 @@ def popcount8(masks: NDArray[np.integer[Any]]) -> NDArray[np.uint8]:
 
 def popcount64(values: NDArray[np.uint64]) -> NDArray[np.int64]:
     """Number of set bits of each 64-bit leaf mask, shape as ``values``."""
+    if hasattr(np, "bitwise_count"):  # numpy >= 2: the CPU's popcount
+        counted: NDArray[np.int64] = np.bitwise_count(np.asarray(values, np.uint64)).astype(
+            np.int64
+        )
+        return counted
     as_bytes = np.ascontiguousarray(values, dtype="<u8").view(np.uint8)
     counts: NDArray[np.int64] = (
         _POPCOUNT8[as_bytes].reshape(*np.shape(values), 8).sum(axis=-1, dtype=np.int64)
@@ -111,6 +116,22 @@ class DagNodes:
         voxels = round(float(np.dot(paths, popcount64(self.leaves)))) if self.leaves.size else 0
         self._totals = _PathTotals(nodes=nodes, words=round(words), voxels=voxels)
         return self._totals
+
+    def set_octree_counts(self, svo_level_nodes: list[int], voxels: int) -> None:
+        """Give the counts of the octree this DAG reduces where they are known already (a
+        builder counts them as it reduces): the pass down the levels is then skipped.
+
+        Args:
+            svo_level_nodes: octree nodes per level, root first, leaves last (``depth - 1``).
+            voxels: set voxels.
+        """
+        if len(svo_level_nodes) != self.depth - 1:
+            raise ValueError(f"{len(svo_level_nodes)} level counts for a depth-{self.depth} DAG")
+        nodes = [int(n) for n in svo_level_nodes]
+        # An interior node is one mask word and a word per child: its level's nodes plus
+        # the next level's; a leaf is two words.
+        words = sum(nodes[i] + nodes[i + 1] for i in range(len(nodes) - 1)) + 2 * nodes[-1]
+        self._totals = _PathTotals(nodes=nodes, words=words, voxels=int(voxels))
 
     def voxel_count(self) -> int:
         """Number of set voxels: leaf popcounts weighted by the paths that reach them."""

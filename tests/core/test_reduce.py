@@ -102,3 +102,26 @@ def test_svo_counts() -> None:
     assert dag.voxel_count() == 5
     # Root 4 (1 + 3); level 1: 4 (1 + 1) + 4 (1 + 2) + 4 (1 + 1); leaves 4 x 8.
     assert dag.svo_bytes() == 16 + 8 + 12 + 8 + 32
+
+
+@pytest.mark.parametrize("brick_depth", [2, 4, 6])
+def test_the_reducers_octree_counts_are_the_walked_ones(brick_depth: int) -> None:
+    """The builder's DAG carries the octree counts the reducer kept (no pass down the
+    levels): they equal the counts walked from the DAG's arrays."""
+    depth = 7
+    voxels = structured_voxels(np.random.default_rng(11), depth, 200)
+    codes, masks = leaves_from_voxels(voxels)
+    reducer = DagReducer(depth)
+    shift = np.uint64(3 * (brick_depth - 2))
+    tops: list[tuple[np.ndarray, np.ndarray]] = []
+    for brick in np.unique(codes >> shift):
+        sel = (codes >> shift) == brick
+        tops.append(reducer.add_leaves(codes[sel], masks[sel], depth - brick_depth))
+    top_codes = np.concatenate([c for c, _ in tops])
+    top_ids = np.concatenate([i for _, i in tops])
+    _, root = reducer.ascend(depth - brick_depth, top_codes, top_ids, 0)
+    given = reducer.finalize(int(root[0]))
+    walked = svdag_format.DagNodes(given.depth, given.interior, given.leaves)
+    assert given.svo_level_nodes() == walked.svo_level_nodes()
+    assert given.voxel_count() == walked.voxel_count() == len(np.unique(voxels, axis=0))
+    assert given.svo_bytes() == walked.svo_bytes()

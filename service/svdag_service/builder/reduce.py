@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from svdag.format import DagNodes, InteriorLevel
+from svdag.nodes import popcount64
 from svdag_service.builder import morton
 
 EMPTY = -1
@@ -201,6 +202,7 @@ class DagReducer:
         self.leaf_level = depth - 2
         self.tables = [table(8) for _ in range(self.leaf_level)] + [table(2)]
         self.svo_nodes = [0] * (self.leaf_level + 1)
+        self.voxels = 0
 
     @property
     def nbytes(self) -> int:
@@ -224,6 +226,7 @@ class DagReducer:
         keys = np.ascontiguousarray(masks, dtype="<u8").view("<u4").reshape(-1, 2)
         ids = self.tables[self.leaf_level].insert(keys.astype(np.uint32, copy=False))
         self.svo_nodes[self.leaf_level] += int(codes.shape[0])
+        self.voxels += int(popcount64(masks).sum())
         return self.ascend(self.leaf_level, codes, ids, top_level)
 
     def ascend(
@@ -302,7 +305,9 @@ class DagReducer:
             order = next_order
         leaf_rows = np.ascontiguousarray(take(self.leaf_level)[order])
         leaves = leaf_rows.view("<u8").reshape(-1).astype(np.uint64)
-        return DagNodes(depth=self.depth, interior=interior, leaves=leaves)
+        dag = DagNodes(depth=self.depth, interior=interior, leaves=leaves)
+        dag.set_octree_counts(self.svo_nodes, self.voxels)
+        return dag
 
 
 def _masks_and_children(
