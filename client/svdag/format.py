@@ -226,7 +226,7 @@ def encode(
     words, infos = to_payload(dag)
     n_words = int(words.shape[0])
     # A deep DAG's payload is gigabytes: it is copied once, into the file's bytes.
-    payload = memoryview(np.ascontiguousarray(words, dtype="<u4")).cast("B")
+    payload = np.ascontiguousarray(words, dtype="<u4").data.cast("B")
     del words
     header: dict[str, Any] = {
         "format": "svdag",
