@@ -1,4 +1,5 @@
-"""The build's time limit follows its depth, and the OpenAPI document declares it."""
+"""The build's time limit follows its depth, and the OpenAPI document declares it (and
+is well formed: one operation id per operation)."""
 
 from __future__ import annotations
 
@@ -47,3 +48,16 @@ def test_openapi_declares_the_limit_of_every_depth(tmp_path: Path) -> None:
     assert list(limits) == [str(d) for d in range(4, 18)]
     assert limits["4"] == 1800.0
     assert limits["17"] == 16200.0
+
+
+def test_openapi_has_one_operation_id_per_operation(tmp_path: Path) -> None:
+    """Every method of every path has its own operation id (client generators key on it),
+    and building the document warns about nothing (FastAPI warns on duplicate ids)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        doc = create_app(Settings(data=tmp_path)).openapi()
+    ids = [op["operationId"] for path in doc["paths"].values() for op in path.values()]
+    assert len(ids) == len(set(ids))
+    assert set(doc["paths"]["/dag/{dag_id}"]) >= {"get", "head"}

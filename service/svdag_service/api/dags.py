@@ -103,10 +103,15 @@ _DAG_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-@router.api_route(
+@router.get(
     "/dag/{dag_id}",
-    methods=["GET", "HEAD"],
     summary="Download a DAG (.svdag)",
+    response_class=Response,
+    responses=_DAG_RESPONSES,
+)
+@router.head(  # a route of its own: one operation (and operation id) per method
+    "/dag/{dag_id}",
+    summary="A DAG download's headers (size, ETag, ranges) without its bytes",
     response_class=Response,
     responses=_DAG_RESPONSES,
 )
