@@ -133,3 +133,10 @@ bench-reader: $(STAMP)
 	$(BIN)/python bench/bench_reader.py $(if $(READER_FILES),--files $(READER_FILES)) \
 	  $(if $(READER_OLD),--old $(READER_OLD)) $(if $(RAY_FILE),--ray-file $(RAY_FILE)) \
 	  --remote-depth $(REMOTE_DEPTH)
+
+# One build's time by step and thread (bench/profile_build.py); PROFILE_DEPTH, PROFILE_MESH.
+PROFILE_DEPTH ?= 15
+PROFILE_MESH ?= stanford_bunny.obj
+.PHONY: profile-build
+profile-build: $(STAMP)
+	$(BIN)/python bench/profile_build.py --mesh $(PROFILE_MESH) --depth $(PROFILE_DEPTH)
