@@ -11,7 +11,6 @@ API and worker processes on it, the job-state contract tests a
 from __future__ import annotations
 
 import itertools
-import os
 import shutil
 import subprocess
 import time
@@ -21,23 +20,15 @@ import pytest
 
 from svdag_service.jobs.redis_state import RedisJobState
 from tests.live_service import free_port
+from tests.system_packages import apt_install
 
 _DATABASES = itertools.count(1)
 
 
 def _install_redis() -> str | None:
     """``redis-server``'s path, installing Debian's package when missing; ``None``: impossible."""
-    found = shutil.which("redis-server")
-    if found:
-        return found
-    if os.geteuid() != 0 or not shutil.which("apt-get"):
-        return None
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    install = ["apt-get", "install", "-y", "-q", "--no-install-recommends", "redis-server"]
-    subprocess.run(install, env=env, capture_output=True, timeout=600, check=False)
-    if not shutil.which("redis-server"):  # stale package lists: refresh them once
-        subprocess.run(["apt-get", "update", "-q"], env=env, capture_output=True, timeout=600)
-        subprocess.run(install, env=env, capture_output=True, timeout=600, check=False)
+    if not shutil.which("redis-server"):
+        apt_install("redis-server")
     return shutil.which("redis-server")
 
 

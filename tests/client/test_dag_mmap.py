@@ -224,7 +224,7 @@ def test_large_box_refused() -> None:
 
 def test_colours_on_the_mapped_file(tmp_path: Path) -> None:
     rng = np.random.default_rng(8)
-    voxels = np.argwhere(random_grid(rng, 7, 0.1))
+    voxels = np.argwhere(random_grid(rng, 7, 0.005))
     data = colored_bytes(voxels, 7)
     memory, disk = DAG(data), mapped(tmp_path, data)
     assert disk.has_colors

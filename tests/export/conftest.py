@@ -9,8 +9,6 @@ skipped, saying why, only where it cannot be installed.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -25,20 +23,11 @@ from svdag.voxel_order import depth_first_key
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
 from svdag_service.builder.reduce import dag_from_voxels
 from tests.paths import MESHES
+from tests.system_packages import apt_install
 
 HERE = Path(__file__).resolve().parent
 ORIGIN = (-1.5, 0.25, 3.0)
 SIZE = 0.125
-
-
-def _apt_install(package: str) -> None:
-    if os.geteuid() != 0 or not shutil.which("apt-get"):
-        return
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    install = ["apt-get", "install", "-y", "-q", "--no-install-recommends", package]
-    if subprocess.run(install, env=env, capture_output=True, timeout=900).returncode != 0:
-        subprocess.run(["apt-get", "update", "-q"], env=env, capture_output=True, timeout=900)
-        subprocess.run(install, env=env, capture_output=True, timeout=900, check=False)
 
 
 @pytest.fixture(scope="session")
@@ -48,7 +37,7 @@ def openvdb_python() -> str:
         return find_openvdb_python()
     except MissingDependency:
         find_openvdb_python.cache_clear()
-    _apt_install("python3-openvdb")
+    apt_install("python3-openvdb")
     try:
         return find_openvdb_python()
     except MissingDependency as exc:

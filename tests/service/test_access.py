@@ -3,6 +3,7 @@ whose keys come from the real ``svdag keys`` command."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -39,14 +40,26 @@ def bearer(key: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {key}"}
 
 
-@pytest.fixture
-def keyed(tmp_path: Path) -> Iterator[tuple[Service, dict[str, str]]]:
-    data = tmp_path / "data"
+@pytest.fixture(scope="module")
+def key_file(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, str]]:
+    """A key file of three keys made by ``svdag keys add`` (once: each test copies it)."""
+    data = tmp_path_factory.mktemp("keys")
     keys = {
         "reader": add_key(data, "reader", "--scopes", "read"),
         "builder": add_key(data, "builder", "--scopes", "read,build", "--max-depth", "6"),
         "admin": add_key(data, "admin", "--scopes", "admin"),
     }
+    return data / "keys.json", keys
+
+
+@pytest.fixture
+def keyed(
+    tmp_path: Path, key_file: tuple[Path, dict[str, str]]
+) -> Iterator[tuple[Service, dict[str, str]]]:
+    data = tmp_path / "data"
+    data.mkdir()
+    source, keys = key_file
+    shutil.copy2(source, data / "keys.json")  # its mode (0600) too
     svc = Service(data, {"SVDAG_PUBLIC_DOCS": "false", "SVDAG_RATE_BUILD": "2"})
     try:
         svc.start_api()

@@ -11,8 +11,6 @@ from __future__ import annotations
 import base64
 import io
 import os
-import shutil
-import subprocess
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -24,6 +22,7 @@ from numpy.typing import NDArray
 from PIL import Image
 
 from tests.live_service import MESHES, Service
+from tests.system_packages import apt_install
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMEDRIVER = "/usr/bin/chromedriver"
@@ -37,17 +36,7 @@ def _install_chromium() -> str | None:
     """Install Debian's chromium and chromium-driver when missing; why not, or None."""
     if os.access(CHROMIUM, os.X_OK) and os.access(CHROMEDRIVER, os.X_OK):
         return None
-    if shutil.which("apt-get") is None:
-        return "chromium is missing and there is no apt-get to install it"
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    for command in (
-        ["apt-get", "update", "-qq"],
-        ["apt-get", "install", "-y", "-qq", "chromium", "chromium-driver"],
-    ):
-        done = subprocess.run(command, env=env, capture_output=True, text=True, check=False)
-        if done.returncode != 0:
-            return f"{' '.join(command)} failed: {done.stderr.strip()[-400:]}"
-    return None
+    return apt_install("chromium", "chromium-driver", recommends=True)
 
 
 @pytest.fixture(scope="session")

@@ -13,8 +13,9 @@ import pytest
 from numpy.typing import NDArray
 from PIL import Image
 
-from svdag import colors, voxel_order
+from svdag import voxel_order
 from svdag.format import encode
+from svdag_service.builder.color_encode import ColorEncoder
 from svdag_service.builder.materials import srgb8_to_linear
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.storage.store import DagStore
@@ -42,6 +43,14 @@ def two_colour_box() -> tuple[NDArray[np.int64], NDArray[np.uint8]]:
     return ijk, rgb
 
 
+def _encoded(rgb: NDArray[np.uint8]) -> bytes:
+    """The SVCC stream of ``rgb`` (lossless) by the builder's OpenCL encoder (the same
+    stream as :func:`svdag.colors.encode`, in a fraction of the time)."""
+    encoder = ColorEncoder(0)
+    encoder.add(rgb)
+    return encoder.finish()
+
+
 @pytest.fixture(scope="module")
 def coloured(service: Service) -> tuple[str, bytes]:
     """The box's file stored in the service: (its id, its bytes)."""
@@ -51,7 +60,7 @@ def coloured(service: Service) -> tuple[str, bytes]:
         voxels=len(ijk),
         origin=(0.0, 0.0, 0.0),
         voxel_size=1.0,
-        colors=colors.encode(rgb, 0),
+        colors=_encoded(rgb),
     )
     dag_id = hashlib.sha256(data).hexdigest()
     DagStore(service.data / "dags", service.data / "tmp").put(dag_id, data, {})
