@@ -16,6 +16,7 @@ from typing import Any
 
 import httpx
 
+from svdag._config import DEFAULT_LIMITS
 from tests.paths import MESHES as MESHES  # re-exported: the service tests import it from here
 
 BASE_ENV = {
@@ -59,7 +60,8 @@ class Service:
         self.env = {**os.environ, **BASE_ENV, **(env or {}), "SVDAG_DATA": str(data)}
         self.api: subprocess.Popen[bytes] | None = None
         self.workers: list[subprocess.Popen[bytes]] = []
-        self.http = httpx.Client(base_url=self.url, timeout=30)
+        # Idle connections dropped before the server's keep-alive ends (the client's pool).
+        self.http = httpx.Client(base_url=self.url, timeout=30, limits=DEFAULT_LIMITS)
         self._logs = data.parent / f"{data.name}-logs"
         self._logs.mkdir(parents=True, exist_ok=True)
 

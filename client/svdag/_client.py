@@ -17,7 +17,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from svdag._bodies import BuildChoices, MeshInput, render_params
 from svdag._calls import Call, Flow, Sleep
-from svdag._config import DEFAULT_BASE_URL, DEFAULT_TIMEOUT, TimeoutTypes, default_headers
+from svdag._config import (
+    DEFAULT_BASE_URL,
+    DEFAULT_LIMITS,
+    DEFAULT_TIMEOUT,
+    TimeoutTypes,
+    default_headers,
+)
 from svdag._errors import transport_error
 from svdag._flows import Flows
 from svdag._jobs import Job
@@ -58,6 +64,7 @@ class Client:
             timeout=timeout,
             headers=default_headers(token),
             transport=transport,
+            limits=DEFAULT_LIMITS,
         )
 
     @property

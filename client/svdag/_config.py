@@ -1,4 +1,5 @@
-"""The client's defaults: the service's URL, the HTTP timeout, the request headers."""
+"""The client's defaults: the service's URL, the HTTP timeout, the connection pool, the
+request headers."""
 
 from __future__ import annotations
 
@@ -11,6 +12,13 @@ DEFAULT_TIMEOUT = httpx.Timeout(60.0, connect=10.0)
 """HTTP timeout of one request (not of a build: see ``build(timeout=...)``)."""
 
 TimeoutTypes = float | httpx.Timeout | None
+
+DEFAULT_LIMITS = httpx.Limits(
+    max_keepalive_connections=20, max_connections=100, keepalive_expiry=2.0
+)
+"""An idle pooled connection is dropped after 2 s: well before the service closes it (after
+5 s idle), so that a request never goes out on a connection the server is closing (it
+would fail with "Server disconnected without sending a response")."""
 
 
 def default_headers(token: str | None) -> dict[str, str]:

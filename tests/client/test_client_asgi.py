@@ -24,6 +24,7 @@ from svdag import (
     AsyncJob,
     BuildFailed,
     BuildTimeout,
+    Client,
     NotFound,
     SvdagError,
     TransportError,
@@ -174,3 +175,16 @@ def test_not_built_yet_and_timeouts(idle_app: Any) -> None:
     gaps = [b - a for a, b in itertools.pairwise(polls)]
     # Backing off: each pause longer than the one before (the last one is cut by the timeout).
     assert all(later > earlier for earlier, later in itertools.pairwise(gaps[:-1])), gaps
+
+
+def test_pooled_connections_expire_before_the_servers_keep_alive() -> None:
+    """The clients drop an idle connection before the service does: a request never goes
+    out on a connection the server is closing (a "disconnected without a response")."""
+    from svdag._config import DEFAULT_LIMITS
+    from svdag_service.api.server import KEEP_ALIVE_SECONDS
+
+    assert DEFAULT_LIMITS.keepalive_expiry is not None
+    assert DEFAULT_LIMITS.keepalive_expiry <= KEEP_ALIVE_SECONDS / 2
+    for client in (Client("http://127.0.0.1:1"), AsyncClient("http://127.0.0.1:1")):
+        transport: Any = client._http._transport
+        assert transport._pool._keepalive_expiry == DEFAULT_LIMITS.keepalive_expiry
