@@ -40,9 +40,12 @@ define pytest
 	  exit $$status; }
 endef
 
-# The default suite: everything but the cases marked slow.
+# The default suite: everything but the cases marked slow, in PYTEST_WORKERS processes
+# (pytest-xdist; each test file in one process, its fixtures shared there; 0: one process).
+# Much of the suite waits on the services it starts: two processes keep both cores busy.
+PYTEST_WORKERS ?= 2
 test: $(STAMP)
-	$(call pytest,)
+	$(call pytest,-n $(PYTEST_WORKERS) --dist loadfile)
 
 # The slow cases alone (depth-13 builds of every shared mesh).
 test-slow: $(STAMP)

@@ -108,7 +108,7 @@ def test_two_apis_three_workers_forty_builds_one_worker_killed(
         all_ids = [victim_id, *ids]
         assert len(set(all_ids)) == 40
 
-        deadline = time.monotonic() + 100
+        deadline = time.monotonic() + 600  # an upper bound, not a speed
         pending = set(all_ids)
         while pending and time.monotonic() < deadline:
             for job_id in list(pending):
@@ -205,7 +205,7 @@ def test_api_processes_behind_one_port_sum_their_counters(tmp_path: Path, redis_
     )
     try:
         svc.start_worker()
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
             try:
                 if svc.http.get("/healthz").status_code == 200:

@@ -611,7 +611,7 @@ def test_idle_connections_give_their_descriptors_back(slow: Service) -> None:
     try:
         time.sleep(0.5)
         peak = open_fds(pid)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60
         while open_fds(pid) > start + 5 and time.monotonic() < deadline:
             time.sleep(0.2)
         end = open_fds(pid)
