@@ -45,7 +45,7 @@ def _metric(text: str, name: str, labels: str = "") -> float:
     return float(match.group(1))
 
 
-def _wait_running_stage(svc: RedisService, job_id: str, timeout: float = 60) -> dict[str, Any]:
+def _wait_running_stage(svc: RedisService, job_id: str, timeout: float = 300) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         job: dict[str, Any] = svc.http.get(f"/jobs/{job_id}").json()

@@ -70,13 +70,13 @@ SHORT_LEASE = "0.5"
 def test_time_limit_fails_job_and_pool_recovers(tmp_path: Path) -> None:
     svc = Service(
         tmp_path / "data",
-        {"SVDAG_JOB_TIMEOUT": "1", "SVDAG_MAX_DEPTH": "13", "SVDAG_LEASE_SECONDS": SHORT_LEASE},
+        {"SVDAG_JOB_TIMEOUT": "1", "SVDAG_MAX_DEPTH": "16", "SVDAG_LEASE_SECONDS": SHORT_LEASE},
     )
     try:
         svc.start_api()
         svc.start_worker()
-        # depth 13: several seconds of build whatever the tracer's speed (11 now takes ~1 s)
-        slow = svc.upload(variant("stanford_bunny.obj", "slow"), "b.obj", depth=13).json()["id"]
+        # depth 16: minutes of build (hundreds of times the 1 s limit) on any machine
+        slow = svc.upload(variant("stanford_bunny.obj", "slow"), "b.obj", depth=16).json()["id"]
         quick = svc.upload(mesh_bytes("suzanne.obj"), "s.obj", depth=5).json()["id"]
         failed = svc.wait_job(slow)
         assert failed["status"] == "failed"
