@@ -46,8 +46,11 @@ def timed(
     owner: Any, name: str, label: str, count: Callable[..., dict[str, int]] | None = None
 ) -> None:
     """Wrap ``owner.name`` so that its time (outermost calls only, per thread) adds to
-    ``TIMES[label]`` and ``count(*args)`` to ``COUNTS``."""
-    original = getattr(owner, name)
+    ``TIMES[label]`` and ``count(*args)`` to ``COUNTS``; nothing if ``owner`` has no such
+    function (an older checkout)."""
+    original = getattr(owner, name, None)
+    if original is None:
+        return  # an older checkout without this step
 
     @functools.wraps(original)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -108,6 +111,7 @@ def install() -> None:
     timed(pipeline, "_ascend", "top levels + finalize")
     timed(svdag_format, "to_payload", "write: payload words")
     timed(pipeline, "encode_dag", "write: whole file")
+    timed(svdag_format, "encode", "write: file bytes (format.encode)")
 
 
 def main() -> None:

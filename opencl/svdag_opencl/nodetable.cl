@@ -15,6 +15,9 @@
 #ifndef WIDTH
 #define WIDTH 8
 #endif
+#ifndef PROBE_GROUP
+#define PROBE_GROUP 16
+#endif
 
 #define CLAIM(i) (-2 - (int)(i))
 #define CLAIMANT(s) ((uint)(-2 - (s)))
@@ -50,6 +53,11 @@ inline bool same_key(__global const uint *a, __global const uint *b) {
 // an equal key already in the table, or CLAIM(j): batch item j (perhaps i
 // itself) holds the first claim on this key; where[i] is the slot.
 // The host keeps the load at most 1/2, so every probe sequence ends.
+//
+// A work-item takes PROBE_GROUP consecutive keys. The probes are memory-bound (a
+// random slot, then the random row it points at): the first slot of every key is
+// read, and the row it names prefetched, before any key is compared, so that the
+// cache misses of the group overlap instead of following one another.
 __kernel void probe(__global int *slots,
                     uint mask,
                     __global const uint *rows,
@@ -57,28 +65,39 @@ __kernel void probe(__global int *slots,
                     uint m,
                     __global int *result,
                     __global uint *where) {
-    const uint i = get_global_id(0);
-    if (i >= m) return;
-    __global const uint *key = batch + (size_t)i * WIDTH;
-    uint s = hash_key(key) & mask;
-    for (;;) {
-        int held = slots[s];
-        if (held == EMPTY_SLOT) {
-            held = cas(&slots[s], EMPTY_SLOT, CLAIM(i));
-            if (held == EMPTY_SLOT) {
-                result[i] = CLAIM(i);
-                where[i] = s;
-                return;
+    const uint first = get_global_id(0) * PROBE_GROUP;
+    if (first >= m) return;
+    const uint count = m - first < PROBE_GROUP ? m - first : PROBE_GROUP;
+    uint start[PROBE_GROUP];
+    int held[PROBE_GROUP];
+    for (uint k = 0; k < count; ++k) start[k] = hash_key(batch + (size_t)(first + k) * WIDTH) & mask;
+    for (uint k = 0; k < count; ++k) held[k] = slots[start[k]];
+    for (uint k = 0; k < count; ++k)
+        if (held[k] >= 0) __builtin_prefetch(rows + (size_t)held[k] * WIDTH);
+    for (uint k = 0; k < count; ++k) {
+        const uint i = first + k;
+        __global const uint *key = batch + (size_t)i * WIDTH;
+        uint s = start[k];
+        int h = held[k];
+        for (;;) {
+            if (h == EMPTY_SLOT) {
+                h = cas(&slots[s], EMPTY_SLOT, CLAIM(i));
+                if (h == EMPTY_SLOT) {
+                    result[i] = CLAIM(i);
+                    where[i] = s;
+                    break;
+                }
             }
+            __global const uint *other =
+                h >= 0 ? rows + (size_t)h * WIDTH : batch + (size_t)CLAIMANT(h) * WIDTH;
+            if (same_key(key, other)) {
+                result[i] = h;
+                where[i] = s;
+                break;
+            }
+            s = (s + 1) & mask;
+            h = slots[s];
         }
-        __global const uint *other =
-            held >= 0 ? rows + (size_t)held * WIDTH : batch + (size_t)CLAIMANT(held) * WIDTH;
-        if (same_key(key, other)) {
-            result[i] = held;
-            where[i] = s;
-            return;
-        }
-        s = (s + 1) & mask;
     }
 }
 

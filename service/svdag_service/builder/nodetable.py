@@ -2,9 +2,10 @@
 
 The same contract as :class:`svdag_service.builder.reduce.NodeTable` (which stays the
 plain-numpy reference): :meth:`DeviceNodeTable.insert` maps a batch of keys to
-dense ids, adding the new ones, and equal keys get equal ids. Each key's probe
-runs as one work-item (hash, compare whole keys, claim an empty slot with an
-atomic compare-and-swap); ``publish`` gives each winning claim the next id and
+dense ids, adding the new ones, and equal keys get equal ids. A work-item probes
+:data:`PROBE_GROUP` keys (hash, compare whole keys, claim an empty slot with an
+atomic compare-and-swap; the group's first reads issued together so that their
+cache misses overlap); ``publish`` gives each winning claim the next id and
 ``resolve`` hands every key its id. The keys stay on the device until
 :attr:`rows` is read.
 """
@@ -20,6 +21,9 @@ from svdag_opencl.constants import EMPTY_SLOT
 from svdag_opencl.device import Device
 
 _LOCAL = 64
+PROBE_GROUP = 16
+"""Keys one work-item of the ``probe`` kernel looks up together (their memory waits
+overlap): 16 measured 1.5-2.5x faster than one on PoCL's CPU device."""
 
 
 def _launch(n: int) -> tuple[tuple[int], tuple[int]]:
@@ -57,7 +61,7 @@ class DeviceNodeTable:
         self.device = device
         self.width = width
         self.count = 0
-        options = (f"-DWIDTH={width}",)
+        options = (f"-DWIDTH={width}", f"-DPROBE_GROUP={PROBE_GROUP}")
         self._probe = device.kernel("nodetable", "probe", options)
         self._publish = device.kernel("nodetable", "publish", options)
         self._resolve = device.kernel("nodetable", "resolve", options)
@@ -158,8 +162,9 @@ class DeviceNodeTable:
         batch_buf = cl.Buffer(self.device.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=batch)
         ids_buf = cl.Buffer(self.device.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=ids)
         launch = _launch(m)
+        groups = _launch((m + PROBE_GROUP - 1) // PROBE_GROUP)
         self._probe(
-            queue, *launch, self._slots, np.uint32(2 * self._capacity - 1), self._rows,
+            queue, *groups, self._slots, np.uint32(2 * self._capacity - 1), self._rows,
             batch_buf, np.uint32(m), result_buf, where_buf,
         )  # fmt: skip
         self._publish(
