@@ -167,15 +167,11 @@ def test_a_build_cancelled_and_uploaded_again_at_once_is_built(fresh_service: Se
     assert svc.http.get(f"/dag/{job_id}").status_code == 200
 
 
-@pytest.mark.parametrize("when", ["before its store", "while it is stored"])
-def test_a_build_cancelled_as_it_ends_leaves_no_dag(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, when: str
-) -> None:
-    """Cancelled after the build's last heartbeat (before its DAG is stored, or before the
-    job completes): the DAG the builder sent is not kept (no job would account for it)."""
-    settings = Settings(data=tmp_path / "data")
+def _worker_with_a_job(settings: Settings, job_id: str) -> tuple[Worker, Job, bytes]:
+    """A worker (not started) whose state holds one queued depth-2 job with its upload,
+    and a tiny valid DAG to hand it as its build's result."""
     worker = Worker(settings)
-    job = Job(id="c" * 64, status=JobStatus.QUEUED, options={"depth": 2, "type": "obj"})
+    job = Job(id=job_id, status=JobStatus.QUEUED, options={"depth": 2, "type": "obj"})
     worker.state.create(job)
     (settings.uploads_dir / job.id).write_bytes(mesh_bytes("suzanne.obj"))
     dag = svdag_format.encode(
@@ -184,6 +180,17 @@ def test_a_build_cancelled_as_it_ends_leaves_no_dag(
         origin=(0.0, 0.0, 0.0),
         voxel_size=1.0,
     )
+    return worker, job, dag
+
+
+@pytest.mark.parametrize("when", ["before its store", "while it is stored"])
+def test_a_build_cancelled_as_it_ends_leaves_no_dag(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, when: str
+) -> None:
+    """Cancelled after the build's last heartbeat (before its DAG is stored, or before the
+    job completes): the DAG the builder sent is not kept (no job would account for it)."""
+    settings = Settings(data=tmp_path / "data")
+    worker, job, dag = _worker_with_a_job(settings, "c" * 64)
 
     def cancel() -> None:
         cancelled = worker.state.cancel(job.id)
@@ -431,16 +438,7 @@ def test_a_dag_slow_to_store_keeps_its_lease(
     """Storing a large DAG (its check, hash and sync) can outlast a lease: the worker renews
     the lease meanwhile, so that its own maintenance does not queue the job again."""
     settings = Settings(data=tmp_path / "data", lease_seconds=2.0)
-    worker = Worker(settings)
-    job = Job(id="d" * 64, status=JobStatus.QUEUED, options={"depth": 2, "type": "obj"})
-    worker.state.create(job)
-    (settings.uploads_dir / job.id).write_bytes(mesh_bytes("suzanne.obj"))
-    dag = svdag_format.encode(
-        dag_from_voxels(np.zeros((1, 3), np.int64), 2),
-        voxels=1,
-        origin=(0.0, 0.0, 0.0),
-        voxel_size=1.0,
-    )
+    worker, job, dag = _worker_with_a_job(settings, "d" * 64)
     renewals: list[str] = []
     heartbeat = worker.state.heartbeat
 
