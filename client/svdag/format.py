@@ -43,6 +43,7 @@ __all__ = [
     "InteriorLevel",
     "LevelInfo",
     "SvdagFile",
+    "check_counts",
     "checked_stream",
     "decode",
     "decode_head",
@@ -525,7 +526,7 @@ def to_nodes(f: SvdagFile) -> DagNodes:
     require_plain(f.header)
     dag = _structure(f)
     if f.counts is not None:
-        _counts_checked(f.counts, subtree_counts(dag))
+        check_counts(f.counts, subtree_counts(dag))
     f.color_stream()
     return dag
 
@@ -548,10 +549,11 @@ def _structure(f: SvdagFile) -> DagNodes:
     return _voxels_checked(DagNodes(depth=f.depth, interior=interior, leaves=leaves), f.header)
 
 
-def _counts_checked(
+def check_counts(
     stored: list[NDArray[np.unsignedinteger[Any]]], truth: list[NDArray[np.uint64]]
 ) -> None:
-    """The file's subtree counts equal those recomputed from the DAG, level by level."""
+    """Checks 2.13 and S19: the stored subtree counts of each level equal ``truth``, those
+    recomputed from the (stored) nodes, level by level."""
     for level, (mine, real) in enumerate(zip(stored, truth, strict=True)):
         need(mine.shape == real.shape, f"counts: level {level} holds {mine.size} counts")
         bad = np.flatnonzero(mine != real)

@@ -353,24 +353,11 @@ def to_nodes(f: fmt.SvdagFile, *, check_minimal: bool = True) -> DagNodes:
     voxels, claimed = plain.voxel_count(), f.header["voxels"]
     need(voxels == claimed, f"the DAG holds {voxels} voxels, the header says {claimed}")
     if f.counts is not None:
-        _counts_checked(
+        fmt.check_counts(
             f.counts, subtree_counts(DagNodes(sym.depth, list(sym.interior), sym.leaves))
         )
     f.color_stream()
     return plain
-
-
-def _counts_checked(
-    stored: list[NDArray[np.unsignedinteger[Any]]], truth: list[NDArray[np.uint64]]
-) -> None:
-    """Check S19: a colour file's stored subtree counts are those of its stored nodes."""
-    for level, (mine, real) in enumerate(zip(stored, truth, strict=True)):
-        need(mine.shape == real.shape, f"counts: level {level} holds {mine.size} counts")
-        bad = np.flatnonzero(mine != real)
-        need(
-            bad.size == 0,
-            f"counts: level {level} node {int(bad[:1].sum())} holds the wrong voxel count",
-        )
 
 
 def decode_ssvdag(data: bytes | bytearray | memoryview, *, check_minimal: bool = True) -> DagNodes:

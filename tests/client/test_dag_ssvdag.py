@@ -171,5 +171,7 @@ def test_an_ssvdag_file_whose_counts_are_wrong_is_refused() -> None:
     f = svdag_format.decode(data)
     assert f.counts is not None
     f.counts[1] = f.counts[1] + np.uint64(1)
-    with pytest.raises(FormatError, match="counts: level 1"):
+    with pytest.raises(
+        FormatError, match=r"counts: level 1 node 0 holds \d+ voxels, its subtree holds \d+"
+    ):
         ssvdag.to_nodes(f)
