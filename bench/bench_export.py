@@ -8,9 +8,8 @@ removed. Beside them: OpenVDB's mesh-to-level-set conversion of the same triangl
 (``FloatGrid.createLevelSetFromPolygons``, half width 3, at the DAG's voxel size), run
 in the Python that has OpenVDB's module.
 
-Skipped, and said so: binvox above 1024^3 (refused by design); VDB exports of more than
-``--vdb-max-blocks`` non-empty 8^3 blocks (one ``copyFromArray`` call each: about
-``blocks x`` the measured time per block); level sets above ``--levelset-max-depth``.
+Skipped, and said so: binvox above 1024^3 (refused by design); OpenVDB's level set
+above ``--levelset-max-depth``.
 
 Usage: ``.venv/bin/python bench/bench_export.py [--depths 10 13 15] [--cache DIR]``
 """
@@ -32,7 +31,7 @@ import numpy as np
 import trimesh
 
 from svdag import DAG
-from svdag.export import EXPORTERS, estimate_bytes, find_openvdb_python
+from svdag.export import EXPORTERS, find_openvdb_python
 from svdag.export.binvox import MAX_RESOLUTION
 from svdag_service.builder.pipeline import BuildOptions, build_mesh
 
@@ -89,11 +88,6 @@ def blocks_of(dag: DAG) -> int:
 def skip_reason(dag: DAG, fmt: str, args: argparse.Namespace) -> str | None:
     if fmt == "binvox" and dag.resolution > MAX_RESOLUTION:
         return f"refused: {dag.resolution}^3 is above binvox's {MAX_RESOLUTION}^3"
-    if fmt == "vdb" and blocks_of(dag) > args.vdb_max_blocks:
-        return (
-            f"skipped: {blocks_of(dag):,} blocks (> --vdb-max-blocks {args.vdb_max_blocks:,}), "
-            f"~{estimate_bytes(dag, 'vdb') / 1e9:.1f} GB"
-        )
     return None
 
 
@@ -138,7 +132,6 @@ def main() -> None:
     parser.add_argument("--depths", type=int, nargs="+", default=[10, 13, 15])
     parser.add_argument("--formats", nargs="+", default=list(FORMATS), choices=FORMATS)
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "svdag-bench")
-    parser.add_argument("--vdb-max-blocks", type=int, default=4_000_000)
     parser.add_argument("--levelset-max-depth", type=int, default=10)
     args = parser.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)

@@ -44,14 +44,16 @@ def openvdb_python() -> str:
         pytest.skip(f"no OpenVDB Python module and none can be installed here: {exc}")
 
 
-def read_vdb(python: str, path: Path, tmp: Path) -> dict[str, Any]:
+def read_vdb(python: str, path: Path, tmp: Path, *, boxes: bool = False) -> dict[str, Any]:
     """What OpenVDB's own module reads in a ``.vdb`` file (``vdb_dump.py``): ``info`` (per
     grid, as ``vdb_dump`` writes it) and per grid name its active voxels (n, 3) and, for
-    vector grids, ``{name}_values`` (n, 3)."""
+    vector grids, ``{name}_values`` (n, 3); ``boxes``: tiles not expanded, their boxes
+    in ``{name}_tiles`` (t, 6)."""
     out = tmp / f"{path.stem}-dump"
     out.mkdir()
+    flags = ["--boxes"] if boxes else []
     subprocess.run(
-        [python, str(HERE / "vdb_dump.py"), str(path), str(out)], check=True, timeout=600
+        [python, str(HERE / "vdb_dump.py"), str(path), str(out), *flags], check=True, timeout=600
     )
     found: dict[str, Any] = {"info": json.loads((out / "info.json").read_text())["grids"]}
     for npy in out.glob("*.npy"):

@@ -8,7 +8,9 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 
@@ -58,6 +60,17 @@ def exported(fn: object, dag: DAG) -> bytes:
     return buf.getvalue()
 
 
+def fetched_vdb(
+    service: Service, url: str, python: str, tmp_path: Path
+) -> tuple[httpx.Response, dict[str, Any]]:
+    """GET a VDB export (200 expected) and what OpenVDB reads in it (``read_vdb``)."""
+    got = service.http.get(url, timeout=600)
+    assert got.status_code == 200, got.text
+    out = tmp_path / "got.vdb"
+    out.write_bytes(got.content)
+    return got, read_vdb(python, out, tmp_path)
+
+
 def test_binvox_is_streamed_then_served_from_the_store(
     service: Service, store: DagStore, ids: dict[str, str], random_dags: dict[str, DAG]
 ) -> None:
@@ -101,11 +114,7 @@ def test_vdb(
     random_dags: dict[str, DAG],
     tmp_path: Path,
 ) -> None:
-    got = service.http.get(f"/dag/{ids['colors']}/export/vdb", timeout=600)
-    assert got.status_code == 200, got.text
-    out = tmp_path / "got.vdb"
-    out.write_bytes(got.content)
-    found = read_vdb(openvdb_python, out, tmp_path)
+    _, found = fetched_vdb(service, f"/dag/{ids['colors']}/export/vdb", openvdb_python, tmp_path)
     assert_same_voxels(found["density"], np.argwhere(random_dags["d5-colors"].to_dense()))
     assert {g["name"] for g in found["info"]} == {"density", "color"}
 
@@ -118,12 +127,9 @@ def test_vdb_levelset(
     tmp_path: Path,
 ) -> None:
     """vdb-levelset: one FloatGrid level set, negative exactly at the DAG's set voxels."""
-    got = service.http.get(f"/dag/{ids['d5']}/export/vdb-levelset", timeout=600)
-    assert got.status_code == 200, got.text
+    url = f"/dag/{ids['d5']}/export/vdb-levelset"
+    got, found = fetched_vdb(service, url, openvdb_python, tmp_path)
     assert got.headers["content-disposition"].endswith('.surface.vdb"')
-    out = tmp_path / "got.vdb"
-    out.write_bytes(got.content)
-    found = read_vdb(openvdb_python, out, tmp_path)
     (grid,) = found["info"]
     assert (grid["name"], grid["class"]) == ("surface", "level set")
     dense = random_dags["d5"].to_dense()

@@ -98,12 +98,30 @@ def no_openvdb(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
 
 
 @pytest.mark.usefixtures("no_openvdb")
-def test_without_the_module_the_message_names_the_package(
+def test_without_the_module_a_level_set_names_the_package(
     random_dags: dict[str, DAG], tmp_path: Path
 ) -> None:
     with pytest.raises(MissingDependency, match=r"python3-openvdb .*apt-get install"):
-        export_vdb(random_dags["d3"], tmp_path / "x.vdb")
+        export_vdb(random_dags["d3"], tmp_path / "x.vdb", level_set=True)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_voxels_need_no_openvdb_to_be_written(
+    openvdb_python: str,
+    random_dags: dict[str, DAG],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The bool and colour grids are written by svdag itself (read back by OpenVDB)."""
+    dag = random_dags["d5-colors"]
+    with monkeypatch.context() as patch:
+        patch.setenv(PYTHON_ENV, "/nonexistent/python3")
+        find_openvdb_python.cache_clear()
+        export_vdb(dag, tmp_path / "x.vdb")
+    find_openvdb_python.cache_clear()
+    found = read_vdb(openvdb_python, tmp_path / "x.vdb", tmp_path)
+    check(found, dag)
+    assert sorted(g["name"] for g in found["info"]) == sorted([GRID_NAME, "color"])
 
 
 PAD = 4  # voxels around the grid the band may reach: more than HALF_WIDTH

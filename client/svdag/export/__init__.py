@@ -7,9 +7,9 @@ definition and bounded to 1024^3). ``docs/export.md`` describes each file and ho
 svdag's voxels, child order and leaf bits map onto it.
 
 - :func:`export_vdb` (``.vdb``): a ``BoolGrid`` and, with colours, a ``Vec3SGrid``
-  ``color``, made by OpenVDB's Python module (Debian's ``python3-openvdb``); format
-  ``vdb-levelset``: ``export_vdb(..., level_set=True)``, a ``FloatGrid`` narrow band
-  level set of the voxels' surface;
+  ``color``, written by svdag (OpenVDB's file format 224); format ``vdb-levelset``:
+  ``export_vdb(..., level_set=True)``, a ``FloatGrid`` narrow band level set of the
+  voxels' surface, made by OpenVDB's Python module (Debian's ``python3-openvdb``);
 - :func:`export_hashdag` (``.basic_dag.dag.bin``) and :func:`export_hashdag_colors`
   (``.basic_dag.uncompressed_colors.bin``): HashDAG's basic DAG and its colours;
 - :func:`export_binvox` (``.binvox``).

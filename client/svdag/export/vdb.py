@@ -1,27 +1,27 @@
 """OpenVDB (``.vdb``): a ``BoolGrid`` of the voxels, and a ``Vec3SGrid`` ``color``; or,
 with ``level_set``, a ``FloatGrid`` narrow band level set of their surface.
 
-The grids are made by OpenVDB's own Python module, sparsely: every full subtree of 8^3
-voxels or more is one tile (``fill``), every other non-empty 8^3 block one leaf node
-made from the DAG's eight 4^3 leaves; no dense grid is ever made. Their transform puts
-index ``(i, j, k)`` (a VDB voxel's centre) at the centre of svdag's voxel ``(i, j, k)``:
-voxel size ``s``, translation ``origin + s / 2``, so Blender, Houdini and ``vdb_print``
-show it at the mesh's place and scale. With colours, ``color`` holds each voxel's 8-bit
-sRGB colour divided by 255 (not linearized), active exactly on the set voxels.
+The voxels' grids are written by svdag itself (:mod:`svdag.export.vdb_file`, OpenVDB's
+file format 224), sparsely: every full subtree of 8^3 voxels or more is one tile, every
+other non-empty 8^3 block one leaf node made from the DAG's eight 4^3 leaves; no dense
+grid is ever made, and OpenVDB is not needed. Their transform puts index ``(i, j, k)``
+(a VDB voxel's centre) at the centre of svdag's voxel ``(i, j, k)``: voxel size ``s``,
+translation ``origin + s / 2``, so Blender, Houdini and ``vdb_print`` show it at the
+mesh's place and scale. With colours, ``color`` holds each voxel's 8-bit sRGB colour
+divided by 255 (not linearized), active exactly on the set voxels.
 
 The level set (``export_vdb(..., level_set=True)``, grid ``surface``, class level set):
 the exact signed distance in mesh units from each voxel's centre to the boundary of the
 set voxels' boxes, negative inside, active where it is under ``half_width`` voxel sizes
 (:mod:`svdag.export.levelset`, computed sparsely, block by block), the background
 ``half_width`` voxel sizes, the inactive values' signs set by OpenVDB's
-``signedFloodFill``; the same transform. Colours are not part of it.
-
-Debian's ``python3-openvdb`` is built for Debian's ``/usr/bin/python3`` and numpy, not
-for this interpreter, so the grids are built in a child process of the Python that has
-the module (``_vdb_helper.py``), which reads the blocks from a pipe: this process walks
-the DAG in chunks and never holds the grid. The interpreter is ``$SVDAG_OPENVDB_PYTHON``
-when set, else the first of this Python and ``/usr/bin/python3`` that imports
-``pyopenvdb`` (or ``openvdb``).
+``signedFloodFill``; the same transform. Colours are not part of it. It is made by
+OpenVDB's Python module: Debian's ``python3-openvdb`` is built for Debian's
+``/usr/bin/python3`` and numpy, not for this interpreter, so the grid is built in a
+child process of the Python that has the module (``_vdb_helper.py``), which reads the
+blocks from a pipe. The interpreter is ``$SVDAG_OPENVDB_PYTHON`` when set, else the
+first of this Python and ``/usr/bin/python3`` that imports ``pyopenvdb`` (or
+``openvdb``).
 
 May import: numpy, :mod:`svdag.dag`, :mod:`svdag.colors` and this package's modules.
 """
@@ -45,7 +45,6 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from svdag.colors import ColorStream
 from svdag.dag import DAG
 from svdag.export._output import (
     ExportError,
@@ -54,7 +53,7 @@ from svdag.export._output import (
     Output,
     open_output,
 )
-from svdag.export.walk import Piece, leaf_prefix, walk
+from svdag.export.vdb_file import MetaValue, write_vdb
 
 __all__ = [
     "GRID_NAME",
@@ -79,8 +78,6 @@ _INSTALL = (
     f"(apt-get install python3-openvdb), or set {PYTHON_ENV} to a Python that imports "
     "pyopenvdb or openvdb"
 )
-_BLOCK_BYTES = 12 + 64  # a block's origin and masks on the pipe
-_COLOR_BYTES = 8 * 64 * 3
 
 
 @functools.cache
@@ -108,14 +105,15 @@ def find_openvdb_python() -> str:
 
 
 def vdb_bytes_estimate(dag: DAG) -> int:
-    """About the size of :func:`export_vdb`'s file: some 170 bytes per non-empty 8^3
-    block (mask, values and node records), and 12 per coloured voxel (an estimate; the
-    tiles of full subtrees make it smaller)."""
+    """About the size of :func:`export_vdb`'s file: 210 bytes per non-empty 8^3 block
+    (a leaf's topology and buffer, 204 bytes, and its share of the nodes above), and
+    with colours 130 more per block and 12 per voxel (the tiles of full subtrees make
+    it smaller)."""
     levels = dag.nodes.svo_level_nodes()
     blocks = levels[-2] if len(levels) >= 2 else 1
-    size = 4096 + 170 * blocks
+    size = 4096 + 210 * blocks
     if getattr(dag, "has_colors", False):
-        size += 12 * dag.voxels + 100 * blocks
+        size += 12 * dag.voxels + 130 * blocks
     return size
 
 
@@ -132,59 +130,6 @@ def _record(tag: bytes, *parts: NDArray[Any]) -> bytes:
     return tag + struct.pack("<Q", len(body)) + body
 
 
-def _blocks(dag: DAG, piece: Piece) -> tuple[NDArray[np.int64], NDArray[np.uint64], NDArray[Any]]:
-    """A piece of leaves as 8^3 blocks: their origins, (m, 8) leaf masks and, per leaf, the
-    row of the piece it came from (or -1)."""
-    origin = piece.origin
-    key = origin >> 3
-    starts = np.flatnonzero(np.any(key[1:] != key[:-1], axis=1)) + 1
-    group = np.zeros(origin.shape[0], dtype=np.int64)
-    group[starts] = 1
-    group = np.cumsum(group)
-    m = int(group[-1]) + 1
-    slot = ((origin >> 2) & 1) @ np.array([1, 2, 4])
-    masks = np.zeros((m, 8), dtype=np.uint64)
-    masks[group, slot] = dag.nodes.leaves[piece.node]
-    rows = np.full((m, 8), -1, dtype=np.int64)
-    rows[group, slot] = np.arange(origin.shape[0])
-    corner = np.zeros((m, 3), dtype=np.int64)
-    corner[group] = key << 3
-    return corner, masks, rows
-
-
-def _colors(
-    stream: ColorStream, piece: Piece, masks: NDArray[np.uint64], rows: NDArray[np.int64]
-) -> NDArray[np.uint8]:
-    """(m, 8, 64, 3) uint8: each block's voxel colours (0 where a voxel is not set)."""
-    assert piece.base is not None
-    bits, below = leaf_prefix(masks.reshape(-1))
-    base = np.where(rows >= 0, piece.base[np.maximum(rows, 0)].astype(np.int64), 0)
-    index = base.reshape(-1, 1) + below
-    out = np.zeros((*bits.shape, 3), dtype=np.uint8)
-    out[bits] = stream.colors_at(index[bits])
-    return out.reshape(masks.shape[0], 8, 64, 3)
-
-
-def _records(dag: DAG) -> Iterator[bytes]:
-    """The helper's input after its header line: tiles, blocks, the end."""
-    has_colors = bool(getattr(dag, "has_colors", False))
-    stream = ColorStream.parse(dag.color_stream) if has_colors and dag.color_stream else None
-    tiles_from = None if stream is not None else 3
-    for piece in walk(dag.nodes, tiles_from=tiles_from, with_base=stream is not None):
-        if piece.full:
-            side = np.full((piece.origin.shape[0], 1), 1 << (dag.depth - piece.level))
-            yield _record(b"T", np.hstack([piece.origin, side]).astype("<i4"))
-            continue
-        corner, masks, rows = _blocks(dag, piece)
-        head = struct.pack("<Q", corner.shape[0])
-        if stream is None:
-            yield _record(b"B", np.frombuffer(head, np.uint8), corner.astype("<i4"), masks)
-        else:
-            rgb = _colors(stream, piece, masks, rows)
-            yield _record(b"C", np.frombuffer(head, np.uint8), corner.astype("<i4"), masks, rgb)
-    yield _record(b"E")
-
-
 def _band_records(dag: DAG, half_width: float) -> Iterator[bytes]:
     """The helper's input of a level set: the band's blocks, the end."""
     from svdag.export.levelset import band_blocks
@@ -198,7 +143,7 @@ def _band_records(dag: DAG, half_width: float) -> Iterator[bytes]:
     yield _record(b"E")
 
 
-def _header(dag: DAG, name: str, half_width: float | None = None) -> bytes:
+def _header(dag: DAG, name: str, half_width: float) -> bytes:
     grid = dag.grid
     s = float(grid.voxel_size)
     header = {
@@ -206,7 +151,6 @@ def _header(dag: DAG, name: str, half_width: float | None = None) -> bytes:
         "voxel_size": s,
         "translation": [float(c) + 0.5 * s for c in grid.origin],
         "level_set": half_width,
-        "colors": half_width is None and bool(getattr(dag, "has_colors", False)),
         "metadata": {
             "svdag_depth": dag.depth,
             "svdag_voxels": dag.voxels,
@@ -224,8 +168,7 @@ class _Job:
     half_width: float | None = None
 
     def records(self, dag: DAG) -> Iterator[bytes]:
-        if self.half_width is None:
-            return _records(dag)
+        assert self.half_width is not None  # only level sets are made by the helper
         return _band_records(dag, self.half_width)
 
 
@@ -260,6 +203,7 @@ def _run_helper(dag: DAG, path: Path, job: _Job, timeout: float | None) -> dict[
 def _feed(proc: subprocess.Popen[bytes], dag: DAG, job: _Job) -> None:
     pipe: IO[bytes] | None = proc.stdin
     assert pipe is not None
+    assert job.half_width is not None
     try:
         pipe.write(_header(dag, job.name, job.half_width))
         for record in job.records(dag):
@@ -303,17 +247,20 @@ def export_vdb(
         name: the grid's name (default :data:`GRID_NAME`, a level set's
             :data:`LEVEL_SET_NAME`).
         limit: most bytes of the file.
-        timeout: seconds the helper may take (None: no limit).
+        timeout: seconds the export may take (None: no limit).
         level_set: write a ``FloatGrid`` level set of the voxels' surface instead.
         half_width: the level set's band, voxels each side of the surface (> 0).
 
     Raises:
-        MissingDependency: no Python here imports OpenVDB's module.
-        ExportError: the helper failed or took too long.
+        MissingDependency: a level set, and no Python here imports OpenVDB's module.
+        ExportError: the export failed or took too long.
         ExportTooLarge: the file is larger than ``limit``.
         ValueError: ``half_width`` is not positive.
     """
     job = _job(name, limit, level_set, half_width)
+    if job.half_width is None:
+        _write_native(dag, out, job.name, limit, timeout)
+        return
     if isinstance(out, str | os.PathLike):
         target = Path(out)
         tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp.vdb")
@@ -329,6 +276,35 @@ def export_vdb(
     with tempfile.TemporaryDirectory(prefix="svdag-vdb-") as folder:
         path = Path(folder) / "out.vdb"
         _run_helper(dag, path, job, timeout)
-        with open_output(out, limit) as sink, open(path, "rb") as f:
+        _copy(path, out, limit)
+
+
+def _metadata(dag: DAG) -> dict[str, MetaValue]:
+    return {
+        "svdag_depth": dag.depth,
+        "svdag_voxels": np.int64(dag.voxels),
+        "svdag_origin": " ".join(repr(float(c)) for c in dag.grid.origin),
+    }
+
+
+def _write_native(
+    dag: DAG, out: Output, name: str, limit: int | None, timeout: float | None
+) -> None:
+    """The voxels (and colours) written by :func:`svdag.export.vdb_file.write_vdb`."""
+    meta = _metadata(dag)
+    if isinstance(out, str | os.PathLike):
+        with open_output(out) as sink:
+            write_vdb(dag, sink.target, name=name, metadata=meta, limit=limit, timeout=timeout)
+        return
+    with tempfile.TemporaryFile(prefix="svdag-vdb-") as f:
+        write_vdb(dag, f, name=name, metadata=meta, limit=limit, timeout=timeout)
+        f.seek(0)
+        with open_output(out, limit) as sink:
             while chunk := f.read(1 << 22):
                 sink.write(chunk)
+
+
+def _copy(path: Path, out: Output, limit: int | None) -> None:
+    with open_output(out, limit) as sink, open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            sink.write(chunk)

@@ -21,7 +21,16 @@ from numpy.typing import NDArray
 from svdag.nodes import DagNodes, popcount8, popcount64
 from svdag.voxel_order import sibling_prefix, subtree_counts
 
-__all__ = ["OCTANT", "Piece", "full_flags", "leaf_masks", "leaf_prefix", "voxel_count", "walk"]
+__all__ = [
+    "OCTANT",
+    "Piece",
+    "full_flags",
+    "leaf_masks",
+    "leaf_prefix",
+    "subtrees_at",
+    "voxel_count",
+    "walk",
+]
 
 FULL_LEAF = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
 OCTANT = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=np.int64)
@@ -89,7 +98,7 @@ class _Walker:
         order: Sequence[int],
         tiles_from: int | None,
         with_base: bool,
-        x_range: tuple[int, int] | None,
+        box: tuple[NDArray[np.int64], NDArray[np.int64]] | None,
     ) -> None:
         self.dag = dag
         self.leaf_level = dag.depth - 2
@@ -98,7 +107,7 @@ class _Walker:
             raise ValueError(f"order must be a permutation of 0..7, not {list(order)}")
         self.full = full_flags(dag) if tiles_from is not None else None
         self.tiles_from = tiles_from if tiles_from is not None else 0
-        self.x_range = x_range
+        self.box = box
         self.firsts = [lvl.first_child() for lvl in dag.interior]
         self.prefixes: list[NDArray[np.uint64]] | None = None
         if with_base:
@@ -133,12 +142,12 @@ class _Walker:
         return self.clip(_Frame(frame.level + 1, nodes, pos, base))
 
     def clip(self, frame: _Frame) -> _Frame:
-        """``frame`` less the subtrees outside ``x_range``."""
-        if self.x_range is None:
+        """``frame`` less the subtrees outside the walk's box."""
+        if self.box is None:
             return frame
         shift = self.dag.depth - frame.level
-        lo = frame.pos[:, 0] << shift
-        keep = (lo < self.x_range[1]) & (lo + (1 << shift) > self.x_range[0])
+        lo = frame.pos << shift
+        keep = np.all((lo < self.box[1]) & (lo + (1 << shift) > self.box[0]), axis=1)
         return _take(frame, keep)
 
     def tiles(self, frame: _Frame) -> tuple[Piece | None, _Frame]:
@@ -164,6 +173,39 @@ class _Walker:
         return Piece(frame.level, full, origin, frame.node, frame.base)
 
 
+def _box(
+    depth: int, x_range: tuple[int, int] | None, box: tuple[Sequence[int], Sequence[int]] | None
+) -> tuple[NDArray[np.int64], NDArray[np.int64]] | None:
+    """The walk's box from its ``x_range`` and ``box`` arguments (None: the whole grid)."""
+    if x_range is None and box is None:
+        return None
+    lo = np.zeros(3, dtype=np.int64)
+    hi = np.full(3, 1 << depth, dtype=np.int64)
+    if box is not None:
+        lo = np.maximum(lo, np.asarray(box[0], dtype=np.int64))
+        hi = np.minimum(hi, np.asarray(box[1], dtype=np.int64))
+    if x_range is not None:
+        lo[0], hi[0] = max(lo[0], x_range[0]), min(hi[0], x_range[1])
+    return lo, hi
+
+
+def subtrees_at(dag: DagNodes, level: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The non-empty subtrees of one level (``0 <= level <= depth - 2``).
+
+    Returns:
+        pos: (k, 3) int64, each subtree's position in units of its side
+            (``2^(depth - level)`` voxels), in depth-first order.
+        node: (k,) int64, each one's node index in its level.
+    """
+    walker = _Walker(dag, range(8), None, False, None)
+    frame = walker.root()
+    if walker.empty():
+        return frame.pos[:0], frame.node[:0]
+    while frame.level < level:
+        frame = walker.expand(frame)
+    return frame.pos, frame.node
+
+
 def _take(frame: _Frame, keep: NDArray[np.bool_]) -> _Frame:
     base = frame.base[keep] if frame.base is not None else None
     return _Frame(frame.level, frame.node[keep], frame.pos[keep], base)
@@ -184,6 +226,7 @@ def walk(
     tiles_from: int | None = None,
     with_base: bool = False,
     x_range: tuple[int, int] | None = None,
+    box: tuple[Sequence[int], Sequence[int]] | None = None,
     max_nodes: int = 1 << 15,
 ) -> Iterator[Piece]:
     """The octree's non-empty leaves, and its full subtrees as tiles, in chunks.
@@ -196,6 +239,8 @@ def walk(
             yielded as one tile (``Piece.full``) instead of being walked into.
         with_base: compute each subtree's :attr:`Piece.base`.
         x_range: ``(lo, hi)``: only subtrees meeting voxels ``lo <= x < hi``.
+        box: ``(lo, hi)``, each three voxel coordinates: only subtrees meeting the box
+            ``lo <= (x, y, z) < hi`` (with ``x_range``: both).
         max_nodes: at most this many nodes are expanded at once (pieces of leaves then
             hold at most ``8 max_nodes``); the children of one node always come out in
             one piece.
@@ -204,7 +249,7 @@ def walk(
         :class:`Piece` s. The leaves come out in depth-first order (children in
         ``order``); tiles come out as they are met, before the leaves of their siblings.
     """
-    walker = _Walker(dag, order, tiles_from, with_base, x_range)
+    walker = _Walker(dag, order, tiles_from, with_base, _box(dag.depth, x_range, box))
     if walker.empty():
         return
     stack = [walker.clip(walker.root())]
