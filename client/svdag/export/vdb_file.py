@@ -49,7 +49,7 @@ from numpy.typing import NDArray
 from svdag.colors import ColorStream
 from svdag.dag import DAG
 from svdag.export._output import ExportError, ExportTooLarge
-from svdag.export.walk import Piece, full_flags, leaf_prefix, subtrees_at, voxel_count, walk
+from svdag.export.walk import Piece, Walk, leaf_prefix, subtrees_at, voxel_count
 from svdag.nodes import DagNodes
 
 __all__ = ["FILE_VERSION", "write_vdb"]
@@ -250,6 +250,8 @@ class _GridWriter:
         self.stream = ColorStream.parse(stream) if stream else None
         self.box = _Box()
         self.voxels = 0
+        tiles_from = _LEAF_LOG2 if kind is BOOL else None
+        self.walk = Walk(self.nodes, tiles_from=tiles_from, with_base=self.stream is not None)
 
     def regions(self) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
         """The root's non-empty 4096^3 regions, sorted by origin, and which are full."""
@@ -259,9 +261,8 @@ class _GridWriter:
             return np.zeros((0 if empty else 1, 3), np.int64), np.zeros(0 if empty else 1, bool)
         level = depth - _ROOT_LOG2
         pos, node = subtrees_at(self.nodes, level)
-        full = (
-            full_flags(self.nodes)[level][node] if self.kind is BOOL else np.zeros(len(node), bool)
-        )
+        flags = self.walk.full
+        full = flags[level][node] if flags is not None else np.zeros(len(node), bool)
         order = np.lexsort((pos[:, 2], pos[:, 1], pos[:, 0]))
         return pos[order] << _ROOT_LOG2, full[order]
 
@@ -270,11 +271,8 @@ class _GridWriter:
         pieces: list[Piece] = []
         tiles8: list[NDArray[np.int64]] = []
         tiles128: list[NDArray[np.int64]] = []
-        tiles_from = _LEAF_LOG2 if self.kind is BOOL else None
         box = (origin.tolist(), (origin + (1 << _ROOT_LOG2)).tolist())
-        for piece in walk(
-            self.nodes, tiles_from=tiles_from, with_base=self.stream is not None, box=box
-        ):
+        for piece in self.walk.pieces(box=box):
             self._check_time()
             if not piece.full:
                 pieces.append(piece)

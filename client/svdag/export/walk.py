@@ -12,6 +12,7 @@ May import: numpy and :mod:`svdag.nodes`, :mod:`svdag.voxel_order` only.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -24,6 +25,7 @@ from svdag.voxel_order import sibling_prefix, subtree_counts
 __all__ = [
     "OCTANT",
     "Piece",
+    "Walk",
     "full_flags",
     "leaf_masks",
     "leaf_prefix",
@@ -219,6 +221,40 @@ def _head(frame: _Frame, n: int) -> tuple[_Frame, _Frame | None]:
     return _take(frame, cut), _take(frame, ~cut)
 
 
+class Walk:
+    """Walks of one DAG that share its tables (full flags, first children, colour
+    prefixes: each a pass over the DAG), e.g. one walk per box: ``Walk(dag,
+    tiles_from=3).pieces(box=...)`` yields what ``walk(dag, tiles_from=3, box=...)`` does.
+    Arguments as :func:`walk`'s."""
+
+    def __init__(
+        self,
+        dag: DagNodes,
+        *,
+        order: Sequence[int] = range(8),
+        tiles_from: int | None = None,
+        with_base: bool = False,
+    ) -> None:
+        self._walker = _Walker(dag, order, tiles_from, with_base, None)
+
+    @property
+    def full(self) -> list[NDArray[np.bool_]] | None:
+        """:func:`full_flags` of the DAG when the walk makes tiles, else None."""
+        return self._walker.full
+
+    def pieces(
+        self,
+        *,
+        x_range: tuple[int, int] | None = None,
+        box: tuple[Sequence[int], Sequence[int]] | None = None,
+        max_nodes: int = 1 << 15,
+    ) -> Iterator[Piece]:
+        """The pieces of one walk (see :func:`walk`)."""
+        walker = copy.copy(self._walker)
+        walker.box = _box(walker.dag.depth, x_range, box)
+        return _pieces(walker, max_nodes)
+
+
 def walk(
     dag: DagNodes,
     *,
@@ -249,7 +285,11 @@ def walk(
         :class:`Piece` s. The leaves come out in depth-first order (children in
         ``order``); tiles come out as they are met, before the leaves of their siblings.
     """
-    walker = _Walker(dag, order, tiles_from, with_base, _box(dag.depth, x_range, box))
+    chosen = Walk(dag, order=order, tiles_from=tiles_from, with_base=with_base)
+    return chosen.pieces(x_range=x_range, box=box, max_nodes=max_nodes)
+
+
+def _pieces(walker: _Walker, max_nodes: int) -> Iterator[Piece]:
     if walker.empty():
         return
     stack = [walker.clip(walker.root())]
