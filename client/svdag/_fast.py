@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import importlib
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,10 @@ MASK_BITS, TILING, EMPTY, POINTER = 1, 2, 4, 8
 
 BLOCK = 2048
 """Queries a numba thread takes at a time (each block allocates its stack once)."""
+PARTS = min(4, os.cpu_count() or 1)
+"""Threads that scan one large level (the compiled scan releases the GIL)."""
+PART_WORDS = 1 << 22
+"""Levels of fewer words are scanned by one thread."""
 
 _POPCOUNT8 = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 
@@ -189,13 +194,14 @@ def _locate(words: Any, depth: int, v: Any, out: Any) -> None:
             out[r] = _descend(words, depth, path, 0, v[r, 0], v[r, 1], v[r, 2])[0]
 
 
-def _scan(words: Any, off: int, n: int, bits: Any, next_off: int, next_n: int,
+def _scan(words: Any, off: int, j0: int, j1: int, bits: Any, next_off: int, next_n: int,
           pointed: Any, li: int) -> Any:  # fmt: skip
-    """One interior level's checks 20, 21, 23 and 24 in one pass (see scan_level)."""
-    carry: Any = off
+    """Words ``j0 .. j1 - 1`` of one interior level (word ``off`` + j; ``j0`` a node start)
+    through checks 20, 21, 23 and 24 in one pass (see scan_level)."""
+    carry: Any = off + j0
     fail = 0
     root_mask: Any = -1
-    for j in range(n):
+    for j in range(j0, j1):
         word = np.int64(words[off + j])
         if (bits[j >> 3] >> (j & 7)) & 1:
             if word >> 8:
@@ -268,8 +274,55 @@ def scan_level(
         ...), where the last node ends, and the root's mask (level 0; else -1).
     """
     assert available()
-    fail, carry, root = _scan(words, offset, size, bits, next_offset, next_size, pointed, level)
-    return int(fail), int(carry), int(root)
+    cuts = _cuts(bits, size, PARTS if size >= PART_WORDS else 1)
+
+    def part(k: int) -> tuple[int, int, int]:
+        out = _scan(
+            words, offset, cuts[k], cuts[k + 1], bits, next_offset, next_size, pointed, level
+        )
+        return int(out[0]), int(out[1]), int(out[2])
+
+    if len(cuts) == 2:
+        return part(0)
+    threads = min(len(cuts) - 1, os.cpu_count() or 1)
+    with ThreadPoolExecutor(threads, thread_name_prefix="svdag-scan") as pool:
+        parts = list(pool.map(part, range(len(cuts) - 1)))
+    fail = 0
+    for k, (flags, end, _) in enumerate(parts):
+        fail |= flags
+        if k + 1 < len(parts) and end != offset + cuts[k + 1]:
+            fail |= TILING  # a node of part k runs past the next part's first node
+    return fail, parts[-1][1], parts[0][2]
+
+
+def _cuts(bits: NDArray[np.uint8], size: int, parts: int) -> list[int]:
+    """Word indices that split a level into about ``parts`` runs of whole nodes: 0, the
+    first node start (from the level's start bitmap) at or after each ``k size / parts``,
+    ``size``."""
+    cuts = [0]
+    for k in range(1, parts):
+        j = _first_start(bits, max(k * size // parts, cuts[-1] + 1))
+        if j < 0 or j >= size:
+            break
+        cuts.append(j)
+    cuts.append(size)
+    return cuts
+
+
+def _first_start(bits: NDArray[np.uint8], at: int) -> int:
+    """The first set bit at or after ``at`` of a little-endian bitmap, or -1."""
+    byte = at >> 3
+    if byte >= bits.size:
+        return -1
+    head = int(bits[byte]) >> (at & 7)
+    if head:
+        return at + (head & -head).bit_length() - 1
+    rest = np.flatnonzero(bits[byte + 1 :])
+    if rest.size == 0:
+        return -1
+    b = byte + 1 + int(rest[0])
+    v = int(bits[b])
+    return b * 8 + (v & -v).bit_length() - 1
 
 
 def cast(

@@ -289,7 +289,22 @@ def _last_pointer(w: NDArray[np.uint32], data: bytes, value: int) -> None:
     w[off + size - 1] = value
 
 
+def _one_more_child(w: NDArray[np.uint32], data: bytes) -> None:
+    """The middle node of level 3 claims a child more than it has: it runs into the next."""
+    off, size = _level(data, 3)
+    at = off + size // 2
+    while w[at] >> 8 or w[at] == 0xFF:  # a pointer (or a full mask): the next word
+        at += 1
+    mask = int(w[at])
+    w[at] = mask | (~mask & (mask + 1) & 0xFF)
+
+
 HOSTILE: list[tuple[str, Callable[[bytes], bytes], str]] = [
+    (
+        "tiling",
+        lambda b: _with_words(b, lambda w: _one_more_child(w, b)),
+        "level 3: nodes do not tile",
+    ),
     ("magic", lambda b: b"XVDAG" + b[5:], "bad magic"),
     ("short", lambda b: b[:10], "shorter than the 16-byte preamble"),
     ("cut", lambda b: b[:-4], "payload is"),
@@ -314,6 +329,26 @@ HOSTILE: list[tuple[str, Callable[[bytes], bytes], str]] = [
 ]
 
 
+@pytest.fixture(params=["one-thread", "split"])
+def scan_parts(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The compiled scan of each level in one part, or cut at (nearly) every node (parts
+    on several threads, the tiling carried across the cuts)."""
+    if request.param == "split":
+        if not _fast.available():
+            pytest.skip("the compiled reader is not installed")
+        monkeypatch.setattr(_fast, "PART_WORDS", 8)
+        monkeypatch.setattr(_fast, "PARTS", 64)
+    return str(request.param)
+
+
+@pytest.mark.usefixtures("scan_parts")
+def test_a_split_scan_reads_the_same_dag(plain: bytes, tmp_path: Path) -> None:
+    dag = mapped(tmp_path, plain)
+    assert dag.to_bytes() == plain
+    np.testing.assert_array_equal(dag.to_dense(), DAG(plain).to_dense())
+
+
+@pytest.mark.usefixtures("scan_parts")
 @pytest.mark.parametrize(("name", "mutate", "message"), HOSTILE, ids=[h[0] for h in HOSTILE])
 def test_hostile_files_fail_the_same_way(
     plain: bytes, tmp_path: Path, name: str, mutate: Callable[[bytes], bytes], message: str
@@ -367,3 +402,18 @@ def test_empty_and_tiny_files(tmp_path: Path) -> None:
             assert dag.voxel_count([[0, 0, 0], [n, n, n]]) == int(grid.sum())
             v = np.argwhere(np.ones_like(grid))
             assert np.array_equal(dag._locate(v) < 0, grid.reshape(-1))
+
+
+@pytest.mark.skipif(not _fast.available(), reason="the compiled reader is not installed")
+def test_a_node_running_past_a_cut_fails_the_tiling(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Level of two nodes (words 0-2 and 3-4) scanned in two parts cut at word 3: a first
+    node claiming a third child runs into the second part."""
+    monkeypatch.setattr(_fast, "PART_WORDS", 1)
+    monkeypatch.setattr(_fast, "PARTS", 2)
+    bits = np.packbits(np.array([1, 0, 0, 1, 0], bool), bitorder="little")
+    assert _fast._cuts(bits, 5, 2) == [0, 3, 5]
+    for first_mask, failed in ((0b011, 0), (0b111, _fast.TILING)):
+        words = np.array([first_mask, 10, 11, 0b1, 10], dtype=np.uint32)
+        pointed = np.zeros(2, dtype=np.uint8)
+        flags, end, _ = _fast.scan_level(words, 0, 5, bits, 10, 2, pointed, 1)
+        assert (flags & _fast.TILING, end) == (failed, 5)
