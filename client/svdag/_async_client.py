@@ -199,9 +199,13 @@ class AsyncClient:
         fov: float | None = None,
         shadows: bool | None = None,
         ao: int | None = None,
+        samples: int | None = None,
+        framing: Literal["box", "grid"] | None = None,
     ) -> bytes:
         """A PNG of the DAG rendered by the server (see :meth:`Client.render`)."""
-        params = render_params(width, height, azimuth, elevation, fov, shadows, ao)
+        params = render_params(
+            width, height, azimuth, elevation, fov, shadows, ao, samples, framing
+        )
         return await self._run(self._flows.render(dag_id, params))
 
     async def aclose(self) -> None:

@@ -134,11 +134,15 @@ def render_params(
     fov: float | None,
     shadows: bool | None,
     ao: int | None,
+    samples: int | None = None,
+    framing: str | None = None,
 ) -> dict[str, str | int]:
     """The query of ``GET /dag/{id}/render.png``: the given parameters (server defaults
     for the others)."""
     params: dict[str, str | int] = {}
-    for name, value in (("width", width), ("height", height), ("ao", ao)):
+    if framing is not None:
+        params["framing"] = str(framing)
+    for name, value in (("width", width), ("height", height), ("ao", ao), ("samples", samples)):
         if value is not None:
             params[name] = operator.index(value)
     for name, angle in (("azimuth", azimuth), ("elevation", elevation), ("fov", fov)):

@@ -274,6 +274,8 @@ class Client:
         fov: float | None = None,
         shadows: bool | None = None,
         ao: int | None = None,
+        samples: int | None = None,
+        framing: Literal["box", "grid"] | None = None,
     ) -> bytes:
         """A PNG of the DAG rendered by the server's tracer (``None``: the server's default).
 
@@ -285,6 +287,10 @@ class Client:
             fov: vertical field of view, degrees, 0..180 exclusive.
             shadows: hard shadows of the directional light.
             ao: ambient-occlusion rays per pixel (0: none).
+            samples: anti-aliasing samples per pixel (the server's default: 4 up to
+                1920 x 1080 pixels, else 1; at most its ``SVDAG_RENDER_MAX_SAMPLES``).
+            framing: ``"box"`` (default) aims the camera at the set voxels' box,
+                ``"grid"`` at the whole grid.
 
         Returns:
             The PNG file's bytes.
@@ -293,7 +299,9 @@ class Client:
             NotFound: no such DAG. BuildFailed: its build failed. APIError: 409 not
             built yet; 422 bad parameters.
         """
-        params = render_params(width, height, azimuth, elevation, fov, shadows, ao)
+        params = render_params(
+            width, height, azimuth, elevation, fov, shadows, ao, samples, framing
+        )
         return self._run(self._flows.render(dag_id, params))
 
     def close(self) -> None:

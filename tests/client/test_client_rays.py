@@ -132,6 +132,22 @@ def test_render(client: Client, built: tuple[str, DAG]) -> None:
         client.render(dag_id, elevation=120)
 
 
+def test_render_samples_and_framing(client: Client, built: tuple[str, DAG]) -> None:
+    dag_id, _ = built
+
+    def shot(**options: Any) -> bytes:
+        return client.render(dag_id, width=80, height=60, azimuth=30.0, **options)
+
+    default = shot()
+    assert shot(samples=4, framing="box") == default
+    one, grid = shot(samples=1), shot(framing="grid")
+    assert png_size(one) == png_size(grid) == (80, 60)
+    assert len({default, one, grid}) == 3
+    with pytest.raises(APIError) as bad:
+        client.render(dag_id, samples=0)
+    assert bad.value.status == 422
+
+
 def test_async_twins(asgi_app: Any, client: Client, built: tuple[str, DAG]) -> None:
     dag_id, dag = built
     o, d = aimed_rays(dag, 500, seed=4)
