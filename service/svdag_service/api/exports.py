@@ -48,7 +48,7 @@ from svdag_service.storage.store import OpenDag
 
 router = APIRouter(tags=["exports"])
 
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2  # 2: VDB voxel grids written by svdag (vdb_file), not by OpenVDB
 EXPORT_CACHE_PER_DAG = 8
 EXPORT_HEADER = "X-Export-Cache"
 CACHE_CONTROL = "public, max-age=31536000, immutable"
@@ -221,9 +221,8 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
         "SVDAG_EXPORT_BINVOX_MAX_RESOLUTION^3 (at most 1024^3), the DAG above "
         "SVDAG_EXPORT_MAX_DAG_BYTES or the export above SVDAG_EXPORT_MAX_BYTES (the values: "
         "x-limits)",
-        e503="A program the export needs is missing here (vdb, vdb-levelset: "
-        "python3-openvdb), or the "
-        "export failed or took too long",
+        e503="A program the export needs is missing here (vdb-levelset: python3-openvdb; "
+        "vdb is written by svdag itself), or the export failed or took too long",
     ),
 }
 
