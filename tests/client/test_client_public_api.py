@@ -141,7 +141,8 @@ def test_signatures() -> None:
         remote = inspect.signature(cls.raycast).parameters
         assert list(remote) == ["self", "dag_id", "origins", "directions"]
         render = inspect.signature(cls.render).parameters
-        names = ["width", "height", "azimuth", "elevation", "fov", "shadows", "ao"]
+        names = ["width", "height", "azimuth", "elevation", "fov", "shadows", "ao", "samples"]
+        names.append("framing")
         assert list(render) == ["self", "dag_id", *names]
         for name in names:
             assert render[name].kind is inspect.Parameter.KEYWORD_ONLY, name
