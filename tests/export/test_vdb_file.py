@@ -130,3 +130,22 @@ def test_a_limit_stops_the_file(tiled: tuple[DAG, NDArray[np.int64], NDArray[np.
 
     with pytest.raises(ExportTooLarge, match="larger than the limit of 10000 bytes"):
         write_vdb(tiled[0], io.BytesIO(), name="density", metadata={}, limit=10_000)
+
+
+@pytest.mark.parametrize("depth", [12, 14])
+def test_a_full_grid_is_root_tiles(openvdb_python: str, depth: int, tmp_path: Path) -> None:
+    """Every voxel set: one root tile per 4096^3 region, no leaf."""
+    chain = [InteriorLevel(np.array([0xFF], np.uint8), np.zeros(8, np.uint32))] * (depth - 2)
+    dag = DAG.from_nodes(DagNodes(depth, chain, np.array([FULL])))
+    path = tmp_path / "full.vdb"
+    with open(path, "wb") as f:
+        write_vdb(dag, f, name="density", metadata={})
+    found = read_vdb(openvdb_python, path, tmp_path, boxes=True)
+    assert found["info"][0]["active"] == dag.voxels == (1 << depth) ** 3
+    assert found["info"][0]["leaves"] == 0
+    corners = cube((0, 0, 0), 1 << (depth - 12)) * SUB
+    expected = np.hstack([corners, corners + SUB - 1])
+    got = found["density_tiles"]
+    np.testing.assert_array_equal(
+        got[np.lexsort(got.T[::-1])], expected[np.lexsort(expected.T[::-1])]
+    )
