@@ -12,6 +12,7 @@ import pytest
 from numpy.typing import NDArray
 
 from svdag import DAG
+from svdag.export import ExportTooLarge
 from svdag.export.vdb_file import FILE_VERSION, vdb_masks, write_vdb
 from svdag.nodes import DagNodes, InteriorLevel
 from svdag_service.builder.reduce import dag_from_voxels
@@ -126,8 +127,6 @@ def test_leaf_masks_follow_vdbs_bit_order() -> None:
 
 
 def test_a_limit_stops_the_file(tiled: tuple[DAG, NDArray[np.int64], NDArray[np.int64]]) -> None:
-    from svdag.export import ExportTooLarge
-
     with pytest.raises(ExportTooLarge, match="larger than the limit of 10000 bytes"):
         write_vdb(tiled[0], io.BytesIO(), name="density", metadata={}, limit=10_000)
 
@@ -149,3 +148,18 @@ def test_a_full_grid_is_root_tiles(openvdb_python: str, depth: int, tmp_path: Pa
     np.testing.assert_array_equal(
         got[np.lexsort(got.T[::-1])], expected[np.lexsort(expected.T[::-1])]
     )
+
+
+def test_the_leaf_buffers_count_toward_the_limit(
+    tiled: tuple[DAG, NDArray[np.int64], NDArray[np.int64]],
+) -> None:
+    """A limit above the topology but below the file (the leaf buffers come last) is
+    refused; the file's own size is not."""
+    dag = tiled[0]
+    whole = io.BytesIO()
+    write_vdb(dag, whole, name="density", metadata={})
+    size = len(whole.getvalue())
+    leaves = int(np.unique(tiled[1] >> 3, axis=0).shape[0])
+    with pytest.raises(ExportTooLarge):
+        write_vdb(dag, io.BytesIO(), name="density", metadata={}, limit=size - 140 * leaves // 2)
+    write_vdb(dag, io.BytesIO(), name="density", metadata={}, limit=size)

@@ -180,9 +180,13 @@ class _Output:
         self.f, self.limit = f, limit
 
     def write(self, data: bytes | memoryview) -> None:
-        if self.limit is not None and self.f.tell() + len(data) > self.limit:
-            raise ExportTooLarge(f"the VDB file is larger than the limit of {self.limit} bytes")
+        self.reserve(len(data))
         self.f.write(data)
+
+    def reserve(self, size: int) -> None:
+        """Refuse to go on when ``size`` more bytes would pass the limit."""
+        if self.limit is not None and self.f.tell() + size > self.limit:
+            raise ExportTooLarge(f"the VDB file is larger than the limit of {self.limit} bytes")
 
     def tell(self) -> int:
         return self.f.tell()
@@ -494,6 +498,7 @@ def _write_tree(out: _Output, spill: BinaryIO, writer: _GridWriter) -> None:
         for part in writer.topology(node):
             out.write(part)
         spill.write(writer.buffers(node))
+        out.reserve(spill.tell())  # the buffers are copied after the topology
 
 
 def write_vdb(
