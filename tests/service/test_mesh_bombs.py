@@ -5,7 +5,10 @@ killed checker is replaced, and good meshes still build afterwards."""
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
+import os
+import signal
 import struct
 import time
 from collections.abc import Iterator
@@ -174,16 +177,30 @@ def test_concurrent_bombs_and_good_meshes(bombed: Service) -> None:
 
 
 def test_time_limit_kills_the_checker(tmp_path: Path) -> None:
+    """A checker that has not answered within the time limit is killed and replaced, the
+    upload answered 413 naming the limit. The checker is stopped (SIGSTOP) rather than
+    given a slow mesh, so that no machine is fast enough to answer in time."""
     svc = Service(
         tmp_path / "data",
-        {"SVDAG_CHECK_UPLOAD_MAX_BYTES": str(4 << 20), "SVDAG_CHECK_UPLOAD_SECONDS": "0.05"},
+        {"SVDAG_CHECK_UPLOAD_MAX_BYTES": str(4 << 20), "SVDAG_CHECK_UPLOAD_SECONDS": "2"},
     )
+    stuck: set[int] = set()
     try:
         svc.start_api()
+        assert svc.upload(TRIANGLE_OBJ, "t.obj", depth=4).status_code == 202  # starts one
+        stuck = checkers(svc)
+        assert stuck
+        for pid in stuck:
+            os.kill(pid, signal.SIGSTOP)
         r = svc.upload(mesh_bytes("stanford_bunny.obj"), "bunny.obj", depth=5)
-        assert_problem(r, 413, "longer than 0.05 s")
-        assert svc.upload(TRIANGLE_OBJ, "t.obj", depth=4).status_code == 202
+        assert_problem(r, 413, "longer than 2 s")
+        assert not (stuck & checkers(svc))  # killed, not left stopped
+        again = svc.upload(TRIANGLE_OBJ + b"# again\n", "t.obj", depth=4)
+        assert again.status_code == 202, again.text
     finally:
+        for pid in stuck:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
         svc.close()
 
 
