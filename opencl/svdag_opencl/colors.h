@@ -51,6 +51,9 @@ static inline uint slot_prefix(global const uint *restrict prefixes, const int l
     return (word >> ((pos & 3) << 3)) & (0xffffffffu >> (32 - (8 << width_log2)));
 }
 
+#ifdef TRACE_SSVDAG
+#include "ssvdag_colors.h"  // voxel_index through an SSVDAG's mirrors
+#else
 // The depth-first index of the set voxel (vx, vy, vz): a descent from the root
 // along its path, adding at each interior level the prefix of the pointer taken,
 // and in its leaf the set bits before its bit.
@@ -79,6 +82,7 @@ static inline ulong voxel_index(global const uint *restrict words,
     const uint b = LEAF_BIT(vx & 3, vy & 3, vz & 3);
     return index + (ulong)__builtin_popcountl(bits & ((1ul << b) - 1ul));
 }
+#endif
 
 // --- the SVCC stream ---------------------------------------------------------------------
 // Layout (colors.py's docstring): a 32-byte header (k at byte 5, n voxels at 8, m

@@ -32,6 +32,9 @@ static inline uintw popcount32w(uintw x) {
 #endif
 }
 
+#ifdef TRACE_SSVDAG
+#include "ssvdag_colors_simd.h"  // index_walk_w through an SSVDAG's mirrors
+#else
 // The depth-first indices of the voxels (vx, vy, vz) in the lanes m: voxel_index of
 // colors.h, every lane at once, for a narrow stream's DAG (no prefix64 level: every
 // node holds fewer than 2^32 voxels).
@@ -87,6 +90,7 @@ static inline uintw index_walk_w(global const uint *restrict words,
     const uintw first = low_word ? w0 & below : w0, second = low_word ? 0 : w1 & below;
     return index + popcount32w(first) + popcount32w(second);
 }
+#endif
 
 // The fields at bits p (< 2^32 - 64) of the stream, each `mask` wide (mask = 2^width
 // - 1, width <= 32), in the lanes m (0 elsewhere).

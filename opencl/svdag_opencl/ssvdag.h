@@ -34,9 +34,6 @@
 #if defined(TRACE_UNPACKED)
 #error "an SSVDAG payload is uploaded as it is: no -DTRACE_UNPACKED"
 #endif
-#if defined(TRACE_COLORS)
-#error "the SSVDAG tracers do not return colours yet"
-#endif
 
 #ifndef SSVDAG_TABLE_AT
 #error "build with the -D options of svdag_opencl.constants"

@@ -7,10 +7,12 @@
 // table, then the payload as it is.
 //
 // The files, in the order they build on each other (trace.cl's, and):
-//   ssvdag.h        the device words, a descent through an SSVDAG pointer
-//   ssvdag_simd.h   the same, 16 lanes at a time
-// The render passes (render.h) are trace.cl's. No colours yet (ssvdag.h stops a
-// -DTRACE_COLORS build).
+//   ssvdag.h            the device words, a descent through an SSVDAG pointer
+//   ssvdag_colors.h     (in colors.h) a hit's depth-first index through the mirrors
+//   ssvdag_simd.h       the descent, 16 lanes at a time
+//   ssvdag_colors_simd.h (in colors_simd.h) the index walk, 16 lanes at a time
+// The render passes (render.h) and the colour stream's decoders (colors.h,
+// colors_simd.h) are trace.cl's; -DTRACE_COLORS builds the colour tracers.
 
 #define TRACE_SSVDAG 1
 #include "common.h"

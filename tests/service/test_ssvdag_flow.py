@@ -1,6 +1,7 @@
 """An SSVDAG build end to end: POST /build encoding=ssvdag → the worker's builder → an
 SSVDAG file that the client reads as the plain build's voxels, colours included, with
-the stats of both sizes; a bad encoding is a 422 problem."""
+the stats of both sizes, and that the service traces and renders as the plain build
+(colours too); a bad encoding is a 422 problem."""
 
 from __future__ import annotations
 
@@ -17,27 +18,27 @@ from .test_colors_flow import _red_and_blue_ply
 from .test_grid_uploads import _export_bytes, random_dag
 
 
-def assert_rays_and_render(service: Service, dag_id: str, plain: DAG) -> None:
-    """Rays and render.png of an SSVDAG DAG: the plain DAG's hits, or a problem+json
-    answer (4xx) that says why, never a server error."""
+def assert_rays_and_render(service: Service, dag_id: str, plain_id: str, plain: DAG) -> None:
+    """Rays and render.png of an SSVDAG DAG answer what the plain DAG's do (its colours
+    included), and the rays hit the client's voxels."""
     rng = np.random.default_rng(1)
     side = plain.grid.voxel_size * plain.resolution
     lo = np.asarray(plain.grid.origin)
     o = lo + rng.uniform(-0.5, 1.5, size=(32, 3)) * side
     d = lo + rng.uniform(0.0, 1.0, size=(32, 3)) * side - o
     body = {"origins": o.tolist(), "directions": d.tolist()}
-    for answer in (
-        service.http.post(f"/dag/{dag_id}/rays", json=body),
-        service.http.get(f"/dag/{dag_id}/render.png", params={"width": 32, "height": 32}),
-    ):
-        assert answer.status_code < 500, answer.text
-        if answer.status_code >= 400:
-            assert answer.headers["content-type"].startswith("application/problem+json")
-    rays = service.http.post(f"/dag/{dag_id}/rays", json=body)
-    if rays.status_code == 200:
-        _, voxel = plain.raycast(o, d)
-        got = [v if v is not None else [-1, -1, -1] for v in rays.json()["voxel"]]
-        assert np.array_equal(np.asarray(got), voxel)
+    answers = []
+    for dag in (dag_id, plain_id):
+        rays = service.http.post(f"/dag/{dag}/rays", json=body)
+        picture = service.http.get(f"/dag/{dag}/render.png", params={"width": 32, "height": 32})
+        assert rays.status_code == picture.status_code == 200, (rays.text, picture.text)
+        answers.append((rays.json(), picture.content))
+    assert answers[0] == answers[1]
+    assert ("color" in answers[0][0]) == plain.has_colors
+    _, voxel = plain.raycast(o, d)
+    got = [v if v is not None else [-1, -1, -1] for v in answers[0][0]["voxel"]]
+    assert np.array_equal(np.asarray(got), voxel)
+    assert any(v is not None for v in answers[0][0]["voxel"])
 
 
 def test_an_ssvdag_build_through_the_service(service: Service) -> None:
@@ -63,7 +64,7 @@ def test_an_ssvdag_build_through_the_service(service: Service) -> None:
     assert stats["symmetry_ratio"] == stats["dag_bytes"] / stats["svdag_bytes"]
     flat_stats = service.http.get(f"/dag/{plain['id']}/stats").json()["stats"]
     assert flat_stats["encoding"] == "svdag"
-    assert_rays_and_render(service, sym["id"], flat)
+    assert_rays_and_render(service, sym["id"], plain["id"], flat)
     with pytest.raises(FormatError, match="'ssvdag' is not the plain layout"):
         svdag.open_remote(f"{service.url}/dag/{sym['id']}")  # it reads words in place
     with svdag.Client(service.url, cache_dir=False) as client:
@@ -88,7 +89,7 @@ def test_an_ssvdag_colour_build_through_the_service(service: Service) -> None:
     voxels = np.concatenate(list(flat.iter_voxels()))
     assert np.array_equal(np.concatenate(list(dag.iter_voxels())), voxels)
     assert np.array_equal(dag.colors(voxels), flat.colors(voxels))
-    assert_rays_and_render(service, sym["id"], flat)
+    assert_rays_and_render(service, sym["id"], plain["id"], flat)
 
 
 def test_a_bad_encoding_is_a_422_problem(service: Service) -> None:

@@ -176,15 +176,6 @@ def test_mesh_coordinates_and_render() -> None:
     assert render.render_png(plain) == render.render_png(ssvdag)
 
 
-def test_colours_are_refused() -> None:
-    _, ssvdag = both_files(np.array([[1, 2, 3]], dtype=np.int64), 4)
-    o, d = np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32)
-    with pytest.raises(ValueError, match="SSVDAG tracer does not return colours"):
-        trace.trace_grid(ssvdag, o, d, colors=True)
-    with pytest.raises(ValueError, match="SSVDAG tracer does not return colours"):
-        trace.load_dag(ssvdag, colors=b"SVCC")
-
-
 def test_a_hostile_file_is_refused_before_the_kernels() -> None:
     """A short pointer past its level's nodes: the reader's FormatError, no upload."""
     _, ssvdag = both_files(np.array([[1, 2, 3], [9, 9, 9]], dtype=np.int64), 4)

@@ -576,7 +576,7 @@ async def _render_and_store(
         png = await tracer.render(dag, wanted)
     except TracerUnavailable as exc:
         raise _unavailable(exc) from None
-    except ValueError as exc:  # a DAG the tracer cannot render (an SSVDAG with colours)
+    except ValueError as exc:  # a DAG the tracer cannot render (beyond its depth or size)
         raise Problem(422, f"this DAG cannot be rendered: {exc}", title="Bad DAG") from None
     store = services.store
 

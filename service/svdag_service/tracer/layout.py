@@ -625,15 +625,33 @@ def device_colors(
     """
     checked = ColorStream.parse(stream)
     p32, p64, wide, total = device_prefixes(dev, words, depth, levels, index, device_words)
-    if checked.count != total:
+    return stream_colors(dev, stream, checked, (p32, p64, wide), total)
+
+
+def stream_colors(
+    dev: Any, stream: bytes, checked: ColorStream, walk: tuple[Any, Any, int], voxels: int
+) -> DeviceColors:
+    """The :class:`DeviceColors` of a checked stream and the index walk's buffers.
+
+    Args:
+        dev: the :class:`svdag_opencl.device.Device`.
+        stream, checked: the SVCC stream and ``ColorStream.parse(stream)``.
+        walk: ``(prefixes, prefix64, wide_levels)`` on the device (the plain layout's
+            :func:`device_prefixes`, or an SSVDAG's counts).
+        voxels: the DAG's voxel count.
+
+    Raises:
+        ValueError: the stream does not hold one colour per set voxel.
+    """
+    if checked.count != voxels:
         raise ValueError(
-            f"the colour stream holds {checked.count} colours; the DAG has {total} voxels"
+            f"the colour stream holds {checked.count} colours; the DAG has {voxels} voxels"
         )
     host = stream_words(stream, checked)
     return DeviceColors(
-        prefixes=p32,
-        prefix64=p64,
-        wide_levels=wide,
+        prefixes=walk[0],
+        prefix64=walk[1],
+        wide_levels=walk[2],
         stream=_device_words(dev, host),
         count=checked.count,
         max_error=checked.max_error,
@@ -695,8 +713,7 @@ def load_dag(
     words = np.ascontiguousarray(f.words, dtype=np.uint32)
     packed = packed and words.shape[0] < PACKED_WORDS
     key = (id(dev.context), int(packed), *_payload_key(words, grid.depth, crc))
-    if stream is not None:
-        key = (*key, len(stream), zlib.crc32(stream), zlib.adler32(stream))
+    key = (*key, *stream_key(stream))
     with _cache_lock:
         entry = _cache.get(key)
         if entry is not None:
@@ -745,25 +762,38 @@ def cached_upload(
     words: NDArray[np.uint32],
     depth: int,
     crc: int | None,
-    upload: Callable[[], tuple[Any, Box]],
-) -> tuple[Any, Box]:
-    """The device words and box of a payload in another layout (``layout_id``, above 1:
-    0 and 1 are this module's unpacked and packed), from the cache or ``upload()``.
+    upload: Callable[[], tuple[Any, Box, DeviceColors | None]],
+    stream: bytes | None = None,
+) -> tuple[Any, Box, DeviceColors | None]:
+    """The device words, box and colour data of a payload in another layout
+    (``layout_id``, above 1: 0 and 1 are this module's unpacked and packed), from the
+    cache or ``upload()``.
+
+    Args:
+        stream: the colour stream ``upload`` puts on the device (part of the key), if any.
 
     Returns:
-        ``(buffer, box)``, as cached under the payload's content and ``layout_id``.
+        ``(buffer, box, colors)``, as cached under the payload's content, the stream's
+        and ``layout_id``.
     """
     key = (id(get_context().context), layout_id, *_payload_key(words, depth, crc))
+    key = (*key, *stream_key(stream))
     with _cache_lock:
         entry = _cache.get(key)
         if entry is not None:
             _cache.move_to_end(key)
         else:
-            buffer, box = upload()
-            entry = _Entry(buffer, box, None)
+            entry = _Entry(*upload())
             _cache[key] = entry
             _evict()
-    return entry.words, entry.box
+    return entry.words, entry.box, entry.colors
+
+
+def stream_key(stream: bytes | None) -> tuple[int, ...]:
+    """The part of a cache key that names a colour stream (none without one)."""
+    if stream is None:
+        return ()
+    return len(stream), zlib.crc32(stream), zlib.adler32(stream)
 
 
 def _device_words(dev: Any, host: NDArray[np.uint32]) -> Any:

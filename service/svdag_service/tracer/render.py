@@ -259,7 +259,7 @@ class _Passes:
         self.camera_simd = self.simd
         if d_dag.has_colors:
             self.shade, self.camera_simd = (
-                trace.get_kernel(name, d_dag.color_options())
+                trace.get_kernel(name, d_dag.color_options(), d_dag.program)
                 for name in ("render_shade", "trace_rays_simd")
             )
         self.width, self.height = np.int32(width), np.int32(height)

@@ -9,10 +9,11 @@ the first ``min(8192, nodes)`` nodes of the level in node order (what a short po
 names). After the payload, the child headers (:func:`child_headers`): for each
 pointer its child's mask, so that a descent need not wait for the child's own words.
 Names are indices into the device words: table, payload and child headers are one
-buffer. Everything the kernels rely on to stay inside the payload is checked
-first by :func:`svdag.ssvdag.read_symmetric` (pointers in range, nodes tiling their
-levels, masks and long flags), which also gives the symmetric DAG whose box of set
-voxels (:func:`symmetric_box`) the kernels trace within.
+buffer. With colours, the index walk's data beside them (:func:`device_counts`):
+each pointer's child's voxel count. Everything the kernels rely on to stay inside the
+payload is checked first by :func:`svdag.ssvdag.read_symmetric` (pointers in range,
+nodes tiling their levels, masks and long flags), which also gives the symmetric DAG
+whose box of set voxels (:func:`symmetric_box`) the kernels trace within.
 """
 
 from __future__ import annotations
@@ -21,23 +22,30 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pyopencl as cl
 from numpy.typing import NDArray
 from svdag_opencl.constants import LEAF_DEPTH, SSVDAG_TABLE_AT, TRACE_MAX_DEPTH
 from svdag_opencl.device import get_context
 
+from svdag.colors import ColorStream
 from svdag.format import SvdagFile
 from svdag.grid import Grid
-from svdag.nodes import popcount8
+from svdag.nodes import popcount8, popcount64
 from svdag.ssvdag import SHORT_BITS, SHORT_NODES, read_symmetric, short_starts
 from svdag.symmetric import SymmetricDag, SymmetricLevel, mirror_leaves, mirror_masks
 from svdag_service.tracer.layout import (
+    COLOR_OPTIONS,
     HALVES,
     LEAF_PLANES,
+    WIDE_COUNT,
     Box,
+    DeviceColors,
     DeviceDag,
     cached_upload,
     device_buffer,
     leaf_blocks,
+    level_prefixes,
+    stream_colors,
 )
 
 PROGRAM = "trace_ssvdag"
@@ -48,12 +56,14 @@ MASKS_AT = TRACE_MAX_DEPTH + 2  # ssvdag.h's SSVDAG_MASKS
 LAYOUT_ID = 2  # this layout's in layout.py's device cache
 TAIL_WORDS = 2  # zeros after the payload: the SIMD tracer reads words in pairs
 MAX_NAME = 1 << 31  # names (halfword indices) stay below this: the SIMD lanes are int
+_MAX_VOXELS = 2.0**63  # (uint64 sums of counts stay exact below this)
 
 
 @dataclass(frozen=True)
 class SsvdagDeviceDag(DeviceDag):
     """A :class:`~svdag_service.tracer.layout.DeviceDag` whose words are an SSVDAG's
-    device layout (traced by :data:`PROGRAM`; no colours yet)."""
+    device layout (traced by :data:`PROGRAM`; with colours, :attr:`colors` holds the
+    counts of :func:`device_counts` and the stream)."""
 
     program: str = PROGRAM
 
@@ -62,12 +72,14 @@ class SsvdagDeviceDag(DeviceDag):
         return ()
 
     def color_options(self) -> tuple[str, ...]:
-        """Refused: the SSVDAG tracer does not return colours yet.
+        """Build options of the SSVDAG tracers that also return colours.
 
         Raises:
-            ValueError: always.
+            ValueError: the DAG has no colours.
         """
-        raise ValueError("the SSVDAG tracer does not return colours yet")
+        if self.colors is None:
+            raise ValueError("this DAG has no colours")
+        return COLOR_OPTIONS
 
 
 def table_words(depth: int) -> int:
@@ -168,6 +180,63 @@ def device_words(f: SvdagFile, sym: SymmetricDag) -> NDArray[np.uint32]:
     return out
 
 
+def pointer_counts(
+    f: SvdagFile, sym: SymmetricDag, table: int
+) -> tuple[list[NDArray[np.int64]], list[NDArray[np.uint64]], int]:
+    """What the index walk (ssvdag_colors.h) adds up, of a checked file and its symmetric
+    DAG ``sym`` (file order).
+
+    Returns:
+        ``(names, counts, voxels)``: per interior level, root first, the device names of
+        its pointers' first halfwords (increasing) and the (same length) voxel count of
+        each pointer's child, a stored node's count (a mirror moves its voxels, not their
+        number); and the DAG's voxel count.
+
+    Raises:
+        ValueError: the DAG holds ``2^63`` voxels or more.
+    """
+    bases = level_bases(f, table)
+    below = popcount64(sym.leaves).astype(np.uint64)  # the voxels of each node a level down
+    names: list[NDArray[np.int64]] = []
+    counts: list[NDArray[np.uint64]] = []
+    for level in reversed(range(len(sym.interior))):
+        lvl = sym.interior[level]
+        child = below[lvl.children]
+        if float(child.sum(dtype=np.float64)) >= _MAX_VOXELS:
+            raise ValueError(f"level {level}: 2^63 voxels or more, too many to colour")
+        names.append(bases[level] + pointer_halfwords(lvl))
+        counts.append(child)
+        below = np.zeros(lvl.nodes, dtype=np.uint64)
+        if child.size:  # (every node has a child but an empty root)
+            below = np.add.reduceat(child, lvl.first_child()[:-1]).astype(np.uint64)
+    names.reverse()
+    counts.reverse()
+    return names, counts, int(below.sum()) if below.size else 0
+
+
+def device_counts(
+    dev: Any, f: SvdagFile, sym: SymmetricDag, table: int
+) -> tuple[tuple[Any, Any, int], int]:
+    """The index walk's buffers on the device: colors.h's ``prefixes`` layout holding
+    :func:`pointer_counts` (each level's in 1, 2 or 4 bytes), indexed by pointer name,
+    and ``prefix64`` (a ulong per pointer name) for the top levels with a count of
+    ``2^32`` or more.
+
+    Returns:
+        ``((prefixes, prefix64, wide_levels), voxels)``.
+    """
+    names, counts, total = pointer_counts(f, sym, table)
+    wide = max(
+        (i + 1 for i, c in enumerate(counts) if c.size and int(c.max()) >= WIDE_COUNT), default=0
+    )
+    p64 = np.zeros(max((int(n.max()) + 1 for n in names[:wide] if n.size), default=1), np.uint64)
+    for at, count in zip(names[:wide], counts[:wide], strict=True):
+        p64[at] = count
+    narrow = level_prefixes(names, counts, wide, np.zeros(2, dtype=np.uint32), 0)
+    b64 = cl.Buffer(dev.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=p64)
+    return (device_buffer(dev, narrow), b64, wide), total
+
+
 def symmetric_box(sym: SymmetricDag) -> Box:
     """The smallest box of voxels that holds every set voxel of a symmetric DAG
     (as :func:`svdag_service.tracer.layout.occupied_box` of the plain DAG)."""
@@ -243,31 +312,38 @@ def load_ssvdag(f: SvdagFile, crc: int | None, *, colors: bytes | None = None) -
     Args:
         f: the decoded file (:func:`svdag.format.decode`: header and crc checked).
         crc: its payload's CRC-32 when known (the cache key), else computed.
-        colors: refused (the SSVDAG tracer has no colours yet).
+        colors: the SVCC stream of the voxels' colours (grid depth-first order) for a
+            file without its own; by default the file's (``SvdagFile.colors``).
 
     Raises:
         FormatError: the payload breaks docs/format.md's ssvdag encoding (the reader's
-            checks).
-        ValueError: colours asked for, or the depth or the size is beyond the tracer.
+            checks), or the colour stream is not valid.
+        ValueError: the depth or the size is beyond the tracer, or the colours do not fit
+            the DAG (one per set voxel).
     """
-    if colors is not None or f.colors is not None:
-        raise ValueError("the SSVDAG tracer does not return colours yet")
     grid = Grid.from_header(f.header)
     if grid.depth > TRACE_MAX_DEPTH:
         raise ValueError(f"depth {grid.depth} is above the tracer's limit of {TRACE_MAX_DEPTH}")
     dev = get_context()
     words = np.ascontiguousarray(f.words, dtype=np.uint32)
+    stream = colors if colors is not None else f.colors
 
-    def upload() -> tuple[Any, Box]:
+    def upload() -> tuple[Any, Box, DeviceColors | None]:
+        checked = None if stream is None else ColorStream.parse(stream)
         sym = read_symmetric(f, check_minimal=False)  # (the kernels' bounds)
         host = device_words(f, sym)
-        return device_buffer(dev, host), symmetric_box(sym)
+        on_device = None
+        if stream is not None and checked is not None:
+            walk, voxels = device_counts(dev, f, sym, table_words(f.depth))
+            on_device = stream_colors(dev, stream, checked, walk, voxels)
+        return device_buffer(dev, host), symmetric_box(sym), on_device
 
-    buffer, box = cached_upload(LAYOUT_ID, words, grid.depth, crc, upload)
+    buffer, box, on_device = cached_upload(LAYOUT_ID, words, grid.depth, crc, upload, stream)
     return SsvdagDeviceDag(
         grid=grid,
         words=buffer,
         payload_words=int(words.shape[0]),
         voxels=int(f.header["voxels"]),
         box=box,
+        colors=on_device,
     )

@@ -43,7 +43,6 @@ from svdag_service.worker.constants import (
 from svdag_service.worker.messages import BuildRequest, Done, Failed, Progress, Ready
 
 if TYPE_CHECKING:
-    from svdag.format import SvdagFile
     from svdag_service.builder.pipeline import BuildResult
 
 
@@ -207,21 +206,6 @@ def _input_name(request: BuildRequest) -> str:
     return f"{request.file_type} voxel grid" if request.file_type in GRID_TYPES else "mesh"
 
 
-def _geometry(data: bytes) -> bytes | SvdagFile:
-    """What the test rays trace (they check voxels, not colours): the built file, or of
-    an SSVDAG file with colours its decoded payload without them (the SSVDAG tracer
-    traces no colours yet)."""
-    from svdag import format as svdag_format
-    from svdag.ssvdag import is_ssvdag
-
-    header, _ = svdag_format.read_header(data)
-    if not is_ssvdag(header) or header.get("colors") is None:
-        return data
-    f = svdag_format.decode(data)
-    f.colors, f.counts = None, None
-    return f
-
-
 def _trace_test_rays(
     result: BuildResult, count: int, sample: int, progress: ProgressSender
 ) -> dict[str, Any]:
@@ -234,7 +218,7 @@ def _trace_test_rays(
     progress.job("trace", BUILD_SHARE)
     try:
         rays = check_build(
-            _geometry(result.data), result.triangles, count=count, sample=sample,
+            result.data, result.triangles, count=count, sample=sample,
             seed=TEST_RAY_SEED,
         )  # fmt: skip
     finally:
