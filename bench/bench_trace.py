@@ -23,9 +23,16 @@ against the plain tracer on the plain DAG, the same rays taking turns, hits chec
 equal; default depths 10 to 13. Figures as ``--colors``' (best turns' rays/s, median
 slowdowns of wall and CPU time), with the payload bytes of both.
 
+``--ssvdag --colors``: the colours on the SSVDAG tracer (the index walk through the
+mirrors): per mesh, depth and kind of rays, taking turns, the plain DAG with colours,
+the SSVDAG without and the SSVDAG with; "slower" is the SSVDAG's colours over its
+rays without, "vs plain" the SSVDAG with colours over the plain DAG with (medians
+over the turns), colours and hits checked equal.
+
     .venv/bin/python bench/bench_trace.py [--meshes bunny sponza] [--depths 10 12]
     .venv/bin/python bench/bench_trace.py --colors [--depths 10 11 12 13]
     .venv/bin/python bench/bench_trace.py --ssvdag [--depths 10 11 12 13]
+    .venv/bin/python bench/bench_trace.py --ssvdag --colors [--depths 10 11 12 13]
 """
 
 from __future__ import annotations
@@ -272,6 +279,44 @@ def bench_colors(args: argparse.Namespace) -> None:
                 )
 
 
+def bench_ssvdag_colors(args: argparse.Namespace) -> None:
+    """Rays/s of the SSVDAG tracer with colours against without, and against the plain
+    tracer with colours (see the docstring)."""
+    print(f"CPU: {cpu_name()}; colours at E = {args.color_error}")
+    print(
+        f"{'mesh':8} {'depth':>5} {'rays':8} {'count':>9} {'hit':>6} {'plain+c Mr/s':>12} "
+        f"{'ss Mr/s':>8} {'ss+c Mr/s':>9} {'slower':>7} {'vs plain':>8}"
+    )
+    for name in args.meshes:
+        for depth in args.depths:
+            data, ssvdag = ssvdag_of(name, depth)
+            _, stream = colored(name, depth, args.color_error)
+            plain, sym = (trace.load_dag(d, colors=stream) for d in (data, ssvdag))
+            runs = [(plain, True), (sym, False), (sym, True)]
+            for kind, (o, d) in ray_cases(plain.grid, args.size, args.random):
+                for dag, with_colors in runs:  # warm up (and build) each
+                    trace.trace_grid(dag, o[:4096], d[:4096], colors=with_colors)
+                turns = [
+                    [_timed(partial(trace.trace_grid, g, o, d, colors=c))[0] for g, c in runs]
+                    for _ in range(args.repeat)
+                ]
+                want = trace.trace_grid(plain, o, d, colors=True)
+                got = trace.trace_grid(sym, o, d, colors=True)
+                np.testing.assert_array_equal(got.voxel, want.voxel)
+                np.testing.assert_array_equal(got.color, want.color)
+                wall = np.array(turns)
+                best = wall.min(axis=0)
+                slower = float(np.median(wall[:, 2] / wall[:, 1])) - 1
+                vs_plain = float(np.median(wall[:, 2] / wall[:, 0])) - 1
+                count = o.shape[0]
+                print(
+                    f"{name:8} {depth:>5} {kind:8} {count:>9} {np.isfinite(want.t).mean():>6.3f} "
+                    f"{count / best[0] / 1e6:>12.2f} {count / best[1] / 1e6:>8.2f} "
+                    f"{count / best[2] / 1e6:>9.2f} {100 * slower:>6.1f}% {100 * vs_plain:>7.1f}%",
+                    flush=True,
+                )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--meshes", nargs="+", default=list(MESHES), choices=list(MESHES))
@@ -283,6 +328,10 @@ def main() -> None:
     parser.add_argument("--color-error", type=int, default=4, help="the stream's E")
     parser.add_argument("--ssvdag", action="store_true", help="SSVDAG tracer against plain")
     args = parser.parse_args()
+    if args.ssvdag and args.colors:
+        args.depths = args.depths or [10, 11, 12, 13]
+        bench_ssvdag_colors(args)
+        return
     if args.ssvdag:
         args.depths = args.depths or [10, 11, 12, 13]
         bench_ssvdag(args)

@@ -326,8 +326,9 @@ class _GridWriter:
         """A 4096^3 node's topology: its masks and tile values, then its children's."""
         leaves = node.leaves
         n4_leaf = _index(leaves.origin, _ROOT_LOG2, _NODE_LOG2)
-        n4_tile8 = np.sort(_index(node.tiles8, _ROOT_LOG2, _NODE_LOG2))
-        tiles8 = node.tiles8[np.argsort(_index(node.tiles8, _ROOT_LOG2, _NODE_LOG2), kind="stable")]
+        tile_index = _index(node.tiles8, _ROOT_LOG2, _NODE_LOG2)
+        tile_order = np.argsort(tile_index, kind="stable")
+        n4_tile8, tiles8 = tile_index[tile_order], node.tiles8[tile_order]
         children = np.union1d(n4_leaf, n4_tile8)
         active = np.sort(_index(node.tiles128, _ROOT_LOG2, _NODE_LOG2))
         count = 1 << (3 * (_ROOT_LOG2 - _NODE_LOG2))
