@@ -59,13 +59,22 @@ def _first_use(children: NDArray[np.uint32], n: int) -> NDArray[np.int64]:
 
 
 def _permute_level(lvl: SymmetricLevel, order: NDArray[np.int64]) -> SymmetricLevel:
-    """The level's nodes in the order ``order`` (new node ``r`` is old node ``order[r]``)."""
+    """The level's nodes in the order ``order`` (new node ``r`` is old node ``order[r]``),
+    moved a slice of nodes at a time (the int64 temporaries are a slice's, not a level's)."""
     first = lvl.first_child()
     counts = np.diff(first)[order]
-    starts = np.repeat(first[:-1][order], counts)
-    offsets = np.arange(starts.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
-    take = starts + offsets
-    return SymmetricLevel(lvl.masks[order], lvl.children[take], lvl.transforms[take])
+    new_first = np.zeros(order.shape[0] + 1, dtype=np.int64)
+    np.cumsum(counts, out=new_first[1:])
+    children = np.empty_like(lvl.children)
+    transforms = np.empty_like(lvl.transforms)
+    for a in range(0, order.shape[0], _SLICE):
+        b = min(a + _SLICE, order.shape[0])
+        c = counts[a:b]
+        p0, p1 = int(new_first[a]), int(new_first[b])
+        take = np.repeat(first[order[a:b]] - (new_first[a:b] - p0), c) + np.arange(p1 - p0)
+        children[p0:p1] = lvl.children[take]
+        transforms[p0:p1] = lvl.transforms[take]
+    return SymmetricLevel(lvl.masks[order], children, transforms)
 
 
 def _rank(order: NDArray[np.int64]) -> NDArray[np.uint32]:
