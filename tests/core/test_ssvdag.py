@@ -468,6 +468,22 @@ def test_threaded_slices_give_the_same_file(monkeypatch: pytest.MonkeyPatch) -> 
     assert_same_dag(ssvdag.decode_ssvdag(whole), dag)
 
 
+def test_device_key_tables_give_the_same_reduction(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The builder's key tables on the OpenCL device (symmetric_file's) and the numpy
+    reference give the same stored nodes, numbers, mirrors and groups, in slices too."""
+    rng = np.random.default_rng(9)
+    dag = dag_from_voxels(rng.integers(0, 128, (60000, 3)), 7)
+    monkeypatch.setattr(symmetry, "_SLICE", 900)
+    a, b = reduce_symmetric(dag), reduce_symmetric(dag, ssvdag_encode.device_tables())
+    assert a.root_transform == b.root_transform
+    np.testing.assert_array_equal(a.leaves, b.leaves)
+    for x, y in zip(a.groups, b.groups, strict=True):
+        np.testing.assert_array_equal(x, y)
+    for p, q in zip(a.interior, b.interior, strict=True):
+        for field in ("masks", "children", "transforms"):
+            np.testing.assert_array_equal(getattr(p, field), getattr(q, field))
+
+
 def test_threaded_keeps_the_order_and_a_bounded_window() -> None:
     running: list[int] = []
 

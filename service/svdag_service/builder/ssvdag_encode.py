@@ -18,11 +18,12 @@ from __future__ import annotations
 import json
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from svdag_opencl.device import get_context
 
 from svdag import format as svdag_format
 from svdag import sections
@@ -31,6 +32,7 @@ from svdag.nodes import DagNodes, popcount8
 from svdag.ssvdag import ENCODING, MAX_LONG, SHORT_BITS, SHORT_NODES
 from svdag.symmetric import SymmetricDag, SymmetricLevel
 from svdag.voxel_order import subtree_counts
+from svdag_service.builder.nodetable import DeviceNodeTable
 from svdag_service.builder.symmetry import reduce_symmetric, threaded
 
 __all__ = [
@@ -368,6 +370,12 @@ def symmetric_stats(
     return stats
 
 
+def device_tables() -> Callable[[int], DeviceNodeTable]:
+    """The builder's key tables for :func:`reduce_symmetric`: on the OpenCL device."""
+    device = get_context()
+    return lambda width: DeviceNodeTable(device, width)
+
+
 def symmetric_file(
     dag: DagNodes, grid: Grid, extra: Mapping[str, Any], colors: bytes | None = None
 ) -> tuple[dict[str, Any], bytes]:
@@ -384,7 +392,7 @@ def symmetric_file(
     Returns:
         the statistics written into the header, and the file's bytes.
     """
-    ordered = order_for_file(reduce_symmetric(dag))
+    ordered = order_for_file(reduce_symmetric(dag, device_tables()))
     words, infos = to_payload(ordered)
     stats = symmetric_stats(extra["stats"], dag, ordered, 4 * int(words.shape[0]))
     header_keys = {**extra, "stats": stats}

@@ -6,7 +6,8 @@ and the expansion back to the plain DAG (:func:`~svdag.symmetric.to_plain`) live
 client's :mod:`svdag.symmetric` (a reader needs them); this module adds the reduction:
 level by level from the leaves up, each plain node is replaced by its canonical form
 (:func:`~svdag.symmetric.canonical_interior`, in slices of nodes), and equal canonical
-keys are merged in a :class:`~svdag_service.builder.reduce.NodeTable`. Since a pointer's
+keys are merged in a level's key table (the numpy :class:`~svdag_service.builder.reduce.NodeTable`
+by default; the builder passes the OpenCL device's, 1.6x faster at depth 13). Since a pointer's
 mirror is normalized by its child's full invariance group (all 8 mirrors, diagonal ones
 included), two subtrees equal up to a mirror get exactly equal keys: no two stored nodes of
 a level are equal under any mirror (the DAG is minimal under the relation).
@@ -34,7 +35,7 @@ from svdag.symmetric import (
     canonical_interior,
     canonical_leaves,
 )
-from svdag_service.builder.reduce import NodeTable
+from svdag_service.builder.reduce import KeyTable, NodeTable
 
 __all__ = ["SizeEstimate", "plain_sizes", "reduce_symmetric", "symmetric_sizes", "threaded"]
 
@@ -42,6 +43,9 @@ _MAX_BELOW = (1 << 29) - 1  # a slot key (id + 1) << 3 | mirror must fit in 32 b
 _SLICE = 1 << 18  # plain nodes per slice of a level (a thread's piece of work)
 WORKERS = max(1, min(4, os.cpu_count() or 1))
 """Threads that compute canonical forms (numpy releases the GIL in their array work)."""
+
+TableFactory = Callable[[int], KeyTable]
+"""A new, empty key table of keys of the given width (uint32 words)."""
 
 ItemT = TypeVar("ItemT")
 ResultT = TypeVar("ResultT")
@@ -86,8 +90,9 @@ def _reduce_leaves(leaves: NDArray[np.uint64]) -> _Reduced:
     return _Reduced(None, stored, groups, ids.reshape(-1).astype(np.uint32), c.mirrors)
 
 
-def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
-    """Canonicalize one interior level of the plain DAG, given its reduced level below.
+def _reduce_interior(level: InteriorLevel, below: _Reduced, tables: TableFactory) -> _Reduced:
+    """Canonicalize one interior level of the plain DAG, given its reduced level below
+    (equal keys merged in a table of ``tables``).
 
     Slices of nodes are canonicalized in threads and entered into the level's key table
     in order (so the ids do not depend on the threads).
@@ -96,7 +101,7 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced) -> _Reduced:
         raise ValueError(f"a level of {below.groups.shape[0]} nodes is too many to key")
     first = level.first_child()
     n = level.nodes
-    table = NodeTable(8)  # grows with the stored nodes (a table sized for n would not)
+    table = tables(8)  # grows with the stored nodes (a table sized for n would not)
     ids = np.zeros(n, dtype=np.uint32)
     transforms = np.zeros(n, dtype=np.uint8)
     plain_groups = np.zeros(n, dtype=np.uint8)
@@ -151,7 +156,7 @@ def _stored_level(rows: NDArray[np.uint32]) -> SymmetricLevel:
     )
 
 
-def reduce_symmetric(dag: DagNodes) -> SymmetricDag:
+def reduce_symmetric(dag: DagNodes, tables: TableFactory = NodeTable) -> SymmetricDag:
     """The minimal DAG under mirror symmetry of a plain DAG (any node order).
 
     Memory: besides the result, one level's map from plain to stored nodes (6 bytes a
@@ -160,6 +165,9 @@ def reduce_symmetric(dag: DagNodes) -> SymmetricDag:
 
     Args:
         dag: a plain DAG; equal nodes of a level may repeat (the result is minimal anyway).
+        tables: makes each level's key table (any :class:`~svdag_service.builder.reduce.KeyTable`:
+            the result does not depend on the table's ids, which are renumbered by first
+            use).
 
     Returns:
         the symmetric DAG, each level's nodes in the order the reduction first met them
@@ -174,7 +182,7 @@ def reduce_symmetric(dag: DagNodes) -> SymmetricDag:
     leaves, groups = below.leaves, [below.groups]
     levels: list[SymmetricLevel] = []
     for plain in reversed(dag.interior):
-        below = _reduce_interior(plain, below)
+        below = _reduce_interior(plain, below, tables)
         assert below.level is not None
         levels.insert(0, below.level)
         groups.insert(0, below.groups)
