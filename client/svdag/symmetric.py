@@ -24,8 +24,9 @@ nodes *minimal under the relation*: no two stored nodes of a level are mirrors o
 other.
 
 :class:`SymmetricDag` is the in-memory form; :func:`canonical_interior` and
-:func:`canonical_leaves` compute canonical forms (the builder's reduction and the reader's
-checks share them), :func:`invariance_groups` the groups of a stored DAG,
+:func:`canonical_leaves` compute canonical forms (the reader's checks and the numpy
+reduction use them; the builder's reduction computes the interior ones with an OpenCL
+kernel tested equal to them), :func:`invariance_groups` the groups of a stored DAG,
 :func:`is_minimal` its minimality and :func:`to_plain` the plain DAG it stands for.
 Everything is vectorized over a level: loops run over mirrors, candidate mirrors and
 slices, never over nodes.

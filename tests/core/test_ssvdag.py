@@ -11,13 +11,15 @@ from typing import Any
 
 import numpy as np
 import pytest
+from svdag_opencl.device import get_context
 
 from svdag import FormatError, ssvdag
 from svdag import format as svdag_format
 from svdag.grid import Grid
 from svdag.nodes import DagNodes
-from svdag.symmetric import SymmetricDag, SymmetricLevel, to_plain
+from svdag.symmetric import SymmetricDag, SymmetricLevel, canonical_interior, to_plain
 from svdag_service.builder import ssvdag_encode, symmetry
+from svdag_service.builder.canonical_device import LevelForms
 from svdag_service.builder.pipeline import BuildOptions, build_mesh, dag_counts
 from svdag_service.builder.reduce import dag_from_voxels
 from svdag_service.builder.ssvdag_encode import (
@@ -468,13 +470,32 @@ def test_threaded_slices_give_the_same_file(monkeypatch: pytest.MonkeyPatch) -> 
     assert_same_dag(ssvdag.decode_ssvdag(whole), dag)
 
 
-def test_device_key_tables_give_the_same_reduction(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The builder's key tables on the OpenCL device (symmetric_file's) and the numpy
-    reference give the same stored nodes, numbers, mirrors and groups, in slices too."""
+def test_device_canonical_forms_match_the_numpy_reference() -> None:
+    """canonical.cl against symmetric.canonical_interior on random nodes: every mask (0,
+    an empty root's, too), random children, mirrors and groups below (any set holding
+    mirror 0), so that every candidate count, tie and coset occurs."""
+    rng = np.random.default_rng(12)
+    masks = np.concatenate([np.arange(256), rng.integers(1, 256, 30000)]).astype(np.uint8)
+    total = int(np.unpackbits(masks).sum())
+    children = rng.integers(0, 40, total).astype(np.uint32)  # (few ids: many equal slots)
+    transforms = rng.integers(0, 8, total).astype(np.uint8)
+    groups_below = (rng.integers(0, 256, 40) | 1).astype(np.uint8)
+    groups_below[:4] = (1, 3, 0x0F, 0xFF)
+    want = canonical_interior(masks, children, transforms, groups_below)
+    got = LevelForms(get_context(), groups_below)(masks, children, transforms)
+    np.testing.assert_array_equal(got.keys, want.keys)
+    np.testing.assert_array_equal(got.mirrors, want.mirrors)
+    np.testing.assert_array_equal(got.groups, want.groups)
+
+
+def test_the_device_gives_the_same_reduction(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The reduction on the OpenCL device (symmetric_file's: canonical.cl's forms, the
+    device's key tables) and the numpy reference give the same stored nodes, numbers,
+    mirrors and groups, in slices too."""
     rng = np.random.default_rng(9)
     dag = dag_from_voxels(rng.integers(0, 128, (60000, 3)), 7)
     monkeypatch.setattr(symmetry, "_SLICE", 900)
-    a, b = reduce_symmetric(dag), reduce_symmetric(dag, ssvdag_encode.device_tables())
+    a, b = reduce_symmetric(dag), reduce_symmetric(dag, get_context())
     assert a.root_transform == b.root_transform
     np.testing.assert_array_equal(a.leaves, b.leaves)
     for x, y in zip(a.groups, b.groups, strict=True):

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import struct
 import zlib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -32,7 +32,6 @@ from svdag.nodes import DagNodes, popcount8
 from svdag.ssvdag import ENCODING, MAX_LONG, SHORT_BITS, SHORT_NODES
 from svdag.symmetric import SymmetricDag, SymmetricLevel
 from svdag.voxel_order import subtree_counts
-from svdag_service.builder.nodetable import DeviceNodeTable
 from svdag_service.builder.symmetry import reduce_symmetric, threaded
 
 __all__ = [
@@ -62,20 +61,25 @@ def _first_use(children: NDArray[np.uint32], n: int) -> NDArray[np.int64]:
 
 def _permute_level(lvl: SymmetricLevel, order: NDArray[np.int64]) -> SymmetricLevel:
     """The level's nodes in the order ``order`` (new node ``r`` is old node ``order[r]``),
-    moved a slice of nodes at a time (the int64 temporaries are a slice's, not a level's)."""
+    moved a slice of nodes at a time, in threads (the int64 temporaries are a few
+    slices', not a level's)."""
     first = lvl.first_child()
     counts = np.diff(first)[order]
     new_first = np.zeros(order.shape[0] + 1, dtype=np.int64)
     np.cumsum(counts, out=new_first[1:])
     children = np.empty_like(lvl.children)
     transforms = np.empty_like(lvl.transforms)
-    for a in range(0, order.shape[0], _SLICE):
+
+    def move(a: int) -> None:  # (each slice writes its own pointers)
         b = min(a + _SLICE, order.shape[0])
-        c = counts[a:b]
         p0, p1 = int(new_first[a]), int(new_first[b])
-        take = np.repeat(first[order[a:b]] - (new_first[a:b] - p0), c) + np.arange(p1 - p0)
+        take = np.repeat(first[order[a:b]] - (new_first[a:b] - p0), counts[a:b])
+        take += np.arange(p1 - p0)
         children[p0:p1] = lvl.children[take]
         transforms[p0:p1] = lvl.transforms[take]
+
+    for _ in threaded(move, range(0, order.shape[0], _SLICE)):
+        pass
     return SymmetricLevel(lvl.masks[order], children, transforms)
 
 
@@ -370,12 +374,6 @@ def symmetric_stats(
     return stats
 
 
-def device_tables() -> Callable[[int], DeviceNodeTable]:
-    """The builder's key tables for :func:`reduce_symmetric`: on the OpenCL device."""
-    device = get_context()
-    return lambda width: DeviceNodeTable(device, width)
-
-
 def symmetric_file(
     dag: DagNodes, grid: Grid, extra: Mapping[str, Any], colors: bytes | None = None
 ) -> tuple[dict[str, Any], bytes]:
@@ -392,7 +390,7 @@ def symmetric_file(
     Returns:
         the statistics written into the header, and the file's bytes.
     """
-    ordered = order_for_file(reduce_symmetric(dag, device_tables()))
+    ordered = order_for_file(reduce_symmetric(dag, get_context()))
     words, infos = to_payload(ordered)
     stats = symmetric_stats(extra["stats"], dag, ordered, 4 * int(words.shape[0]))
     header_keys = {**extra, "stats": stats}

@@ -6,8 +6,10 @@ and the expansion back to the plain DAG (:func:`~svdag.symmetric.to_plain`) live
 client's :mod:`svdag.symmetric` (a reader needs them); this module adds the reduction:
 level by level from the leaves up, each plain node is replaced by its canonical form
 (:func:`~svdag.symmetric.canonical_interior`, in slices of nodes), and equal canonical
-keys are merged in a level's key table (the numpy :class:`~svdag_service.builder.reduce.NodeTable`
-by default; the builder passes the OpenCL device's, 1.6x faster at depth 13). Since a pointer's
+keys are merged in a key table. It runs in numpy (the reference: canonical forms in
+threads, :class:`~svdag_service.builder.reduce.NodeTable`) or, given the OpenCL device,
+on it (the builder's: the canonical forms of ``canonical.cl``, the device's key
+tables). Since a pointer's
 mirror is normalized by its child's full invariance group (all 8 mirrors, diagonal ones
 included), two subtrees equal up to a mirror get exactly equal keys: no two stored nodes of
 a level are equal under any mirror (the DAG is minimal under the relation).
@@ -22,7 +24,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,15 +39,15 @@ from svdag.symmetric import (
 )
 from svdag_service.builder.reduce import KeyTable, NodeTable
 
+if TYPE_CHECKING:
+    from svdag_opencl.device import Device
+
 __all__ = ["SizeEstimate", "plain_sizes", "reduce_symmetric", "symmetric_sizes", "threaded"]
 
 _MAX_BELOW = (1 << 29) - 1  # a slot key (id + 1) << 3 | mirror must fit in 32 bits
 _SLICE = 1 << 18  # plain nodes per slice of a level (a thread's piece of work)
 WORKERS = max(1, min(4, os.cpu_count() or 1))
 """Threads that compute canonical forms (numpy releases the GIL in their array work)."""
-
-TableFactory = Callable[[int], KeyTable]
-"""A new, empty key table of keys of the given width (uint32 words)."""
 
 ItemT = TypeVar("ItemT")
 ResultT = TypeVar("ResultT")
@@ -90,18 +92,18 @@ def _reduce_leaves(leaves: NDArray[np.uint64]) -> _Reduced:
     return _Reduced(None, stored, groups, ids.reshape(-1).astype(np.uint32), c.mirrors)
 
 
-def _reduce_interior(level: InteriorLevel, below: _Reduced, tables: TableFactory) -> _Reduced:
-    """Canonicalize one interior level of the plain DAG, given its reduced level below
-    (equal keys merged in a table of ``tables``).
+def _reduce_interior(level: InteriorLevel, below: _Reduced, device: Device | None) -> _Reduced:
+    """Canonicalize one interior level of the plain DAG, given its reduced level below.
 
-    Slices of nodes are canonicalized in threads and entered into the level's key table
-    in order (so the ids do not depend on the threads).
+    Slices of nodes are canonicalized (in threads, or on the ``device``) and entered
+    into the level's key table in order (so the ids do not depend on the threads).
     """
     if below.groups.shape[0] > _MAX_BELOW:
         raise ValueError(f"a level of {below.groups.shape[0]} nodes is too many to key")
     first = level.first_child()
     n = level.nodes
-    table = tables(8)  # grows with the stored nodes (a table sized for n would not)
+    table = _key_table(device)  # grows with the stored nodes (a table sized for n would not)
+    forms = _forms(device, below.groups)
     ids = np.zeros(n, dtype=np.uint32)
     transforms = np.zeros(n, dtype=np.uint8)
     plain_groups = np.zeros(n, dtype=np.uint8)
@@ -109,12 +111,11 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced, tables: TableFactory
     def canonical(start: int) -> Canonical:
         stop = min(start + _SLICE, n)
         kids = level.children[first[start] : first[stop]]
-        return canonical_interior(
-            level.masks[start:stop], below.ids[kids], below.transforms[kids], below.groups
-        )
+        return forms(level.masks[start:stop], below.ids[kids], below.transforms[kids])
 
     starts = range(0, n, _SLICE)
-    for start, c in zip(starts, threaded(canonical, starts), strict=True):
+    workers = WORKERS if device is None else 1  # (the device's kernels take every core)
+    for start, c in zip(starts, threaded(canonical, starts, workers), strict=True):
         stop = start + c.mirrors.shape[0]
         transforms[start:stop], plain_groups[start:stop] = c.mirrors, c.groups
         ids[start:stop] = table.insert(c.keys.astype(np.uint32, copy=False))
@@ -128,6 +129,27 @@ def _reduce_interior(level: InteriorLevel, below: _Reduced, tables: TableFactory
     groups[ids] = plain_groups
     del plain_groups
     return _Reduced(_stored_level(rows), None, groups, ids, transforms)
+
+
+def _key_table(device: Device | None) -> KeyTable:
+    """An empty key table of 8-word keys: numpy's, or the device's."""
+    if device is None:
+        return NodeTable(8)
+    from svdag_service.builder.nodetable import DeviceNodeTable
+
+    return DeviceNodeTable(device, 8)
+
+
+def _forms(
+    device: Device | None, groups_below: NDArray[np.uint8]
+) -> Callable[[NDArray[np.uint8], NDArray[np.uint32], NDArray[np.uint8]], Canonical]:
+    """The canonical forms of a level's nodes whose children have ``groups_below``:
+    :func:`~svdag.symmetric.canonical_interior`, or its OpenCL kernel on ``device``."""
+    if device is None:
+        return lambda masks, kids, mirrors: canonical_interior(masks, kids, mirrors, groups_below)
+    from svdag_service.builder.canonical_device import LevelForms
+
+    return LevelForms(device, groups_below)
 
 
 def _by_first_use(
@@ -156,7 +178,7 @@ def _stored_level(rows: NDArray[np.uint32]) -> SymmetricLevel:
     )
 
 
-def reduce_symmetric(dag: DagNodes, tables: TableFactory = NodeTable) -> SymmetricDag:
+def reduce_symmetric(dag: DagNodes, device: Device | None = None) -> SymmetricDag:
     """The minimal DAG under mirror symmetry of a plain DAG (any node order).
 
     Memory: besides the result, one level's map from plain to stored nodes (6 bytes a
@@ -165,9 +187,9 @@ def reduce_symmetric(dag: DagNodes, tables: TableFactory = NodeTable) -> Symmetr
 
     Args:
         dag: a plain DAG; equal nodes of a level may repeat (the result is minimal anyway).
-        tables: makes each level's key table (any :class:`~svdag_service.builder.reduce.KeyTable`:
-            the result does not depend on the table's ids, which are renumbered by first
-            use).
+        device: the OpenCL device to compute on (canonical forms and key tables), or
+            None for numpy; the result is the same (the tables' ids are renumbered by
+            first use).
 
     Returns:
         the symmetric DAG, each level's nodes in the order the reduction first met them
@@ -182,7 +204,7 @@ def reduce_symmetric(dag: DagNodes, tables: TableFactory = NodeTable) -> Symmetr
     leaves, groups = below.leaves, [below.groups]
     levels: list[SymmetricLevel] = []
     for plain in reversed(dag.interior):
-        below = _reduce_interior(plain, below, tables)
+        below = _reduce_interior(plain, below, device)
         assert below.level is not None
         levels.insert(0, below.level)
         groups.insert(0, below.groups)
