@@ -17,20 +17,7 @@
 // the first candidate, whose keys equal the first candidate's.
 
 #include "common.h"
-
-// The 8-bit set `bits` with each bit s moved to s ^ m.
-static inline uint mirror_bits(uint bits, const uint m) {
-    if (m & 1) {
-        bits = ((bits & 0x55u) << 1) | ((bits >> 1) & 0x55u);
-    }
-    if (m & 2) {
-        bits = ((bits & 0x33u) << 2) | ((bits >> 2) & 0x33u);
-    }
-    if (m & 4) {
-        bits = ((bits & 0x0fu) << 4) | ((bits >> 4) & 0x0fu);
-    }
-    return bits;
-}
+#include "mirrors.h"
 
 // The smallest t ^ g over the mirrors g of the group `group` (an 8-bit set holding 0).
 static inline uint coset_min(const uint group, const uint t) {
@@ -89,13 +76,13 @@ kernel void canonical_forms(const int n, global const uchar *restrict masks,
     // The candidates: the mirrors giving the smallest mirrored mask, ascending.
     uint smallest = 256u;
     for (uint m = 0; m < 8; ++m) {
-        smallest = min(smallest, mirror_bits(mask, m));
+        smallest = min(smallest, mirror_slots(mask, m));
     }
     uint own[8], best[8], key[8];
     int first_m = -1, best_m = 0;
     uint invariant = 1u;
     for (uint m = 0; m < 8; ++m) {
-        if (mirror_bits(mask, m) != smallest) {
+        if (mirror_slots(mask, m) != smallest) {
             continue;
         }
         mirrored_keys(high, child_group, t, m, key);

@@ -52,7 +52,11 @@ static inline uint slot_prefix(global const uint *restrict prefixes, const int l
 }
 
 #ifdef TRACE_SSVDAG
-#include "ssvdag_colors.h"  // voxel_index through an SSVDAG's mirrors
+// An SSVDAG's index walk, through its mirrors: ssvdag_colors.h (included after this file).
+static inline ulong voxel_index(global const uint *restrict words,
+                                global const uint *restrict prefixes,
+                                global const ulong *restrict prefix64, const int wide_levels,
+                                const int depth, const int vx, const int vy, const int vz);
 #else
 // The depth-first index of the set voxel (vx, vy, vz): a descent from the root
 // along its path, adding at each interior level the prefix of the pointer taken,

@@ -33,7 +33,11 @@ static inline uintw popcount32w(uintw x) {
 }
 
 #ifdef TRACE_SSVDAG
-#include "ssvdag_colors_simd.h"  // index_walk_w through an SSVDAG's mirrors
+// An SSVDAG's lane index walk, through its mirrors: ssvdag_colors_simd.h (included after
+// this file).
+static inline uintw index_walk_w(global const uint *restrict words,
+                                 global const uint *restrict prefixes, const int depth,
+                                 const intw m, const intw vx, const intw vy, const intw vz);
 #else
 // The depth-first indices of the voxels (vx, vy, vz) in the lanes m: voxel_index of
 // colors.h, every lane at once, for a narrow stream's DAG (no prefix64 level: every

@@ -17,39 +17,6 @@
 // pointer's child; `prefix64` a ulong per pointer name for the top `wide_levels`
 // levels (a child of 2^32 voxels or more). No top table (its level count is 0).
 
-// The 8-bit set `bits` of child slots with each bit s moved to s ^ m.
-static inline uint mirror_slots(uint bits, const int m) {
-    if (m & 1) {
-        bits = ((bits & 0x55u) << 1) | ((bits >> 1) & 0x55u);
-    }
-    if (m & 2) {
-        bits = ((bits & 0x33u) << 2) | ((bits >> 2) & 0x33u);
-    }
-    if (m & 4) {
-        bits = ((bits & 0x0fu) << 4) | ((bits >> 4) & 0x0fu);
-    }
-    return bits;
-}
-
-// A leaf's 64 bits seen through mirror m: bit x + 4 y + 16 z moves to x' + 4 y' + 16 z',
-// x' = 3 - x where m flips x (each 4-bit row reversed: pairs of bits, then pairs of
-// pairs), likewise y (the rows of each 16-bit plane) and z (the planes).
-static inline ulong mirror_leaf(ulong v, const int m) {
-    if (m & 1) {
-        v = ((v & 0x5555555555555555ul) << 1) | ((v >> 1) & 0x5555555555555555ul);
-        v = ((v & 0x3333333333333333ul) << 2) | ((v >> 2) & 0x3333333333333333ul);
-    }
-    if (m & 2) {
-        v = ((v & 0x0f0f0f0f0f0f0f0ful) << 4) | ((v >> 4) & 0x0f0f0f0f0f0f0f0ful);
-        v = ((v & 0x00ff00ff00ff00fful) << 8) | ((v >> 8) & 0x00ff00ff00ff00fful);
-    }
-    if (m & 4) {
-        v = ((v & 0x0000ffff0000fffful) << 16) | ((v >> 16) & 0x0000ffff0000fffful);
-        v = (v << 32) | (v >> 32);
-    }
-    return v;
-}
-
 // The depth-first index of the set voxel (vx, vy, vz): a descent from the root along
 // its path, adding at each interior level the counts of the world children before the
 // one it goes to, and in its (mirrored) leaf the set bits before its bit.

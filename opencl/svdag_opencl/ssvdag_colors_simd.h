@@ -4,6 +4,7 @@
 // lane's siblings taken lowest slot first; the loop runs for the lane with the most),
 // then ssvdag_downw's pointer decoding.
 
+#ifdef TRACE_COLORS
 // mirror_slots in the lanes.
 static inline intw mirror_slots_w(intw bits, const intw m) {
     // (a vector ?: selects by each lane's sign bit: the conditions are comparisons)
@@ -71,3 +72,4 @@ static inline uintw index_walk_w(global const uint *restrict words,
     const uintw lo = low_word ? w0 & below : w0, hi = low_word ? 0 : w1 & below;
     return index + popcount32w(lo) + popcount32w(hi);
 }
+#endif

@@ -8,9 +8,11 @@
 //
 // The files, in the order they build on each other (trace.cl's, and):
 //   ssvdag.h            the device words, a descent through an SSVDAG pointer
-//   ssvdag_colors.h     (in colors.h) a hit's depth-first index through the mirrors
+//   mirrors.h           the mirrors on child slots and leaves
+//   ssvdag_colors.h     a hit's depth-first index through the mirrors (colors.h's
+//                       voxel_index)
 //   ssvdag_simd.h       the descent, 16 lanes at a time
-//   ssvdag_colors_simd.h (in colors_simd.h) the index walk, 16 lanes at a time
+//   ssvdag_colors_simd.h the index walk, 16 lanes at a time (colors_simd.h's index_walk_w)
 // The render passes (render.h) and the colour stream's decoders (colors.h,
 // colors_simd.h) are trace.cl's; -DTRACE_COLORS builds the colour tracers.
 
@@ -18,10 +20,13 @@
 #include "common.h"
 #include "dag.h"
 #include "ssvdag.h"
+#include "mirrors.h"
 #include "colors.h"
+#include "ssvdag_colors.h"
 #include "trace_scalar.h"
 #include "render.h"
 #include "simd_lanes.h"
 #include "ssvdag_simd.h"
 #include "colors_simd.h"
+#include "ssvdag_colors_simd.h"
 #include "trace_simd.h"
