@@ -32,6 +32,17 @@ static inline uintw popcount32w(uintw x) {
 #endif
 }
 
+// The set bits of the leaves (w0 | w1 << 32, in the lanes) before the bit of the
+// voxels (vx, vy, vz).
+static inline uintw leaf_rank_w(const uintw w0, const uintw w1, const intw vx, const intw vy,
+                                const intw vz) {
+    const uintw b = as_uint16(LEAF_BIT(vx & 3, vy & 3, vz & 3));  // 0 .. 63
+    const intw low_word = b < 32u;
+    const uintw below = ((uintw)(1) << (b & 31)) - 1;  // the bits below b in its word
+    const uintw first = low_word ? w0 & below : w0, second = low_word ? 0 : w1 & below;
+    return popcount32w(first) + popcount32w(second);
+}
+
 #ifdef TRACE_SSVDAG
 // An SSVDAG's lane index walk, through its mirrors: ssvdag_colors_simd.h (included after
 // this file).
@@ -88,11 +99,7 @@ static inline uintw index_walk_w(global const uint *restrict words,
     }
     const uintw w0 = as_uint16(gather_global(words, node, m, 0));
     const uintw w1 = as_uint16(gather_global(words, node + 1, m, 0));
-    const uintw b = as_uint16(LEAF_BIT(vx & 3, vy & 3, vz & 3));  // 0 .. 63
-    const intw low_word = b < 32u;
-    const uintw below = ((uintw)(1) << (b & 31)) - 1;  // the bits below b in its word
-    const uintw first = low_word ? w0 & below : w0, second = low_word ? 0 : w1 & below;
-    return index + popcount32w(first) + popcount32w(second);
+    return index + leaf_rank_w(w0, w1, vx, vy, vz);
 }
 #endif
 

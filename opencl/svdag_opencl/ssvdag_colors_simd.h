@@ -66,10 +66,6 @@ static inline uintw index_walk_w(global const uint *restrict words,
     uintw w0 = as_uint16(gather_global(words, node, m, 0));
     uintw w1 = as_uint16(gather_global(words, node + 1, m, 0));
     mirror_leaf_w(&w0, &w1, mirror);
-    const uintw b = as_uint16(LEAF_BIT(vx & 3, vy & 3, vz & 3));  // 0 .. 63
-    const intw low_word = b < 32u;
-    const uintw below = ((uintw)(1) << (b & 31)) - 1;  // the bits below b in its word
-    const uintw lo = low_word ? w0 & below : w0, hi = low_word ? 0 : w1 & below;
-    return index + popcount32w(lo) + popcount32w(hi);
+    return index + leaf_rank_w(w0, w1, vx, vy, vz);
 }
 #endif
