@@ -9,10 +9,10 @@ level by level from the leaves up, each plain node is replaced by its canonical 
 keys are merged in a key table. It runs in numpy (the reference: canonical forms in
 threads, :class:`~svdag_service.builder.reduce.NodeTable`) or, given the OpenCL device,
 on it (the builder's: the canonical forms of ``canonical.cl``, the device's key
-tables). Since a pointer's
-mirror is normalized by its child's full invariance group (all 8 mirrors, diagonal ones
-included), two subtrees equal up to a mirror get exactly equal keys: no two stored nodes of
-a level are equal under any mirror (the DAG is minimal under the relation).
+tables). Since a pointer's mirror is normalized by its child's full invariance group
+(all 8 mirrors, diagonal ones included), two subtrees equal up to a mirror get exactly
+equal keys: no two stored nodes of a level are equal under any mirror (the DAG is
+minimal under the relation).
 
 :func:`plain_sizes` / :func:`symmetric_sizes` estimate encoded sizes (the exact SSVDAG
 payload is :mod:`svdag_service.builder.ssvdag_encode`'s).
