@@ -5,6 +5,7 @@ bytes."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -86,3 +87,50 @@ def test_bad_encoding_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixtur
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith(f"svdag: {bad}: ")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_dag_beyond_the_encoding_is_a_clear_failure(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A DAG the ssvdag encoding cannot address (here: its long pointers made to reach 100
+    instead of 2^29) fails `svdag build` and `svdag convert` with exit status 2 and a
+    message naming the limit and what to do, no traceback and no output file."""
+    from svdag_service.builder import ssvdag_encode
+
+    plain, _ = build(tmp_path, "plain", "-d", "7")
+    monkeypatch.setattr(ssvdag_encode, "MAX_LONG", 100)
+    mesh = MESHES / "stanford_bunny.obj"
+    for args, out in (
+        (["build", str(mesh), "-d", "7", "--encoding", "ssvdag"], tmp_path / "a.svdag"),
+        (["convert", str(plain), "--encoding", "ssvdag"], tmp_path / "b.svdag"),
+    ):
+        capsys.readouterr()
+        assert main([*args, "-o", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "the ssvdag encoding cannot store this DAG" in err
+        assert "use the svdag encoding or a smaller depth" in err
+        assert "Traceback" not in err
+        assert not out.exists()
+
+
+def test_the_address_check_names_the_level(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A level whose last node starts past what a long pointer reaches is named, with the
+    payload's size, before the payload is laid out."""
+    from svdag_service.builder import ssvdag_encode
+    from svdag_service.builder.reduce import dag_from_voxels
+    from svdag_service.builder.symmetry import reduce_symmetric
+
+    rng = np.random.default_rng(3)
+    ordered = ssvdag_encode.order_for_file(
+        reduce_symmetric(dag_from_voxels(rng.integers(0, 256, (200_000, 3)), 8))
+    )
+    sizes = [ssvdag_encode._node_sizes(lvl) for lvl in ordered.interior]
+    assert sizes[5].shape[0] > 8192  # (level 5: more nodes than the short pointers name)
+    last = int(sizes[5][:-1].sum())
+    assert ordered.leaves.shape[0] < last  # (so the leaves pass the check)
+    monkeypatch.setattr(ssvdag_encode, "MAX_LONG", last - 1)
+    with pytest.raises(OverflowError, match=r"level 5 is [0-9,]+ halfwords, past") as caught:
+        ssvdag_encode.to_payload(ordered)
+    assert re.search(r"payload would be [0-9,]+ bytes", str(caught.value))
+    monkeypatch.setattr(ssvdag_encode, "MAX_LONG", last)
+    assert ssvdag_encode.to_payload(ordered)[0].size

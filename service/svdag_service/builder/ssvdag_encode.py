@@ -230,10 +230,7 @@ def to_payload(sym: SymmetricDag) -> tuple[NDArray[np.uint32], list[svdag_format
     node_sizes = [_node_sizes(lvl) for lvl in sym.interior]
     sizes = _level_words(node_sizes, int(sym.leaves.shape[0]))
     offsets = [0, *np.cumsum(sizes).tolist()]
-    if offsets[-1] > 1 << 32:
-        raise OverflowError("payload exceeds 2^32 words")
-    if sym.leaves.shape[0] > MAX_LONG + 1:
-        raise OverflowError(f"{sym.leaves.shape[0]} leaves: more than ssvdag can address")
+    _check_addresses(sym, node_sizes, 4 * offsets[-1])
     words = np.zeros(offsets[-1], dtype="<u4")
     leaf_at = offsets[len(sym.interior)]
     words[leaf_at:] = sym.leaves.astype("<u8").view("<u4")
@@ -241,10 +238,6 @@ def to_payload(sym: SymmetricDag) -> tuple[NDArray[np.uint32], list[svdag_format
     for li in reversed(range(len(sym.interior))):
         lvl = sym.interior[li]
         starts = _starts(node_sizes[li])
-        if li > 0 and lvl.nodes > SHORT_NODES and int(starts[lvl.nodes - 1]) > MAX_LONG:
-            raise OverflowError(
-                f"level {li} is {int(starts[-1])} halfwords: ssvdag's long pointers reach 2^29"
-            )
         halfwords = words[offsets[li] : offsets[li + 1]].view("<u2")
         _encode_level(lvl, starts, target, halfwords)
         target = starts[:-1]
@@ -253,6 +246,29 @@ def to_payload(sym: SymmetricDag) -> tuple[NDArray[np.uint32], list[svdag_format
         for i, n in enumerate(sym.level_nodes())
     ]
     return words, infos
+
+
+def _check_addresses(sym: SymmetricDag, node_sizes: list[NDArray[np.uint8]], size: int) -> None:
+    """Refuse, before anything is laid out, a DAG whose payload (``size`` bytes) the
+    encoding cannot address (docs/format.md, "Limits (ssvdag)").
+
+    Raises:
+        OverflowError: naming the level and the limit.
+    """
+    why = "the ssvdag encoding cannot store this DAG"
+    fix = f"(its payload would be {size:,} bytes); use the svdag encoding or a smaller depth"
+    if size > 4 << 32:
+        raise OverflowError(f"{why}: its payload passes 2^32 words {fix}")
+    if sym.leaves.shape[0] > MAX_LONG + 1:
+        leaves = sym.leaves.shape[0]
+        raise OverflowError(f"{why}: {leaves:,} leaves pass the 2^29 a long pointer names {fix}")
+    for li, lvl_sizes in enumerate(node_sizes):
+        last = int(lvl_sizes[:-1].sum(dtype=np.int64))  # (the last node's first halfword)
+        if li > 0 and lvl_sizes.shape[0] > SHORT_NODES and last > MAX_LONG:
+            raise OverflowError(
+                f"{why}: level {li} is {int(lvl_sizes.sum(dtype=np.int64)):,} halfwords, past "
+                f"the 2^29 a long pointer reaches {fix}"
+            )
 
 
 # ----------------------------------------------------------------------------- file

@@ -198,7 +198,7 @@ def run_build(args: argparse.Namespace) -> int:
     progress, bar = _progress_bar()
     try:
         result = build_mesh(mesh, options, progress=progress, allow_external=True)
-    except MeshError as exc:
+    except (MeshError, OverflowError) as exc:  # (OverflowError: beyond the encoding)
         return fail(f"{mesh}: {exc}")
     except MemoryError:
         return fail(f"out of memory building {mesh} at depth {options.depth}")
@@ -231,7 +231,10 @@ def _run_grid_build(args: argparse.Namespace, kind: str, output: Path) -> int:
     except OSError as exc:
         return fail(f"cannot read {str(args.mesh)!r}: {exc.strerror or exc}")
     if args.encoding != ENCODINGS[0]:
-        result = reencode(result, args.encoding)
+        try:
+            result = reencode(result, args.encoding)
+        except OverflowError as exc:  # beyond the encoding's addresses
+            return fail(f"{args.mesh}: {exc}")
     _write(output, result.data)
     return _finish(output, args.stats, result.stats)
 

@@ -51,7 +51,10 @@ def run_convert(args: argparse.Namespace) -> int:
     except OSError as exc:
         return fail(f"{source}: {exc.strerror or exc}")
     loaded = time.perf_counter()
-    stats, data = convert(dag, args.encoding)
+    try:
+        stats, data = convert(dag, args.encoding)
+    except OverflowError as exc:  # beyond the encoding's addresses
+        return fail(f"{source}: {exc}")
     _write(output, data)
     done = time.perf_counter()
     stats["timings"] = {"load": loaded - start, "write": done - loaded, "total": done - start}

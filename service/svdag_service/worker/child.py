@@ -194,6 +194,8 @@ def _build(request: BuildRequest, progress: ProgressSender) -> BuildResult | Fai
         return Failed(f"the {_input_name(request)} cannot be built: {exc}")
     except MemoryError:
         return Failed("the build ran out of memory; try a smaller depth")
+    except OverflowError as exc:  # beyond what the encoding can address
+        return Failed(f"the DAG cannot be written: {exc}")
     except ValueError as exc:
         return Failed(f"bad build options: {exc}")
     except Exception as exc:
