@@ -214,15 +214,23 @@ def test_api_processes_behind_one_port_sum_their_counters(tmp_path: Path, redis_
                 time.sleep(0.1)
         job_id = svc.upload(variant("suzanne.obj", "multiproc"), "s.obj", depth=5).json()["id"]
         assert svc.wait_job(job_id)["status"] == "done"
-        size = 0
-        for _ in range(24):  # a new connection each time: both processes serve some
+        size, served = 0, 0
+        deadline = time.monotonic() + 300
+        # A new connection each time, until both processes have served some: which one
+        # accepts a connection is the kernel's choice (a busy machine may hand a few
+        # dozen in a row to one), so the count is not fixed.
+        while served < 24 or len(list(prom.glob("counter_*.db"))) < 2:
+            assert time.monotonic() < deadline, f"one API process took all {served} connections"
             with httpx.Client(base_url=svc.url, timeout=30) as http:
                 size = len(http.get(f"/dag/{job_id}").content)
+            served += 1
+            if served >= 24:
+                time.sleep(0.05)
         assert len(list(prom.glob("counter_*.db"))) == 2  # both uvicorn processes counted
         for _ in range(4):  # whichever process answers, it sums both
             with httpx.Client(base_url=svc.url, timeout=30) as http:
                 text = http.get("/metrics").text
-            assert _metric(text, "svdag_served_bytes_total") == 24 * size
+            assert _metric(text, "svdag_served_bytes_total") == served * size
             assert _metric(text, "svdag_jobs", 'status="done"') == 1
     finally:
         api.send_signal(signal.SIGTERM)
